@@ -290,6 +290,98 @@ def _read_xyz(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return data[:, :3], (data[:, 3:6] if data.shape[1] == 6 else None)
 
 
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
+              "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
+              "double": 8, "float64": 8}
+
+
+def _ply_problem(path: Path) -> str | None:
+    """Check a PLY body against its header: a truncated file is reported, never half-read."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(65536)
+    end = head.find(b"end_header")
+    if end < 0:
+        return "no end_header in the PLY header"
+    body_start = head.index(b"\n", end) + 1
+    lines = head[:end].decode("latin-1").splitlines()
+    fmt = next((l.split()[1] for l in lines if l.startswith("format")), "ascii")
+    elements: list[list] = []  # [name, count, rowsize or None (lists)]
+    for l in lines:
+        parts = l.split()
+        if parts[:1] == ["element"] and len(parts) == 3:
+            elements.append([parts[1], int(parts[2]), 0])
+        elif parts[:1] == ["property"] and elements:
+            if parts[1] == "list":
+                elements[-1][2] = None
+            elif elements[-1][2] is not None:
+                elements[-1][2] += _PLY_SIZES.get(parts[1], 0)
+    if fmt == "ascii":
+        with open(path, "rb") as f:
+            f.seek(body_start)
+            n_lines = sum(1 for line in f if line.strip())
+        need = sum(e[1] for e in elements)
+        return None if n_lines >= need else f"truncated: header declares {need} rows, file has {n_lines}"
+    need = 0
+    for name, count, rowsize in elements:
+        if rowsize is None:  # variable-length rows (faces): at least one count byte each
+            need += count
+            continue
+        need += count * rowsize
+    have = size - body_start
+    return None if have >= need else f"truncated: header needs at least {need} bytes of data, file has {have}"
+
+
+def _pcd_problem(path: Path) -> str | None:
+    """Check a PCD body against its header (POINTS, SIZE, COUNT, DATA)."""
+    with open(path, "rb") as f:
+        raw = f.read(65536)
+    hdr: dict[str, list[str]] = {}
+    pos = 0
+    for line in raw.split(b"\n"):
+        pos += len(line) + 1
+        parts = line.decode("latin-1").split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        hdr[parts[0].upper()] = parts[1:]
+        if parts[0].upper() == "DATA":
+            break
+    if "DATA" not in hdr or "POINTS" not in hdr:
+        return "not a PCD file (no POINTS/DATA header lines)"
+    try:
+        n = int(hdr["POINTS"][0])
+        sizes = [int(v) for v in hdr.get("SIZE", [])]
+        counts = [int(v) for v in hdr.get("COUNT", ["1"] * len(sizes))]
+    except (ValueError, IndexError):
+        return "corrupt PCD header"
+    kind = hdr["DATA"][0].lower() if hdr["DATA"] else ""
+    have = path.stat().st_size - pos
+    if kind == "binary":
+        need = n * sum(a * b for a, b in zip(sizes, counts))
+        return None if have >= need else f"truncated: header needs {need} bytes of data, file has {have}"
+    if kind == "ascii":
+        with open(path, "rb") as f:
+            f.seek(pos)
+            rows = sum(1 for line in f if line.strip())
+        return None if rows >= n else f"truncated: header declares {n} points, file has {rows}"
+    return None
+
+
+def _header_count(path: Path, ext: str) -> int | None:
+    """Point count a PLY (``element vertex N``) or PCD (``POINTS N``) header declares."""
+    with open(path, "rb") as f:
+        head = f.read(4096).decode("latin-1")
+    for line in head.splitlines():
+        parts = line.split()
+        if ext == ".ply" and parts[:2] == ["element", "vertex"] and len(parts) == 3:
+            return int(parts[2]) if parts[2].isdigit() else None
+        if ext == ".pcd" and parts[:1] == ["POINTS"] and len(parts) == 2:
+            return int(parts[1]) if parts[1].isdigit() else None
+        if line.startswith("end_header") or line.startswith("DATA"):
+            break
+    return None
+
+
 def _looks_like(path: Path, ext: str) -> bool:
     with open(path, "rb") as f:
         head = f.read(64)
@@ -317,13 +409,21 @@ def read_cloud(path: str | Path, *, check_units: bool = True) -> Cloud:
     else:
         if not _looks_like(path, ext):
             raise InputError(path, f"is not a {ext} file (bad header)")
+        problem = _ply_problem(path) if ext == ".ply" else _pcd_problem(path)
+        if problem:
+            raise InputError(path, problem)
         import open3d as o3d
 
-        pcd = o3d.io.read_point_cloud(str(path), format="auto", remove_nan_points=False,
-                                      remove_infinite_points=False)
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            pcd = o3d.io.read_point_cloud(str(path), format="auto", remove_nan_points=False,
+                                          remove_infinite_points=False)
         pts = np.asarray(pcd.points, dtype=float)
         if len(pts) == 0:
             raise InputError(path, f"no points could be read (empty, truncated or corrupt {ext})")
+        expected = _header_count(path, ext)
+        if expected is not None and expected != len(pts):
+            raise InputError(path, f"truncated or corrupt {ext}: header says {expected} points, "
+                             f"{len(pts)} could be read")
         normals = np.asarray(pcd.normals, dtype=float) if pcd.has_normals() else None
         colors = np.asarray(pcd.colors, dtype=float) if pcd.has_colors() else None
     pts, normals, colors, _ = _check_finite(path, pts, normals, colors)
@@ -372,6 +472,8 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     ext = path.suffix.lower()
     if ext == ".ply" and not _looks_like(path, ".ply"):
         raise InputError(path, "is not a .ply file (bad header)")
+    if ext == ".ply" and (problem := _ply_problem(path)):
+        raise InputError(path, problem)
     if ext == ".stl":
         with open(path, "rb") as f:
             head = f.read(84)
@@ -384,7 +486,8 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             raise InputError(path, "is not an STL file (too short)")
     import open3d as o3d
 
-    mesh = o3d.io.read_triangle_mesh(str(path))
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = o3d.io.read_triangle_mesh(str(path))
     V = np.asarray(mesh.vertices, dtype=float)
     F = np.asarray(mesh.triangles, dtype=np.int64)
     if len(V) == 0 or len(F) == 0:
