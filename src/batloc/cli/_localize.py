@@ -1,0 +1,40 @@
+"""``batloc localize``: the whole pipeline, per ../shared/SPEC.md."""
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+class Stages(str, Enum):
+    rigid = "rigid"
+    full = "full"
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("localize")
+    def localize_cmd(
+        reference: Path = typer.Option(..., "--reference", help="CAD mesh (.stl/.obj/.ply) or reference scan cloud."),
+        points: Path = typer.Option(..., "--points", help="Support points CSV (id,x,y,z[,nx,ny,nz][,path]), reference frame."),
+        scan: Optional[Path] = typer.Option(None, "--scan", help="One camera-frame cloud at table angle 0."),
+        views: Optional[Path] = typer.Option(None, "--views", help="Views folder with views.json."),
+        calibration: Optional[Path] = typer.Option(None, "--calibration", help="Calibration JSON."),
+        preset: Optional[str] = typer.Option(None, "--preset", help="A (fast), B (compromise, default), C (accurate)."),
+        config: Optional[Path] = typer.Option(None, "--config", help="TOML file overriding any parameter."),
+        stages: Optional[Stages] = typer.Option(None, "--stages", help="rigid: coarse only; full: coarse + non-rigid."),
+        table_angle: float = typer.Option(0.0, "--table-angle", help="Table angle (deg) for the robot frame."),
+        out: Path = typer.Option(..., "--out", help="Result JSON."),
+        csv: Optional[Path] = typer.Option(None, "--csv", help="Also write the points as CSV."),
+        report: Optional[Path] = typer.Option(None, "--report", help="Write an HTML + PNG report into this folder."),
+        cache: Optional[Path] = typer.Option(None, "--cache", help="Reference cache folder (default ~/.cache/batloc)."),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or tables."),
+    ):
+        """Locate the support points on a scanned module and give them in the robot frame."""
+        from ._runner import run_localize
+
+        code = run_localize(reference=reference, points=points, scan=scan, views=views, calibration=calibration,
+                            preset=preset, config=config, stages=None if stages is None else stages.value,
+                            table_angle=table_angle, out=out, csv=csv, report=report, cache=cache, quiet=quiet)
+        raise typer.Exit(code)

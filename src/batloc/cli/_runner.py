@@ -1,0 +1,150 @@
+"""What ``batloc localize`` and ``batloc demo`` do around :func:`batloc.localize`: read the
+inputs, show progress, write the outputs. Library code stays free of I/O and printing."""
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from pathlib import Path
+
+from ._common import console, stdout_console
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CACHE = Path.home() / ".cache" / "batloc"
+
+
+def _stage_status(con):
+    """A Rich status line that follows the pipeline's stages."""
+    status = con.status("starting", spinner="dots")
+    names = {"preprocessing": "preprocessing views", "merging": "merging", "coarse_registration":
+             "coarse registration (FPFH + TEASER++)", "fine_registration": "fine registration (BCPD++)"}
+
+    def on_stage(name: str):
+        status.update(names.get(name, name))
+        if con.is_terminal and not con.quiet:
+            con.log(f"[dim]{names.get(name, name)}[/dim]")
+
+    return status, on_stage
+
+
+def timings_table(result):
+    from rich.table import Table
+
+    t = Table(title=f"timings (s), preset {result.preset}", show_lines=False)
+    for k in ("preprocessing", "merging", "coarse_registration", "fine_registration", "total"):
+        t.add_column(k.replace("_registration", ""), justify="right")
+    t.add_row(*[f"{result.timings_s.get(k, 0.0):.3f}" for k in
+                ("preprocessing", "merging", "coarse_registration", "fine_registration", "total")])
+    return t
+
+
+def load_inputs(reference: Path, points: Path, scan: Path | None, views: Path | None,
+                calibration: Path | None, cfg, cache: Path | None):
+    """Read and validate every input file; returns (reference Cloud, SupportPoints, scan, views, calibration)."""
+    from .. import io
+    from ..errors import InputError
+    from ..pipeline import check_points_on_reference
+    from ..reference import build_reference
+
+    if (scan is None) == (views is None):
+        raise InputError(None, "give exactly one of --scan or --views")
+    calib = io.read_calibration(calibration) if calibration is not None else None
+    sp = io.read_points(points)
+    scan_cloud = io.read_cloud(scan) if scan is not None else None
+    viewset = io.read_views(views) if views is not None else None
+    if viewset is not None and (calib is None or calib.object_to_camera is None):
+        raise InputError(calibration or views, "merging views needs object_to_camera in a --calibration file "
+                         "(run `batloc calibrate turntable`)")
+    kind, data = io.read_reference_input(reference)
+    try:
+        ref = build_reference(data, config=cfg.reference, cache_dir=cache or DEFAULT_CACHE)
+    except InputError as e:
+        raise InputError(reference, e.problem) from None
+    check_points_on_reference(sp, ref, cfg.gates.max_point_offset_mm, points)
+    if viewset is not None:  # load all views up front so a bad file fails before any work
+        views_loaded = [(a, viewset.load(i)) for i, a in enumerate(viewset.angles_deg)]
+    else:
+        views_loaded = None
+    return ref, sp, scan_cloud, views_loaded, calib
+
+
+def run_localize(*, reference, points, scan, views, calibration, preset, config, stages, table_angle, out,
+                 csv, report, cache, quiet) -> int:
+    from ..config import load_config
+    from ..errors import InputError
+    from ..pipeline import localize
+    from ..result import write_result, write_result_csv
+
+    if preset is not None and config is not None:
+        raise InputError(config, "give --preset or --config, not both (a config file may say preset = \"A\")")
+    cfg = load_config(config, preset)
+    if stages is not None:
+        cfg = cfg.model_copy(update={"stages": stages})
+    con = console(quiet)
+    ref, sp, scan_cloud, views_loaded, calib = load_inputs(reference, points, scan, views, calibration, cfg, cache)
+    status, on_stage = _stage_status(con)
+    with status if con.is_terminal and not con.quiet else contextlib.nullcontext():
+        result = localize(ref, sp, scan=scan_cloud, views=views_loaded, calibration=calib, config=cfg,
+                          table_angle_deg=table_angle, on_stage=on_stage)
+    write_result(out, result)
+    if csv is not None:
+        write_result_csv(csv, result)
+    if report is not None:
+        from ..report import write_report
+
+        write_report(report, result)
+    if not quiet:
+        so = stdout_console()
+        so.print(timings_table(result))
+        if result.ok:
+            so.print(f"[green]ok[/green]: {len(sp)} support points -> {out}")
+        else:
+            so.print("[red]rejected[/red]: " + " ".join(result.reasons))
+    return 0 if result.ok else 3
+
+
+def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> int:
+    from .. import io
+    from ..config import get_preset
+    from ..evaluate import point_errors, read_truth
+    from ..pipeline import localize
+    from ..result import write_result
+    from ..sim import simulate_case, write_case
+
+    con = console(quiet)
+    so = stdout_console()
+    out = Path(out)
+    t0 = time.perf_counter()
+    case = simulate_case(seed=seed, kind=kind)
+    case_dir = out / "case"
+    write_case(case, case_dir)
+    if not quiet:
+        so.print(f"simulated a {case.module.kind} module (seed {seed}) in {time.perf_counter() - t0:.1f} s "
+                 f"-> {case_dir}")
+    cfg = get_preset(preset)
+    ref, sp, _, views_loaded, calib = load_inputs(case_dir / "reference.stl", case_dir / "points.csv", None,
+                                                  case_dir / "views", case_dir / "calibration.json", cfg,
+                                                  out / "cache")
+    status, on_stage = _stage_status(con)
+    with status if con.is_terminal and not con.quiet else contextlib.nullcontext():
+        result = localize(ref, sp, views=views_loaded, calibration=calib, config=cfg, on_stage=on_stage)
+    write_result(out / "result.json", result)
+    truth = read_truth(case_dir / "truth.csv")
+    errs = point_errors(result, truth, "robot") if result.points.robot is not None else None
+    from ..report import write_report
+
+    write_report(out / "report", result, truth=truth)
+    if not quiet:
+        from rich.table import Table
+
+        so.print(timings_table(result))
+        if errs is not None:
+            t = Table(title="support-point error against truth (robot frame, mm)")
+            for c in ("points", "median", "P95", "max"):
+                t.add_column(c, justify="right")
+            t.add_row(str(len(errs.ids)), f"{errs.median:.2f}", f"{errs.p95:.2f}", f"{errs.max:.2f}")
+            so.print(t)
+        so.print(f"status: {result.status}" + ("" if result.ok else " — " + " ".join(result.reasons)))
+        so.print(f"result: {out / 'result.json'}  report: {out / 'report' / 'index.html'}")
+    return 0 if result.ok else 3

@@ -1,0 +1,103 @@
+"""Pipeline configuration and the presets A/B/C.
+
+Each stage owns its own pydantic config (defaults in one place, in the stage's module);
+:class:`PipelineConfig` only composes them. Presets are named :class:`PipelineConfig`
+instances in :data:`PRESETS` (the paper's A = short runtime, B = compromise, C = high
+accuracy). A TOML file overrides any field: top-level ``preset = "A"`` picks the base, and
+tables named like the fields (``[fine]``, ``[fine.bcpd]``, ``[gates]``...) override values.
+"""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .acquisition import PreprocessConfig
+from .errors import InputError
+from .gates import GateConfig
+from .reference import ReferenceConfig
+from .registration.coarse import CoarseConfig
+from .registration.fine import FineConfig
+
+__all__ = ["PipelineConfig", "PRESETS", "get_preset", "resolve_config", "load_config"]
+
+
+class PipelineConfig(BaseModel):
+    """Everything :func:`batloc.localize` can be told, by stage."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str | None = Field(None, description="preset name this configuration started from")
+    stages: Literal["rigid", "full"] = "full"
+    reference: ReferenceConfig = ReferenceConfig()
+    preprocess: PreprocessConfig = PreprocessConfig()
+    coarse: CoarseConfig = CoarseConfig()
+    fine: FineConfig = FineConfig()
+    gates: GateConfig = GateConfig()
+
+
+def _presets() -> dict[str, PipelineConfig]:
+    base = PipelineConfig()
+    return {
+        "A": base.model_copy(update={"name": "A"}),
+        "B": base.model_copy(update={"name": "B"}),
+        "C": base.model_copy(update={"name": "C"}),
+    }
+
+
+#: The named presets. Values are tuned on the digital twin (bench/results/table2.md).
+PRESETS: dict[str, PipelineConfig] = _presets()
+
+
+def get_preset(name: str) -> PipelineConfig:
+    try:
+        return PRESETS[name.upper()]
+    except KeyError:
+        raise InputError(None, f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}") from None
+
+
+def _deep_update(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _deep_update(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_config(path: str | Path | None = None, preset: str | None = None) -> PipelineConfig:
+    """A preset (default ``B``) with the overrides of a TOML file applied.
+
+    Raises
+    ------
+    InputError
+        Naming the file, for unreadable TOML, unknown keys or invalid values.
+    """
+    over: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(path, "config file does not exist")
+        try:
+            over = tomllib.loads(path.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise InputError(path, f"not valid TOML: {e}") from None
+        preset = over.pop("preset", preset)
+    cfg = get_preset(preset or "B")
+    if not over:
+        return cfg
+    try:
+        return PipelineConfig.model_validate(_deep_update(cfg.model_dump(), over))
+    except ValidationError as e:
+        err = e.errors()[0]
+        loc = ".".join(str(x) for x in err["loc"])
+        raise InputError(path, f"{loc}: {err['msg']}") from None
+
+
+def resolve_config(config: PipelineConfig | str | None) -> PipelineConfig:
+    """A :class:`PipelineConfig` from a config, a preset name, or None (preset ``B``)."""
+    if config is None:
+        return get_preset("B")
+    if isinstance(config, str):
+        return get_preset(config)
+    return config

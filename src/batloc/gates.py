@@ -1,0 +1,123 @@
+"""Quality gates: a wrong point sends a milling spindle into a cell, so every result is checked.
+
+Each gate compares one measured quantity with a threshold from :class:`GateConfig` and, when it
+trips, adds one sentence to the reasons. A result with any reason is ``rejected``: it carries
+no camera/object/robot coordinates (``../shared/SPEC.md``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = ["GateConfig", "GateInputs", "GateReport", "evaluate_gates"]
+
+
+class GateConfig(BaseModel):
+    """Thresholds of every quality gate (mm unless stated)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    min_rigid_inliers: int = Field(12, description="fewest TEASER++ inliers (max-clique survivors) accepted")
+    min_rigid_inlier_ratio: float = Field(0.0, description="fewest inliers / correspondences accepted")
+    require_certificate: bool = Field(False, description="refuse a rigid pose the certifier did not certify")
+    min_flip_margin: float = Field(0.05, description="least margin between the best pose and its flipped rival")
+    max_rigid_rmse_mm: float = Field(6.0, description="largest RMS distance of the rigidly placed reference to the scan")
+    max_fit_residual_mm: float = Field(0.8, description="largest median distance of the fitted model to the scan")
+    min_coverage: float = Field(0.80, description="least fraction of the fitted model with a scan point nearby")
+    min_scan_explained: float = Field(0.85, description="least fraction of scan points near the fitted model")
+    near_mm: float = Field(2.0, description="distance that counts as 'nearby' for coverage and explanation")
+    max_displacement_mm: float = Field(25.0, description="largest physically plausible support-point displacement")
+    max_sigma_mm: float = Field(1.5, description="largest accepted support-point uncertainty (1 sigma)")
+    seen_radius_mm: float = Field(3.0, description="a support point needs scan points within this radius...")
+    min_seen_points: int = Field(5, description="...at least this many, else it lies where the scan saw nothing")
+    max_point_offset_mm: float = Field(5.0, description="support points farther than this from the reference "
+                                       "surface are refused as bad input")
+
+
+@dataclass(frozen=True)
+class GateInputs:
+    """What the gates look at. Per-point arrays have one row per support point."""
+
+    rigid_inliers: int
+    rigid_inlier_ratio: float
+    certified: bool | None
+    flip_margin: float | None
+    rigid_rmse_mm: float
+    fit_residual_mm: float | None
+    coverage: float | None
+    scan_explained: float | None
+    displacement_mm: np.ndarray
+    sigma_mm: np.ndarray
+    seen_points: np.ndarray
+    ids: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class GateReport:
+    """``ok`` is True when no gate tripped; ``reasons`` has one sentence per tripped gate."""
+
+    ok: bool
+    reasons: tuple[str, ...]
+    checks: dict
+
+
+def _ids(ids, mask, limit=5) -> str:
+    bad = [ids[i] for i in np.flatnonzero(mask)]
+    more = f" and {len(bad) - limit} more" if len(bad) > limit else ""
+    return ", ".join(bad[:limit]) + more
+
+
+def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
+    """Apply every gate in ``cfg`` to ``q``; see :class:`GateConfig` for the thresholds."""
+    reasons: list[str] = []
+    checks: dict = {}
+
+    def gate(name, value, limit, ok, sentence):
+        checks[name] = {"value": value, "limit": limit, "ok": bool(ok)}
+        if not ok:
+            reasons.append(sentence)
+
+    gate("rigid_inliers", q.rigid_inliers, cfg.min_rigid_inliers, q.rigid_inliers >= cfg.min_rigid_inliers,
+         f"Too few rigid inliers ({q.rigid_inliers} < {cfg.min_rigid_inliers}): the coarse pose is not supported "
+         "by enough consistent feature matches.")
+    gate("rigid_inlier_ratio", q.rigid_inlier_ratio, cfg.min_rigid_inlier_ratio,
+         q.rigid_inlier_ratio >= cfg.min_rigid_inlier_ratio,
+         f"Rigid inlier ratio {q.rigid_inlier_ratio:.3f} is below {cfg.min_rigid_inlier_ratio}.")
+    if cfg.require_certificate:
+        gate("certified", q.certified, True, bool(q.certified),
+             "The rigid rotation was not certified optimal.")
+    if q.flip_margin is not None:
+        gate("flip_margin", q.flip_margin, cfg.min_flip_margin, q.flip_margin >= cfg.min_flip_margin,
+             f"The rigid pose is ambiguous: its flipped rival fits almost as well (margin {q.flip_margin:.3f} "
+             f"< {cfg.min_flip_margin}).")
+    gate("rigid_rmse_mm", q.rigid_rmse_mm, cfg.max_rigid_rmse_mm, q.rigid_rmse_mm <= cfg.max_rigid_rmse_mm,
+         f"The rigid pose does not fit the scan (RMS {q.rigid_rmse_mm:.2f} mm > {cfg.max_rigid_rmse_mm} mm).")
+    if q.fit_residual_mm is not None:
+        gate("fit_residual_mm", q.fit_residual_mm, cfg.max_fit_residual_mm,
+             q.fit_residual_mm <= cfg.max_fit_residual_mm,
+             f"The fitted model does not explain the scan (median residual {q.fit_residual_mm:.2f} mm > "
+             f"{cfg.max_fit_residual_mm} mm).")
+    if q.coverage is not None:
+        gate("coverage", q.coverage, cfg.min_coverage, q.coverage >= cfg.min_coverage,
+             f"Only {q.coverage:.0%} of the fitted model has scan points nearby (< {cfg.min_coverage:.0%}): "
+             "the scan is partial or of another module.")
+    if q.scan_explained is not None:
+        gate("scan_explained", q.scan_explained, cfg.min_scan_explained, q.scan_explained >= cfg.min_scan_explained,
+             f"Only {q.scan_explained:.0%} of the scan lies near the fitted model (< {cfg.min_scan_explained:.0%}): "
+             "the scan shows something the reference does not have (another module type, clutter).")
+    d = np.asarray(q.displacement_mm, float)
+    bad = ~(d <= cfg.max_displacement_mm)
+    gate("max_displacement_mm", float(np.nanmax(d)) if d.size else 0.0, cfg.max_displacement_mm, not bad.any(),
+         f"Support point(s) {_ids(q.ids, bad)} moved more than the plausible {cfg.max_displacement_mm} mm.")
+    s = np.asarray(q.sigma_mm, float)
+    bad = ~(s <= cfg.max_sigma_mm)
+    gate("max_sigma_mm", float(np.nanmax(s)) if s.size else 0.0, cfg.max_sigma_mm, not bad.any(),
+         f"Support point(s) {_ids(q.ids, bad)} are uncertain beyond {cfg.max_sigma_mm} mm (1 sigma).")
+    n = np.asarray(q.seen_points)
+    bad = n < cfg.min_seen_points
+    gate("min_seen_points", int(n.min()) if n.size else 0, cfg.min_seen_points, not bad.any(),
+         f"Support point(s) {_ids(q.ids, bad)} lie where the scan saw nothing (< {cfg.min_seen_points} scan "
+         f"points within {cfg.seen_radius_mm} mm).")
+    return GateReport(not reasons, tuple(reasons), checks)

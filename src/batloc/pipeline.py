@@ -1,0 +1,250 @@
+"""The whole localization: acquisition -> coarse (TEASER++) -> fine (BCPD++) -> frames -> gates.
+
+:func:`localize` is the one-call entry point. Its stages are plain functions over the
+building blocks in :mod:`batloc.acquisition`, :mod:`batloc.registration.coarse` and
+:mod:`batloc.registration.fine`, so each can be run alone. No file I/O happens here: the CLI
+reads the inputs and writes the outputs.
+
+Step 4 (frames, ``../shared/SPEC.md``)::
+
+    p_camera = T_reference_to_camera(coarse + fine) p_reference
+    p_object = object_to_camera^-1 p_camera                   (camera at table angle 0)
+    p_robot  = camera_to_robot @ object_to_camera @ Rz(table_angle) @ p_object
+"""
+from __future__ import annotations
+
+import logging
+import time
+from typing import Callable
+
+import numpy as np
+
+from .config import PipelineConfig, resolve_config
+from .errors import InputError
+from .gates import GateInputs, evaluate_gates
+from .io import Calibration, Cloud, SupportPoints, ViewSet
+from .result import LocalizationResult, LocalizedPoints
+from .transforms import apply, rot_z
+
+log = logging.getLogger(__name__)
+
+__all__ = ["localize", "acquire", "to_frames", "check_points_on_reference", "StageCallback"]
+
+#: Called with a stage name when the stage starts ("preprocessing", "coarse_registration", ...).
+StageCallback = Callable[[str], None]
+
+
+def _noop(_: str) -> None:
+    pass
+
+
+def acquire(scan: Cloud | None, views, calibration: Calibration | None, config: PipelineConfig,
+            on_stage: StageCallback = _noop):
+    """Step 2: preprocess and merge ``views`` (or filter a single ``scan``) into one camera-frame cloud.
+
+    Returns
+    -------
+    cloud : Cloud
+        Camera frame at table angle 0, normals toward the camera.
+    timings : dict
+        ``preprocessing`` and ``merging`` seconds.
+    info : dict
+        Point counts per stage.
+    """
+    from .acquisition import Merger, preprocess_scan
+
+    o2c = None if calibration is None else calibration.object_to_camera
+    if views is not None:
+        if o2c is None:
+            raise InputError(None, "merging views needs object_to_camera in the calibration file "
+                             "(run `batloc calibrate turntable`)")
+        on_stage("preprocessing")
+        merger = Merger(o2c, config=config.preprocess)
+        items = views if not isinstance(views, ViewSet) else iter(views)
+        for angle, cloud in items:
+            merger.add_view(cloud, angle)
+        on_stage("merging")
+        res = merger.finish()
+    else:
+        on_stage("preprocessing")
+        res = preprocess_scan(scan, object_to_camera=o2c, config=config.preprocess)
+    return res.cloud, dict(res.timings), dict(getattr(res, "n_points", {}) or {})
+
+
+def to_frames(ids, reference_xyz, camera_xyz, sigma_mm, calibration: Calibration | None,
+              table_angle_deg: float = 0.0) -> LocalizedPoints:
+    """Step 4: camera-frame support points into the object and robot frames (where calibrated)."""
+    obj = rob = None
+    if calibration is not None and calibration.object_to_camera is not None:
+        o2c = calibration.object_to_camera
+        obj = apply(np.linalg.inv(o2c), camera_xyz)
+        if calibration.camera_to_robot is not None:
+            rob = apply(calibration.camera_to_robot @ o2c @ rot_z(table_angle_deg), obj)
+    elif calibration is not None and calibration.camera_to_robot is not None:
+        if table_angle_deg != 0.0:
+            raise InputError(None, "--table-angle needs object_to_camera in the calibration file")
+        rob = apply(calibration.camera_to_robot, camera_xyz)
+    return LocalizedPoints(tuple(ids), np.asarray(reference_xyz, float), np.asarray(camera_xyz, float),
+                           np.asarray(sigma_mm, float), obj, rob)
+
+
+def check_points_on_reference(points: SupportPoints, reference: Cloud, max_offset_mm: float,
+                              path=None) -> None:
+    """Raise :class:`InputError` when support points lie far off the reference surface
+    (wrong file, wrong frame or wrong units)."""
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(reference.points).query(points.xyz, k=1)
+    bad = np.flatnonzero(d > max_offset_mm)
+    if len(bad):
+        names = ", ".join(points.ids[i] for i in bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+        raise InputError(path, f"support point(s) {names} lie up to {d[bad].max():.1f} mm off the reference "
+                         f"surface (limit {max_offset_mm} mm): wrong reference, frame or units?")
+
+
+def _near_fraction(a: np.ndarray, b_tree, r: float) -> float:
+    """Fraction of points ``a`` with a point of ``b_tree`` within ``r`` mm."""
+    if len(a) == 0:
+        return 0.0
+    d, _ = b_tree.query(a, k=1, distance_upper_bound=r)
+    return float(np.mean(np.isfinite(d)))
+
+
+def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = None, views=None,
+             calibration: Calibration | None = None, config: PipelineConfig | str | None = None,
+             table_angle_deg: float = 0.0, on_stage: StageCallback = _noop) -> LocalizationResult:
+    """Locate the support points on the scanned module.
+
+    Parameters
+    ----------
+    reference : Cloud
+        Reference model (from :func:`batloc.reference.build_reference`), reference frame, mm,
+        outward normals.
+    points : SupportPoints
+        Planned support points, reference frame.
+    scan : Cloud, optional
+        One camera-frame cloud at table angle 0 (a capture, or already merged).
+    views : ViewSet or iterable of (angle_deg, Cloud), optional
+        Turntable captures; exactly one of ``scan``/``views``.
+    calibration : Calibration, optional
+        ``object_to_camera`` (needed for views and the object frame) and ``camera_to_robot``.
+    config : PipelineConfig or preset name, optional
+        Default: preset ``B``.
+    table_angle_deg : float
+        The table angle at which the robot works (degrees); sets the robot frame coordinates.
+    on_stage : callable, optional
+        Progress hook, called with each stage's name as it starts.
+
+    Returns
+    -------
+    LocalizationResult
+        ``status`` is ``"rejected"`` when a quality gate trips (see :mod:`batloc.gates`); the
+        function itself does not raise for a rejection.
+    """
+    from scipy.spatial import cKDTree
+
+    from .registration.coarse import coarse_register
+    from .registration.fine import fine_register
+
+    cfg = resolve_config(config)
+    if (scan is None) == (views is None):
+        raise InputError(None, "give exactly one of a scan or a views folder")
+    check_points_on_reference(points, reference, cfg.gates.max_point_offset_mm)
+    t_start = time.perf_counter()
+    cloud, timings, counts = acquire(scan, views, calibration, cfg, on_stage)
+    if len(cloud) < 100:
+        raise InputError(None, f"only {len(cloud)} scan points survived preprocessing: nothing to register "
+                         "(check the crop volume and the calibration)")
+
+    on_stage("coarse_registration")
+    t0 = time.perf_counter()
+    up = None
+    if calibration is not None and calibration.object_to_camera is not None:
+        up = calibration.object_to_camera[:3, 2].copy()
+    coarse = coarse_register(reference, cloud, config=cfg.coarse, up_camera=up)
+    timings["coarse_registration"] = time.perf_counter() - t0
+    T = np.asarray(coarse.reference_to_camera)
+
+    ref_cam = apply(T, reference.points)
+    sp_rigid = apply(T, points.xyz)
+    scan_tree = cKDTree(cloud.points)
+    near = cfg.gates.near_mm
+
+    t0 = time.perf_counter()
+    if cfg.stages == "full":
+        on_stage("fine_registration")
+        ref_n = None if reference.normals is None else reference.normals @ T[:3, :3].T
+        fine = fine_register(ref_cam, cloud.points, sp_rigid, config=cfg.fine,
+                             reference_normals=ref_n, scan_normals=cloud.normals)
+        sp_cam = np.asarray(fine.query_deformed)
+        sigma = np.asarray(fine.query_sigma_mm)
+        model = np.asarray(fine.source_deformed)
+        fine_info = {"fine_iterations": int(getattr(fine, "n_iter", 0))}
+    else:
+        sp_cam, model = sp_rigid, ref_cam
+        fine_info = {}
+    timings["fine_registration"] = time.perf_counter() - t0
+
+    # ---- quality measures
+    d_model, _ = scan_tree.query(model, k=1)
+    fit_residual = float(np.median(d_model))
+    coverage = float(np.mean(d_model <= near))
+    model_tree = cKDTree(model)
+    spacing = float(np.median(model_tree.query(model, k=2)[0][:, 1]))
+    scan_sub = cloud.points[:: max(1, len(cloud.points) // 20000)]
+    explained = _near_fraction(scan_sub, model_tree, max(near, 1.5 * spacing))
+    if cfg.stages == "rigid":
+        sigma = np.full(len(points), float(coarse.fit_rmse_mm))
+    seen = np.array([len(ix) for ix in scan_tree.query_ball_point(sp_cam, cfg.gates.seen_radius_mm)])
+    disp = np.linalg.norm(sp_cam - sp_rigid, axis=1)
+    cert = getattr(coarse, "certificate", None)
+    gq = GateInputs(
+        rigid_inliers=int(coarse.n_inliers),
+        rigid_inlier_ratio=float(coarse.inlier_ratio),
+        certified=None if cert is None else bool(getattr(cert, "certified", False)),
+        flip_margin=getattr(coarse, "flip_margin", None),
+        rigid_rmse_mm=float(coarse.fit_rmse_mm),
+        fit_residual_mm=fit_residual,
+        coverage=coverage,
+        scan_explained=explained,
+        displacement_mm=disp,
+        sigma_mm=sigma,
+        seen_points=seen,
+        ids=points.ids,
+    )
+    report = evaluate_gates(gq, cfg.gates)
+    timings["total"] = time.perf_counter() - t_start
+
+    localized = to_frames(points.ids, points.xyz, sp_cam, sigma, calibration, table_angle_deg)
+    quality = {
+        "rigid_inliers": gq.rigid_inliers,
+        "rigid_inlier_ratio": gq.rigid_inlier_ratio,
+        "rigid_correspondences": int(coarse.n_correspondences),
+        "max_clique_size": int(getattr(coarse, "max_clique_size", 0)),
+        "certified": gq.certified,
+        "flip_margin": gq.flip_margin,
+        "rigid_rmse_mm": gq.rigid_rmse_mm,
+        "fit_residual_mm": fit_residual,
+        "coverage": coverage,
+        "scan_explained": explained,
+        "scan_points": int(len(cloud)),
+        "max_displacement_mm": float(disp.max()) if len(disp) else 0.0,
+        "max_sigma_mm": float(np.max(sigma)) if len(sigma) else 0.0,
+        "per_point": [{"id": pid, "displacement_mm": float(disp[i]), "seen_points": int(seen[i])}
+                      for i, pid in enumerate(points.ids)],
+        "gates": report.checks,
+        "point_counts": counts,
+        **fine_info,
+    }
+    return LocalizationResult(
+        status="ok" if report.ok else "rejected",
+        reasons=report.reasons,
+        preset=cfg.name,
+        points=localized,
+        reference_to_camera=T,
+        quality=quality,
+        timings_s=timings,
+        parameters=cfg.model_dump(mode="json"),
+        table_angle_deg=float(table_angle_deg),
+        extras={"scan": cloud, "model_deformed": model, "reference_camera": ref_cam, "coarse": coarse},
+    )
