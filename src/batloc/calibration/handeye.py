@@ -1,0 +1,315 @@
+"""Eye-to-hand calibration: the fixed camera's pose in the robot base frame.
+
+The checkerboard is fixed to the robot flange; one organized capture per robot pose
+(``flange_to_robot`` in ``captures.json``). With ``X = camera_to_robot`` and
+``Y = board_to_flange`` every pose k gives ``X B_k = F_k Y`` (``B_k`` = board_to_camera from
+the capture, ``F_k`` = flange_to_robot): the AX = XB problem. OpenCV's closed forms
+(``cv2.calibrateHandEye``: Tsai, Park, Horaud, Andreff, Daniilidis; given the inverted robot
+poses, robot -> flange, as eye-to-hand needs) give a first X; Y is then the mean of
+``F_k^-1 X B_k``; a non-linear least-squares fit over X and Y (12 dof) minimises the 3D
+corner residuals of all poses in the camera frame, where the measurement noise lives.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError, RejectedError
+from ..io import Board, CaptureSet
+from ..transforms import make_transform
+from ._board import BoardDetection, board_symmetries, reorient
+from ._config import HandEyeConfig
+from ._detect_all import detect_all
+from ._lsq import fit_corners
+from ._se3 import invert, matrix_to_rotvec, mean_pose, perturb
+
+log = logging.getLogger(__name__)
+
+__all__ = ["HandEyeCalibration", "calibrate_hand_eye", "fit_hand_eye", "HAND_EYE_METHODS"]
+
+#: Closed-form methods, in OpenCV's names.
+HAND_EYE_METHODS = ("tsai", "park", "horaud", "andreff", "daniilidis")
+
+
+@dataclass(frozen=True)
+class HandEyeCalibration:
+    """Result of :func:`calibrate_hand_eye` (mm, degrees).
+
+    Attributes
+    ----------
+    camera_to_robot : ndarray, shape (4, 4)
+        Camera frame -> robot base frame.
+    board_to_flange : ndarray, shape (4, 4)
+        Board frame (see ``batloc.calibration._board``) -> flange frame.
+    method : str
+        The closed-form method whose solution seeded the result.
+    per_method : dict
+        ``{name: (camera_to_robot (4, 4), per-pose RMS corner residual (K,) mm)}`` for every
+        closed-form method run (before refinement; NaN residuals where a method failed).
+    residual_rot_deg : ndarray, shape (K,)
+        Per pose: angle between the measured board rotation and the model's ``X^-1 F_k Y``.
+    residual_mm : ndarray, shape (K,)
+        Per pose: RMS 3D corner residual (camera frame).
+    rms_mm : float
+        RMS corner residual over all poses.
+    refined : bool
+        Whether the non-linear refinement ran.
+    n_used : int
+        Poses used.
+    n_corners : int
+        Corners used in the final fit.
+    files : tuple of Path
+    """
+
+    camera_to_robot: np.ndarray
+    board_to_flange: np.ndarray
+    method: str
+    per_method: dict
+    residual_rot_deg: np.ndarray
+    residual_mm: np.ndarray
+    rms_mm: float
+    refined: bool
+    n_used: int
+    n_corners: int
+    files: tuple[Path, ...]
+
+    def summary(self) -> dict:
+        """JSON-ready figures of merit (for the calibration file and reports)."""
+        return {"n_poses": self.n_used, "n_corners": self.n_corners, "method": self.method,
+                "refined": self.refined, "rms_mm": round(self.rms_mm, 4),
+                "residual_mm": [round(float(r), 4) for r in self.residual_mm],
+                "residual_rot_deg": [round(float(r), 4) for r in self.residual_rot_deg],
+                "per_method_rms_mm": {k: round(float(np.sqrt(np.nanmean(v[1] ** 2))), 4)
+                                      for k, v in self.per_method.items()}}
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.linalg.norm(matrix_to_rotvec(R))))
+
+
+def _check_spread(poses: np.ndarray, cfg: HandEyeConfig, where: Path | None):
+    if len(poses) < cfg.min_poses:
+        raise InputError(where, f"only {len(poses)} robot pose(s); eye-to-hand needs at least "
+                         f"{cfg.min_poses} with rotations about different axes")
+    R = poses[:, :3, :3]
+    rel = np.einsum("lij,kjm->klim", R, np.swapaxes(R, 1, 2))  # R_l R_k^T, robot frame
+    iu = np.triu_indices(len(poses), 1)
+    v = matrix_to_rotvec(rel[iu])
+    ang = np.linalg.norm(v, axis=1)
+    big = ang >= np.deg2rad(cfg.min_rotation_deg)
+    spread = 0.0
+    if big.sum() >= 2:
+        U = v[big] / ang[big, None]
+        G = np.clip(np.abs(U @ U.T), 0.0, 1.0)
+        spread = float(np.degrees(np.arccos(G.min())))
+    if spread < cfg.min_axis_spread_deg:
+        raise InputError(where, f"the robot poses' rotations do not spread (largest angle between "
+                         f"rotation axes {spread:.1f}°, need {cfg.min_axis_spread_deg:.0f}° between "
+                         f"motions of at least {cfg.min_rotation_deg:.0f}°): tilt the flange about "
+                         "different axes")
+
+
+def _resolve_orientation(dets: list[BoardDetection], poses: np.ndarray, board: Board,
+                         cfg: HandEyeConfig) -> list[BoardDetection]:
+    """For boards whose orientation the colours could not fix: the corner numbering whose
+    relative rotations match the robot's (AX = XB keeps the rotation angle of each motion)."""
+    if not any(d.ambiguous for d in dets):
+        return dets
+    perms = board_symmetries(board)
+    out = list(dets)
+    fixed = [i for i, d in enumerate(dets) if not d.ambiguous] or [0]
+    for k, d in enumerate(dets):
+        if k in fixed:
+            continue
+        cands = [reorient(d, p, board, cfg.board) for p in perms]
+        errs = []
+        for c in cands:
+            e = 0.0
+            for l in fixed:
+                want = _angle_deg(poses[l][:3, :3] @ poses[k][:3, :3].T)
+                got = _angle_deg(out[l].board_to_camera[:3, :3] @ c.board_to_camera[:3, :3].T)
+                e += abs(got - want)
+            errs.append(e)
+        out[k] = cands[int(np.argmin(errs))]
+        fixed.append(k)
+    return out
+
+
+def _corner_arrays(dets: list[BoardDetection]):
+    kk = np.concatenate([np.full(d.n_inliers, k) for k, d in enumerate(dets)])
+    ii = np.concatenate([np.nonzero(d.inliers)[0] for d in dets])
+    meas = np.concatenate([d.corners_camera[d.inliers] for d in dets])
+    return kk, ii, meas
+
+
+def _predict(X, Y, poses, Q, kk, ii):
+    """Corners predicted in the camera frame: X^-1 F_k Y q_i, shape (M, 3)."""
+    M = invert(X)[None] @ poses @ Y[None]  # (K, 4, 4) board_to_camera per pose
+    return np.einsum("mij,mj->mi", M[kk, :3, :3], Q[ii]) + M[kk, :3, 3]
+
+
+def _per_pose(X, Y, poses, dets, Q, kk, ii, meas):
+    r = np.linalg.norm(_predict(X, Y, poses, Q, kk, ii) - meas, axis=1)
+    K = len(dets)
+    per = np.array([np.sqrt(np.mean(r[kk == k] ** 2)) if np.any(kk == k) else np.inf for k in range(K)])
+    rot = np.array([_angle_deg((X @ d.board_to_camera)[:3, :3].T @ (F @ Y)[:3, :3])
+                    for d, F in zip(dets, poses)])
+    return per, rot, r
+
+
+def _closed_form(method: str, dets, poses) -> np.ndarray:
+    import cv2
+
+    flag = getattr(cv2, f"CALIB_HAND_EYE_{method.upper()}")
+    R2F = invert(poses)  # robot -> flange ("gripper2base" of the eye-in-hand formulation)
+    R, t = cv2.calibrateHandEye(
+        [T[:3, :3] for T in R2F], [T[:3, 3].reshape(3, 1) for T in R2F],
+        [d.board_to_camera[:3, :3] for d in dets], [d.board_to_camera[:3, 3].reshape(3, 1) for d in dets],
+        method=flag)
+    X = make_transform(np.asarray(R), np.asarray(t).ravel())
+    if not np.all(np.isfinite(X)):
+        raise ValueError(f"{method} gave a non-finite solution")
+    return X
+
+
+def _board_to_flange(X, dets, poses) -> np.ndarray:
+    return mean_pose(np.stack([invert(F) @ X @ d.board_to_camera for d, F in zip(dets, poses)]))
+
+
+def _refine(X0, Y0, poses, Q, kk, ii, meas, cfg: HandEyeConfig):
+    def residuals(p, kk, ii, meas):
+        return (_predict(perturb(X0, p[:6]), perturb(Y0, p[6:]), poses, Q, kk, ii) - meas).ravel()
+
+    sol, kk, ii, meas = fit_corners(residuals, 12, kk, ii, meas, cfg.board, "hand-eye")
+    p = sol.x
+    return perturb(X0, p[:6]), perturb(Y0, p[6:]), kk, ii, meas
+
+
+def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board, *,
+                 method: str = "all", refine: bool = True, config: HandEyeConfig | None = None,
+                 folder: str | Path | None = None) -> HandEyeCalibration:
+    """Eye-to-hand calibration from board detections and the robot's flange poses.
+
+    Parameters
+    ----------
+    detections : list of BoardDetection, length K
+    flange_to_robot : sequence of ndarray (4, 4), length K
+        Flange frame -> robot base frame at each capture (mm).
+    board : batloc.io.Board
+    method : {"all", "tsai", "park", "horaud", "andreff", "daniilidis"}
+        Closed-form seed; ``"all"`` runs every method and seeds from the lowest residual.
+    refine : bool
+        Run the non-linear refinement of the corner residuals.
+    config : HandEyeConfig, optional
+    folder : str or Path, optional
+        Named in errors.
+
+    Raises
+    ------
+    InputError
+        Unknown method, inconsistent lengths, too few poses or no rotation spread.
+    RejectedError
+        Implausible residual (overall RMS, a pose's RMS, or a pose's rotation residual).
+    """
+    cfg = config or HandEyeConfig()
+    where = None if folder is None else Path(folder)
+    m = method.lower()
+    if m != "all" and m not in HAND_EYE_METHODS:
+        raise InputError(None, f"unknown hand-eye method {method!r}; use all or one of "
+                         f"{', '.join(HAND_EYE_METHODS)}")
+    poses = np.stack([np.asarray(F, dtype=float) for F in flange_to_robot])
+    if len(detections) != len(poses):
+        raise InputError(where, f"{len(detections)} detections but {len(poses)} flange_to_robot poses")
+    _check_spread(poses, cfg, where)
+    dets = _resolve_orientation(list(detections), poses, board, cfg)
+    Q = board.object_points()
+    kk, ii, meas = _corner_arrays(dets)
+    per_method = {}
+    for name in (HAND_EYE_METHODS if m == "all" else (m,)):
+        try:
+            X = _closed_form(name, dets, poses)
+        except (ValueError, np.linalg.LinAlgError) as e:
+            log.warning("hand-eye %s failed: %s", name, e)
+            per_method[name] = (np.full((4, 4), np.nan), np.full(len(dets), np.nan))
+            continue
+        except Exception as e:  # cv2.error is not a subclass of anything more specific
+            if type(e).__name__ != "error":
+                raise
+            log.warning("hand-eye %s failed in OpenCV: %s", name, e)
+            per_method[name] = (np.full((4, 4), np.nan), np.full(len(dets), np.nan))
+            continue
+        per, _, _ = _per_pose(X, _board_to_flange(X, dets, poses), poses, dets, Q, kk, ii, meas)
+        per_method[name] = (X, per)
+    scores = {k: float(np.sqrt(np.mean(v[1] ** 2))) for k, v in per_method.items()
+              if np.all(np.isfinite(v[1]))}
+    if not scores:
+        raise RejectedError([f"{where or 'hand-eye captures'}: every closed-form hand-eye method failed"])
+    best = min(scores, key=scores.get)
+    X = per_method[best][0]
+    Y = _board_to_flange(X, dets, poses)
+    if refine:
+        X, Y, kk, ii, meas = _refine(X, Y, poses, Q, kk, ii, meas, cfg)
+    per, rot, r = _per_pose(X, Y, poses, dets, Q, kk, ii, meas)
+    rms = float(np.sqrt(np.mean(r**2)))
+    label = str(where) if where is not None else "hand-eye captures"
+    reasons = []
+    if rms > cfg.max_rms_mm:
+        reasons.append(f"{label}: hand-eye RMS corner residual {rms:.3f} mm exceeds {cfg.max_rms_mm} mm")
+    for k in range(len(dets)):
+        name = dets[k].file if dets[k].file is not None else f"pose {k}"
+        if per[k] > cfg.max_pose_rms_mm:
+            reasons.append(f"{name}: RMS residual {per[k]:.3f} mm exceeds {cfg.max_pose_rms_mm} mm "
+                           "(wrong flange_to_robot for this capture?)")
+        if rot[k] > cfg.max_rot_residual_deg:
+            reasons.append(f"{name}: rotation residual {rot[k]:.3f}° exceeds {cfg.max_rot_residual_deg}°")
+    if reasons:
+        raise RejectedError(reasons)
+    log.info("hand-eye: %d poses, seed %s, RMS %.3f mm", len(dets), best, rms)
+    return HandEyeCalibration(
+        camera_to_robot=X, board_to_flange=Y, method=best, per_method=per_method,
+        residual_rot_deg=rot, residual_mm=per, rms_mm=rms, refined=refine, n_used=len(dets),
+        n_corners=len(kk), files=tuple(d.file for d in dets if d.file is not None))
+
+
+def calibrate_hand_eye(captures: CaptureSet, method: str = "all", *, refine: bool = True,
+                       config: HandEyeConfig | None = None) -> HandEyeCalibration:
+    """Eye-to-hand calibration from a captures folder (board on the flange, one robot pose per
+    capture).
+
+    Parameters
+    ----------
+    captures : batloc.io.CaptureSet
+        From :func:`batloc.io.read_captures`; must give ``flange_to_robot``.
+    method : {"all", "tsai", "park", "horaud", "andreff", "daniilidis"}
+    refine : bool
+    config : HandEyeConfig, optional
+
+    Returns
+    -------
+    HandEyeCalibration
+
+    Raises
+    ------
+    InputError
+        Not an eye-to-hand captures folder, a capture unreadable or without the board (naming
+        the file), too few poses or no rotation spread.
+    RejectedError
+        The calibration's residual is implausible.
+    """
+    cfg = config or HandEyeConfig()
+    idx = captures.folder / "captures.json"
+    if captures.flange_to_robot is None:
+        raise InputError(idx, "gives angles_deg (turntable captures); eye-to-hand needs flange_to_robot")
+    if len(captures.flange_to_robot) != len(captures.files):
+        raise InputError(idx, f"{len(captures.flange_to_robot)} flange_to_robot poses but "
+                         f"{len(captures.files)} files")
+    if method.lower() != "all" and method.lower() not in HAND_EYE_METHODS:
+        raise InputError(None, f"unknown hand-eye method {method!r}; use all or one of "
+                         f"{', '.join(HAND_EYE_METHODS)}")
+    _check_spread(np.stack(captures.flange_to_robot), cfg, idx)
+    dets = detect_all(captures, cfg.board)
+    return fit_hand_eye(dets, captures.flange_to_robot, captures.board, method=method, refine=refine,
+                        config=cfg, folder=captures.folder)
