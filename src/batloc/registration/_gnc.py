@@ -1,0 +1,158 @@
+"""Rotation by graduated non-convexity with a truncated least squares cost (GNC-TLS).
+
+Solves ``min_R sum_k min(|b_k - R a_k|^2 / nb^2, cbar2)`` over the TIMs ``(a_k, b_k)``
+(Yang, Antonante, Tzoumas & Carlone, RA-L 2020, used in TEASER Sec. V-B): alternate a
+weighted Procrustes step and the closed-form weight update of the Geman-McClure-style
+surrogate whose control parameter ``mu`` grows by ``gnc_factor`` until the weights settle.
+
+``yaw_axis`` restricts the rotation to one about a fixed unit axis (after a fixed
+pre-rotation), the "upright" search of the coarse stage.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["gnc_tls_rotation", "rotation_about_axis", "rotation_between"]
+
+
+@njit(cache=True)
+def _procrustes(A, B, w):
+    H = np.zeros((3, 3))
+    for k in range(A.shape[0]):
+        wk = w[k]
+        if wk == 0.0:
+            continue
+        for r in range(3):
+            for c in range(3):
+                H[r, c] += wk * A[k, r] * B[k, c]
+    U, S, Vt = np.linalg.svd(H)
+    R = Vt.T @ U.T
+    if np.linalg.det(R) < 0:
+        D = np.eye(3)
+        D[2, 2] = -1.0
+        R = Vt.T @ D @ U.T
+    return R
+
+
+@njit(cache=True)
+def _axis_rot(u, psi):
+    K = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+    return np.eye(3) + np.sin(psi) * K + (1.0 - np.cos(psi)) * (K @ K)
+
+
+@njit(cache=True)
+def _yaw(A, B, w, u):
+    s = 0.0
+    c = 0.0
+    for k in range(A.shape[0]):
+        wk = w[k]
+        if wk == 0.0:
+            continue
+        a = A[k]
+        b = B[k]
+        au = a[0] * u[0] + a[1] * u[1] + a[2] * u[2]
+        bu = b[0] * u[0] + b[1] * u[1] + b[2] * u[2]
+        cx = a[1] * b[2] - a[2] * b[1]
+        cy = a[2] * b[0] - a[0] * b[2]
+        cz = a[0] * b[1] - a[1] * b[0]
+        s += wk * (cx * u[0] + cy * u[1] + cz * u[2])
+        c += wk * (a[0] * b[0] + a[1] * b[1] + a[2] * b[2] - au * bu)
+    return _axis_rot(u, np.arctan2(s, c))
+
+
+@njit(cache=True)
+def _gnc(A, B, nb2, gnc_factor, max_iter, cost_thr, use_yaw, u):
+    K = A.shape[0]
+    w = np.ones(K)
+    r2 = np.empty(K)
+    R = np.eye(3)
+    mu = 1.0
+    prev_cost = np.inf
+    it = 0
+    for it in range(max_iter):
+        R = _yaw(A, B, w, u) if use_yaw else _procrustes(A, B, w)
+        for k in range(K):
+            s = 0.0
+            for d in range(3):
+                e = B[k, d] - (R[d, 0] * A[k, 0] + R[d, 1] * A[k, 1] + R[d, 2] * A[k, 2])
+                s += e * e
+            r2[k] = s
+        if it == 0:
+            rmax = r2.max()
+            mu = 1.0 / (2.0 * rmax / nb2 - 1.0)
+            if mu <= 0.0:  # every residual is within the bound: plain least squares is TLS optimal
+                break
+        th1 = (mu + 1.0) / mu * nb2
+        th2 = mu / (mu + 1.0) * nb2
+        cost = 0.0
+        for k in range(K):
+            cost += w[k] * r2[k]
+            if r2[k] >= th1:
+                w[k] = 0.0
+            elif r2[k] <= th2:
+                w[k] = 1.0
+            else:
+                w[k] = np.sqrt(nb2 * mu * (mu + 1.0) / r2[k]) - mu
+        if abs(cost - prev_cost) < cost_thr:
+            break
+        prev_cost = cost
+        mu *= gnc_factor
+    return R, w, r2, it + 1
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotation (3, 3) taking unit vector ``a`` onto unit vector ``b``."""
+    a = np.asarray(a, float) / np.linalg.norm(a)
+    b = np.asarray(b, float) / np.linalg.norm(b)
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    s = float(np.linalg.norm(v))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        p = np.eye(3)[np.argmin(np.abs(a))]
+        axis = np.cross(a, p)
+        return rotation_about_axis(axis / np.linalg.norm(axis), np.pi)
+    return rotation_about_axis(v / s, np.arctan2(s, c))
+
+
+def rotation_about_axis(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """Rotation matrix (3, 3) about unit ``axis`` by ``angle_rad`` (right-hand rule)."""
+    return _axis_rot(np.asarray(axis, dtype=np.float64), float(angle_rad))
+
+
+def gnc_tls_rotation(a: np.ndarray, b: np.ndarray, noise_bound: float, cbar2: float = 1.0,
+                     gnc_factor: float = 1.4, max_iterations: int = 100,
+                     cost_threshold: float = 1e-6, yaw_axis: np.ndarray | None = None):
+    """Robust rotation ``b ~ R a`` by GNC-TLS.
+
+    Parameters
+    ----------
+    a, b : ndarray, shape (K, 3)
+        Measurement pairs (TIMs, already scaled), same units as ``noise_bound``.
+    noise_bound : float
+        Inlier bound on ``|b_k - R a_k|`` (for TIMs: twice the point noise bound).
+    cbar2 : float
+        TLS truncation, squared, in units of ``noise_bound``.
+    gnc_factor, max_iterations, cost_threshold :
+        GNC schedule: ``mu`` grows by ``gnc_factor`` per iteration; stop after
+        ``max_iterations`` or when the weighted cost changes by less than ``cost_threshold``.
+    yaw_axis : ndarray, shape (3,), or None
+        When given, ``R`` is restricted to rotations about this unit axis.
+
+    Returns
+    -------
+    R : ndarray, shape (3, 3)
+    inliers : ndarray of bool, shape (K,)
+        ``|b_k - R a_k|^2 <= cbar2 noise_bound^2``.
+    n_iterations : int
+    """
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    nb2 = max(float(noise_bound) ** 2 * float(cbar2), 1e-16)
+    use_yaw = yaw_axis is not None
+    u = np.zeros(3) if yaw_axis is None else np.asarray(yaw_axis, dtype=np.float64)
+    R, _, r2, it = _gnc(a, b, nb2, float(gnc_factor), int(max_iterations), float(cost_threshold),
+                        use_yaw, u)
+    return R, r2 <= nb2, int(it)

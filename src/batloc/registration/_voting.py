@@ -1,0 +1,113 @@
+"""Adaptive voting: exact truncated-least-squares estimation of a scalar (TEASER, Sec. V-A, Thm. 6).
+
+Each measurement ``v_i`` with bound ``c_i`` votes for the interval ``[v_i - c_i, v_i + c_i]``.
+The TLS cost ``sum_i min((x - v_i)^2 / c_i^2, cbar2)`` is minimised by the weighted mean of
+one of the consensus sets met when sweeping the sorted interval end points, so a single sweep
+with running sums gives the global optimum in O(K log K).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["adaptive_voting"]
+
+
+@njit(cache=True)
+def _vote(values, bounds, cbar2):
+    k = values.shape[0]
+    ends = np.empty(2 * k)
+    kind = np.empty(2 * k, dtype=np.int64)   # 0 = opens, 1 = closes (opens sort first at ties)
+    who = np.empty(2 * k, dtype=np.int64)
+    r = np.sqrt(cbar2)
+    for i in range(k):
+        ends[2 * i] = values[i] - bounds[i] * r
+        kind[2 * i] = 0
+        who[2 * i] = i
+        ends[2 * i + 1] = values[i] + bounds[i] * r
+        kind[2 * i + 1] = 1
+        who[2 * i + 1] = i
+    # sort by (end value, kind): opening before closing at equal values
+    key = np.empty(2 * k)
+    for e in range(2 * k):
+        key[e] = ends[e]
+    idx = np.argsort(key, kind="mergesort")
+    # fix ties: stable sort keeps 2i before 2i+1 only within one measurement; enforce opens first
+    e = 0
+    while e < 2 * k:
+        f = e
+        while f + 1 < 2 * k and ends[idx[f + 1]] == ends[idx[e]]:
+            f += 1
+        if f > e:
+            seg = idx[e:f + 1].copy()
+            o = 0
+            for g in range(seg.shape[0]):
+                if kind[seg[g]] == 0:
+                    idx[e + o] = seg[g]
+                    o += 1
+            for g in range(seg.shape[0]):
+                if kind[seg[g]] == 1:
+                    idx[e + o] = seg[g]
+                    o += 1
+        e = f + 1
+    sw = 0.0
+    swv = 0.0
+    swvv = 0.0
+    cnt = 0
+    best_cost = np.inf
+    best_x = values[0] if k > 0 else 0.0
+    for e in range(2 * k):
+        i = who[idx[e]]
+        w = 1.0 / (bounds[i] * bounds[i])
+        if kind[idx[e]] == 0:
+            sw += w
+            swv += w * values[i]
+            swvv += w * values[i] * values[i]
+            cnt += 1
+        else:
+            sw -= w
+            swv -= w * values[i]
+            swvv -= w * values[i] * values[i]
+            cnt -= 1
+            if cnt == 0:
+                sw = 0.0
+                swv = 0.0
+                swvv = 0.0
+        if cnt > 0:
+            # every set evaluated is a consensus set, its formula cost bounds the TLS cost at
+            # its mean from above, and the optimum's own consensus set is among them
+            x = swv / sw
+            cost = max(swvv - 2.0 * x * swv + x * x * sw, 0.0) + (k - cnt) * cbar2
+            if cost < best_cost:
+                best_cost = cost
+                best_x = x
+    return best_x, best_cost
+
+
+def adaptive_voting(values: np.ndarray, bounds: np.ndarray | float, cbar2: float = 1.0
+                    ) -> tuple[float, np.ndarray]:
+    """Globally optimal TLS estimate of a scalar from bounded measurements.
+
+    Parameters
+    ----------
+    values : ndarray, shape (K,)
+        Measurements.
+    bounds : ndarray, shape (K,), or float
+        Inlier bound of each measurement (> 0), same units as ``values``.
+    cbar2 : float
+        TLS truncation (squared, in units of the bound); 1 means "inside the bound".
+
+    Returns
+    -------
+    estimate : float
+        The minimiser (the weighted mean of the best consensus set).
+    inliers : ndarray of bool, shape (K,)
+        ``|values - estimate| <= bounds * sqrt(cbar2)``.
+    """
+    v = np.ascontiguousarray(values, dtype=np.float64).ravel()
+    b = np.broadcast_to(np.asarray(bounds, dtype=np.float64), v.shape).copy()
+    if v.size == 0:
+        return float("nan"), np.zeros(0, dtype=bool)
+    b = np.maximum(b, 1e-15)
+    x, _ = _vote(v, b, float(cbar2))
+    return float(x), np.abs(v - x) <= b * np.sqrt(cbar2) * (1 + 1e-12)

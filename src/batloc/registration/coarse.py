@@ -1,0 +1,257 @@
+"""The coarse (rigid) registration stage: FPFH features -> TEASER++ -> flip check -> ICP.
+
+:func:`coarse_register` finds ``reference_to_camera``, the rigid pose of the reference model
+(CAD sampling or reference scan, reference frame) in the merged scan (camera frame, mm).
+
+A battery module is a near-symmetric box: a 180 degree turn about its up axis fits most of
+its surface, and only terminals, busbars and seams tell the ends apart. Therefore:
+
+- with ``restrict_upright`` and ``up_camera`` (the turntable axis in the camera frame) the
+  search is restricted to yaw about the up axis plus a tilt of at most ``max_tilt_deg``
+  (the clamp keeps the module upright, reference +z along the table's up axis);
+- after TEASER++ the pose and its symmetric rivals (180 degrees about the reference's up
+  axis through the model centre, and, in a full SO(3) search, about its other two axes) are
+  each refined by ICP and scored by their fitness (fraction of reference points that have
+  a scan point within ``fit_threshold_factor`` voxels); the best one wins, and
+  ``flip_margin = 1 - rival_fitness / fitness`` says how distinct it is (0: ambiguous).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..errors import InputError
+from ..io import Cloud
+from .features import FeatureConfig, Features, compute_features, match_features
+from .teaser import Certificate, RotationPrior, TeaserConfig, TeaserResult, teaser_register
+
+log = logging.getLogger(__name__)
+
+__all__ = ["CoarseConfig", "CoarseResult", "coarse_register"]
+
+
+class CoarseConfig(BaseModel):
+    """Settings of :func:`coarse_register` (lengths in mm).
+
+    Attributes
+    ----------
+    features : FeatureConfig
+        Downsampling, normals, FPFH and matching.
+    noise_bound_factor : float
+        TEASER++ noise bound in voxels (two different samplings of one surface point lie up to
+        about a voxel apart).
+    teaser : TeaserConfig
+        Solver settings; its ``noise_bound`` and ``rotation_prior`` are replaced by this stage.
+    restrict_upright : bool
+        With ``up_camera`` given: search yaw about the up axis plus a small tilt only.
+    reference_up : (float, float, float)
+        The reference's up axis (reference frame); +z for batloc.sim modules.
+    max_tilt_deg : float
+        Tilt allowed in the upright search.
+    refine : {"point_to_plane", "point_to_point", "none"}
+        ICP refinement of each candidate pose.
+    refine_distance_factor : float
+        ICP correspondence distance, in voxels.
+    refine_iterations : int
+    flip_check : bool
+        Score the symmetric rivals and keep the best candidate.
+    fit_threshold_factor : float
+        Distance (voxels) within which a reference point counts as fitted.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    features: FeatureConfig = FeatureConfig()
+    noise_bound_factor: float = Field(1.0, gt=0.0)
+    teaser: TeaserConfig = TeaserConfig(clique="exact", clique_time_limit_s=0.25)
+    restrict_upright: bool = True
+    reference_up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    max_tilt_deg: float = Field(10.0, ge=0.0, le=90.0)
+    refine: Literal["point_to_plane", "point_to_point", "none"] = "point_to_plane"
+    refine_distance_factor: float = Field(2.0, gt=0.0)
+    refine_iterations: int = Field(30, ge=1)
+    flip_check: bool = True
+    fit_threshold_factor: float = Field(0.5, gt=0.0)
+
+
+@dataclass(frozen=True)
+class CoarseResult:
+    """Result of :func:`coarse_register` (same fields whatever the settings).
+
+    Attributes
+    ----------
+    reference_to_camera : ndarray, shape (4, 4)
+        Rigid pose, ``p_camera = T @ p_reference`` (mm).
+    valid : bool
+        TEASER++ found a consistent set (clique >= 3) and the pose is rigid.
+    n_correspondences : int
+        Putative FPFH correspondences given to TEASER++.
+    n_inliers : int
+        TEASER++'s final inliers.
+    inlier_ratio : float
+        ``n_inliers / n_correspondences``.
+    max_clique_size : int
+    certificate : Certificate or None
+    fitness : float
+        Fraction of downsampled reference points with a scan point within the fit threshold.
+    fit_rmse_mm : float
+        RMS distance of those fitted points.
+    flip_margin : float
+        ``1 - rival_fitness / fitness`` in [0, 1] (1 when no rival was scored): how much
+        better the chosen pose fits than its best symmetric rival. Near 0: ambiguous.
+    rival_fitness : float
+        Fitness of the best rival (NaN when none was scored).
+    chosen : str
+        Which candidate won: ``"teaser"`` or the rival's name (e.g. ``"flip_up"``).
+    teaser : TeaserResult
+    timings : dict of str to float
+        Seconds: ``features``, ``matching``, ``teaser``, ``refine``, ``total``.
+    """
+
+    reference_to_camera: np.ndarray
+    valid: bool
+    n_correspondences: int
+    n_inliers: int
+    inlier_ratio: float
+    max_clique_size: int
+    certificate: Certificate | None
+    fitness: float
+    fit_rmse_mm: float
+    flip_margin: float
+    rival_fitness: float
+    chosen: str
+    teaser: TeaserResult
+    timings: dict = field(default_factory=dict)
+
+
+def _unit(v, what: str) -> np.ndarray:
+    a = np.asarray(v, dtype=float).reshape(-1)
+    n = float(np.linalg.norm(a)) if a.size == 3 else 0.0
+    if a.size != 3 or not np.isfinite(n) or n < 1e-9:
+        raise InputError(None, f"{what} must be a non-zero 3-vector, got {v!r}")
+    return a / n
+
+
+def _flip(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """4x4 rotation by 180 degrees about ``axis`` through ``centre`` (reference frame)."""
+    R = 2.0 * np.outer(axis, axis) - np.eye(3)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = centre - R @ centre
+    return T
+
+
+def _to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    if normals is not None:
+        pcd.normals = o3d.utility.Vector3dVector(normals)
+    return pcd
+
+
+def _score(tree, ref_pts: np.ndarray, T: np.ndarray, thr: float) -> tuple[float, float]:
+    d, _ = tree.query(ref_pts @ T[:3, :3].T + T[:3, 3], k=1, distance_upper_bound=thr)
+    ok = np.isfinite(d)
+    fit = float(ok.mean())
+    rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("nan")
+    return fit, rmse
+
+
+def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) -> np.ndarray:
+    import open3d as o3d
+
+    if cfg.refine == "none":
+        return T
+    reg = o3d.pipelines.registration
+    est = (reg.TransformationEstimationPointToPlane() if cfg.refine == "point_to_plane"
+           else reg.TransformationEstimationPointToPoint())
+    res = reg.registration_icp(src_pcd, dst_pcd, cfg.refine_distance_factor * voxel, T, est,
+                               reg.ICPConvergenceCriteria(max_iteration=cfg.refine_iterations))
+    return np.asarray(res.transformation).copy()
+
+
+def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None = None,
+                    up_camera: np.ndarray | None = None, *,
+                    reference_features: Features | None = None) -> CoarseResult:
+    """Rigid pose of the reference in the scan: FPFH + TEASER++ (+ flip check and ICP).
+
+    Parameters
+    ----------
+    reference : Cloud
+        Reference cloud (reference frame, mm): a hidden-point-removed CAD sampling or a scan.
+    scan : Cloud
+        Merged scan (camera frame at table angle 0, mm).
+    config : CoarseConfig, optional
+    up_camera : ndarray, shape (3,), optional
+        The turntable's up axis in the camera frame (``object_to_camera[:3, 2]``); with
+        ``config.restrict_upright`` it restricts the search to upright poses.
+    reference_features : Features, optional
+        Precomputed :func:`~batloc.registration.features.compute_features` of ``reference``
+        with ``config.features`` (saves their time when one reference meets many scans).
+
+    Returns
+    -------
+    CoarseResult
+    """
+    from scipy.spatial import cKDTree
+
+    cfg = config if config is not None else CoarseConfig()
+    fcfg = cfg.features
+    voxel = fcfg.voxel_mm
+    t0 = time.perf_counter()
+    f_ref = reference_features if reference_features is not None else compute_features(reference, fcfg)
+    f_scan = compute_features(scan, fcfg)
+    t1 = time.perf_counter()
+    corr = match_features(f_ref, f_scan, fcfg)
+    t2 = time.perf_counter()
+
+    prior = None
+    up_ref = _unit(cfg.reference_up, "reference_up")
+    if cfg.restrict_upright and up_camera is not None:
+        prior = RotationPrior(axis_src=tuple(up_ref), axis_dst=tuple(_unit(up_camera, "up_camera")),
+                              max_angle_deg=cfg.max_tilt_deg)
+    tcfg = cfg.teaser.model_copy(update={"noise_bound": cfg.noise_bound_factor * voxel,
+                                         "rotation_prior": prior})
+    tres = teaser_register(f_ref.points[corr.src_idx], f_scan.points[corr.dst_idx], tcfg)
+    t3 = time.perf_counter()
+
+    src_pcd = _to_o3d(f_ref.points, f_ref.normals)
+    dst_pcd = _to_o3d(f_scan.points, f_scan.normals)
+    tree = cKDTree(f_scan.points)
+    thr = cfg.fit_threshold_factor * voxel
+    T0 = tres.transform
+    candidates = [("teaser", T0)]
+    if cfg.flip_check and tres.valid:
+        centre = f_ref.points.mean(axis=0)
+        axes = [("flip_up", up_ref)]
+        if prior is None:
+            e = np.eye(3)
+            others = e[np.argsort(np.abs(e @ up_ref))[:2]]
+            others = [o - (o @ up_ref) * up_ref for o in others]
+            axes += [(f"flip_{k}", o / np.linalg.norm(o)) for k, o in zip("ab", others)]
+        candidates += [(name, T0 @ _flip(ax, centre)) for name, ax in axes]
+    scored = []
+    for name, T in candidates:
+        Tr = _refine(src_pcd, dst_pcd, T, cfg, voxel) if tres.valid else T
+        fit, rmse = _score(tree, f_ref.points, Tr, thr)
+        scored.append((fit, -len(scored), name, Tr, rmse))
+    scored.sort(key=lambda s: (s[0], s[1]), reverse=True)
+    fit, _, chosen, T_best, rmse = scored[0]
+    rival = scored[1][0] if len(scored) > 1 else float("nan")
+    margin = 1.0 if not np.isfinite(rival) else (0.0 if fit <= 0 else max(0.0, 1.0 - rival / fit))
+    if chosen != "teaser":
+        log.info("coarse: rival %s fits better than the TEASER++ pose (%.3f vs %.3f)",
+                 chosen, fit, next(s[0] for s in scored if s[2] == "teaser"))
+    t4 = time.perf_counter()
+    timings = {"features": t1 - t0, "matching": t2 - t1, "teaser": t3 - t2, "refine": t4 - t3,
+               "total": t4 - t0}
+    n_c = len(corr)
+    return CoarseResult(T_best, bool(tres.valid), n_c, len(tres.inliers),
+                        len(tres.inliers) / n_c if n_c else 0.0, tres.max_clique_size,
+                        tres.certificate, fit, rmse, margin, rival, chosen, tres, timings)

@@ -1,0 +1,205 @@
+"""Local features for coarse registration: voxel downsampling, normals, FPFH, and matching.
+
+FPFH (Rusu et al. 2009) via Open3D; correspondences by nearest neighbour in the 33-D
+feature space through a KD-tree (``scipy.spatial.cKDTree``), with an optional mutual
+(cross-check) filter, top-k candidates and a cap on the number kept.
+
+Normals are re-estimated on the downsampled cloud and, by default, oriented away from the
+cloud's centroid: the reference (a CAD sampling) and the scan (merged from views all round
+the object) then get the same, outward, orientation, which FPFH's signed angles need.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..errors import InputError
+from ..io import Cloud
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FeatureConfig", "Features", "Correspondences", "compute_features",
+           "match_features", "voxel_downsample"]
+
+
+class FeatureConfig(BaseModel):
+    """Settings of :func:`compute_features` and :func:`match_features` (lengths in mm).
+
+    Attributes
+    ----------
+    voxel_mm : float
+        Voxel size of the downsampling.
+    normal_radius_factor : float
+        Normal estimation radius, in voxels.
+    feature_radius_factor : float
+        FPFH support radius, in voxels (large enough to see terminals and busbars).
+    max_nn_normal, max_nn_feature : int
+        Neighbour caps of the normal and FPFH searches.
+    orient : {"centroid", "camera", "keep"}
+        Normal orientation: away from the centroid, toward the camera origin, or as estimated.
+    mutual : bool
+        Keep only pairs that are each other's nearest neighbours (within ``top_k``).
+    top_k : int
+        Candidates per source point.
+    max_correspondences : int
+        Cap; the pairs with the smallest feature distance are kept.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    voxel_mm: float = Field(6.0, gt=0.0)
+    normal_radius_factor: float = Field(2.5, gt=0.0)
+    feature_radius_factor: float = Field(5.0, gt=0.0)
+    max_nn_normal: int = Field(30, ge=3)
+    max_nn_feature: int = Field(60, ge=3)
+    orient: Literal["centroid", "camera", "keep"] = "centroid"
+    mutual: bool = True
+    top_k: int = Field(1, ge=1)
+    max_correspondences: int = Field(1500, ge=3)
+
+
+@dataclass(frozen=True)
+class Features:
+    """A downsampled cloud with normals and FPFH descriptors.
+
+    Attributes
+    ----------
+    points : ndarray, shape (M, 3), mm
+    normals : ndarray, shape (M, 3), unit
+    descriptors : ndarray, shape (M, 33)
+    voxel_mm : float
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    descriptors: np.ndarray
+    voxel_mm: float
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+@dataclass(frozen=True)
+class Correspondences:
+    """Putative correspondences ``src.points[src_idx[k]] <-> dst.points[dst_idx[k]]``.
+
+    Attributes
+    ----------
+    src_idx, dst_idx : ndarray of int64, shape (K,)
+    distance : ndarray, shape (K,)
+        Feature-space distance of each pair (ascending).
+    """
+
+    src_idx: np.ndarray
+    dst_idx: np.ndarray
+    distance: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.src_idx)
+
+
+def _points_of(cloud) -> np.ndarray:
+    p = cloud.points if isinstance(cloud, Cloud) else cloud
+    p = np.asarray(p, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
+        raise InputError(None, f"a cloud must be a non-empty (N, 3) array, got shape {p.shape}")
+    return p
+
+
+def voxel_downsample(points: np.ndarray, voxel_mm: float) -> np.ndarray:
+    """Voxel-grid downsampling (centroid per occupied voxel).
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3), mm
+    voxel_mm : float
+
+    Returns
+    -------
+    ndarray, shape (M, 3), mm
+    """
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(_points_of(points)))
+    return np.asarray(pcd.voxel_down_sample(float(voxel_mm)).points)
+
+
+def compute_features(cloud: Cloud | np.ndarray, config: FeatureConfig | None = None) -> Features:
+    """Downsample a cloud, estimate normals and compute FPFH descriptors.
+
+    Parameters
+    ----------
+    cloud : Cloud or ndarray, shape (N, 3), mm
+    config : FeatureConfig, optional
+
+    Returns
+    -------
+    Features
+        ``M`` points (one per occupied voxel) with unit normals and 33-D descriptors.
+    """
+    import open3d as o3d
+
+    cfg = config if config is not None else FeatureConfig()
+    p = _points_of(cloud)
+    v = cfg.voxel_mm
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    down = pcd.voxel_down_sample(v)
+    if len(down.points) < 10:
+        raise InputError(None, f"only {len(down.points)} points remain after {v} mm voxels; "
+                               "use a smaller voxel_mm (is the cloud in mm?)")
+    down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
+        radius=cfg.normal_radius_factor * v, max_nn=cfg.max_nn_normal))
+    pts = np.asarray(down.points)
+    nrm = np.asarray(down.normals)
+    if cfg.orient == "centroid":
+        flip = np.einsum("ij,ij->i", nrm, pts - pts.mean(axis=0)) < 0
+        nrm[flip] *= -1
+        down.normals = o3d.utility.Vector3dVector(nrm)
+    elif cfg.orient == "camera":
+        down.orient_normals_towards_camera_location(np.zeros(3))
+    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+        down, o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.feature_radius_factor * v,
+                                                   max_nn=cfg.max_nn_feature))
+    desc = np.ascontiguousarray(np.asarray(fpfh.data).T)
+    return Features(np.asarray(down.points).copy(), np.asarray(down.normals).copy(), desc, v)
+
+
+def match_features(src: Features, dst: Features, config: FeatureConfig | None = None
+                   ) -> Correspondences:
+    """Correspondences by nearest neighbour in FPFH space.
+
+    Parameters
+    ----------
+    src, dst : Features
+    config : FeatureConfig, optional
+        ``top_k`` candidates per source descriptor; with ``mutual`` a pair is kept only when
+        the source is also among the ``top_k`` nearest of the destination; at most
+        ``max_correspondences`` pairs (smallest feature distance first).
+
+    Returns
+    -------
+    Correspondences
+    """
+    from scipy.spatial import cKDTree
+
+    cfg = config if config is not None else FeatureConfig()
+    k = min(cfg.top_k, len(dst), len(src))
+    tree_d = cKDTree(dst.descriptors)
+    dist, j = tree_d.query(src.descriptors, k=k)
+    dist = dist.reshape(len(src), k)
+    j = j.reshape(len(src), k)
+    i = np.repeat(np.arange(len(src)), k)
+    j = j.ravel()
+    dist = dist.ravel()
+    if cfg.mutual:
+        tree_s = cKDTree(src.descriptors)
+        _, back = tree_s.query(dst.descriptors, k=k)
+        back = back.reshape(len(dst), k)
+        ok = (back[j] == i[:, None]).any(axis=1)
+        i, j, dist = i[ok], j[ok], dist[ok]
+    order = np.argsort(dist, kind="stable")[: cfg.max_correspondences]
+    return Correspondences(i[order].astype(np.int64), j[order].astype(np.int64), dist[order])

@@ -1,0 +1,334 @@
+"""TEASER++: certifiable robust registration of 3D correspondences (Yang, Shi & Carlone, T-RO 2020).
+
+Given putative correspondences ``dst_i ~ s R src_i + t`` (most of them possibly wrong) and a
+bound ``noise_bound`` on the inliers' error, :func:`teaser_register` runs the decoupled
+TEASER++ pipeline:
+
+1. translation- and rotation-invariant measurements (TIMs) of correspondence pairs;
+2. scale: known (1, the default) or estimated by adaptive voting over the scale TIMs;
+3. pairwise-consistency graph and its maximum clique (exact branch and bound, or the k-core
+   pruned greedy heuristic), with a time bound;
+4. rotation by GNC-TLS over the clique's TIMs;
+5. translation by component-wise adaptive voting;
+6. optionally, the optimality certificate of the rotation (Douglas-Rachford splitting on
+   the dual of the TLS rotation problem's SDP relaxation), see :mod:`._certify`.
+
+Unlike the upstream C++ library (commit f91cfdb), every setting of :class:`TeaserConfig` is
+honoured and echoed back in :attr:`TeaserResult.config`, nothing is kept between calls (no
+solver object to reuse), and clique ids are the correspondences' own 0-based indices.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from ..errors import InputError
+from ._gnc import gnc_tls_rotation, rotation_between
+from ._maxclique import max_clique
+from ._tims import consistency_graph, graph_from_pairs, pair_scales
+from ._voting import adaptive_voting
+
+log = logging.getLogger(__name__)
+
+__all__ = ["RotationPrior", "TeaserConfig", "TeaserResult", "Certificate", "teaser_register"]
+
+
+class RotationPrior(BaseModel):
+    """Prior on the rotation: ``R @ axis_src`` lies within ``max_angle_deg`` of ``axis_dst``.
+
+    Used for an upright object on a turntable: ``axis_src`` is the model's up axis and
+    ``axis_dst`` the table's up axis seen in the destination frame; the search is then
+    yaw about ``axis_dst`` plus a tilt of at most ``max_angle_deg``.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    axis_src: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    axis_dst: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    max_angle_deg: float = Field(5.0, ge=0.0, le=180.0)
+
+    @field_validator("axis_src", "axis_dst")
+    @classmethod
+    def _unit(cls, v):
+        n = float(np.linalg.norm(v))
+        if not np.isfinite(n) or n < 1e-9:
+            raise ValueError("axis must be a non-zero finite 3-vector")
+        return tuple(float(x) / n for x in v)
+
+
+class TeaserConfig(BaseModel):
+    """Settings of :func:`teaser_register` (defaults are those of the paper / TEASER++).
+
+    Attributes
+    ----------
+    noise_bound : float
+        Bound on an inlier correspondence's error ``|dst - (s R src + t)|``, in the data's
+        units (mm for batloc clouds).
+    cbar2 : float
+        TLS truncation (squared, in units of the bound).
+    estimate_scaling : bool
+        False: known scale 1. True: estimate the scale by adaptive voting over all pairs.
+    clique : {"exact", "heuristic"}
+        Maximum clique solver: exact branch and bound, or the k-core pruned greedy heuristic.
+    clique_time_limit_s : float
+        Wall-clock bound on the clique search (the best clique so far is used past it).
+    rotation_tim_graph : {"chain", "complete"}
+        Which TIMs of the clique go to the rotation solver: a ring through the clique
+        (K TIMs, upstream's default) or every pair (K(K-1)/2).
+    rotation_gnc_factor, rotation_max_iterations, rotation_cost_threshold :
+        GNC-TLS schedule.
+    certify : bool
+        Run the optimality certifier on the rotation (adds time: one 4(K+1) eigenproblem per
+        iteration, K = rotation TIMs, so keep it for cliques up to a few hundred).
+    certify_max_iterations : int
+        Douglas-Rachford iterations of the certifier.
+    certify_tolerance : float
+        Relative suboptimality at or below which the rotation counts as certified.
+    rotation_prior : RotationPrior or None
+        Restrict the rotation (upright search); None: all of SO(3).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    noise_bound: float = Field(1.0, gt=0.0)
+    cbar2: float = Field(1.0, gt=0.0)
+    estimate_scaling: bool = False
+    clique: Literal["exact", "heuristic"] = "exact"
+    clique_time_limit_s: float = Field(10.0, gt=0.0)
+    rotation_tim_graph: Literal["chain", "complete"] = "chain"
+    rotation_gnc_factor: float = Field(1.4, gt=1.0)
+    rotation_max_iterations: int = Field(100, ge=1)
+    rotation_cost_threshold: float = Field(1e-6, ge=0.0)
+    certify: bool = False
+    certify_max_iterations: int = Field(200, ge=1)
+    certify_tolerance: float = Field(1e-3, ge=0.0)
+    rotation_prior: RotationPrior | None = None
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """Optimality certificate of the TLS rotation estimate.
+
+    Attributes
+    ----------
+    certified : bool
+        True when ``suboptimality <= certify_tolerance``: the estimate is (near) globally optimal.
+    suboptimality : float
+        Relative bound ``(f(R_est) - f*) / f(R_est)`` from the best dual certificate found.
+    iterations : int
+        Douglas-Rachford iterations run.
+    """
+
+    certified: bool
+    suboptimality: float
+    iterations: int
+
+
+_EMPTY = np.zeros(0, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class TeaserResult:
+    """Result of :func:`teaser_register` (same fields whatever the settings).
+
+    Attributes
+    ----------
+    transform : ndarray, shape (4, 4)
+        ``src -> dst``: rotation ``R`` in ``[:3, :3]``, translation ``t`` in ``[:3, 3]``; a
+        point maps as ``scale * R @ p + t`` (with the known scale 1: an ordinary rigid
+        transform).
+    scale : float
+    valid : bool
+        False when too few consistent correspondences were found (clique < 3, or < 2 with a
+        rotation prior); ``transform`` is then the identity.
+    rotation_inliers : ndarray of int64
+        Input indices of clique members that belong to at least one inlier TIM of GNC-TLS.
+    translation_inliers : ndarray of int64
+        Input indices of clique members within ``noise_bound`` of the voted translation in
+        every component.
+    inliers : ndarray of int64
+        Final inliers (input order, ascending) = translation inliers.
+    max_clique : ndarray of int64
+        Input indices of the maximum clique, ascending.
+    max_clique_size : int
+    clique_optimal : bool
+        The clique is proven maximum.
+    clique_timed_out : bool
+    n_rotation_tims : int
+        TIMs given to GNC-TLS (``rotation_tim_graph``: K for "chain", K(K-1)/2 for "complete").
+    certificate : Certificate or None
+        None unless ``config.certify``.
+    n_correspondences : int
+    config : TeaserConfig
+        The settings actually used.
+    timings : dict of str to float
+        Seconds: ``graph``, ``max_clique``, ``rotation``, ``translation``, ``certification``,
+        ``total``.
+    """
+
+    transform: np.ndarray
+    scale: float
+    valid: bool
+    rotation_inliers: np.ndarray
+    translation_inliers: np.ndarray
+    inliers: np.ndarray
+    max_clique: np.ndarray
+    max_clique_size: int
+    clique_optimal: bool
+    clique_timed_out: bool
+    n_rotation_tims: int
+    certificate: Certificate | None
+    n_correspondences: int
+    config: TeaserConfig
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """Rotation part R (3, 3)."""
+        return self.transform[:3, :3]
+
+    @property
+    def translation(self) -> np.ndarray:
+        """Translation t (3,)."""
+        return self.transform[:3, 3]
+
+
+def _check_inputs(src, dst) -> tuple[np.ndarray, np.ndarray]:
+    a = np.asarray(src, dtype=np.float64)
+    b = np.asarray(dst, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3 or b.shape != a.shape:
+        raise InputError(None, f"correspondences must be two (N, 3) arrays of the same shape, got "
+                               f"{a.shape} and {b.shape}")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise InputError(None, "correspondences contain NaN or inf; drop those rows first")
+    return np.ascontiguousarray(a), np.ascontiguousarray(b)
+
+
+def _rotation_tims(clique: np.ndarray, graph: str) -> tuple[np.ndarray, np.ndarray]:
+    k = len(clique)
+    if graph == "complete" or k <= 3:
+        i, j = np.triu_indices(k, 1)
+    else:
+        i = np.arange(k)
+        j = (i + 1) % k
+    return clique[i], clique[j]
+
+
+def teaser_register(src: np.ndarray, dst: np.ndarray, config: TeaserConfig | None = None
+                    ) -> TeaserResult:
+    """Robust registration of putative correspondences by TEASER++.
+
+    Parameters
+    ----------
+    src, dst : ndarray, shape (N, 3)
+        Row i of ``src`` is believed to match row i of ``dst`` (mm in batloc).
+    config : TeaserConfig, optional
+        Settings; ``TeaserConfig()`` when omitted.
+
+    Returns
+    -------
+    TeaserResult
+        ``transform`` maps ``src`` to ``dst``.
+
+    Raises
+    ------
+    InputError
+        When the arrays are not matching (N, 3) arrays of finite numbers.
+    """
+    cfg = config if config is not None else TeaserConfig()
+    t0 = time.perf_counter()
+    a, b = _check_inputs(src, dst)
+    n = len(a)
+    timings = {"graph": 0.0, "max_clique": 0.0, "rotation": 0.0, "translation": 0.0,
+               "certification": 0.0, "total": 0.0}
+    nb = cfg.noise_bound
+    thr = 2.0 * nb * np.sqrt(cfg.cbar2)
+    prior = cfg.rotation_prior
+    axis = None
+    if prior is not None:
+        axis = (np.array(prior.axis_src), np.array(prior.axis_dst),
+                2.0 * np.sin(np.deg2rad(prior.max_angle_deg) / 2.0))
+
+    # -- scale and the consistency graph
+    scale = 1.0
+    if cfg.estimate_scaling and n >= 2:
+        vals, bnds, ii, jj = pair_scales(a, b, 2.0 * nb)
+        scale, keep = adaptive_voting(vals, bnds, cfg.cbar2)
+        if not np.isfinite(scale) or scale <= 0:
+            scale = 1.0
+        if axis is not None:
+            # the prior's axis test as well, on the kept pairs
+            da = a[jj] - a[ii]
+            db = b[jj] - b[ii]
+            la = np.linalg.norm(da, axis=1)
+            keep &= np.abs(db @ axis[1] - scale * (da @ axis[0])) <= thr + scale * la * axis[2]
+        adj = graph_from_pairs(n, ii, jj, keep)
+    else:
+        adj = consistency_graph(a, b, thr, 1.0, axis)
+    t1 = time.perf_counter()
+    timings["graph"] = t1 - t0
+
+    # -- maximum clique
+    cl = max_clique(adj, exact=cfg.clique == "exact", time_limit_s=cfg.clique_time_limit_s)
+    clique = cl.vertices
+    t2 = time.perf_counter()
+    timings["max_clique"] = t2 - t1
+    if cl.timed_out:
+        log.warning("max clique search stopped at the %.3g s limit (clique of %d, max core %d)",
+                    cfg.clique_time_limit_s, len(clique), cl.max_core)
+
+    min_size = 2 if prior is not None else 3
+    if len(clique) < min_size:
+        timings["total"] = time.perf_counter() - t0
+        return TeaserResult(np.eye(4), float(scale), False, _EMPTY, _EMPTY, _EMPTY, clique,
+                            len(clique), cl.optimal, cl.timed_out, 0, None, n, cfg, timings)
+
+    # -- rotation by GNC-TLS over the clique's TIMs
+    ti, tj = _rotation_tims(clique, cfg.rotation_tim_graph)
+    A = scale * (a[tj] - a[ti])
+    B = b[tj] - b[ti]
+    gnc = dict(noise_bound=thr / np.sqrt(cfg.cbar2), cbar2=cfg.cbar2,
+               gnc_factor=cfg.rotation_gnc_factor, max_iterations=cfg.rotation_max_iterations,
+               cost_threshold=cfg.rotation_cost_threshold)
+    R, tim_in, _ = gnc_tls_rotation(A, B, **gnc)
+    if prior is not None:
+        tilt = np.degrees(np.arccos(np.clip(R @ axis[0] @ axis[1], -1.0, 1.0)))
+        if tilt > prior.max_angle_deg:
+            R0 = rotation_between(axis[0], axis[1])
+            Ry, tim_in, _ = gnc_tls_rotation(A @ R0.T, B, yaw_axis=axis[1], **gnc)
+            R = Ry @ R0
+    rot_in = np.unique(np.concatenate([ti[tim_in], tj[tim_in]]))
+    t3 = time.perf_counter()
+    timings["rotation"] = t3 - t2
+
+    # -- translation by component-wise adaptive voting over the clique
+    tv = b[clique] - scale * (a[clique] @ R.T)
+    t = np.empty(3)
+    tin = np.ones(len(clique), dtype=bool)
+    for d in range(3):
+        t[d], ok = adaptive_voting(tv[:, d], nb, cfg.cbar2)
+        tin &= ok
+    trans_in = clique[tin]
+    t4 = time.perf_counter()
+    timings["translation"] = t4 - t3
+
+    cert = None
+    if cfg.certify:
+        from ._certify import certify_rotation
+
+        cert = certify_rotation(A, B, R, thr / np.sqrt(cfg.cbar2), cfg.cbar2,
+                                max_iterations=cfg.certify_max_iterations,
+                                tolerance=cfg.certify_tolerance)
+        timings["certification"] = time.perf_counter() - t4
+
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    timings["total"] = time.perf_counter() - t0
+    return TeaserResult(T, float(scale), True, rot_in, trans_in, trans_in, clique, len(clique),
+                        cl.optimal, cl.timed_out, len(ti), cert, n, cfg, timings)

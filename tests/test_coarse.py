@@ -1,0 +1,57 @@
+"""The coarse stage end to end on a synthetic module (terminals on +y make it near-symmetric)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from batloc.errors import InputError
+from batloc.io import Cloud
+from batloc.registration.coarse import CoarseConfig, coarse_register
+from batloc.transforms import rotation_error_deg, translation_error
+
+from _module_fixture import scene
+
+
+@pytest.mark.parametrize("yaw", [17.0, 200.0])
+def test_upright_module_is_registered(yaw):
+    rng = np.random.default_rng(int(yaw))
+    ref, scan, T, up = scene(rng, yaw_deg=yaw, n_ref=40000, n_scan=60000)
+    r = coarse_register(Cloud(ref), Cloud(scan), CoarseConfig(), up_camera=up)
+    assert r.valid
+    assert rotation_error_deg(r.reference_to_camera, T) < 1.0
+    assert translation_error(r.reference_to_camera, T) < 1.0
+    assert r.flip_margin > 0.1 and r.fitness > 0.5
+    assert r.n_inliers >= 10 and 0 < r.inlier_ratio <= 1
+    assert set(r.timings) == {"features", "matching", "teaser", "refine", "total"}
+
+
+def test_full_so3_search_without_up_axis():
+    rng = np.random.default_rng(5)
+    ref, scan, T, _ = scene(rng, yaw_deg=120.0, n_ref=40000, n_scan=60000)
+    r = coarse_register(Cloud(ref), Cloud(scan), CoarseConfig(restrict_upright=False))
+    assert rotation_error_deg(r.reference_to_camera, T) < 1.0
+    assert translation_error(r.reference_to_camera, T) < 1.0
+
+
+def test_symmetric_box_is_flagged_ambiguous():
+    """A plain box (no terminals): its 180-degree turn fits as well, so the margin is ~0."""
+    import open3d as o3d
+
+    from _module_fixture import sample, upright_pose
+
+    rng = np.random.default_rng(11)
+    box = o3d.geometry.TriangleMesh.create_box(300, 100, 144).translate((-150, -50, 0))
+    ref = sample(box, 30000, 1, False, 0.0, rng)
+    scan = sample(box, 40000, 2, True, 0.1, rng)
+
+    T, o2c = upright_pose(rng, 30.0)
+    r = coarse_register(Cloud(ref), Cloud(scan @ T[:3, :3].T + T[:3, 3]), CoarseConfig(),
+                        up_camera=o2c[:3, 2])
+    assert r.flip_margin < 0.05            # ambiguous: a gate can refuse it
+
+
+def test_bad_up_axis():
+    rng = np.random.default_rng(1)
+    ref, scan, T, up = scene(rng, n_ref=20000, n_scan=20000)
+    with pytest.raises(InputError):
+        coarse_register(Cloud(ref), Cloud(scan), up_camera=[0.0, 0.0, 0.0])
