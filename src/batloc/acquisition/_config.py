@@ -1,0 +1,54 @@
+"""The acquisition configuration: every default of step 2 lives here."""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = ["PreprocessConfig"]
+
+
+class PreprocessConfig(BaseModel):
+    """Per-view preprocessing and merging of turntable captures (all lengths in mm).
+
+    The crop volume is a cylinder about the turntable axis in the object frame
+    (``crop_radius_mm``, ``crop_z_max_mm``); the table top is the object frame's z = 0 plane,
+    refined per view by a robust plane fit to the points near it, and every point closer to it
+    than ``table_margin_mm`` (or below it) is removed.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    # coarse segmentation (object frame)
+    crop_radius_mm: float = Field(200.0, gt=0, description="crop cylinder radius about the turntable axis")
+    crop_z_max_mm: float = Field(450.0, gt=0, description="crop height above the table top")
+    table_margin_mm: float = Field(1.5, ge=0, description="points this close to the table plane are table")
+    refine_table: bool = Field(True, description="refit the table plane to the points within table_band_mm")
+    table_band_mm: float = Field(4.0, gt=0, description="band about z = 0 used to refit the table plane")
+    # order of the per-view filters
+    order: Literal["downsample_first", "filter_first"] = Field(
+        "downsample_first",
+        description="downsample_first: crop, voxel, outlier removal + normals (fast); filter_first: crop, "
+        "outlier removal + normals on the full-resolution points, then voxel (slow, for comparison)")
+    voxel_mm: float = Field(1.0, gt=0, description="per-view voxel size (points and normals averaged per voxel)")
+    # statistical outlier removal and normals (one neighbour search)
+    sor_neighbors: int = Field(10, ge=2, le=64, description="k of the k-NN mean distance")
+    sor_std_ratio: float = Field(2.0, gt=0, description="remove points whose k-NN mean distance exceeds "
+                                 "mean + sor_std_ratio * std")
+    neighbor_cell_factor: float = Field(2.5, gt=0, description="neighbour search cell = factor x voxel_mm")
+    # merging
+    merge_voxel_mm: float = Field(1.0, gt=0, description="voxel size that homogenises the merged density")
+    dbscan_voxel_mm: float = Field(3.0, gt=0, description="DBSCAN runs on voxel centroids of this size; "
+                                   "labels are carried back to every point")
+    dbscan_eps_mm: float = Field(6.0, gt=0, description="DBSCAN neighbourhood radius")
+    dbscan_min_points: int = Field(4, ge=1, description="DBSCAN core point threshold (neighbours within eps)")
+    keep_min_fraction: float = Field(
+        1.0, gt=0, le=1.0,
+        description="keep the largest cluster and every cluster at least this fraction of its size "
+        "(1.0: the largest only)")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.dbscan_eps_mm < self.dbscan_voxel_mm:
+            raise ValueError("dbscan_eps_mm must be at least dbscan_voxel_mm")
+        return self

@@ -1,0 +1,258 @@
+"""Streaming merge of turntable views into the camera frame at table angle 0."""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+
+from ..errors import InputError
+from ..io import Cloud, ViewSet
+from ..transforms import check_rigid, rot_z
+from ._cluster import module_mask
+from ._config import PreprocessConfig
+from ._fast import transform_points
+from ._preprocess import ViewResult, preprocess_view
+from ._voxel import voxel_downsample
+
+log = logging.getLogger(__name__)
+
+__all__ = ["MergeResult", "Merger", "merge_views", "preprocess_scan", "looks_merged"]
+
+_DEFAULT = PreprocessConfig()
+_VIEW_COUNTS = ("raw", "cropped", "downsampled", "inliers")
+
+
+@dataclass(frozen=True)
+class MergeResult:
+    """The merged, segmented module cloud.
+
+    Attributes
+    ----------
+    cloud : Cloud
+        Points (M, 3) mm in the camera frame at table angle 0; unit normals (M, 3), each toward
+        the camera position of the view that saw it (outward).
+    n_views : int
+    n_points : dict of str to int
+        Summed over views: ``raw``, ``cropped``, ``downsampled``, ``inliers``; then ``merged``
+        (all views together), ``homogenised`` (after the merge voxel) and ``module`` (kept by
+        DBSCAN; the cloud's size).
+    timings_s : dict of str to float
+        ``preprocessing`` (all views), ``merging`` (transform, homogenise, DBSCAN) and the parts:
+        ``crop``, ``downsample``, ``outliers_normals``, ``transform``, ``homogenise``, ``dbscan``.
+    time_left_after_last_view_s : float
+        Seconds from the arrival of the last view to the finished merge (its preprocessing plus
+        the merging): the latency a turntable cell sees when views are processed as they come.
+    n_clusters : int
+        DBSCAN clusters found in the merged cloud (the module is the largest).
+    """
+
+    cloud: Cloud
+    n_views: int
+    n_points: dict
+    timings_s: dict
+    time_left_after_last_view_s: float
+    n_clusters: int
+
+
+class Merger:
+    """Merge views as they arrive (the work overlaps the turntable's motion).
+
+    Parameters
+    ----------
+    object_to_camera : ndarray, shape (4, 4)
+        Turntable calibration (object frame at table angle 0 -> camera), mm.
+    config : PreprocessConfig
+
+    Examples
+    --------
+    >>> m = Merger(T_object_to_camera)
+    >>> for angle, cloud in views:
+    ...     m.add_view(cloud, angle)
+    >>> result = m.finish()
+    """
+
+    def __init__(self, object_to_camera: np.ndarray, config: PreprocessConfig = _DEFAULT):
+        self._T_oc = check_rigid(object_to_camera, None, "object_to_camera")
+        self._T_co = np.linalg.inv(self._T_oc)
+        self._cfg = config
+        self._pts: list[np.ndarray] = []
+        self._nrm: list[np.ndarray] = []
+        self._views: list[ViewResult] = []
+        self._t_transform = 0.0
+        self._t_last_arrival: float | None = None
+        self._finished = False
+
+    @property
+    def n_views(self) -> int:
+        return len(self._views)
+
+    def add_view(self, cloud: Cloud, angle_deg: float) -> ViewResult:
+        """Preprocess one capture now and keep it, rotated into the angle-0 camera frame.
+
+        Parameters
+        ----------
+        cloud : Cloud
+            The capture, points (N, 3) mm in the camera frame at table angle ``angle_deg``.
+        angle_deg : float
+            Table angle (right-hand about object +z).
+
+        Returns
+        -------
+        ViewResult
+            The view's own result (in its camera frame).
+        """
+        if self._finished:
+            raise RuntimeError("Merger.finish() was already called; start a new Merger")
+        self._t_last_arrival = time.perf_counter()
+        v = preprocess_view(cloud, self._T_oc, self._cfg)
+        t0 = time.perf_counter()
+        # p_cam0 = T_oc @ Rz(-angle) @ T_co @ p_cam
+        T = self._T_oc @ rot_z(-float(angle_deg)) @ self._T_co
+        self._pts.append(transform_points(T, v.cloud.points))
+        self._nrm.append(transform_points(T, v.cloud.normals, rotate_only=True))
+        self._t_transform += time.perf_counter() - t0
+        self._views.append(v)
+        return v
+
+    def finish(self) -> MergeResult:
+        """Homogenise the density, segment the module with DBSCAN and return the result."""
+        if not self._views:
+            raise InputError(None, "no views were added: a merge needs at least one capture")
+        self._finished = True
+        res = _finish(self._pts, self._nrm, self._views, self._cfg, self._t_transform)
+        t_end = time.perf_counter()
+        return MergeResult(res.cloud, res.n_views, res.n_points, res.timings_s,
+                           float(t_end - self._t_last_arrival), res.n_clusters)
+
+
+def _finish(pts, nrm, views: list[ViewResult], cfg: PreprocessConfig, t_transform: float) -> MergeResult:
+    t0 = time.perf_counter()
+    P = np.concatenate(pts) if len(pts) > 1 else pts[0]
+    N = np.concatenate(nrm) if len(nrm) > 1 else nrm[0]
+    n = {k: int(sum(v.n_points[k] for v in views)) for k in _VIEW_COUNTS}
+    n["merged"] = int(len(P))
+    P, N, _ = voxel_downsample(P, cfg.merge_voxel_mm, N)
+    n["homogenised"] = int(len(P))
+    t1 = time.perf_counter()
+    keep, n_clusters = module_mask(P, cfg.dbscan_voxel_mm, cfg.dbscan_eps_mm, cfg.dbscan_min_points,
+                                   cfg.keep_min_fraction)
+    P, N = P[keep], N[keep]
+    n["module"] = int(len(P))
+    t2 = time.perf_counter()
+    if n["module"] == 0:
+        raise InputError(None, "DBSCAN found no cluster in the merged views: check the crop volume and "
+                         "dbscan_eps_mm / dbscan_min_points")
+    parts = {k: float(sum(v.timings_s[k] for v in views)) for k in ("crop", "downsample", "outliers_normals")}
+    timings = {"preprocessing": float(sum(v.timings_s["total"] for v in views)),
+               "merging": float(t_transform + (t2 - t0)),
+               **parts, "transform": float(t_transform), "homogenise": float(t1 - t0), "dbscan": float(t2 - t1)}
+    return MergeResult(Cloud(P, N), len(views), n, timings, 0.0, n_clusters)
+
+
+def _iter_views(views) -> Iterable[tuple[float, Cloud]]:
+    if isinstance(views, ViewSet):
+        return iter(views)
+    return ((float(a), c) for a, c in views)
+
+
+def merge_views(views: ViewSet | Iterable[tuple[float, Cloud]], object_to_camera: np.ndarray,
+                config: PreprocessConfig = _DEFAULT) -> MergeResult:
+    """Preprocess and merge turntable views (a :class:`~batloc.io.ViewSet` or ``(angle_deg, Cloud)`` pairs).
+
+    Parameters
+    ----------
+    views : ViewSet or iterable of (float, Cloud)
+        Captures in the camera frame with their table angles (deg).
+    object_to_camera : ndarray, shape (4, 4)
+    config : PreprocessConfig
+
+    Returns
+    -------
+    MergeResult
+    """
+    m = Merger(object_to_camera, config)
+    for a, c in _iter_views(views):
+        m.add_view(c, a)
+    return m.finish()
+
+
+def looks_merged(points: np.ndarray, *, bin_rad: float = 0.005, depth_gap_mm: float = 10.0,
+                 min_fraction: float = 0.25) -> bool:
+    """Whether a camera-frame cloud holds several views (surfaces behind surfaces) rather than one capture.
+
+    A single capture has one return per line of sight; a merged scan has the module's front and
+    back on the same lines. Lines of sight are binned (``bin_rad`` in the image plane) and the
+    cloud counts as merged when more than ``min_fraction`` of the bins holding several points
+    span more than ``depth_gap_mm`` in range.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 3), mm, camera frame (the camera at the origin, looking along +z)
+
+    Returns
+    -------
+    bool
+    """
+    P = np.asarray(points, dtype=np.float64)
+    P = P[P[:, 2] > 1e-6]
+    if len(P) < 10:
+        return False
+    rng_ = np.linalg.norm(P, axis=1)
+    uv = np.floor(P[:, :2] / P[:, 2:3] / bin_rad).astype(np.int64)
+    uv -= uv.min(axis=0)
+    key = uv[:, 0] * (uv[:, 1].max() + 1) + uv[:, 1]
+    order = np.lexsort((rng_, key))
+    k, r = key[order], rng_[order]
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    ends = np.r_[starts[1:], len(k)] - 1
+    multi = ends > starts
+    if not multi.any():
+        return False
+    span = r[ends[multi]] - r[starts[multi]]
+    return bool(np.mean(span > depth_gap_mm) > min_fraction)
+
+
+def preprocess_scan(cloud: Cloud, object_to_camera: np.ndarray | None = None,
+                    config: PreprocessConfig = _DEFAULT, *, merged: bool | None = None) -> MergeResult:
+    """The same filters for one scan (a single capture, or views merged elsewhere), without the
+    per-angle rotation.
+
+    Parameters
+    ----------
+    cloud : Cloud
+        Points (N, 3) mm in the camera frame at table angle 0.
+    object_to_camera : ndarray, shape (4, 4), or None
+        With it: crop volume and table removal; without: the scan must already be segmented
+        (outlier removal, voxel, normals and DBSCAN still run).
+    config : PreprocessConfig
+    merged : bool or None
+        True for an already merged scan: normals then point away from the turntable axis at
+        the cloud's median height (or from its centroid without a calibration) instead of
+        toward the camera. ``None`` (default) decides with :func:`looks_merged`.
+
+    Returns
+    -------
+    MergeResult
+        ``n_views`` is 1.
+    """
+    t_arrival = time.perf_counter()
+    T = None if object_to_camera is None else check_rigid(object_to_camera, None, "object_to_camera")
+    v = preprocess_view(cloud, T, config)
+    t0 = time.perf_counter()
+    P, N = v.cloud.points, v.cloud.normals
+    if merged is None:
+        merged = looks_merged(P)
+        log.info("scan looks like %s", "several merged views" if merged else "one capture")
+    if merged:
+        if T is not None:  # away from the axis point at the cloud's median height
+            q = transform_points(np.linalg.inv(T), P)
+            away = transform_points(T, q - [0.0, 0.0, float(np.median(q[:, 2]))], rotate_only=True)
+        else:
+            away = P - P.mean(axis=0)
+        N = np.where((np.einsum("ij,ij->i", N, away) < 0)[:, None], -N, N)
+    res = _finish([P], [N], [v], config, time.perf_counter() - t0)
+    return MergeResult(res.cloud, 1, res.n_points, res.timings_s, float(time.perf_counter() - t_arrival),
+                       res.n_clusters)

@@ -1,0 +1,201 @@
+"""Step 2: per-view preprocessing and merging, measured on the digital twin and small synthetic scenes."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from batloc.acquisition import (Merger, PreprocessConfig, looks_merged, merge_views, preprocess_scan,
+                                preprocess_view, voxel_downsample)
+from batloc.acquisition._neighbours import knn_stats
+from batloc.errors import InputError
+from batloc.io import Calibration, Cloud, read_cloud, write_calibration, write_cloud, write_views
+from batloc.transforms import apply, make_transform
+
+
+@pytest.fixture(scope="module")
+def case():
+    from batloc.sim import small_case
+
+    return small_case(0, stride=6)
+
+
+@pytest.fixture(scope="module")
+def merged(case):
+    return merge_views(case.views, case.object_to_camera)
+
+
+def _true_surface_distance(case, points_cam0):
+    """Distance (mm) of camera-frame (angle 0) points to the deformed module's true surface."""
+    import open3d as o3d
+
+    V, F = case.deformed_mesh
+    Vc = apply(case.reference_to_camera, V).astype(np.float32)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(Vc, F.astype(np.uint32))
+    return scene.compute_distance(o3d.core.Tensor(points_cam0.astype(np.float32))).numpy()
+
+
+def _raw_labels(case):
+    raw = np.concatenate([apply(case.view_to_camera0(a), c.points) for a, c in case.views])
+    return cKDTree(raw), np.concatenate(case.view_is_module)
+
+
+def test_knn_stats_exact_against_kdtree(rng):
+    P = rng.uniform(0, 60, (3000, 3))
+    P[:, 2] *= 0.005  # a thin noisy slab: a surface-like cloud
+    k, cell = 8, 4.0
+    mean_d, N = knn_stats(P, k, cell)
+    d, idx = cKDTree(P).query(P, k + 1)
+    covered = d[:, k] < cell
+    assert covered.mean() > 0.9
+    np.testing.assert_allclose(mean_d[covered], d[covered, 1:].mean(axis=1), rtol=1e-12)
+    # the normal is the PCA normal of the point and its k neighbours
+    for i in np.flatnonzero(covered)[:50]:
+        X = P[idx[i]]
+        w, U = np.linalg.eigh(np.cov(X.T))
+        assert abs(np.dot(U[:, 0], N[i])) > 1 - 1e-6
+    assert np.median(np.abs(N[:, 2])) > 0.95
+    # an isolated point counts its missing neighbours as far: it gets the largest statistic
+    Q = np.vstack([P, [[30.0, 30.0, 50.0]]])
+    md, _ = knn_stats(Q, k, cell)
+    assert md[-1] == md.max() and md[-1] >= 2 * cell - 1e-9
+
+
+def test_voxel_downsample_centroids(rng):
+    P = rng.uniform(0, 10, (1000, 3))
+    N = np.tile([0.0, 0.0, 1.0], (1000, 1))
+    C, Nc, inv = voxel_downsample(P, 5.0, N)
+    assert len(C) == 8
+    for v in range(len(C)):
+        np.testing.assert_allclose(C[v], P[inv == v].mean(axis=0))
+    np.testing.assert_allclose(Nc, np.tile([0.0, 0.0, 1.0], (8, 1)))
+
+
+def test_merge_matches_true_merge(case, merged):
+    """Merged cloud vs the twin's true merge and true surface; module kept, background gone."""
+    P = merged.cloud.points
+    d_surf = _true_surface_distance(case, P)
+    sigma = case.config.depth_noise_mm
+    assert d_surf.mean() < 2 * sigma, d_surf.mean()
+    assert np.mean(d_surf < 1.0) > 0.995
+    d_merge, _ = cKDTree(case.scan.points).query(P)
+    assert d_merge.mean() < 2 * sigma
+    tree, is_mod = _raw_labels(case)
+    _, i = tree.query(P)
+    leftovers = int((~is_mod[i]).sum())
+    assert leftovers <= 0.002 * len(P), leftovers  # table, clamp posts, flying pixels
+    # coverage: the true merge is (nearly) all within 2 mm of the result
+    d_cov, _ = cKDTree(P).query(case.scan.points)
+    assert np.mean(d_cov < 2.0) > 0.98
+    assert merged.n_points["module"] == len(P) < merged.n_points["homogenised"] <= merged.n_points["merged"]
+
+
+def test_merged_normals_point_outward(case, merged):
+    """Each normal faces the camera of the view that saw it: outward on the module."""
+    import open3d as o3d
+
+    V, F = case.deformed_mesh
+    Vc = apply(case.reference_to_camera, V).astype(np.float32)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(Vc, F.astype(np.uint32))
+    ans = scene.compute_closest_points(o3d.core.Tensor(merged.cloud.points.astype(np.float32)))
+    n_true = ans["primitive_normals"].numpy()  # the twin's triangles are wound outward
+    cos = np.einsum("ij,ij->i", merged.cloud.normals, n_true)
+    assert np.mean(cos > 0.0) > 0.98
+    assert np.median(cos) > 0.98
+
+
+def test_streaming_equals_batch_and_timings(case, merged):
+    m = Merger(case.object_to_camera)
+    for a, c in case.views:
+        v = m.add_view(c, a)
+        assert v.n_points["inliers"] == len(v.cloud) <= v.n_points["raw"]
+    res = m.finish()
+    np.testing.assert_allclose(res.cloud.points, merged.cloud.points)
+    assert res.n_views == len(case.views)
+    t = res.timings_s
+    assert t["preprocessing"] > 0 and t["merging"] > 0
+    assert 0 < res.time_left_after_last_view_s < t["preprocessing"] + t["merging"] + 1.0
+    with pytest.raises(RuntimeError):
+        m.add_view(case.views[0][1], 0.0)
+
+
+def test_wrong_turntable_direction_is_visible(case):
+    """The rotation convention matters: merging with the opposite angle sign smears the module."""
+    bad = merge_views([(-a, c) for a, c in case.views], case.object_to_camera)
+    d = _true_surface_distance(case, bad.cloud.points)
+    assert d.mean() > 2.0
+
+
+def test_filter_first_gives_the_same_accuracy(case, merged):
+    alt = merge_views(case.views, case.object_to_camera, PreprocessConfig(order="filter_first"))
+    a = _true_surface_distance(case, alt.cloud.points).mean()
+    b = _true_surface_distance(case, merged.cloud.points).mean()
+    assert abs(a - b) < 0.05
+
+
+def test_table_removed_and_crop_respected(case, merged):
+    q = apply(np.linalg.inv(case.object_to_camera), merged.cloud.points)
+    cfg = PreprocessConfig()
+    assert q[:, 2].min() > cfg.table_margin_mm - 0.5
+    assert np.hypot(q[:, 0], q[:, 1]).max() < cfg.crop_radius_mm
+
+
+def test_scan_mode_single_capture_and_merged(case):
+    a, view = case.views[0]
+    assert not looks_merged(view.points)
+    assert looks_merged(case.scan.points)
+    one = preprocess_scan(view, case.object_to_camera)
+    # a capture's normals face the camera at the origin
+    assert np.mean(np.einsum("ij,ij->i", one.cloud.normals, -one.cloud.points) > 0) > 0.99
+    tree = cKDTree(view.points)
+    _, i = tree.query(one.cloud.points)
+    assert np.mean(case.view_is_module[0][i]) > 0.995
+    full = preprocess_scan(case.scan, case.object_to_camera)
+    d = _true_surface_distance(case, full.cloud.points)
+    assert d.mean() < 2 * case.config.depth_noise_mm
+    assert full.n_views == 1 and full.n_points["module"] > 0.9 * len(case.scan) * 0.5
+
+
+def test_errors():
+    T = np.eye(4)
+    with pytest.raises(InputError, match="no views"):
+        Merger(T).finish()
+    bad = np.eye(4)
+    bad[0, 0] = 2.0
+    with pytest.raises(InputError, match="object_to_camera"):
+        Merger(bad)
+    far = Cloud(np.random.default_rng(0).uniform(5000, 6000, (100, 3)))
+    with pytest.raises(InputError, match="crop volume"):
+        preprocess_view(far, make_transform(t=[0, 0, 0]))
+    with pytest.raises(InputError, match=r"\(N, 3\)"):
+        preprocess_view(Cloud(np.zeros((10, 2))), None)
+
+
+def test_cli_merge(tmp_path, case):
+    from batloc.cli import main
+
+    views = tmp_path / "views"
+    write_views(views, case.views[:4])
+    cal = tmp_path / "calibration.json"
+    write_calibration(cal, Calibration(object_to_camera=case.object_to_camera))
+    out = tmp_path / "merged.ply"
+    assert main(["merge", "--views", str(views), "--calibration", str(cal), "--out", str(out), "-q"]) == 0
+    c = read_cloud(out)
+    assert len(c) > 1000 and c.normals is not None
+    # a calibration without object_to_camera: exit 2, no output
+    cal2 = tmp_path / "robot_only.json"
+    cal2.write_text(json.dumps({"units": "mm", "camera_to_robot": np.eye(4).tolist()}))
+    out2 = tmp_path / "m2.ply"
+    assert main(["merge", "--views", str(views), "--calibration", str(cal2), "--out", str(out2)]) == 2
+    assert not out2.exists()
+    # --scan
+    scan = tmp_path / "scan.ply"
+    write_cloud(scan, case.scan)
+    out3 = tmp_path / "m3.ply"
+    assert main(["merge", "--scan", str(scan), "--calibration", str(cal), "--out", str(out3), "-q"]) == 0
+    assert len(read_cloud(out3)) > 1000
+    assert main(["merge", "--out", str(out3)]) == 2  # neither --views nor --scan
