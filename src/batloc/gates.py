@@ -40,6 +40,7 @@ class GateConfig(BaseModel):
 class GateInputs:
     """What the gates look at. Per-point arrays have one row per support point."""
 
+    rigid_valid: bool
     rigid_inliers: int
     rigid_inlier_ratio: float
     certified: bool | None
@@ -79,6 +80,8 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
         if not ok:
             reasons.append(sentence)
 
+    gate("rigid_valid", q.rigid_valid, True, q.rigid_valid,
+         "The coarse registration found no consistent rigid pose.")
     gate("rigid_inliers", q.rigid_inliers, cfg.min_rigid_inliers, q.rigid_inliers >= cfg.min_rigid_inliers,
          f"Too few rigid inliers ({q.rigid_inliers} < {cfg.min_rigid_inliers}): the coarse pose is not supported "
          "by enough consistent feature matches.")

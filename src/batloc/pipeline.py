@@ -68,7 +68,11 @@ def acquire(scan: Cloud | None, views, calibration: Calibration | None, config: 
     else:
         on_stage("preprocessing")
         res = preprocess_scan(scan, object_to_camera=o2c, config=config.preprocess)
-    return res.cloud, dict(res.timings), dict(getattr(res, "n_points", {}) or {})
+    t = res.timings_s
+    return res.cloud, {"preprocessing": t["preprocessing"], "merging": t["merging"]}, \
+        {"n_points": dict(res.n_points), "timings_parts_s": {k: v for k, v in t.items()
+                                                             if k not in ("preprocessing", "merging")},
+         "time_left_after_last_view_s": res.time_left_after_last_view_s}
 
 
 def to_frames(ids, reference_xyz, camera_xyz, sigma_mm, calibration: Calibration | None,
@@ -199,6 +203,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     disp = np.linalg.norm(sp_cam - sp_rigid, axis=1)
     cert = getattr(coarse, "certificate", None)
     gq = GateInputs(
+        rigid_valid=bool(coarse.valid),
         rigid_inliers=int(coarse.n_inliers),
         rigid_inlier_ratio=float(coarse.inlier_ratio),
         certified=None if cert is None else bool(getattr(cert, "certified", False)),
@@ -233,7 +238,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         "per_point": [{"id": pid, "displacement_mm": float(disp[i]), "seen_points": int(seen[i])}
                       for i, pid in enumerate(points.ids)],
         "gates": report.checks,
-        "point_counts": counts,
+        "acquisition": counts,
         **fine_info,
     }
     return LocalizationResult(
