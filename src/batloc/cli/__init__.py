@@ -53,8 +53,14 @@ for _name in _COMMAND_MODULES:
 
 def main(argv: list[str] | None = None) -> int:
     """Console entry point: runs the app and maps batloc's errors to the contract's exit codes."""
+    import os
+    import warnings
+
     from ..errors import BatlocError
 
+    # numba probes TBB first and warns when the system's is too old; OpenMP is what we want anyway.
+    os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
+    warnings.filterwarnings("ignore", message=".*TBB threading layer.*")
     try:
         app(args=argv, standalone_mode=True)
     except SystemExit as e:

@@ -1,0 +1,4 @@
+"""``python -m batloc``: the command line."""
+from .cli import entry
+
+entry()

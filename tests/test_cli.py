@@ -1,0 +1,130 @@
+"""The command line through the contract: exit codes, one-line errors, no half-written outputs."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from batloc.cli import main
+
+FAST_TOML = """
+[reference]
+spacing_mm = 3.0
+"""
+
+
+@pytest.fixture(scope="module")
+def case_dir(tmp_path_factory):
+    from batloc.sim import small_case, write_case
+
+    d = tmp_path_factory.mktemp("case")
+    write_case(small_case(seed=2, kind="pouch", stride=6), d)
+    (d / "fast.toml").write_text(FAST_TOML)
+    return d
+
+
+def _run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _loc_args(d, out, **over):
+    args = {"--reference": d / "reference.stl", "--points": d / "points.csv", "--scan": d / "scan.ply",
+            "--calibration": d / "calibration.json", "--config": d / "fast.toml", "--out": out,
+            "--cache": d / "cache"}
+    args.update(over)
+    flat = ["localize", "--quiet"]
+    for k, v in args.items():
+        if v is not None:
+            flat += [k, v]
+    return flat
+
+
+def test_version_and_usage(capsys):
+    code, out, _ = _run(capsys, "--version")
+    assert code == 0 and out.startswith("batloc ")
+    code, _, err = _run(capsys, "localize", "--points", "p.csv")
+    assert code == 2
+
+
+def test_console_script_no_traceback(tmp_path):
+    exe = [sys.executable, "-m", "batloc", "localize", "--reference", str(tmp_path / "nope.stl"),
+           "--points", str(tmp_path / "p.csv"), "--scan", str(tmp_path / "s.ply"), "--out", str(tmp_path / "r.json")]
+    p = subprocess.run(exe, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    lines = [l for l in p.stderr.strip().splitlines() if l.strip()]
+    assert len(lines) == 1 and "Traceback" not in p.stderr
+    assert not (tmp_path / "r.json").exists()
+
+
+def _bad(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("what", ["dup_ids", "missing_col", "empty_scan", "text_scan", "nonrigid_calib",
+                                  "points_off", "preset_and_config", "bad_toml", "unknown_key",
+                                  "missing_view", "views_no_o2c"])
+def test_bad_inputs_exit_2(case_dir, tmp_path, capsys, what):
+    out = tmp_path / "r.json"
+    over = {}
+    if what == "dup_ids":
+        over["--points"] = _bad(tmp_path, "p.csv", "id,x,y,z\na,0,0,0\na,1,1,1\n")
+    elif what == "missing_col":
+        over["--points"] = _bad(tmp_path, "p.csv", "id,x,y\na,0,0\n")
+    elif what == "empty_scan":
+        over["--scan"] = _bad(tmp_path, "s.ply", "")
+    elif what == "text_scan":
+        over["--scan"] = _bad(tmp_path, "s.ply", "these are not points\n")
+    elif what == "nonrigid_calib":
+        T = np.eye(4)
+        T[0, 0] = 1.3
+        over["--calibration"] = _bad(tmp_path, "c.json", json.dumps({"units": "mm", "object_to_camera": T.tolist()}))
+    elif what == "points_off":
+        over["--points"] = _bad(tmp_path, "p.csv", "id,x,y,z\nfar,0,0,900\n")
+    elif what == "preset_and_config":
+        over["--preset"] = "A"
+    elif what == "bad_toml":
+        over["--config"] = _bad(tmp_path, "c.toml", "[fine\n")
+    elif what == "unknown_key":
+        over["--config"] = _bad(tmp_path, "c.toml", "[fine]\nno_such_parameter = 3\n")
+    elif what == "missing_view":
+        import shutil
+
+        v = tmp_path / "views"
+        shutil.copytree(case_dir / "views", v)
+        (v / "view_03.ply").unlink()
+        over.update({"--scan": None, "--views": v})
+    elif what == "views_no_o2c":
+        over.update({"--scan": None, "--views": case_dir / "views",
+                     "--calibration": _bad(tmp_path, "c.json", json.dumps({"units": "mm",
+                                                                         "camera_to_robot": np.eye(4).tolist()}))})
+    code, _, err = _run(capsys, *_loc_args(case_dir, out, **over))
+    assert code == 2, err
+    msg = [l for l in err.strip().splitlines() if l.strip()]
+    assert len(msg) == 1 and msg[0].startswith("batloc: error:"), err
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".r.")]
+
+
+def test_localize_scan_writes_contract_json(case_dir, tmp_path, capsys):
+    out, csv = tmp_path / "r.json", tmp_path / "r.csv"
+    code, _, err = _run(capsys, *_loc_args(case_dir, out), "--csv", csv, "--table-angle", "90")
+    d = json.loads(out.read_text())
+    assert code == (0 if d["status"] == "ok" else 3), err
+    assert d["schema"] == "batloc.localization/1"
+    assert set(d["timings_s"]) >= {"preprocessing", "merging", "coarse_registration", "fine_registration", "total"}
+    assert np.asarray(d["reference_to_camera"]).shape == (4, 4)
+    assert d["parameters"]["reference"]["spacing_mm"] == 3.0  # the effective configuration
+    ids = [l.split(",")[0] for l in (case_dir / "points.csv").read_text().splitlines()[1:]]
+    assert [p["id"] for p in d["points"]] == ids
+    for p in d["points"]:
+        assert p["sigma_mm"] >= 0
+        if d["status"] == "ok":
+            assert {"camera", "object", "robot"} <= set(p)
+        else:
+            assert not {"camera", "object", "robot"} & set(p)
+    assert csv.read_text().splitlines()[0].startswith("id,")
