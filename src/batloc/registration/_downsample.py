@@ -1,0 +1,65 @@
+"""Downsampling for BCPD++ and the reference's ``-D`` syntax (private).
+
+``-D`` takes ``"W,n,r"``: ``W`` is which set (``X`` target, ``Y`` source, ``B`` both),
+``n`` how many points to keep, ``r`` a voxel size in normalised units (0: uniform random).
+With ``r > 0`` each point is drawn with probability inversely proportional to the number of
+points in its voxel, so that the sample is about uniform over the surface whatever the
+input density. Unlike the reference (which draws with replacement), points are drawn without
+replacement, so every kept point is distinct.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DownsampleSpec:
+    which: str      # "X", "Y" or "B"
+    n: int
+    voxel: float
+
+    @property
+    def target(self) -> bool:
+        return self.which in ("X", "B")
+
+    @property
+    def source(self) -> bool:
+        return self.which in ("Y", "B")
+
+
+def parse_downsample(spec: str) -> DownsampleSpec:
+    """Parse ``"B,5000,0.02"`` (which, count, voxel size); raises ValueError with a hint."""
+    parts = [p.strip() for p in str(spec).split(",")]
+    if len(parts) not in (2, 3) or parts[0].upper() not in ("X", "Y", "B"):
+        raise ValueError(f"downsample spec {spec!r} must look like 'B,5000,0.02' "
+                         "(X|Y|B, number of points, voxel size)")
+    try:
+        n = int(parts[1])
+        r = float(parts[2]) if len(parts) == 3 else 0.0
+    except ValueError:
+        raise ValueError(f"downsample spec {spec!r}: count must be an integer and voxel size "
+                         "a number, e.g. 'B,5000,0.02'") from None
+    if n < 1 or r < 0:
+        raise ValueError(f"downsample spec {spec!r}: need count >= 1 and voxel size >= 0")
+    return DownsampleSpec(parts[0].upper(), n, r)
+
+
+def downsample_indices(P: np.ndarray, n: int, voxel: float, rng: np.random.Generator) -> np.ndarray:
+    """Indices (sorted, distinct) of ``min(n, len(P))`` points of ``P`` (N, D).
+
+    ``voxel > 0``: probability of each point ~ 1 / (points in its voxel of side ``voxel``).
+    """
+    N = len(P)
+    if n >= N:
+        return np.arange(N)
+    if voxel > 0:
+        keys = np.floor((P - P.min(axis=0)) / voxel).astype(np.int64)
+        _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        w = 1.0 / counts[inv.ravel()]
+        w /= w.sum()
+        idx = rng.choice(N, size=n, replace=False, p=w)
+    else:
+        idx = rng.choice(N, size=n, replace=False)
+    return np.sort(idx)

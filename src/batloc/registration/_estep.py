@@ -1,0 +1,137 @@
+"""BCPD's E-step: the matching probabilities P (M x N) reduced to what the M-step needs (private).
+
+Every variant returns an :class:`EStats` with
+
+- ``nu``   (M,)   ``sum_n p_mn``
+- ``nup``  (N,)   ``sum_m p_mn``
+- ``PX``   (M, D) ``sum_n p_mn x_n``
+
+where ``p_mn = (1-w) a_m phi_mn / (w / V + (1-w) sum_m' a_m' phi_m'n)`` and
+``phi_mn = N(x_n; y_m, sigma^2 I)``. P itself is never stored whole: the dense variant works
+in column blocks (O(M * block) memory), the KD-tree variant keeps ``k`` neighbours per target
+point (O(N k)), the Nystrom variant uses ``J`` landmark points (O((M + N) J)).
+The dense and KD-tree variants work in the log domain per column, so nothing underflows
+when sigma is small.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ._kernels import sqdist
+
+
+@dataclass(frozen=True)
+class EStats:
+    nu: np.ndarray
+    nup: np.ndarray
+    PX: np.ndarray
+
+
+def _log_terms(alpha: np.ndarray, sigma2: float, omega: float, vol: float, D: int):
+    """log((1-w) a_m (2 pi s2)^(-D/2)) per m, and log(w / V) (or -inf)."""
+    logc = np.log1p(-omega) + np.log(alpha) - 0.5 * D * np.log(2.0 * np.pi * sigma2)
+    lout = np.log(omega / vol) if omega > 0 else -np.inf
+    return logc, lout
+
+
+def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
+                vol: float, block_entries: int = 2_000_000) -> EStats:
+    """Exact E-step, O(M N D) time, O(M * block) memory."""
+    N, D = X.shape
+    M = len(Yh)
+    logc, lout = _log_terms(alpha, sigma2, omega, vol, D)
+    nu = np.zeros(M)
+    PX = np.zeros((M, D))
+    nup = np.empty(N)
+    step = max(1, block_entries // M)
+    inv2s = -0.5 / sigma2
+    for i in range(0, N, step):
+        Xb = X[i:i + step]
+        L = sqdist(Yh, Xb)
+        L *= inv2s
+        L += logc[:, None]
+        a = L.max(axis=0)
+        np.maximum(a, lout, out=a)
+        L -= a[None, :]
+        np.exp(L, out=L)
+        den = L.sum(axis=0)
+        if omega > 0:
+            den += np.exp(lout - a)
+        L /= den[None, :]
+        nu += L.sum(axis=1)
+        PX += L @ Xb
+        nup[i:i + step] = L.sum(axis=0)
+    return EStats(nu, nup, PX)
+
+
+def estep_kdtree(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
+                 vol: float, k: int, radius: float, workers: int = -1) -> EStats:
+    """E-step over the ``k`` nearest source points of each target point within ``radius``.
+
+    O(N k) memory; the terms left out are those of farther points (Gaussian tails).
+    """
+    N, D = X.shape
+    M = len(Yh)
+    k = min(k, M)
+    logc, lout = _log_terms(alpha, sigma2, omega, vol, D)
+    tree = cKDTree(Yh)
+    dist, idx = tree.query(X, k=k, distance_upper_bound=radius, workers=workers)
+    if k == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    found = idx < M
+    idx_safe = np.where(found, idx, 0)
+    L = np.where(found, logc[idx_safe] - 0.5 * dist * dist / sigma2, -np.inf)
+    a = L.max(axis=1)
+    a = np.maximum(a, lout)
+    a = np.where(np.isfinite(a), a, 0.0)
+    E = np.exp(L - a[:, None])
+    den = E.sum(axis=1)
+    if omega > 0:
+        den += np.exp(lout - a)
+    den = np.where(den > 0, den, 1.0)
+    P = E / den[:, None]
+    flat_i = idx_safe.ravel()
+    flat_p = P.ravel()
+    nu = np.bincount(flat_i, weights=flat_p, minlength=M)
+    PX = np.empty((M, D))
+    for d in range(D):
+        PX[:, d] = np.bincount(flat_i, weights=(P * X[:, d:d + 1]).ravel(), minlength=M)
+    return EStats(nu, P.sum(axis=1), PX)
+
+
+def estep_nystrom(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
+                  vol: float, n_samples: int, rng: np.random.Generator) -> EStats:
+    """E-step with a Nystrom approximation of the Gaussian affinity ``exp(-|x - y|^2 / 2 s2)``.
+
+    ``J = n_samples`` landmarks are drawn from the union of X and Y each call;
+    O((M + N) J) time and memory. Good while sigma is large; poor once it is small
+    (use the KD-tree variant there).
+    """
+    N, D = X.shape
+    M = len(Yh)
+    pool = np.vstack([X, Yh])
+    J = min(int(n_samples), len(pool))
+    Z = pool[rng.choice(len(pool), size=J, replace=False)]
+    inv2s = -0.5 / sigma2
+    Kzz = np.exp(sqdist(Z, Z) * inv2s)
+    L, U = np.linalg.eigh(Kzz)
+    keep = L > 1e-10 * L.max()
+    Uw = U[:, keep] / np.sqrt(L[keep])          # Kzz^+ = Uw Uw^T
+    Fy = np.exp(sqdist(Yh, Z) * inv2s) @ Uw     # (M, r): K_YZ Kzz^(-1/2)
+    Fx = np.exp(sqdist(X, Z) * inv2s) @ Uw      # (N, r)
+    norm = (2.0 * np.pi * sigma2) ** (-0.5 * D)
+    s_n = Fx @ (Fy.T @ alpha)                    # sum_m a_m exp(..)
+    s_n = np.maximum(s_n, 0.0)
+    den = (1.0 - omega) * norm * s_n + (omega / vol if omega > 0 else 0.0)
+    tiny = np.finfo(float).tiny
+    c_n = (1.0 - omega) * norm / np.maximum(den, tiny)
+    c_n = np.where(den > tiny, c_n, 0.0)
+    nup = c_n * s_n
+    G = Fx.T @ np.column_stack([c_n, c_n[:, None] * X])   # (r, 1 + D)
+    H = (Fy @ G) * alpha[:, None]                            # (M, 1 + D)
+    nu = np.maximum(H[:, 0], 0.0)
+    PX = np.where(H[:, :1] > 0, H[:, 1:], 0.0)
+    return EStats(nu, nup, PX)

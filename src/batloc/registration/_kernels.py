@@ -1,0 +1,52 @@
+"""Motion-coherence kernels of BCPD (private).
+
+The kernel ``k(y, y')`` of the displacement prior, as the reference program defines them
+(``r = |y - y'|``, ``beta`` the kernel width, in normalised units):
+
+- ``gauss``: ``exp(-r^2 / (2 beta^2))``
+- ``imq`` (inverse multiquadric): ``(r^2 + beta^2)^(-1/2)``
+- ``rq`` (rational quadratic): ``beta^2 / (r^2 + beta^2)`` (= ``1 - r^2 / (r^2 + beta^2)``)
+"""
+from __future__ import annotations
+
+import numpy as np
+
+KERNELS = ("gauss", "imq", "rq")
+
+
+def sqdist(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Squared Euclidean distances, shape (len(A), len(B)), clipped at 0."""
+    d2 = np.einsum("ij,ij->i", A, A)[:, None] + np.einsum("ij,ij->i", B, B)[None, :]
+    d2 -= 2.0 * (A @ B.T)
+    np.maximum(d2, 0.0, out=d2)
+    return d2
+
+
+def kernel_from_sqdist(d2: np.ndarray, beta: float, kind: str) -> np.ndarray:
+    """Apply the kernel to squared distances (in place where possible)."""
+    b2 = beta * beta
+    if kind == "gauss":
+        d2 *= -0.5 / b2
+        return np.exp(d2, out=d2)
+    if kind == "imq":
+        d2 += b2
+        np.sqrt(d2, out=d2)
+        return np.divide(1.0, d2, out=d2)
+    if kind == "rq":
+        d2 += b2
+        return np.divide(b2, d2, out=d2)
+    raise ValueError(f"unknown kernel {kind!r}; use one of {KERNELS}")
+
+
+def kernel_matrix(A: np.ndarray, B: np.ndarray, beta: float, kind: str) -> np.ndarray:
+    """Kernel matrix ``k(A_i, B_j)``, shape (len(A), len(B))."""
+    return kernel_from_sqdist(sqdist(A, B), beta, kind)
+
+
+def kernel_diag(beta: float, kind: str) -> float:
+    """``k(y, y)`` (the prior variance factor of one displacement)."""
+    if kind == "imq":
+        return 1.0 / beta
+    if kind in ("gauss", "rq"):
+        return 1.0
+    raise ValueError(f"unknown kernel {kind!r}; use one of {KERNELS}")

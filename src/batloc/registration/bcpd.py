@@ -1,0 +1,424 @@
+"""Bayesian Coherent Point Drift (BCPD) and BCPD++ — our own implementation.
+
+References: O. Hirose, "A Bayesian Formulation of Coherent Point Drift", IEEE TPAMI 43(7),
+2021; O. Hirose, "Acceleration of Non-Rigid Point Set Registration With Downsampling and
+Gaussian Process Regression", IEEE TPAMI 43(8), 2021.
+
+The source ``Y`` (M, D) is moved onto the target ``X`` (N, D) by
+``y_m -> s R (y_m + v_m) + t``: a similarity transform plus a non-rigid displacement ``v`` with
+a motion-coherence Gaussian-process prior ``v ~ GP(0, k / lambda)``. Variational Bayes
+alternates (1) the matching probabilities P, (2) the posterior of ``v`` (mean and
+covariance), (3) ``s, R, t`` and (4) the noise variance ``sigma^2``.
+
+Behaviour follows the reference C program (``ohirose/bcpd``) where it matters for matching
+its output: normalisation (``-u e|x|y|n``), initial ``sigma = gamma * sqrt(mean pair sq.
+distance / D)``, posterior-covariance terms left out of the updates unless
+``use_covariance`` (its ``-a``), stopping rule (at least ``min_iter`` loops, then stop when
+sigma < tol or the change of sigma < tol), outlier density ``1 / volume(target bounding box)``.
+
+How G is handled: the kernel matrix is always represented as ``Q diag(lam) Q^T`` (exact
+eigendecomposition truncated at numerical noise, or Nystrom with ``nystrom_g`` samples); the
+displacement update is then an r x r solve, ``O(M r^2)`` per loop, and the same basis gives
+the posterior variance of every displacement and the GP interpolation of BCPD++. Nothing of
+size M x N x D or more is ever built; P is reduced block by block (dense), over k nearest
+neighbours (``kdtree`` once sigma is small) or through ``nystrom_p`` landmarks.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import scipy.linalg
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from scipy.special import digamma
+
+from ..errors import InputError
+from ._downsample import downsample_indices, parse_downsample
+from ._estep import EStats, estep_dense, estep_kdtree, estep_nystrom
+from ._gp import interpolate, posterior_var_from_features
+from ._nystrom import KernelBasis, exact_basis, nystrom_basis
+
+log = logging.getLogger(__name__)
+
+__all__ = ["BCPDConfig", "BCPDResult", "bcpd"]
+
+
+class BCPDConfig(BaseModel):
+    """BCPD / BCPD++ parameters; the reference program's flag in brackets.
+
+    Lengths (``beta``, ``tol``, ``kdtree_sigma``, the downsampling voxel) are in normalised
+    units, as in the reference program.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    omega: float = Field(0.0, ge=0.0, lt=1.0, description="outlier probability [-w]")
+    lmbd: float = Field(2.0, gt=0.0, description="lambda: deformation rigidity [-l]")
+    beta: float = Field(2.0, gt=0.0, description="kernel width [-b]")
+    gamma: float = Field(1.0, gt=0.0, description="scales the initial sigma [-g]")
+    kappa: float = Field(1e20, gt=0.0, description="Dirichlet mixing-coefficient randomness [-k]")
+    tol: float = Field(1e-4, gt=0.0, description="convergence tolerance on sigma [-c]")
+    max_iter: int = Field(500, ge=1, description="maximum loops [-n]")
+    min_iter: int = Field(30, ge=0, description="minimum loops [-N]")
+    kernel: Literal["gauss", "imq", "rq"] = Field("gauss", description="kernel [-G]")
+    normalize: Literal["e", "x", "y", "n"] = Field(
+        "e", description="e: each set by its own stats; x/y: both by the target's/source's; n: none [-u]")
+    nystrom_g: int | None = Field(None, ge=2, description="Nystrom samples for G [-K]")
+    nystrom_p: int | None = Field(None, ge=2, description="Nystrom samples for P [-J]")
+    kdtree: bool = Field(False, description="KD-tree E-step once sigma < kdtree_sigma [-p]")
+    downsample: str | None = Field(None, description="BCPD++ downsampling 'B,5000,0.02' [-D]")
+    seed: int = Field(0, description="random seed for Nystrom and downsampling [-r]")
+    # ---- beyond the reference's flags
+    transform: Literal["similarity", "rigid", "none"] = Field(
+        "similarity", description="global part: s,R,t (reference); R,t with s=1 in data units; none")
+    use_covariance: bool = Field(False, description="posterior covariance in the updates [-a]")
+    kdtree_sigma: float = Field(0.15, gt=0.0, description="sigma below which the KD-tree takes over [-f]")
+    kdtree_k: int = Field(40, ge=1, description="neighbours per target point in the KD-tree E-step")
+    kdtree_radius: float = Field(7.0, gt=0.0, description="KD-tree search radius, in units of sigma [-d]")
+    dense_max_points: int = Field(3000, ge=2, description="above this M, G defaults to Nystrom")
+    dense_max_pairs: int = Field(16_000_000, ge=1, description="above M*N this, P defaults to Nystrom+KD-tree")
+    auto_nystrom_g: int = Field(300, ge=2, description="Nystrom samples for G chosen automatically")
+    auto_nystrom_p: int = Field(300, ge=2, description="Nystrom samples for P chosen automatically")
+    eig_rel_tol: float = Field(1e-12, gt=0.0, lt=1.0, description="dense G: eigenvalues kept above this * max")
+    blas_threads: int | None = Field(
+        1, ge=1, description="cap on BLAS threads while running (None: leave as is); many small BLAS "
+        "calls on a shared machine are far slower with more than one thread")
+
+    @field_validator("downsample")
+    @classmethod
+    def _check_downsample(cls, v):
+        if v is not None:
+            parse_downsample(v)
+        return v
+
+
+@dataclass(frozen=True)
+class BCPDResult:
+    """Result of :func:`bcpd`; the same fields whatever the flags.
+
+    Attributes
+    ----------
+    y : ndarray (M, D)         deformed source, target units: ``s * (Y + v) @ R.T + t``
+    s : float                  scale (target units per source unit)
+    R : ndarray (D, D)         rotation
+    t : ndarray (D,)           translation, target units
+    v : ndarray (M, D)         non-rigid displacement, source units (before s, R, t)
+    sigma2 : float             final noise variance, target units^2
+    sigma_normalized : float   final sigma in normalised units (as the reference prints it)
+    n_iter : int               loops run
+    converged : bool           stopped by the tolerance, not by ``max_iter``
+    point_var : ndarray (M,)   posterior variance of each deformed point, per coordinate,
+                               target units^2 (std = sqrt)
+    query_y : ndarray (K, D)   deformed query points, target units ((0, D) when no query)
+    query_std : ndarray (K,)   their per-coordinate posterior std, target units
+    y_index : ndarray (M',)    source rows that were registered (all rows unless downsampled)
+    x_index : ndarray (N',)    target rows that were registered
+    rank_g : int               rank of the kernel basis used for G
+    timings : dict             seconds: normalize, downsample, kernel, loop, estep, mstep,
+                               interpolate, total
+    """
+
+    y: np.ndarray
+    s: float
+    R: np.ndarray
+    t: np.ndarray
+    v: np.ndarray
+    sigma2: float
+    sigma_normalized: float
+    n_iter: int
+    converged: bool
+    point_var: np.ndarray
+    query_y: np.ndarray
+    query_std: np.ndarray
+    y_index: np.ndarray
+    x_index: np.ndarray
+    rank_g: int
+    timings: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- helpers
+def _as_points(a, name: str, D: int | None = None) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] < 1:
+        raise InputError(None, f"{name} must be an array of shape (n, D), got {a.shape}")
+    if D is not None and a.shape[1] != D:
+        raise InputError(None, f"{name} has {a.shape[1]} columns but the target has {D}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(None, f"{name} contains NaN or inf; drop those rows first")
+    return np.ascontiguousarray(a)
+
+
+def _moments(P: np.ndarray) -> tuple[np.ndarray, float]:
+    mu = P.mean(axis=0)
+    sc = float(np.sqrt(np.sum((P - mu) ** 2) / P.size))
+    return mu, (sc if sc > 0 else 1.0)
+
+
+def _normalisation(X, Y, mode):
+    if mode == "n":
+        z = np.zeros(X.shape[1])
+        return (z, 1.0), (z, 1.0)
+    mx, sx = _moments(X)
+    my, sy = _moments(Y)
+    if mode == "e":
+        return (mx, sx), (my, sy)
+    if mode == "x":
+        return (mx, sx), (mx, sx)
+    return (my, sy), (my, sy)  # "y"
+
+
+@dataclass
+class _State:
+    s: float
+    R: np.ndarray
+    t: np.ndarray
+    sigma2: float
+
+
+def _estep(cfg: BCPDConfig, Xn, yh, st: _State, alpha, vol, nys_p, rng) -> tuple[EStats, str]:
+    sigma = np.sqrt(st.sigma2)
+    if cfg.kdtree and sigma < cfg.kdtree_sigma:
+        return estep_kdtree(Xn, yh, st.sigma2, alpha, cfg.omega, vol, cfg.kdtree_k,
+                            cfg.kdtree_radius * sigma), "kdtree"
+    if nys_p is not None:
+        return estep_nystrom(Xn, yh, st.sigma2, alpha, cfg.omega, vol, nys_p, rng), "nystrom"
+    return estep_dense(Xn, yh, st.sigma2, alpha, cfg.omega, vol), "dense"
+
+
+def _solve_w(Q, lam, nu, rhs, c, lmbd):
+    """``w = c S Q^T rhs`` with ``S = (lmbd diag(1/lam) + c Q^T diag(nu) Q)^-1``.
+
+    Solved in the scaled form ``S = L^1/2 (lmbd I + c L^1/2 A L^1/2)^-1 L^1/2`` (well
+    conditioned however small the eigenvalues). Returns ``w`` and the Cholesky factor.
+    """
+    r = len(lam)
+    ls = np.sqrt(lam)
+    A = Q.T @ (nu[:, None] * Q)
+    B = c * (ls[:, None] * A * ls[None, :])
+    B[np.diag_indices(r)] += lmbd
+    cho = scipy.linalg.cho_factor(B, lower=True, check_finite=False)
+    w = c * ls[:, None] * scipy.linalg.cho_solve(cho, ls[:, None] * (Q.T @ rhs), check_finite=False)
+    return w, cho, ls
+
+
+def _posterior_S(cho, ls) -> np.ndarray:
+    r = len(ls)
+    return ls[:, None] * scipy.linalg.cho_solve(cho, np.diag(ls), check_finite=False)
+
+
+def _rotation(Sxu: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(Sxu)
+    C = np.ones(len(Sxu))
+    C[-1] = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    return (U * C) @ Vt
+
+
+# --------------------------------------------------------------------------- main
+def bcpd(X, Y, config: BCPDConfig | None = None, query=None) -> BCPDResult:
+    """Register source ``Y`` onto target ``X`` with BCPD (or BCPD++ with ``config.downsample``).
+
+    Parameters
+    ----------
+    X : array_like, shape (N, D)
+        Target points (fixed), any units (mm in batloc).
+    Y : array_like, shape (M, D)
+        Source points (moved).
+    config : BCPDConfig, optional
+        Parameters (defaults: the reference program's).
+    query : array_like, shape (K, D), optional
+        Extra points in the source's frame (e.g. support points) to carry along with the
+        deformation by Gaussian-process interpolation (BCPD++); they do not take part in the
+        registration.
+
+    Returns
+    -------
+    BCPDResult
+        ``y`` (M, D) deformed source in target units, the similarity ``s, R, t``, ``v``,
+        ``point_var`` (M,) and, for the query, ``query_y`` (K, D) and ``query_std`` (K,).
+
+    Raises
+    ------
+    InputError
+        For arrays of the wrong shape or with NaN/inf.
+    """
+    cfg = config or BCPDConfig()
+    if cfg.blas_threads is None:
+        return _bcpd(X, Y, cfg, query)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=cfg.blas_threads, user_api="blas"):
+        return _bcpd(X, Y, cfg, query)
+
+
+def _bcpd(X, Y, cfg: BCPDConfig, query) -> BCPDResult:
+    t_start = time.perf_counter()
+    tim = dict.fromkeys(("normalize", "downsample", "kernel", "loop", "estep", "mstep",
+                         "interpolate", "total"), 0.0)
+    X = _as_points(X, "target X")
+    N, D = X.shape
+    Y = _as_points(Y, "source Y", D)
+    M = len(Y)
+    Qry = None if query is None else _as_points(query, "query", D)
+    rng = np.random.default_rng(cfg.seed)
+
+    (mx, sx), (my, sy) = _normalisation(X, Y, cfg.normalize)
+    Xn = (X - mx) / sx
+    Yn = (Y - my) / sy
+    tim["normalize"] = time.perf_counter() - t_start
+
+    # ---- BCPD++ downsampling
+    t0 = time.perf_counter()
+    x_index, y_index = np.arange(N), np.arange(M)
+    if cfg.downsample is not None:
+        spec = parse_downsample(cfg.downsample)
+        if spec.target:
+            x_index = downsample_indices(Xn, spec.n, spec.voxel, rng)
+        if spec.source:
+            y_index = downsample_indices(Yn, spec.n, spec.voxel, rng)
+    Xr, Yr = Xn[x_index], Yn[y_index]
+    Nr, Mr = len(Xr), len(Yr)
+    tim["downsample"] = time.perf_counter() - t0
+
+    # ---- kernel basis for G
+    t0 = time.perf_counter()
+    nys_g = cfg.nystrom_g
+    if nys_g is None and Mr > cfg.dense_max_points:
+        nys_g = cfg.auto_nystrom_g
+        log.info("M=%d > dense_max_points=%d: Nystrom for G with %d samples", Mr,
+                 cfg.dense_max_points, nys_g)
+    if nys_g is not None and nys_g < Mr:
+        basis, Q = nystrom_basis(Yr, cfg.kernel, cfg.beta, nys_g, rng)
+    else:
+        basis, Q = exact_basis(Yr, cfg.kernel, cfg.beta, cfg.eig_rel_tol)
+    lam = basis.lam
+    nys_p = cfg.nystrom_p
+    use_kd = cfg.kdtree
+    if nys_p is None and not use_kd and Mr * Nr > cfg.dense_max_pairs:
+        nys_p, use_kd = cfg.auto_nystrom_p, True
+        log.info("M*N=%d > dense_max_pairs: Nystrom P (%d) then KD-tree", Mr * Nr, nys_p)
+    if use_kd != cfg.kdtree:
+        cfg_loop = cfg.model_copy(update={"kdtree": use_kd})
+    else:
+        cfg_loop = cfg
+    tim["kernel"] = time.perf_counter() - t0
+
+    # ---- initial state
+    t0 = time.perf_counter()
+    s_fixed = sy / sx  # s (normalised) that makes the transform unit-scale in data units
+    if cfg.transform == "similarity":
+        st = _State(1.0, np.eye(D), np.zeros(D), 1.0)
+    elif cfg.transform == "rigid":
+        st = _State(s_fixed, np.eye(D), np.zeros(D), 1.0)
+    else:
+        st = _State(s_fixed, np.eye(D), (my - mx) / sx, 1.0)
+    yh = st.s * Yr @ st.R.T + st.t
+    d2_mean = (np.sum(Xr ** 2) / Nr + np.sum(yh ** 2) / Mr
+               - 2.0 * float(Xr.mean(axis=0) @ yh.mean(axis=0)))
+    st.sigma2 = cfg.gamma ** 2 * max(d2_mean, 1e-300) / D
+    vol = float(np.prod(np.ptp(Xr, axis=0)))
+    vol = vol if vol > 0 else 1.0
+    alpha = np.full(Mr, 1.0 / Mr)
+    uniform_alpha = cfg.kappa >= 1e15
+    xx = np.einsum("ij,ij->i", Xr, Xr)
+    v = np.zeros_like(Yr)
+    w = np.zeros((len(lam), D))
+    sig2m = np.zeros(Mr)
+    sigma_prev = np.sqrt(st.sigma2)
+    converged = False
+    n_iter = 0
+    cho = ls = None
+    for it in range(cfg.max_iter):
+        n_iter = it + 1
+        te = time.perf_counter()
+        a_eff = alpha
+        if cfg.use_covariance and it > 0:
+            a_eff = alpha * np.exp(-0.5 * st.s ** 2 * D * sig2m / st.sigma2)
+            a_eff = np.maximum(a_eff, np.finfo(float).tiny)
+        est, mode = _estep(cfg_loop, Xr, yh, st, a_eff, vol, nys_p, rng)
+        tm = time.perf_counter()
+        tim["estep"] += tm - te
+        nu, PX = est.nu, est.PX
+        Np = float(nu.sum())
+        if not Np > 1e-12:
+            log.warning("BCPD: no target point matches any source point (sigma=%.3g); stopping",
+                        np.sqrt(st.sigma2))
+            break
+        # ---- displacement posterior
+        c = st.s ** 2 / st.sigma2
+        rhs = ((PX - nu[:, None] * st.t) @ st.R) / st.s - nu[:, None] * Yr  # diag(nu)(T^-1(xhat) - y)
+        w, cho, ls = _solve_w(Q, lam, nu, rhs, c, cfg.lmbd)
+        v = Q @ w
+        u = Yr + v
+        sbar2 = 0.0
+        if cfg.use_covariance:
+            S = _posterior_S(cho, ls)
+            sig2m = np.einsum("ij,ij->i", Q @ S, Q)
+            sbar2 = float(nu @ sig2m) / Np
+        if not uniform_alpha:
+            alpha = np.exp(digamma(cfg.kappa + nu) - digamma(cfg.kappa * Mr + Np))
+        # ---- similarity transform
+        if cfg.transform != "none":
+            xbar = PX.sum(axis=0) / Np
+            ubar = (nu @ u) / Np
+            uc = u - ubar
+            Sxu = (PX - nu[:, None] * xbar).T @ uc / Np
+            R = _rotation(Sxu)
+            if cfg.transform == "similarity":
+                Suu = float(nu @ np.einsum("ij,ij->i", uc, uc)) / Np + D * sbar2
+                s = float(np.trace(R.T @ Sxu)) / Suu
+                st.s = s if s > 0 else st.s
+            st.R = R
+            st.t = xbar - st.s * (R @ ubar)
+        yh = st.s * u @ st.R.T + st.t
+        # ---- noise
+        s2 = (float(est.nup @ xx) - 2.0 * float(np.sum(PX * yh))
+              + float(nu @ np.einsum("ij,ij->i", yh, yh))) / (Np * D)
+        s2 += st.s ** 2 * sbar2
+        st.sigma2 = max(s2, 1e-16)
+        tim["mstep"] += time.perf_counter() - tm
+        sigma = np.sqrt(st.sigma2)
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("loop %d (%s): sigma=%.6g s=%.6g Np=%.1f", n_iter, mode, sigma, st.s, Np)
+        if n_iter >= cfg.min_iter and (sigma < cfg.tol or abs(sigma - sigma_prev) < cfg.tol):
+            converged = True
+            break
+        sigma_prev = sigma
+    tim["loop"] = time.perf_counter() - t0
+
+    # ---- posterior covariance, interpolation, denormalisation
+    t0 = time.perf_counter()
+    if cho is None:  # no loop completed
+        S = np.diag(lam) / cfg.lmbd
+    else:
+        S = _posterior_S(cho, ls)
+        if not np.all(np.isfinite(S)):
+            S = np.diag(lam) / cfg.lmbd
+    full_source = len(y_index) == M
+    if full_source:
+        v_all = v
+        var_all = posterior_var_from_features(Q, S, basis, cfg.lmbd)
+    else:
+        v_all, var_all = interpolate(Yn, basis, w, S, cfg.lmbd)
+    if Qry is not None:
+        qn = (Qry - my) / sy
+        vq, varq = interpolate(qn, basis, w, S, cfg.lmbd)
+    else:
+        qn = np.zeros((0, D))
+        vq, varq = np.zeros((0, D)), np.zeros(0)
+    unit = sx * st.s  # normalised displacement -> target units
+    y_out = sx * (st.s * (Yn + v_all) @ st.R.T + st.t) + mx
+    qy = sx * (st.s * (qn + vq) @ st.R.T + st.t) + mx
+    s_out = sx * st.s / sy
+    t_out = sx * st.t + mx - s_out * (st.R @ my)
+    tim["interpolate"] = time.perf_counter() - t0
+    tim["total"] = time.perf_counter() - t_start
+    return BCPDResult(
+        y=y_out, s=float(s_out), R=st.R.copy(), t=t_out, v=v_all * sy,
+        sigma2=float(st.sigma2 * sx * sx), sigma_normalized=float(np.sqrt(st.sigma2)),
+        n_iter=n_iter, converged=converged, point_var=var_all * unit * unit,
+        query_y=qy, query_std=np.sqrt(varq) * unit, y_index=y_index, x_index=x_index,
+        rank_g=int(len(lam)), timings=tim,
+    )

@@ -1,0 +1,136 @@
+"""The pipeline's fine stage: non-rigid registration of the posed reference onto the scan.
+
+``fine_register`` downsamples the reference (already moved into the camera frame by the
+coarse rigid pose) and the scan to about ``n_points`` each, registers them with BCPD, and
+carries the support points along with the deformation by BCPD++'s Gaussian-process
+interpolation, each with a posterior standard deviation in mm. The registration never runs
+at full density.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
+
+from ..errors import InputError
+from ._downsample import downsample_indices
+from .bcpd import BCPDConfig, bcpd
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FineConfig", "FineResult", "fine_register", "DEFAULT_FINE_BCPD"]
+
+#: BCPD settings of the fine stage (mm data; lengths in the config are normalised units).
+DEFAULT_FINE_BCPD = BCPDConfig(
+    omega=0.05, lmbd=50.0, beta=2.0, gamma=10.0, tol=1e-4, max_iter=200, min_iter=30,
+    normalize="x", transform="rigid", kdtree=True, kdtree_sigma=0.1, kdtree_k=24,
+)
+
+
+class FineConfig(BaseModel):
+    """Fine-stage settings.
+
+    ``n_points``: points kept of the reference and of the scan for the registration;
+    ``voxel_mm``: voxel size for the density-equalising downsampling (0: plain random);
+    ``coverage_radius_mm``: a deformed reference point counts as covered when a scan point
+    lies this close; ``bcpd``: the registration's own parameters.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    n_points: int = Field(1500, ge=10)
+    voxel_mm: float = Field(4.0, ge=0.0)
+    coverage_radius_mm: float = Field(2.0, gt=0.0)
+    seed: int = 0
+    bcpd: BCPDConfig = DEFAULT_FINE_BCPD
+
+
+@dataclass(frozen=True)
+class FineResult:
+    """Result of :func:`fine_register` (camera frame, mm).
+
+    Attributes
+    ----------
+    query_deformed : ndarray (K, 3)  support points after the deformation
+    query_sigma_mm : ndarray (K,)    their posterior std per coordinate, mm
+    source_deformed : ndarray (M', 3) the downsampled reference, deformed
+    source_index : ndarray (M',)      its rows in the input reference
+    residual_mm : float               median distance of deformed source points to the scan
+    coverage : float                  fraction of deformed source points within
+                                      ``coverage_radius_mm`` of the scan
+    n_iter : int                      BCPD loops
+    s, R, t : the similarity part found by BCPD (s = 1 under ``transform="rigid"``)
+    timings : dict                    seconds: downsample, bcpd, quality, total (+ BCPD's own)
+    """
+
+    query_deformed: np.ndarray
+    query_sigma_mm: np.ndarray
+    source_deformed: np.ndarray
+    source_index: np.ndarray
+    residual_mm: float
+    coverage: float
+    n_iter: int
+    s: float
+    R: np.ndarray
+    t: np.ndarray
+    timings: dict = field(default_factory=dict)
+
+
+def _points(a, name: str) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 3 or len(a) == 0:
+        raise InputError(None, f"{name} must have shape (n, 3), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(None, f"{name} contains NaN or inf; drop those rows first")
+    return a
+
+
+def fine_register(reference, scan, query, config: FineConfig | None = None, *,
+                  reference_normals=None, scan_normals=None) -> FineResult:
+    """Deform the posed reference onto the scan and carry the support points along.
+
+    Parameters
+    ----------
+    reference : array_like, shape (M, 3)
+        Reference cloud in the camera frame after the coarse pose, mm.
+    scan : array_like, shape (N, 3)
+        Scan of the deformed module, camera frame, mm.
+    query : array_like, shape (K, 3)
+        Support points in the camera frame after the coarse pose, mm.
+    config : FineConfig, optional
+    reference_normals, scan_normals : array_like (M, 3) / (N, 3), optional
+        Accepted for the interface; not used by the current method.
+
+    Returns
+    -------
+    FineResult
+    """
+    cfg = config or FineConfig()
+    t0 = time.perf_counter()
+    ref = _points(reference, "reference")
+    scn = _points(scan, "scan")
+    qry = _points(query, "query") if len(np.asarray(query)) else np.zeros((0, 3))
+    rng = np.random.default_rng(cfg.seed)
+    iy = downsample_indices(ref, cfg.n_points, cfg.voxel_mm, rng)
+    ix = downsample_indices(scn, cfg.n_points, cfg.voxel_mm, rng)
+    t1 = time.perf_counter()
+    res = bcpd(scn[ix], ref[iy], cfg.bcpd, query=qry)
+    t2 = time.perf_counter()
+    tree = cKDTree(scn)
+    dist, _ = tree.query(res.y, k=1, workers=-1)
+    residual = float(np.median(dist))
+    coverage = float(np.mean(dist <= cfg.coverage_radius_mm))
+    t3 = time.perf_counter()
+    tim = {"downsample": t1 - t0, "bcpd": t2 - t1, "quality": t3 - t2, "total": t3 - t0}
+    tim.update({f"bcpd_{k}": v for k, v in res.timings.items()})
+    log.info("fine: %d loops, residual %.3f mm, coverage %.3f, %.2f s", res.n_iter, residual,
+             coverage, tim["total"])
+    return FineResult(
+        query_deformed=res.query_y, query_sigma_mm=res.query_std, source_deformed=res.y,
+        source_index=iy, residual_mm=residual, coverage=coverage, n_iter=res.n_iter,
+        s=res.s, R=res.R, t=res.t, timings=tim,
+    )

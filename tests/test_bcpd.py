@@ -1,0 +1,207 @@
+"""BCPD / BCPD++: synthetic checks and agreement with the reference C program's outputs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from batloc.errors import InputError
+from batloc.registration._downsample import downsample_indices, parse_downsample
+from batloc.registration._estep import estep_dense, estep_kdtree, estep_nystrom
+from batloc.registration.bcpd import BCPDConfig, BCPDResult, bcpd
+
+
+def _load(folder, name):
+    return np.loadtxt(folder / name)
+
+
+def _rot(rng, angle_deg):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    a = np.deg2rad(angle_deg)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+
+
+def _sphere(rng, n):
+    p = rng.normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True) * np.array([30.0, 20.0, 10.0])
+
+
+# --------------------------------------------------------------------------- reference cases
+def test_fish2d_dense_matches_reference(shared_data):
+    """Dense 2D case: our output equals the C program's to ~1e-6 of the shape's size."""
+    d = shared_data / "bcpd_reference" / "fish2d"
+    X, Y, Yref = _load(d, "fish-x.txt"), _load(d, "fish-y.txt"), _load(d, "y_demoA.txt")
+    res = bcpd(X, Y, BCPDConfig(omega=0.0, beta=2.0, lmbd=2.0, gamma=3.0, tol=1e-6, max_iter=500))
+    diag = np.linalg.norm(np.ptp(X, axis=0))
+    err = np.linalg.norm(res.y - Yref, axis=1)
+    # measured 3.9e-7 mean, 6.6e-7 max (diag 3.93); tolerance 1e-5 of the diagonal
+    assert err.max() < 1e-5 * diag
+    assert abs(res.n_iter - 55) <= 2  # reference: 55 loops
+    assert res.sigma_normalized == pytest.approx(0.00255, rel=0.02)
+
+
+def test_monkey2000_dense_gauss_matches_reference(shared_data):
+    d = shared_data / "bcpd_reference" / "probreg_monkey2000"
+    X = _load(d, "monkey2000-target.txt")
+    Y = _load(d, "monkey2000-source.txt")
+    Yref = _load(d, "y_C_dense_gauss.txt")
+    res = bcpd(X, Y, BCPDConfig(omega=0.1, beta=2.0, lmbd=200, gamma=10, tol=1e-6))
+    diag = np.linalg.norm(np.ptp(X, axis=0))
+    err = np.linalg.norm(res.y - Yref, axis=1)
+    # measured: mean 4.8e-7, max 8.2e-7 (diag 3.65); tolerance 1e-5 of the diagonal
+    assert err.max() < 1e-5 * diag
+    assert abs(res.n_iter - 95) <= 2
+
+
+def test_monkey_accelerated_in_distribution(shared_data):
+    """-J300 -K70 -p -DB,2000,0.08 (BCPD++): random, so compare accuracy, not points."""
+    d = shared_data / "bcpd_reference" / "monkey"
+    X, Y = _load(d, "monkey-y.txt"), _load(d, "monkey-x.txt")
+    Yref = _load(d, "y_pp_D2000.txt")
+    cfg = BCPDConfig(omega=0.1, beta=2.0, lmbd=200, gamma=10, tol=1e-6, nystrom_p=300,
+                     nystrom_g=70, kdtree=True, downsample="B,2000,0.08", seed=1)
+    res = bcpd(X, Y, cfg)
+    gt = np.linalg.norm(res.y - X, axis=1).mean()
+    gt_ref = np.linalg.norm(Yref - X, axis=1).mean()  # 0.0171 (README)
+    diag = np.linalg.norm(np.ptp(X, axis=0))
+    # before registration the GT error is 0.66; ours must be as good as the reference's within 2x
+    assert gt < 2.0 * gt_ref
+    assert np.linalg.norm(res.y - Yref, axis=1).mean() < 0.01 * diag
+    assert len(res.y_index) == 2000 and len(np.unique(res.y_index)) == 2000
+
+
+# --------------------------------------------------------------------------- synthetic
+def test_recovers_similarity_transform(rng):
+    Y = _sphere(rng, 400)
+    R = _rot(rng, 25.0)
+    X = 1.3 * Y @ R.T + np.array([5.0, -3.0, 8.0])
+    res = bcpd(X, Y, BCPDConfig(lmbd=1e4, beta=2.0, gamma=3.0, tol=1e-7))
+    assert isinstance(res, BCPDResult)
+    ang = np.degrees(np.arccos(np.clip((np.trace(res.R.T @ R) - 1) / 2, -1, 1)))
+    assert ang < 0.5
+    assert res.s == pytest.approx(1.3, rel=1e-2)
+    assert np.median(np.linalg.norm(res.y - X, axis=1)) < 0.1  # mm, shape ~60 mm
+    # v is small when lambda is large: the similarity explains everything
+    assert np.abs(res.v).max() < 1.0
+
+
+def _surface(rng, n):
+    xy = rng.uniform(-30, 30, size=(n, 2))
+    return np.column_stack([xy, 4 * np.sin(xy[:, 0] / 6) * np.cos(xy[:, 1] / 8)])
+
+
+def test_nonrigid_query_interpolation_and_uncertainty(rng):
+    """BCPD++: queries carried by the GP follow the true deformation; the std is far larger
+    away from the data than on it."""
+    def deform(p):
+        q = p.copy()
+        q[:, 2] += 3.0 * np.sin(p[:, 0] / 25.0)
+        q[:, 0] += 0.04 * p[:, 1]
+        return q
+
+    Y = _surface(rng, 1500)
+    X = deform(Y)[rng.permutation(1500)] + rng.normal(scale=0.05, size=(1500, 3))
+    Qn = _surface(rng, 50)
+    far = np.array([[0.0, 0.0, 300.0]])
+    cfg = BCPDConfig(lmbd=200.0, beta=2.0, gamma=3.0, normalize="x", transform="rigid",
+                     downsample="B,600,0.05", seed=3)
+    res = bcpd(X, Y, cfg, query=np.vstack([Qn, far]))
+    assert res.query_y.shape == (51, 3) and res.query_std.shape == (51,)
+    before = np.median(np.linalg.norm(Qn - deform(Qn), axis=1))  # 1.4 mm
+    err = np.median(np.linalg.norm(res.query_y[:50] - deform(Qn), axis=1))
+    assert err < 0.6 * before
+    assert res.query_std[50] > 10 * np.median(res.query_std[:50])
+    assert res.s == pytest.approx(1.0)
+    assert res.point_var.shape == (1500,) and np.all(res.point_var >= 0)
+    assert len(res.y_index) == 600
+
+
+def test_query_equals_source_rows_without_downsampling(rng):
+    Y = _sphere(rng, 300)
+    X = Y * 1.05 + 1.0
+    res = bcpd(X, Y, BCPDConfig(gamma=2.0), query=Y[:20])
+    np.testing.assert_allclose(res.query_y, res.y[:20], atol=1e-6)
+    np.testing.assert_allclose(res.query_std ** 2, res.point_var[:20], rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.parametrize("kernel", ["gauss", "imq", "rq"])
+def test_kernels_and_accelerations_agree(rng, kernel):
+    Y = _sphere(rng, 400)
+    X = Y @ _rot(rng, 10).T + 2.0
+    X[:, 2] += 0.05 * X[:, 0]
+    beta = 2.0 if kernel == "gauss" else 1.0
+    base = dict(lmbd=20.0, beta=beta, gamma=3.0, kernel=kernel, omega=0.05, seed=1)
+    dense = bcpd(X, Y, BCPDConfig(**base))
+    fast = bcpd(X, Y, BCPDConfig(**base, nystrom_g=100, nystrom_p=150, kdtree=True))
+    assert np.median(np.linalg.norm(dense.y - X, axis=1)) < 0.5
+    assert np.median(np.linalg.norm(fast.y - X, axis=1)) < 0.8
+
+
+def test_estep_variants_agree(rng):
+    X = rng.normal(size=(600, 3))
+    Y = rng.normal(size=(500, 3))
+    a = np.full(500, 1 / 500)
+    d = estep_dense(X, Y, 4.0, a, 0.1, 50.0, block_entries=10_000)
+    n = estep_nystrom(X, Y, 4.0, a, 0.1, 50.0, 300, rng)
+    np.testing.assert_allclose(n.nu, d.nu, rtol=1e-3)
+    np.testing.assert_allclose(n.PX, d.PX, atol=1e-3 * np.abs(d.PX).max())
+    d2 = estep_dense(X, Y, 0.01, a, 0.1, 50.0)
+    k = estep_kdtree(X, Y, 0.01, a, 0.1, 50.0, 40, 0.7)
+    np.testing.assert_allclose(k.nup, d2.nup, atol=1e-6)
+    np.testing.assert_allclose(k.PX, d2.PX, atol=1e-6)
+    # P sums: a row of P plus the outlier share is one
+    assert np.all(d.nup <= 1 + 1e-12)
+
+
+def test_large_sets_are_not_dense_by_default():
+    cfg = BCPDConfig()
+    assert cfg.dense_max_points <= 5000 and cfg.dense_max_pairs <= 25_000_000
+
+
+def test_dense_default_switches_to_accelerated_for_large_sets(rng):
+    Y = _sphere(rng, 3001)
+    X = Y + 0.5
+    res = bcpd(X, Y, BCPDConfig(gamma=2.0, max_iter=5, min_iter=1, seed=0))
+    assert res.rank_g <= BCPDConfig().auto_nystrom_g  # Nystrom, not a 3500^2 eigenproblem
+
+
+def test_downsample_spec_and_indices(rng):
+    s = parse_downsample("B,5000,0.02")
+    assert (s.which, s.n, s.voxel, s.source, s.target) == ("B", 5000, 0.02, True, True)
+    assert parse_downsample("y,10").voxel == 0.0
+    for bad in ("Q,10,0.1", "B", "B,x,0.1", "B,10,-1"):
+        with pytest.raises(ValueError):
+            parse_downsample(bad)
+    with pytest.raises(ValueError):
+        BCPDConfig(downsample="B,0,0.1")
+    P = np.vstack([rng.normal(size=(900, 3)) * 0.01, rng.normal(size=(100, 3)) + 5.0])
+    idx = downsample_indices(P, 100, 0.5, rng)
+    assert len(np.unique(idx)) == 100
+    # voxel weighting: the sparse cluster gets far more than its 10 % share
+    assert np.mean(idx >= 900) > 0.3
+
+
+def test_bad_input_raises_input_error(rng):
+    Y = rng.normal(size=(10, 3))
+    with pytest.raises(InputError):
+        bcpd(Y, np.full((10, 3), np.nan))
+    with pytest.raises(InputError):
+        bcpd(Y, rng.normal(size=(10, 2)))
+    with pytest.raises(InputError):
+        bcpd(Y, Y, query=np.zeros((3, 2)))
+
+
+@pytest.mark.parametrize("cls, field, bad", [("bcpd", "omega", {"omega": 1.0}),
+                                              ("fine", "n_points", {"n_points": 3})])
+def test_configs_are_frozen_and_strict(cls, field, bad):
+    from batloc.registration.fine import FineConfig
+
+    Cfg = BCPDConfig if cls == "bcpd" else FineConfig
+    cfg = Cfg()
+    with pytest.raises(Exception):
+        setattr(cfg, field, 5)
+    with pytest.raises(Exception):
+        Cfg(foo=1)
+    with pytest.raises(Exception):
+        Cfg(**bad)

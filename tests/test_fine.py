@@ -1,0 +1,62 @@
+"""Fine stage: fine_register on a synthetic box module whose stack grew along z."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from batloc.errors import InputError
+from batloc.registration.fine import FineConfig, FineResult, fine_register
+
+
+def _box_surface(rng, n, size=(60.0, 40.0, 100.0)):
+    """Points on the surface of a box with grooves every 10 mm along z (cell boundaries)."""
+    sx, sy, sz = size
+    areas = np.array([sy * sz, sy * sz, sx * sz, sx * sz, sx * sy, sx * sy])
+    face = rng.choice(6, size=n, p=areas / areas.sum())
+    u, v = rng.uniform(-0.5, 0.5, size=(2, n))
+    p = np.zeros((n, 3))
+    for f, (a, b, c) in enumerate([(0, 1, 2), (0, 1, 2), (1, 0, 2), (1, 0, 2), (2, 0, 1), (2, 0, 1)]):
+        m = face == f
+        sgn = 1 if f % 2 == 0 else -1
+        p[m, a] = sgn * size[a] / 2
+        p[m, b] = u[m] * size[b]
+        p[m, c] = v[m] * size[c]
+    side = face < 4
+    groove = np.abs(((p[:, 2] + sz / 2) % 10.0) - 5.0) < 1.0
+    for f, a in ((0, 0), (1, 0), (2, 1), (3, 1)):
+        m = (face == f) & groove
+        p[m, a] -= np.sign(p[m, a]) * 1.5
+    return p + [0.0, 0.0, sz / 2]
+
+
+def _grow(p, growth=6.0, height=100.0):
+    q = p.copy()
+    q[:, 2] *= 1.0 + growth / height
+    return q
+
+
+def test_fine_register_follows_stack_growth(rng):
+    ref = _box_surface(rng, 6000)
+    scan = _grow(_box_surface(rng, 20000)) + rng.normal(scale=0.1, size=(20000, 3))
+    query = _box_surface(rng, 30)
+    res = fine_register(ref, scan, query, FineConfig(n_points=1000))
+    assert isinstance(res, FineResult)
+    assert res.query_deformed.shape == (30, 3) and res.query_sigma_mm.shape == (30,)
+    before = np.linalg.norm(query - _grow(query), axis=1)
+    err = np.linalg.norm(res.query_deformed - _grow(query), axis=1)
+    assert np.median(err) < 0.5 * np.median(before)
+    assert res.source_deformed.shape == (len(res.source_index), 3)
+    assert res.residual_mm < 1.0
+    assert 0.9 <= res.coverage <= 1.0
+    assert np.all(res.query_sigma_mm > 0) and np.all(np.isfinite(res.query_sigma_mm))
+    assert res.n_iter >= 1 and res.timings["total"] > 0
+
+
+def test_fine_register_rejects_bad_arrays(rng):
+    ref = rng.normal(size=(100, 3)) * 10
+    with pytest.raises(InputError):
+        fine_register(ref, ref[:, :2], ref[:3])
+    bad = ref.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(InputError):
+        fine_register(ref, bad, ref[:3])
