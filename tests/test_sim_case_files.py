@@ -88,3 +88,14 @@ def test_cli_simulate_bad_input(tmp_path, capsys):
     assert main(["simulate", str(tmp_path / "c"), "--kind", "cylindrical"]) == 2
     assert "pouch" in capsys.readouterr().err
     assert main(["simulate", str(tmp_path / "c"), "--stride", "0"]) == 2
+
+
+def test_render_case_png(written, tmp_path):
+    from batloc.render import render_case, render_mesh
+
+    case, _ = written
+    p = render_case(case, tmp_path / "case.png", max_points=5000, dpi=40)
+    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
+    V, F = case.reference_mesh
+    q = render_mesh(V, F, tmp_path / "mesh.png", dpi=30)
+    assert q.stat().st_size > 1000

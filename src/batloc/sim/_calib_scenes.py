@@ -10,7 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..io import Board
-from ..transforms import apply, make_transform, rot_z
+from ..transforms import make_transform, rot_z
+from ._linalg import transform_points
 from ._camera import CameraModel, capture, make_scene
 from ._config import SimConfig
 from ._mesh import chamfered_box
@@ -97,13 +98,19 @@ def _render(cap, scene_meshes_ids: dict, board: Board, border: float, board_to_s
     if near.any():
         R, o = camera_to_scene[:3, :3], camera_to_scene[:3, 3]
         scene_to_board = np.linalg.inv(board_to_scene)
-        o_b = apply(scene_to_board, o[None])[0]
-        acc = np.zeros(int(near.sum()))
+        o_b = transform_points(scene_to_board, o[None])[0]
+        rr, cc = np.nonzero(near)
+        u0 = cc * stride + (stride - 1) / 2
+        v0 = rr * stride + (stride - 1) / 2
+        M = scene_to_board[:3, :3] @ R  # camera -> board rotation
+        acc = np.zeros(len(rr))
         offs = (np.arange(_SUB) + 0.5) / _SUB - 0.5
         base = alb[near]
         for du in offs * stride:
+            x = (u0 + du - camera.cx) / camera.fx
             for dv in offs * stride:
-                d = camera.pixel_rays(stride, (du, dv))[near] @ R.T @ scene_to_board[:3, :3].T
+                y = (v0 + dv - camera.cy) / camera.fy
+                d = x[:, None] * M[:, 0] + y[:, None] * M[:, 1] + M[:, 2]  # un-normalised ray, board frame
                 lam = -o_b[2] / d[:, 2]
                 xy = o_b[:2] + lam[:, None] * d[:, :2]
                 a = board_albedo(board, border, xy)
@@ -114,8 +121,8 @@ def _render(cap, scene_meshes_ids: dict, board: Board, border: float, board_to_s
     return np.repeat(np.clip(np.round(img), 0, 255).astype(np.uint8)[..., None], 3, axis=2)
 
 
-def _board(config: SimConfig) -> Board:
-    return Board(tuple(config.board_inner_corners), config.board_square_mm, config.board_thickness_mm)
+def _board(config: SimConfig, square_mm: float | None = None) -> Board:
+    return Board(tuple(config.board_inner_corners), square_mm or config.board_square_mm, config.board_thickness_mm)
 
 
 def turntable_scene(object_to_camera: np.ndarray, camera_to_robot: np.ndarray, camera: CameraModel,
@@ -131,7 +138,7 @@ def turntable_scene(object_to_camera: np.ndarray, camera_to_robot: np.ndarray, c
     t = np.array([r * np.cos(phi), r * np.sin(phi), board.thickness_mm]) - R @ centre_b
     board_to_object = make_transform(R, t)
     Vb, Fb = board_mesh(board, border)
-    scene = make_scene([table_mesh(config), (apply(board_to_object, Vb), Fb)])
+    scene = make_scene([table_mesh(config), (transform_points(board_to_object, Vb), Fb)])
     ids = {"table": 0, "board": 1}
     camera_to_object = np.linalg.inv(object_to_camera)
     angles = list(np.arange(config.n_turntable_captures) * 360.0 / config.n_turntable_captures)
@@ -159,12 +166,12 @@ def _handeye_pose(board: Board, border: float, camera: CameraModel, camera_to_ob
         R = axis_angle([*rng.normal(size=2), 0.0], rng.uniform(*config.handeye_tilt_deg)) @ R0 \
             @ rot_z(rng.uniform(-40, 40))[:3, :3]
         d = rng.uniform(*config.handeye_distance_mm)
-        uv = rng.uniform([0.3, 0.3], [0.7, 0.7]) * [camera.width, camera.height]
+        uv = rng.uniform([0.25, 0.15], [0.75, 0.65]) * [camera.width, camera.height]
         ray = np.array([(uv[0] - camera.cx) / camera.fx, (uv[1] - camera.cy) / camera.fy, 1.0])
         c = d * ray / np.linalg.norm(ray)
         T = make_transform(R, c - R @ centre_b)
-        corners = apply(T, outline)
-        above = apply(camera_to_object, corners)[:, 2].min() > config.handeye_clearance_mm
+        corners = transform_points(T, outline)
+        above = transform_points(camera_to_object, corners)[:, 2].min() > config.handeye_clearance_mm
         if above and camera.in_image(corners).all():
             uvc = camera.project(corners)
             m = 0.03 * camera.width
@@ -178,7 +185,7 @@ def handeye_scene(object_to_camera: np.ndarray, camera_to_robot: np.ndarray, cam
                   config: SimConfig, rng: np.random.Generator) -> CalibrationScene:
     """The board on the robot flange, shown to the fixed camera at ``n_handeye_captures`` poses
     (the empty turntable in the background)."""
-    board = _board(config)
+    board = _board(config, config.handeye_square_mm)
     border = config.board_border_mm
     # the board's mount: 60 mm in front of the flange, turned, its centre near the flange axis
     x0, x1, y0, y1 = _board_extent(board, border)
@@ -189,12 +196,12 @@ def handeye_scene(object_to_camera: np.ndarray, camera_to_robot: np.ndarray, cam
     Vb, Fb = board_mesh(board, border)
     camera_to_object = np.linalg.inv(object_to_camera)
     table_cam = table_mesh(config)
-    table_cam = (apply(object_to_camera, table_cam[0]), table_cam[1])
+    table_cam = (transform_points(object_to_camera, table_cam[0]), table_cam[1])
     caps, poses, flanges = [], [], []
     ids = {"table": 0, "board": 1}
     for _ in range(config.n_handeye_captures):
         b2c = _handeye_pose(board, border, camera, camera_to_object, config, rng)
-        scene = make_scene([table_cam, (apply(b2c, Vb), Fb)])
+        scene = make_scene([table_cam, (transform_points(b2c, Vb), Fb)])
         cap = capture(scene, np.eye(4), camera, config.calib_stride, config, rng)
         rgb = _render(cap, ids, board, border, b2c, camera, config.calib_stride, np.eye(4), rng)
         caps.append((cap.xyz.astype(np.float32), rgb))

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._config import SimConfig
+from ._linalg import rotate
 
 __all__ = ["CameraModel", "RawCapture", "capture", "make_scene"]
 
@@ -134,12 +135,14 @@ def _flying_pixels(t: np.ndarray, valid: np.ndarray, config: SimConfig, rng: np.
     fly = np.zeros(t.shape, bool)
     t_new = far.copy()
     if n:
-        fly.flat[rng.choice(cand, n, replace=False)] = True
+        pick = rng.choice(cand, n, replace=False)
+        fly.flat[pick] = True
+        f0 = far.flat[pick]
+        nb = nbs.reshape(4, -1)[:, pick]
         # background depth: the farthest jumping neighbour, at most 80 mm behind (none: 10..80 mm)
-        nbs = np.where(nbs >= big, far + rng.uniform(10, 80, t.shape), np.minimum(nbs, far + 80.0))
-        bg = np.where(jump, nbs, -big).max(axis=0)
-        frac = rng.uniform(0.1, 0.9, t.shape)
-        t_new = np.where(fly, far + frac * (bg - far), far)
+        nb = np.where(nb >= big, f0 + rng.uniform(10, 80, nb.shape), np.minimum(nb, f0 + 80.0))
+        bg = np.where(jump.reshape(4, -1)[:, pick], nb, -big).max(axis=0)
+        t_new.flat[pick] = f0 + rng.uniform(0.1, 0.9, n) * (bg - f0)
     return t_new, fly.reshape(t.shape)
 
 
@@ -164,7 +167,7 @@ def capture(scene, camera_to_scene: np.ndarray, camera: CameraModel, stride: int
     """
     d_cam = camera.pixel_rays(stride)
     R, o = camera_to_scene[:3, :3], camera_to_scene[:3, 3]
-    d_scene = d_cam @ R.T
+    d_scene = rotate(d_cam, R)
     hit = cast(scene, o, d_scene)
     hitmask = np.isfinite(hit["t"])
     t = np.where(hitmask, hit["t"], 0.0)

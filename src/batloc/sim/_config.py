@@ -135,6 +135,7 @@ class SimConfig(BaseModel):
     board_square_mm: float = 30.0
     board_thickness_mm: float = 3.0
     board_border_mm: float = 25.0
-    handeye_distance_mm: tuple[float, float] = (450.0, 750.0)
+    handeye_square_mm: float = 20.0                  # the (smaller) board on the robot flange
+    handeye_distance_mm: tuple[float, float] = (380.0, 650.0)
     handeye_clearance_mm: float = 30.0               # board kept this far above the table top
     handeye_tilt_deg: tuple[float, float] = (10.0, 35.0)

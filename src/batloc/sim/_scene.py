@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..transforms import apply, make_transform, rot_z
+from ..transforms import make_transform, rot_z
+from ._linalg import transform_points
 from ._config import ModuleSpec, SimConfig
 from ._mesh import cylinder
 
@@ -93,7 +94,7 @@ def clamp_mesh(spec: ModuleSpec, config: SimConfig, reference_to_object: np.ndar
     Vs, Fs, n = [], [], 0
     for sx in (-1, 1):
         for y in ys:
-            c = apply(reference_to_object, np.array([[sx * x, y, 0.0]]))[0]
+            c = transform_points(reference_to_object, np.array([[sx * x, y, 0.0]]))[0]
             V, F = cylinder(c[0], c[1], config.clamp_post_radius_mm, 0.0, h, n=24)
             Vs.append(V)
             Fs.append(F + n)

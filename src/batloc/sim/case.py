@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import io
-from ..transforms import apply, rot_z
+from ..transforms import rot_z
+from ._linalg import transform_points
 from ._calib_scenes import CalibrationScene, handeye_scene, turntable_scene
 from ._camera import CameraModel, cast, capture, make_scene
 from ._config import ModuleSpec, SimConfig
@@ -155,7 +156,7 @@ def _visibility(scene, points_obj: np.ndarray, angles, camera_to_object: np.ndar
     for j, a in enumerate(angles):
         c2s = rot_z(-a) @ camera_to_object
         o = c2s[:3, 3]
-        p_cam = apply(o2c @ rot_z(a), points_obj)
+        p_cam = transform_points(o2c @ rot_z(a), points_obj)
         d = points_obj - o
         dist = np.linalg.norm(d, axis=1)
         d = d / dist[:, None]
@@ -201,7 +202,7 @@ def simulate_case(seed: int = 0, module: ModuleSpec | None = None, config: SimCo
     tm["model"] = time.perf_counter() - t0
 
     t1 = time.perf_counter()
-    meshes = [(apply(r2o, V_def), geo.triangles), table_mesh(cfg)]
+    meshes = [(transform_points(r2o, V_def), geo.triangles), table_mesh(cfg)]
     if cfg.clamp:
         meshes.append(clamp_mesh(spec, cfg, r2o))
     scene = make_scene(meshes)
@@ -217,15 +218,15 @@ def simulate_case(seed: int = 0, module: ModuleSpec | None = None, config: SimCo
         is_mod.append(mod)
         clean.append(cap.clean[m])
         flying.append(cap.flying[m])
-        merged.append(apply(o2c @ rot_z(-a) @ c2o, pts[mod]))
+        merged.append(transform_points(o2c @ rot_z(-a) @ c2o, pts[mod]))
     scan = io.Cloud(np.concatenate(merged))
     tm["views"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
-    p_obj = apply(r2o, pts_def)
+    p_obj = transform_points(r2o, pts_def)
     vis_views = _visibility(scene, p_obj, angles, c2o, camera, cfg)
-    p_cam = apply(o2c, p_obj)
-    p_rob = apply(cell.camera_to_robot, p_cam)
+    p_cam = transform_points(o2c, p_obj)
+    p_rob = transform_points(cell.camera_to_robot, p_cam)
     truth = Truth(geo.point_ids, p_rob, p_cam, p_obj, vis_views.any(axis=1), vis_views)
     tm["truth"] = time.perf_counter() - t2
 
