@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from _calib_synth import turntable_scene
 
-from batloc.calibration import calibrate_turntable, detect_board, fit_turntable
+from batloc.calibration import TurntableConfig, calibrate_turntable, detect_board, fit_turntable
 from batloc.calibration._board import board_symmetries, reorient
 from batloc.cli import main
 from batloc.errors import InputError, RejectedError
@@ -144,3 +144,18 @@ def test_cli_bad_input_is_one_line_exit_2(folder, tmp_path, capsys):
     err = capsys.readouterr().err
     assert d["files"][1] in err and "not found" in err
     assert not out.exists()
+
+
+def test_skip_undetected(folder, scene, tmp_path):
+    board, caps, angles, O2C, B2O, dets = scene
+    d = tmp_path / "four"
+    four = [caps[0], caps[1], (caps[2][0], np.zeros_like(caps[2][1])), caps[3]]
+    write_captures(d, board, four, angles_deg=angles[:4])
+    out = tmp_path / "c.json"
+    assert main(["calibrate", "turntable", str(d), "--out", str(out)]) == 2
+    assert main(["calibrate", "turntable", str(d), "--skip-undetected", "--out", str(out)]) == 0
+    summary = json.loads(out.read_text())["turntable_calibration"]
+    assert summary["n_captures"] == 3 and summary["skipped"][0].endswith("capture_02.npz")
+    tt = calibrate_turntable(read_captures(d), config=TurntableConfig(skip_undetected=True))
+    assert tt.angles_deg == (angles[0], angles[1], angles[3])
+    assert _axis_err_deg(tt.axis_camera, O2C) < 0.05

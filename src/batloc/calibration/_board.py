@@ -93,7 +93,7 @@ def _sample_gray(gray: np.ndarray, pts: np.ndarray) -> float:
     inside = (pts[:, 0] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= h - 1)
     if not inside.any():
         return float("nan")
-    vals = map_coordinates(gray.astype(float), [pts[inside, 1], pts[inside, 0]], order=1)
+    vals = map_coordinates(gray, [pts[inside, 1], pts[inside, 0]], order=1)
     return float(vals.mean())
 
 
@@ -117,9 +117,11 @@ def _canonical_order(C: np.ndarray, gray: np.ndarray) -> tuple[np.ndarray, bool]
     off = np.stack(np.meshgrid(np.linspace(-0.25, 0.25, 5), np.linspace(-0.25, 0.25, 5)), -1)
     off = off.reshape(-1, 2)
 
+    gray_f = gray.astype(np.float32)
+
     def gray_at(cx, cy):
         p = np.column_stack([off[:, 0] + cx, off[:, 1] + cy, np.ones(len(off))]) @ H.T
-        return _sample_gray(gray, p[:, :2] / p[:, 2:3])
+        return _sample_gray(gray_f, p[:, :2] / p[:, 2:3])
 
     g_a = gray_at(-0.5, -0.5)
     g_d = gray_at(cols - 0.5, rows - 0.5)
@@ -161,12 +163,17 @@ def _find_corners(gray: np.ndarray, board: Board, cfg: BoardConfig) -> np.ndarra
 
 
 # --------------------------------------------------------------------------- lifting to 3D
-def fit_pinhole(xyz: np.ndarray, max_points: int = 40000) -> tuple[np.ndarray, float]:
+def fit_pinhole(xyz: np.ndarray, max_points: int = 40000, region: tuple[int, int, int, int] | None = None
+                ) -> tuple[np.ndarray, float]:
     """Fit a distortion-free pinhole to an organized cloud (pixel (u, v) sees ``xyz[v, u]``).
 
     Parameters
     ----------
     xyz : ndarray, shape (H, W, 3), mm, NaN where no return
+    max_points : int
+        At most this many pixels (evenly subsampled) enter the fit.
+    region : (u0, v0, u1, v1), optional
+        Fit only the pixels ``u0 <= u < u1``, ``v0 <= v < v1`` (e.g. around the board).
 
     Returns
     -------
@@ -176,8 +183,12 @@ def fit_pinhole(xyz: np.ndarray, max_points: int = 40000) -> tuple[np.ndarray, f
         Reprojection RMS of the capture's points (inf when too few points).
     """
     h, w = xyz.shape[:2]
-    valid = np.isfinite(xyz).all(axis=2) & (xyz[..., 2] > 0)
+    u0, v0, u1, v1 = (0, 0, w, h) if region is None else region
+    u0, v0, u1, v1 = max(0, u0), max(0, v0), min(w, u1), min(h, v1)
+    sub = xyz[v0:v1, u0:u1]
+    valid = np.isfinite(sub).all(axis=2) & (sub[..., 2] > 0)
     v, u = np.nonzero(valid)
+    u, v = u + u0, v + v0
     if len(u) < 100:
         return np.eye(3), float("inf")
     if len(u) > max_points:
@@ -240,7 +251,8 @@ def _local_planes(xyz: np.ndarray, uv: np.ndarray, r: int) -> tuple[np.ndarray, 
         _, vecs = np.linalg.eigh(cov)
         n = vecs[:, :, 0]
         dist = np.abs(np.einsum("nmi,ni->nm", P - c[:, None], n))
-        med = np.array([np.median(d[m > 0]) if (m > 0).any() else 0.0 for d, m in zip(dist, wgt)])
+        with np.errstate(all="ignore"):
+            med = np.nan_to_num(np.nanmedian(np.where(wgt > 0, dist, np.nan), axis=1))
         keep = dist <= np.maximum(4.0 * 1.4826 * med, 1e-6)[:, None]
         wgt = wgt * keep
     return c, n, wgt.sum(axis=1).astype(int)
@@ -250,7 +262,10 @@ def _lift(xyz: np.ndarray, uv: np.ndarray, cfg: BoardConfig) -> tuple[np.ndarray
     """Lift image corners (N, 2) to camera-frame points (N, 3) (NaN where it fails)."""
     if cfg.lift == "bilinear":
         return _bilinear(xyz, uv, min_valid=3), "bilinear"
-    K, rms = fit_pinhole(xyz)
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    pad = 0.25 * (hi - lo) + 10
+    K, rms = fit_pinhole(xyz, region=(int(lo[0] - pad[0]), int(lo[1] - pad[1]),
+                                      int(hi[0] + pad[0]) + 1, int(hi[1] + pad[1]) + 1))
     if rms <= cfg.pinhole_max_rms_px:
         rays = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1],
                                 np.ones(len(uv))])

@@ -68,6 +68,9 @@ class TurntableConfig(BaseModel):
     max_tilt_deg : float
         Reject when the board plane is tilted from the axis' normal plane by more than this
         (the board must lie flat on the table).
+    skip_undetected : bool
+        Drop captures where the board is not found (listed in the result's ``skipped``)
+        instead of refusing the folder; at least ``min_captures`` must remain.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -79,6 +82,7 @@ class TurntableConfig(BaseModel):
     max_rms_mm: float = Field(1.0, gt=0)
     max_capture_rms_mm: float = Field(2.0, gt=0)
     max_tilt_deg: float = Field(5.0, gt=0)
+    skip_undetected: bool = False
 
 
 class HandEyeConfig(BaseModel):
@@ -98,6 +102,9 @@ class HandEyeConfig(BaseModel):
         Reject when one pose's rotation residual exceeds this.
     max_pose_rms_mm : float
         Reject when one pose's RMS corner residual exceeds this (names the file).
+    skip_undetected : bool
+        Drop captures where the board is not found (listed in the result's ``skipped``)
+        instead of refusing the folder; the remaining poses must still spread.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -109,3 +116,4 @@ class HandEyeConfig(BaseModel):
     max_rms_mm: float = Field(2.0, gt=0)
     max_rot_residual_deg: float = Field(1.0, gt=0)
     max_pose_rms_mm: float = Field(3.0, gt=0)
+    skip_undetected: bool = False

@@ -12,7 +12,7 @@ corner residuals of all poses in the camera frame, where the measurement noise l
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +62,9 @@ class HandEyeCalibration:
     n_corners : int
         Corners used in the final fit.
     files : tuple of Path
+        The captures used.
+    skipped : tuple of Path
+        Captures dropped because the board was not found (``skip_undetected`` only).
     """
 
     camera_to_robot: np.ndarray
@@ -75,10 +78,12 @@ class HandEyeCalibration:
     n_used: int
     n_corners: int
     files: tuple[Path, ...]
+    skipped: tuple[Path, ...] = ()
 
     def summary(self) -> dict:
         """JSON-ready figures of merit (for the calibration file and reports)."""
-        return {"n_poses": self.n_used, "n_corners": self.n_corners, "method": self.method,
+        return {"n_poses": self.n_used, "skipped": [str(p) for p in self.skipped],
+                "n_corners": self.n_corners, "method": self.method,
                 "refined": self.refined, "rms_mm": round(self.rms_mm, 4),
                 "residual_mm": [round(float(r), 4) for r in self.residual_mm],
                 "residual_rot_deg": [round(float(r), 4) for r in self.residual_rot_deg],
@@ -310,6 +315,8 @@ def calibrate_hand_eye(captures: CaptureSet, method: str = "all", *, refine: boo
         raise InputError(None, f"unknown hand-eye method {method!r}; use all or one of "
                          f"{', '.join(HAND_EYE_METHODS)}")
     _check_spread(np.stack(captures.flange_to_robot), cfg, idx)
-    dets = detect_all(captures, cfg.board)
-    return fit_hand_eye(dets, captures.flange_to_robot, captures.board, method=method, refine=refine,
-                        config=cfg, folder=captures.folder)
+    used, dets, skipped = detect_all(captures, cfg.board, skip_undetected=cfg.skip_undetected)
+    poses = [captures.flange_to_robot[i] for i in used]
+    res = fit_hand_eye(dets, poses, captures.board, method=method, refine=refine, config=cfg,
+                       folder=captures.folder)
+    return replace(res, skipped=tuple(skipped))

@@ -17,7 +17,7 @@ x the horizontal projection of the axis -> camera-centre direction.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +63,11 @@ class TurntableCalibration:
     board_to_object : ndarray, shape (4, 4)
         The board's pose on the table (board frame -> object frame).
     files : tuple of Path
+        The captures used.
     angles_deg : tuple of float
+        Their table angles.
+    skipped : tuple of Path
+        Captures dropped because the board was not found (``skip_undetected`` only).
     """
 
     object_to_camera: np.ndarray
@@ -78,10 +82,12 @@ class TurntableCalibration:
     board_to_object: np.ndarray
     files: tuple[Path, ...]
     angles_deg: tuple[float, ...]
+    skipped: tuple[Path, ...] = ()
 
     def summary(self) -> dict:
         """JSON-ready figures of merit (for the calibration file and reports)."""
-        return {"n_captures": self.n_used, "n_corners": self.n_corners,
+        return {"n_captures": self.n_used, "skipped": [str(p) for p in self.skipped],
+                "n_corners": self.n_corners,
                 "residual_mm": round(self.residual_mm, 4),
                 "per_capture_residual_mm": [round(float(r), 4) for r in self.per_capture_residual_mm],
                 "axis_camera": [float(v) for v in self.axis_camera],
@@ -320,6 +326,7 @@ def calibrate_turntable(captures: CaptureSet, *, config: TurntableConfig | None 
         raise InputError(captures.folder / "captures.json", "gives flange_to_robot (eye-to-hand "
                          "captures); the turntable calibration needs angles_deg")
     _check_angles(np.asarray(captures.angles_deg, float), cfg, captures.folder / "captures.json")
-    dets = detect_all(captures, cfg.board)
-    return fit_turntable(dets, captures.angles_deg, captures.board, config=cfg,
-                         folder=captures.folder)
+    used, dets, skipped = detect_all(captures, cfg.board, skip_undetected=cfg.skip_undetected)
+    angles = [captures.angles_deg[i] for i in used]
+    res = fit_turntable(dets, angles, captures.board, config=cfg, folder=captures.folder)
+    return replace(res, skipped=tuple(skipped))

@@ -1,0 +1,174 @@
+"""Calibration accuracy and speed on the digital twin's calibration captures.
+
+    .venv/bin/python bench/bench_calibration.py [--seeds 5] [--out bench/results/calibration.md]
+
+Per seed: a twin case (``batloc.sim.simulate_case`` with its default calibration scenes:
+8 turntable angles, 14 robot poses, calibration stride 3; the module views at stride 16 since
+they are not used here). For each corner lift (``plane``: ray cut with a local plane, the
+default; ``bilinear``: bilinear interpolation of the xyz) it measures the turntable axis and
+``object_to_camera`` errors and the eye-to-hand errors of every closed-form method and of the
+refinement, against the twin's truth, and the time of each stage. Two robustness studies on
+the same detections: fewer turntable angles, and noise added to the robot's flange poses.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _env import machine_header, md_table  # noqa: E402
+
+from batloc.calibration import (HAND_EYE_METHODS, BoardConfig, HandEyeConfig, TurntableConfig,  # noqa: E402
+                                detect_board, fit_hand_eye, fit_turntable)
+from batloc.calibration._se3 import rotvec_to_matrix  # noqa: E402
+from batloc.errors import InputError  # noqa: E402
+from batloc.transforms import make_transform, rotation_error_deg, translation_error  # noqa: E402
+
+
+def axis_err(a, O2C) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ O2C[:3, 2], -1, 1))))
+
+
+def med(xs) -> float:
+    return float(statistics.median(xs))
+
+
+def detect(scene, cfg: BoardConfig):
+    """Detections, their times (s) and the indices of the captures where the board was found
+    (the twin sometimes lets the board leave the image: those captures are skipped, counted)."""
+    dets, times, used = [], [], []
+    for k, (xyz, rgb) in enumerate(scene.captures):
+        t = time.perf_counter()
+        try:
+            dets.append(detect_board(xyz, rgb, scene.board, config=cfg))
+        except InputError:
+            continue
+        finally:
+            times.append(time.perf_counter() - t)
+        used.append(k)
+    return dets, times, used
+
+
+def noisy_poses(poses, rng, sigma_mm, sigma_deg):
+    out = []
+    for F in poses:
+        dR = rotvec_to_matrix(rng.normal(0, np.deg2rad(sigma_deg), 3))
+        out.append(F @ make_transform(dR, rng.normal(0, sigma_mm, 3)))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "calibration.md")
+    args = ap.parse_args(argv)
+    header = machine_header()
+    from batloc.sim import SimConfig, simulate_case
+
+    lifts = ("plane", "bilinear")
+    rows_tt, rows_he, rows_time = {l: [] for l in lifts}, {l: [] for l in lifts}, {l: [] for l in lifts}
+    rows_n, rows_noise = [], []
+    sim_times = []
+    for seed in range(args.seeds):
+        t = time.perf_counter()
+        case = simulate_case(seed=seed, config=SimConfig(stride=16))
+        sim_times.append(time.perf_counter() - t)
+        tts, hes = case.turntable_captures, case.handeye_captures
+        O2C, C2R = tts.object_to_camera, hes.camera_to_robot
+        for lift in lifts:
+            bcfg = BoardConfig(lift=lift)
+            d_tt, t_dtt, u_tt = detect(tts, bcfg)
+            d_he, t_dhe, u_he = detect(hes, bcfg)
+            angles = [tts.angles_deg[i] for i in u_tt]
+            poses = [hes.flange_to_robot[i] for i in u_he]
+            t = time.perf_counter()
+            tt = fit_turntable(d_tt, angles, tts.board, config=TurntableConfig(board=bcfg))
+            t_tt = time.perf_counter() - t
+            t = time.perf_counter()
+            he = fit_hand_eye(d_he, poses, hes.board, config=HandEyeConfig(board=bcfg))
+            t_he = time.perf_counter() - t
+            rows_tt[lift].append([seed, f"{len(d_tt)} of {len(tts.captures)}", axis_err(tt.axis_camera, O2C),
+                                  rotation_error_deg(tt.object_to_camera, O2C),
+                                  translation_error(tt.object_to_camera, O2C), tt.residual_mm, tt.axis_std_deg])
+            errs = {m: (rotation_error_deg(X, C2R), translation_error(X, C2R)) for m, (X, _) in he.per_method.items()}
+            errs["refined"] = (rotation_error_deg(he.camera_to_robot, C2R), translation_error(he.camera_to_robot, C2R))
+            rows_he[lift].append((seed, errs, he.rms_mm, float(he.residual_rot_deg.max()), he.method))
+            rows_time[lift].append([med(t_dtt), med(t_dhe), t_tt, t_he,
+                                    sum(t_dtt) + t_tt, sum(t_dhe) + t_he])
+            if lift == "plane":
+                if len(d_tt) == len(tts.captures):  # subsets of a complete turn only
+                    for n in (3, 4, 8):
+                        idx = np.linspace(0, len(d_tt), n, endpoint=False).astype(int)
+                        r = fit_turntable([d_tt[i] for i in idx], [angles[i] for i in idx], tts.board)
+                        rows_n.append([seed, len(idx), axis_err(r.axis_camera, O2C),
+                                       translation_error(r.object_to_camera, O2C)])
+                rng = np.random.default_rng(seed)
+                for smm, sdeg in ((0.05, 0.005), (0.2, 0.02)):
+                    noisy = noisy_poses(poses, rng, smm, sdeg)
+                    r = fit_hand_eye(d_he, noisy, hes.board)
+                    e = {m: (rotation_error_deg(X, C2R), translation_error(X, C2R)) for m, (X, _) in r.per_method.items()}
+                    e["refined"] = (rotation_error_deg(r.camera_to_robot, C2R), translation_error(r.camera_to_robot, C2R))
+                    rows_noise.append((seed, smm, sdeg, e, r.rms_mm))
+        print(f"seed {seed} done", file=sys.stderr)
+
+    md = ["# Calibration: turntable axis and eye-to-hand on the digital twin\n", header,
+          f"- reproduce: `.venv/bin/python bench/bench_calibration.py --seeds {args.seeds}`\n",
+          f"- cases: `simulate_case(seed, SimConfig(stride=16))`, seeds 0..{args.seeds - 1}: default calibration "
+          "scenes (8 turntable angles, 14 robot poses, calibration stride 3, depth noise ~0.1 mm along the ray); "
+          f"twin generation {med(sim_times):.1f} s median per case (not part of the calibration times)\n",
+          "- errors are against the twin's truth: axis = angle between axis directions; rotation = geodesic "
+          "angle of R_true^T R_est; translation = |t_est - t_true| (mm)\n",
+          "- targets (issue 3): axis < 0.05°, eye-to-hand rotation < 0.1°, translation < 0.5 mm\n"]
+    for lift in lifts:
+        R = np.array([r[2:] for r in rows_tt[lift]])
+        md.append(f"\n## Turntable, lift = `{lift}`\n")
+        md.append(md_table(["seed", "captures", "axis err (°)", "object_to_camera rot err (°)",
+                            "object_to_camera trans err (mm)", "fit RMS (mm)", "axis std from fit (°)"],
+                           rows_tt[lift] + [["median", "", *np.median(R, axis=0).tolist()],
+                                            ["max", "", *R.max(axis=0).tolist()]]))
+        md.append(f"\n## Eye-to-hand, lift = `{lift}` (rotation err ° / translation err mm)\n")
+        names = list(HAND_EYE_METHODS) + ["refined"]
+        table = []
+        for seed, errs, rms, rotmax, best in rows_he[lift]:
+            table.append([seed] + [f"{errs[m][0]:.4f} / {errs[m][1]:.3f}" for m in names]
+                         + [rms, rotmax, best])
+        mx = [max(r[1][m][0] for r in rows_he[lift]) for m in names]
+        mt = [max(r[1][m][1] for r in rows_he[lift]) for m in names]
+        table.append(["max"] + [f"{a:.4f} / {b:.3f}" for a, b in zip(mx, mt)] + ["", "", ""])
+        md.append(md_table(["seed"] + names + ["corner RMS (mm)", "max pose rot residual (°)", "seed method"], table))
+    md.append("\n## Time per stage (median over seeds, s)\n")
+    trow = []
+    for lift in lifts:
+        T = np.median(np.array(rows_time[lift]), axis=0)
+        trow.append([lift, *T.tolist()])
+    md.append(md_table(["lift", "detect+lift+pose per turntable capture", "per hand-eye capture",
+                        "turntable joint fit", "hand-eye (5 closed forms + refinement)",
+                        "turntable total (8 captures)", "hand-eye total (14 captures)"], trow))
+    md.append("\nCLI totals add reading the .npz captures (~0.1 s each) and Python start-up.\n")
+    md.append("\n## Turntable with fewer angles (lift = plane; evenly spread subsets of the seeds whose 8 "
+              "captures all show the board)\n")
+    N = np.array(rows_n, dtype=float)
+    nrows = [[int(n), float(np.median(N[N[:, 1] == n, 2])), float(N[N[:, 1] == n, 2].max()),
+              float(np.median(N[N[:, 1] == n, 3]))] for n in sorted(set(N[:, 1]))]
+    md.append(md_table(["captures", "axis err median (°)", "axis err max (°)", "trans err median (mm)"], nrows))
+    md.append("\n## Eye-to-hand with noisy robot poses (lift = plane; max over seeds of rot err ° / trans err mm)\n")
+    nt = []
+    for smm, sdeg in sorted({(r[1], r[2]) for r in rows_noise}):
+        sel = [r for r in rows_noise if r[1] == smm and r[2] == sdeg]
+        names = list(HAND_EYE_METHODS) + ["refined"]
+        nt.append([f"{smm} mm, {sdeg}°"] + [f"{max(r[3][m][0] for r in sel):.4f} / {max(r[3][m][1] for r in sel):.3f}"
+                                              for m in names] + [max(r[4] for r in sel)])
+    md.append(md_table(["flange pose noise (σ per axis)"] + list(HAND_EYE_METHODS) + ["refined", "corner RMS (mm)"], nt))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("".join(md))
+    print(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,72 @@
+"""Both calibrations on the digital twin's calibration captures (batloc.sim), against its truth.
+
+Issue 3's targets with the twin's noise: turntable axis direction error < 0.05°; eye-to-hand
+rotation error < 0.1° and translation error < 0.5 mm. A reduced case (fewer captures, coarser
+calibration stride than the default) keeps the test fast; the bench runs default cases.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from batloc.calibration import calibrate_hand_eye, calibrate_turntable
+from batloc.cli import main
+from batloc.io import read_calibration, read_captures, write_captures
+from batloc.transforms import rotation_error_deg, translation_error
+
+
+@pytest.fixture(scope="module")
+def twin(tmp_path_factory):
+    from batloc.sim import SimConfig, simulate_case
+
+    case = simulate_case(seed=5, config=SimConfig(stride=16, n_turntable_captures=5,
+                                                  n_handeye_captures=8, calib_stride=4))
+    root = tmp_path_factory.mktemp("twin")
+    for name, sc in (("turntable", case.turntable_captures), ("handeye", case.handeye_captures)):
+        write_captures(root / name, sc.board, sc.captures, angles_deg=sc.angles_deg,
+                       flange_to_robot=sc.flange_to_robot)
+    return case, root
+
+
+def _board_frame_to_twin(board) -> np.ndarray:
+    """batloc.calibration's board frame -> the twin's (same corners; the twin's y runs the other
+    way along the rows and its z points out of the printed face)."""
+    rows = board.inner_corners[1]
+    S = np.diag([1.0, -1.0, -1.0, 1.0])
+    S[1, 3] = (rows - 1) * board.square_mm
+    return S
+
+
+def test_turntable_on_the_twin(twin):
+    case, root = twin
+    sc = case.turntable_captures
+    tt = calibrate_turntable(read_captures(root / "turntable"))
+    O2C = sc.object_to_camera
+    axis_err = np.degrees(np.arccos(np.clip(tt.axis_camera @ O2C[:3, 2], -1, 1)))
+    assert axis_err < 0.05
+    assert rotation_error_deg(tt.object_to_camera, O2C) < 0.05
+    assert translation_error(tt.object_to_camera, O2C) < 0.3
+    B2O = sc.board_to_object @ _board_frame_to_twin(sc.board)
+    assert rotation_error_deg(tt.board_to_object, B2O) < 0.1
+    assert translation_error(tt.board_to_object, B2O) < 0.3
+    assert tt.residual_mm < 0.5
+
+
+def test_hand_eye_on_the_twin_and_cli(twin, tmp_path):
+    case, root = twin
+    sc = case.handeye_captures
+    he = calibrate_hand_eye(read_captures(root / "handeye"))
+    C2R = sc.camera_to_robot
+    assert rotation_error_deg(he.camera_to_robot, C2R) < 0.1
+    assert translation_error(he.camera_to_robot, C2R) < 0.5
+    B2F = sc.board_to_flange @ _board_frame_to_twin(sc.board)
+    assert rotation_error_deg(he.board_to_flange, B2F) < 0.1
+    assert translation_error(he.board_to_flange, B2F) < 0.5
+    # both calibrations through the CLI into one file, compared with the twin's calibration
+    out = tmp_path / "calibration.json"
+    assert main(["calibrate", "turntable", str(root / "turntable"), "--out", str(out)]) == 0
+    assert main(["calibrate", "hand-eye", str(root / "handeye"), "--calibration", str(out),
+                 "--out", str(out)]) == 0
+    cal = read_calibration(out)
+    assert rotation_error_deg(cal.camera_to_robot, case.calibration.camera_to_robot) < 0.1
+    assert translation_error(cal.object_to_camera, case.calibration.object_to_camera) < 0.3
