@@ -103,14 +103,15 @@ def test_inconsistent_winding_still_outward():
     assert np.mean(np.einsum("ij,ij->i", ref.normals, ref.points - centre) > 0) > 0.99
 
 
-def test_hpr_keeps_what_the_twin_camera_sees(case):
-    """HPR from the configured viewpoints vs exact ray casting from the twin's own camera positions."""
+@pytest.mark.parametrize("visibility, min_precision, min_recall", [("hpr", 0.97, 0.9), ("raycast", 0.99, 0.96)])
+def test_kept_points_are_what_the_twin_camera_sees(case, visibility, min_precision, min_recall):
+    """Visibility from the configured viewpoints vs exact ray casting from the twin's own camera positions."""
     V, F = case.reference_mesh
-    cfg = ReferenceConfig(spacing_mm=2.0)
+    cfg = ReferenceConfig(spacing_mm=2.0, visibility=visibility)
     P, N = sample_mesh(V, F, cfg)
     sign = winding_is_outward(V, F)
     assert sign == 1
-    vis, N_out, _ = visible_mask(P, N, reference_viewpoints(V, cfg), cfg, outward=True)
+    vis, N_out, _ = visible_mask(P, N, reference_viewpoints(V, cfg), cfg, outward=True, mesh=(V, F))
     # the twin's camera centres in the reference frame (table angle a)
     T_oc = case.object_to_camera
     r2o = case.reference_to_object
@@ -120,9 +121,8 @@ def test_hpr_keeps_what_the_twin_camera_sees(case):
     precision = np.mean(truth[vis])
     recall = np.mean(vis[truth])
     assert 0.1 < vis.mean() < 0.9  # the CAD holds inner faces (cell on cell) no camera sees
-    print(f"kept {vis.mean():.3f} precision {precision:.4f} recall {recall:.4f}")
-    assert precision > 0.97, precision
-    assert recall > 0.9, recall
+    assert precision > min_precision, precision
+    assert recall > min_recall, recall
 
 
 def test_cache_hit_and_key(tmp_path, monkeypatch):

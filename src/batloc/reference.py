@@ -2,7 +2,7 @@
 
 From a mesh (:func:`sample_mesh`, :func:`visible_mask`): area-weighted uniform sampling, thinned
 to one sample per voxel of the chosen spacing (or Open3D's Poisson-disk sampling); hidden point
-removal (Katz, Tal and Basri 2007, Open3D's implementation) from viewpoints placed like the
+removal (Katz, Tal and Basri 2007, Open3D's implementation; or exact ray casting) from viewpoints placed like the
 real acquisition (``n_views`` turntable views of a camera at ``distance_mm`` and
 ``elevation_deg``, plus one from the top); the union of the visible points is kept, with the
 triangles' normals oriented outward (toward the viewpoints that see them).
@@ -51,12 +51,15 @@ class ReferenceConfig(BaseModel):
     sampling: Literal["voxel", "poisson"] = Field(
         "voxel", description="voxel: area-weighted samples thinned to one per voxel of spacing_mm (fast); "
         "poisson: Open3D's Poisson-disk sampling (slower)")
-    oversample: float = Field(4.0, ge=1, description="random samples per spacing_mm^2 of area before thinning")
+    oversample: float = Field(3.0, ge=1, description="random samples per spacing_mm^2 of area before thinning")
     seed: int = Field(0, description="sampling seed (the reference is deterministic)")
     n_views: int = Field(8, ge=0, description="turntable views around the module")
     distance_mm: float = Field(700.0, gt=0, description="camera distance from the module centre")
     elevation_deg: float = Field(30.0, ge=-90, le=90, description="camera elevation above the horizontal")
     top_view: bool = Field(True, description="add a viewpoint straight above the module")
+    visibility: Literal["hpr", "raycast"] = Field(
+        "hpr", description="hpr: hidden point removal (Katz et al. 2007) on the samples; raycast: exact ray "
+        "casting against the mesh")
     hpr_radius_factor: float = Field(1000.0, gt=0, description="Katz spherical-flip radius, x the cloud diameter "
                                      "(1000: precision 0.99, recall 0.96 against ray casting on the twin)")
     max_incidence_deg: float = Field(85.0, gt=0, le=90, description="drop points seen only at grazing "
@@ -160,7 +163,8 @@ def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, config: ReferenceCo
         return np.asarray(pcd.points, dtype=np.float64), np.asarray(pcd.normals, dtype=np.float64)
     rng = np.random.default_rng(config.seed)
     n = max(10, int(np.ceil(config.oversample * area / (s * s))))
-    tri = rng.choice(len(F), size=n, p=dbl_area / dbl_area.sum())
+    cdf = np.cumsum(dbl_area)
+    tri = np.minimum(np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right"), len(F) - 1)
     u, v = rng.random(n), rng.random(n)
     flip = u + v > 1.0
     u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
@@ -172,7 +176,11 @@ def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, config: ReferenceCo
     ijk -= ijk.min(axis=0)
     dims = ijk.max(axis=0) + 1
     keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    order = np.lexsort((d2, keys))
+    if float(np.prod(dims.astype(np.float64))) < 2.0 ** 42:  # by voxel, then distance to its centre
+        q = np.minimum((d2 * ((1 << 20) / (0.75 * s * s))).astype(np.int64), (1 << 20) - 1)
+        order = np.argsort(keys * (1 << 20) + q)  # one int64 sort: 5x faster than lexsort
+    else:
+        order = np.lexsort((d2, keys))
     first = np.ones(n, bool)
     first[1:] = keys[order[1:]] != keys[order[:-1]]
     idx = order[first]
@@ -207,9 +215,14 @@ def reference_viewpoints(points: np.ndarray, config: ReferenceConfig = _DEFAULT)
 
 
 def visible_mask(points: np.ndarray, normals: np.ndarray, viewpoints: np.ndarray,
-                 config: ReferenceConfig = _DEFAULT, *, outward: bool = False
+                 config: ReferenceConfig = _DEFAULT, *, outward: bool = False,
+                 mesh: tuple[np.ndarray, np.ndarray] | None = None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Hidden point removal (Katz et al. 2007) from every viewpoint; orient normals outward.
+    """Which points the viewpoints see; orient normals outward.
+
+    ``config.visibility`` picks the test: ``hpr``, hidden point removal (Katz et al. 2007,
+    Open3D's implementation) on the points alone; ``raycast``, exact ray casting against
+    ``mesh``.
 
     Parameters
     ----------
@@ -218,12 +231,14 @@ def visible_mask(points: np.ndarray, normals: np.ndarray, viewpoints: np.ndarray
         Unit normals, any sign (or outward, see ``outward``).
     viewpoints : ndarray, shape (K, 3), mm
     config : ReferenceConfig
-        ``hpr_radius_factor``, ``max_incidence_deg``.
+        ``visibility``, ``hpr_radius_factor``, ``max_incidence_deg``.
     outward : bool
         The normals are known to point outward (a closed, consistently wound mesh): a viewpoint
-        then also needs the surface to face it (back-face culling, which removes the points
-        hidden point removal lets through at silhouettes). Otherwise each normal's sign is
-        voted by the viewpoints that see it.
+        then sees only surfaces facing it (back-face culling: hidden point removal runs on the
+        facing points only, which is faster and drops the points it lets through at
+        silhouettes). Otherwise each normal's sign is voted by the viewpoints that see it.
+    mesh : (vertices (V, 3), triangles (F, 3)), optional
+        Needed for ``visibility="raycast"``.
 
     Returns
     -------
@@ -239,20 +254,36 @@ def visible_mask(points: np.ndarray, normals: np.ndarray, viewpoints: np.ndarray
 
     P = np.asarray(points, dtype=np.float64)
     N = np.asarray(normals, dtype=np.float64).copy()
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    eyes = np.asarray(viewpoints, dtype=np.float64).reshape(-1, 3)
+    cos_max = np.cos(np.deg2rad(config.max_incidence_deg))
+    seen_by = np.zeros((len(eyes), len(P)), bool)
+    vote = np.zeros(len(P))
+    scene = None
+    if config.visibility == "raycast":
+        if mesh is None:
+            raise ValueError("visibility='raycast' needs the mesh")
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(np.asarray(mesh[0], np.float32), np.asarray(mesh[1], np.uint32))
     diameter = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0)))
     radius = config.hpr_radius_factor * diameter
-    cos_max = np.cos(np.deg2rad(config.max_incidence_deg))
-    seen_by = np.zeros((len(viewpoints), len(P)), bool)
-    vote = np.zeros(len(P))
-    for k, eye in enumerate(np.asarray(viewpoints, dtype=np.float64)):
-        _, idx = pcd.hidden_point_removal(eye, radius)
-        idx = np.asarray(idx, dtype=np.int64)
-        ray = eye - P[idx]
-        cos = np.einsum("ij,ij->i", N[idx], ray) / np.linalg.norm(ray, axis=1)
-        ok = (cos > cos_max) if outward else (np.abs(cos) > cos_max)
-        seen_by[k, idx[ok]] = True
-        np.add.at(vote, idx[ok], cos[ok])
+    for k, eye in enumerate(eyes):
+        ray = eye - P
+        dist = np.linalg.norm(ray, axis=1)
+        cos = np.einsum("ij,ij->i", N, ray) / dist
+        cand = np.flatnonzero((cos > cos_max) if outward else (np.abs(cos) > cos_max))
+        if len(cand) == 0:
+            continue
+        if scene is not None:
+            u = -ray[cand] / dist[cand, None]
+            rays = np.hstack([np.broadcast_to(eye, u.shape), u]).astype(np.float32)
+            t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+            idx = cand[np.abs(t - dist[cand]) < 0.05 + 1e-5 * dist[cand]]
+        else:
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[cand]))
+            _, sub = pcd.hidden_point_removal(eye, radius)
+            idx = cand[np.asarray(sub, dtype=np.int64)]
+        seen_by[k, idx] = True
+        vote[idx] += cos[idx]
     if not outward:
         N[vote < 0] *= -1.0
     return seen_by.any(axis=0), N, seen_by
@@ -295,7 +326,7 @@ def _from_mesh(V: np.ndarray, F: np.ndarray, config: ReferenceConfig) -> Cloud:
         N = N * sign
     else:
         log.info("reference: the mesh is open or inconsistently wound; normals are oriented by the viewpoints")
-    vis, N, _ = visible_mask(P, N, eyes, config, outward=bool(sign))
+    vis, N, _ = visible_mask(P, N, eyes, config, outward=bool(sign), mesh=(V, F))
     log.info("reference: %d samples at %.2f mm, %d (%.1f %%) visible from %d viewpoints",
              len(P), config.spacing_mm, int(vis.sum()), 100.0 * vis.mean(), len(eyes))
     return Cloud(P[vis], N[vis])

@@ -1,0 +1,260 @@
+"""Steps 1 and 2 on the digital twin: per-stage time and accuracy of preprocessing + merging, the
+order of the per-view filters, an Open3D baseline in the same run, and the reference model's hidden
+point removal against ray casting. Writes bench/results/acquisition.md.
+
+    .venv/bin/python bench/bench_acquisition.py [--seeds 0 1] [--reps 5]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _env import machine_header, md_table  # noqa: E402
+
+from batloc.acquisition import Merger, PreprocessConfig  # noqa: E402
+from batloc.io import Cloud  # noqa: E402
+from batloc.reference import (ReferenceConfig, build_reference, reference_viewpoints, sample_mesh,  # noqa: E402
+                              visible_mask, winding_is_outward)
+from batloc.sim import SimConfig, simulate_case  # noqa: E402
+from batloc.transforms import apply, rot_z  # noqa: E402
+
+OUT = Path(__file__).resolve().parent / "results" / "acquisition.md"
+
+
+def _scene(V, F):
+    import open3d as o3d
+
+    s = o3d.t.geometry.RaycastingScene()
+    s.add_triangles(np.asarray(V, np.float32), np.asarray(F, np.uint32))
+    return s
+
+
+def accuracy(case, cloud: Cloud) -> dict:
+    """Merged cloud vs truth: true surface, true merge, leftovers, coverage, normals."""
+    import open3d as o3d
+
+    P = cloud.points
+    V, F = case.deformed_mesh
+    scene = _scene(apply(case.reference_to_camera, V), F)
+    ans = scene.compute_closest_points(o3d.core.Tensor(P.astype(np.float32)))
+    d_surf = np.linalg.norm(ans["points"].numpy() - P, axis=1)
+    cos = np.einsum("ij,ij->i", cloud.normals, ans["primitive_normals"].numpy())
+    d_merge, _ = cKDTree(case.scan.points).query(P)
+    raw = np.concatenate([apply(case.view_to_camera0(a), c.points) for a, c in case.views])
+    is_mod = np.concatenate(case.view_is_module)
+    flying = np.concatenate(case.view_flying)
+    _, i = cKDTree(raw).query(P)
+    d_cov, _ = cKDTree(P).query(case.scan.points[~np.concatenate([f[m] for f, m in zip(case.view_flying,
+                                                                                           case.view_is_module)])])
+    return {"points": len(P), "surf_mean": float(d_surf.mean()), "surf_p95": float(np.percentile(d_surf, 95)),
+            "merge_mean": float(d_merge.mean()), "background": int((~is_mod[i]).sum()),
+            "flying": int(flying[i].sum()), "coverage2": float(np.mean(d_cov < 2.0)),
+            "normal_deg": float(np.degrees(np.arccos(np.clip(np.median(cos), -1, 1))))}
+
+
+def run_merge(case, cfg: PreprocessConfig, reps: int) -> tuple[dict, dict, object]:
+    """Median per-stage wall times over ``reps`` runs (a first run warms the compiled kernels)."""
+    rows = []
+    res = None
+    for r in range(reps + 1):
+        c0 = time.process_time()
+        m = Merger(case.object_to_camera, cfg)
+        for a, c in case.views:
+            m.add_view(c, a)
+        res = m.finish()
+        cpu = time.process_time() - c0
+        if r:
+            rows.append({**res.timings_s, "total": res.timings_s["preprocessing"] + res.timings_s["merging"],
+                         "latency": res.time_left_after_last_view_s, "cpu": cpu})
+    med = {k: float(np.median([row[k] for row in rows])) for k in rows[0]}
+    return med, res.n_points, res
+
+
+def open3d_baseline(case, cfg: PreprocessConfig, reps: int) -> tuple[dict, Cloud]:
+    """The textbook Open3D chain per view (crop as ours, SOR, normals, voxel), then merge voxel and
+    Open3D DBSCAN on all points: the same steps with the library's own filters."""
+    import open3d as o3d
+
+    from batloc.acquisition import crop_mask
+
+    T = case.object_to_camera
+    times = []
+    out = None
+    for r in range(reps + 1):
+        t0 = time.perf_counter()
+        pts, nrm = [], []
+        for a, c in case.views:
+            m, _, _ = crop_mask(c.points, T, cfg)
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c.points[m]))
+            pcd, _ = pcd.remove_statistical_outlier(cfg.sor_neighbors, cfg.sor_std_ratio)
+            pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(cfg.sor_neighbors + 1))
+            pcd.orient_normals_towards_camera_location(np.zeros(3))
+            pcd = pcd.voxel_down_sample(cfg.voxel_mm)
+            Tm = T @ rot_z(-a) @ np.linalg.inv(T)
+            pcd.transform(Tm)
+            pts.append(np.asarray(pcd.points))
+            nrm.append(np.asarray(pcd.normals))
+        t1 = time.perf_counter()
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(pts)))
+        pcd.normals = o3d.utility.Vector3dVector(np.concatenate(nrm))
+        pcd = pcd.voxel_down_sample(cfg.merge_voxel_mm)
+        lab = np.asarray(pcd.cluster_dbscan(2.0 * cfg.merge_voxel_mm * 1.5, 4))
+        big = np.argmax(np.bincount(lab[lab >= 0]))
+        keep = lab == big
+        P = np.asarray(pcd.points)[keep]
+        N = np.asarray(pcd.normals)[keep]
+        N /= np.linalg.norm(N, axis=1, keepdims=True)
+        t2 = time.perf_counter()
+        if r:
+            times.append((t1 - t0, t2 - t1))
+        out = Cloud(P, N)
+    t = np.median(np.array(times), axis=0)
+    return {"preprocessing": float(t[0]), "merging": float(t[1]), "total": float(t.sum())}, out
+
+
+def raycast_visible(V, F, P, N_out, eyes, max_incidence_deg=85.0):
+    import open3d as o3d
+
+    scene = _scene(V, F)
+    vis = np.zeros(len(P), bool)
+    for e in eyes:
+        d = P - e
+        dist = np.linalg.norm(d, axis=1)
+        u = d / dist[:, None]
+        rays = np.hstack([np.broadcast_to(e, P.shape), u]).astype(np.float32)
+        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        facing = np.einsum("ij,ij->i", N_out, -u) > np.cos(np.deg2rad(max_incidence_deg))
+        vis |= (np.abs(t - dist) < 0.05) & facing
+    return vis
+
+
+def reference_rows(case) -> tuple[list, list]:
+    V, F = case.reference_mesh
+    r2o, T_oc = case.reference_to_object, case.object_to_camera
+    twin_eyes = [apply(np.linalg.inv(r2o) @ rot_z(-a) @ np.linalg.inv(T_oc), np.zeros((1, 3)))[0]
+                 for a, _ in case.views]
+    sign = winding_is_outward(V, F)
+    rows, build = [], []
+    for spacing in (2.0, 1.0):
+        base = ReferenceConfig(spacing_mm=spacing)
+        t0 = time.perf_counter()
+        P, N = sample_mesh(V, F, base)
+        t_sample = time.perf_counter() - t0
+        N = N * (sign or 1)
+        truth = raycast_visible(V, F, P, N, twin_eyes)
+        variants = [("hpr", 100.0), ("hpr", 1000.0), ("hpr", 10000.0), ("raycast", 0.0)]
+        if spacing != 2.0:
+            variants = [("hpr", base.hpr_radius_factor), ("raycast", 0.0)]
+        for how, fac in variants:
+            cfg = ReferenceConfig(spacing_mm=spacing, visibility=how, hpr_radius_factor=fac or 1.0)
+            t1 = time.perf_counter()
+            vis, _, _ = visible_mask(P, N, reference_viewpoints(V, cfg), cfg, outward=bool(sign), mesh=(V, F))
+            t_hpr = time.perf_counter() - t1
+            rows.append([spacing, how if how == "raycast" else f"hpr x{fac:g}", len(P), int(vis.sum()),
+                         float(vis.mean()), float(truth[vis].mean()), float(vis[truth].mean()), t_sample, t_hpr])
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            t2 = time.perf_counter()
+            ref = build_reference((V, F), base, cache_dir=tmp)
+            t3 = time.perf_counter()
+            build_reference((V, F), base, cache_dir=tmp)
+            t4 = time.perf_counter()
+        build.append([spacing, len(ref), t3 - t2, t4 - t3])
+    return rows, build
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--reps", type=int, default=5)
+    args = ap.parse_args(argv)
+    header = machine_header()
+    la0 = os.getloadavg()
+    sim_cfg = SimConfig(calibration_captures=False)
+    cases = [simulate_case(s, None, sim_cfg) for s in args.seeds]
+    fast = PreprocessConfig()
+    slow = PreprocessConfig(order="filter_first")
+    time_rows, acc_rows, count_rows, ratio_rows = [], [], [], []
+    for case in cases:
+        raw = [len(c) for _, c in case.views]
+        label = f"seed {case.seed} ({case.module.kind}, {np.mean(raw) / 1e3:.0f}k raw/view)"
+        res_o3d_t, o3d_cloud = open3d_baseline(case, fast, args.reps)
+        for name, cfg in (("ours, downsample first", fast), ("ours, filter first", slow)):
+            med, n, res = run_merge(case, cfg, args.reps)
+            time_rows.append([label, name, med["crop"], med["downsample"], med["outliers_normals"],
+                              med["preprocessing"], med["transform"] + med["homogenise"], med["dbscan"],
+                              med["merging"], med["total"], med["latency"], med["cpu"]])
+            a = accuracy(case, res.cloud)
+            acc_rows.append([label, name, a["points"], a["surf_mean"], a["surf_p95"], a["merge_mean"],
+                             a["background"], a["flying"], a["coverage2"], a["normal_deg"]])
+            if name.endswith("downsample first"):
+                count_rows.append([label, n["raw"], n["cropped"], n["downsampled"], n["inliers"], n["merged"],
+                                   n["homogenised"], n["module"], res.n_clusters])
+                ours_total = med["total"]
+        a = accuracy(case, o3d_cloud)
+        acc_rows.append([label, "Open3D filters", a["points"], a["surf_mean"], a["surf_p95"], a["merge_mean"],
+                         a["background"], a["flying"], a["coverage2"], a["normal_deg"]])
+        time_rows.append([label, "Open3D filters", "", "", "", res_o3d_t["preprocessing"], "", "",
+                          res_o3d_t["merging"], res_o3d_t["total"], "", ""])
+        ratio_rows.append([label, res_o3d_t["total"] / ours_total])
+    ref_rows, build_rows = reference_rows(cases[0])
+    la1 = os.getloadavg()
+    sigma = sim_cfg.depth_noise_mm
+    md = ["# Steps 1 and 2: acquisition, merging and the reference model\n", header,
+          f"- load average at the end: {la1[0]:.2f} / {la1[1]:.2f} / {la1[2]:.2f}\n",
+          f"- command: `.venv/bin/python bench/bench_acquisition.py --seeds {' '.join(map(str, args.seeds))} "
+          f"--reps {args.reps}`\n",
+          f"- twin: `simulate_case(seed, SimConfig(calibration_captures=False))`: stride {sim_cfg.stride}, "
+          f"{sim_cfg.n_views} views, depth noise {sigma} mm (growing at oblique incidence), "
+          f"{sim_cfg.flying_pixel_fraction:.0%} flying pixels\n",
+          "- config: `PreprocessConfig()` defaults (voxel 1 mm, SOR k=10 / 2 sigma, merge voxel 1 mm, "
+          "DBSCAN on 3 mm voxels, eps 6 mm)\n",
+          "\n## Time per stage (s, median of the repetitions; wall clock unless `cpu`)\n",
+          "Goal: preprocessing + merging under 1 s for 8 views of ~185k raw points (the paper: 2.0 s on "
+          "8 cores). `latency` = time left after the last view arrives (its preprocessing + the merge), "
+          "what a turntable cell waits when views are processed while the table turns. `cpu` = process "
+          "CPU time of the whole merge (both cores).\n\n",
+          md_table(["case", "pipeline", "crop", "voxel", "SOR+normals", "preprocessing", "transform+homogenise",
+                    "DBSCAN", "merging", "total", "latency", "cpu"], time_rows),
+          "\nOpen3D baseline / ours (total time, same run): " +
+          ", ".join(f"{r[0]}: {r[1]:.2f}x" for r in ratio_rows) + "\n",
+          "\n## Accuracy against the twin's truth\n",
+          "`surface` = distance to the true deformed surface; `vs true merge` = mean nearest distance to the "
+          "twin's merged module returns (noisy; the issue's measure); `background` / `flying` = result points "
+          "whose nearest raw return is table/clamp or a flying pixel; `coverage` = share of the true merge "
+          "(flying pixels excluded) within 2 mm of the result; `normal` = median angle to the true normal.\n\n",
+          md_table(["case", "pipeline", "points", "surface mean", "surface p95", "vs true merge", "background",
+                    "flying", "coverage", "normal (deg)"], acc_rows),
+          "\n## Points per stage (ours, downsample first; summed over views)\n\n",
+          md_table(["case", "raw", "cropped", "voxel", "SOR inliers", "merged", "homogenised", "module",
+                    "clusters"], count_rows),
+          "\n## Reference model: hidden point removal vs ray casting\n",
+          "Samples of the CAD mesh; visibility from the configured viewpoints (8 at 30 deg elevation, 700 mm, "
+          "plus the top) with back-face culling (the mesh's winding is consistent): HPR (Katz et al. 2007, "
+          "Open3D; `xF` = spherical-flip radius F x the cloud diameter) or exact ray casting on the CAD mesh. "
+          "Truth: exact ray casting from the twin's own camera positions (its elevation and the module's yaw "
+          "and offset differ from the configured ones), returns up to 85 deg incidence. `precision` = kept "
+          "points the camera sees; `recall` = seen points kept. The CAD holds inner faces (cell against cell), "
+          "which explains the low kept share.\n\n",
+          md_table(["spacing (mm)", "visibility", "samples", "kept", "kept share", "precision", "recall",
+                    "sampling (s)", "visibility (s)"], ref_rows),
+          "\nBuild and cache (default config but the spacing):\n\n",
+          md_table(["spacing (mm)", "points", "build (s)", "cache hit (s)"], build_rows)]
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    from batloc.io import write_text_atomic
+
+    write_text_atomic(OUT, "".join(md))
+    print("".join(md))
+    print(f"load before {la0}, after {la1}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
