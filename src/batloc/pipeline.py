@@ -92,13 +92,25 @@ def to_frames(ids, reference_xyz, camera_xyz, sigma_mm, calibration: Calibration
                            np.asarray(sigma_mm, float), obj, rob)
 
 
-def check_points_on_reference(points: SupportPoints, reference: Cloud, max_offset_mm: float,
-                              path=None) -> None:
+def check_points_on_reference(points: SupportPoints, reference, max_offset_mm: float, path=None) -> None:
     """Raise :class:`InputError` when support points lie far off the reference surface
-    (wrong file, wrong frame or wrong units)."""
-    from scipy.spatial import cKDTree
+    (wrong file, wrong frame or wrong units).
 
-    d, _ = cKDTree(reference.points).query(points.xyz, k=1)
+    ``reference`` is the CAD mesh ``(V, F)`` (distance to its surface) or a :class:`Cloud`
+    (distance to its nearest point; a hidden-point-removed reference lacks occluded areas, so
+    check against the mesh where there is one).
+    """
+    if isinstance(reference, Cloud):
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(reference.points).query(points.xyz, k=1)
+    else:
+        import open3d as o3d
+
+        V, F = reference
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(np.asarray(V, np.float32)), o3d.core.Tensor(np.asarray(F, np.uint32)))
+        d = scene.compute_distance(o3d.core.Tensor(np.asarray(points.xyz, np.float32))).numpy()
     bad = np.flatnonzero(d > max_offset_mm)
     if len(bad):
         names = ", ".join(points.ids[i] for i in bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
@@ -106,12 +118,38 @@ def check_points_on_reference(points: SupportPoints, reference: Cloud, max_offse
                          f"surface (limit {max_offset_mm} mm): wrong reference, frame or units?")
 
 
-def _near_fraction(a: np.ndarray, b_tree, r: float) -> float:
-    """Fraction of points ``a`` with a point of ``b_tree`` within ``r`` mm."""
-    if len(a) == 0:
-        return 0.0
-    d, _ = b_tree.query(a, k=1, distance_upper_bound=r)
-    return float(np.mean(np.isfinite(d)))
+def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates) -> dict:
+    """How well a fitted model (M, 3) explains a scan, independent of the scan's density.
+
+    ``fit_residual_mm``: median point-to-plane distance of model points to their nearest scan
+    point (plain distance where the scan has no normals); ``coverage``: fraction of model points
+    with a scan point within ``near`` (point-to-plane) and not farther than the sampling allows;
+    ``scan_explained``: the same, from the scan to the model; ``seen_radius_mm``: the radius the
+    unseen-region gate uses (``gates.seen_radius_mm``, widened to 2.5 scan spacings for sparse scans).
+    """
+    from scipy.spatial import cKDTree
+
+    S = scan.points
+    sub = S[:: max(1, len(S) // 5000)]
+    scan_spacing = float(np.median(scan_tree.query(sub, k=2)[0][:, 1]))
+    model_tree = cKDTree(model)
+    model_spacing = float(np.median(model_tree.query(model[:: max(1, len(model) // 5000)], k=2)[0][:, 1]))
+    near = gates.near_mm
+    d, j = scan_tree.query(model, k=1)
+    if scan.normals is not None:
+        r = np.abs(np.einsum("ij,ij->i", model - S[j], scan.normals[j]))
+    else:
+        r = d
+    lateral_ok = d <= max(near, 2.0 * scan_spacing)
+    coverage = float(np.mean((r <= near) & lateral_ok))
+    q = S[:: max(1, len(S) // 20000)]
+    nq = None if scan.normals is None else scan.normals[:: max(1, len(S) // 20000)]
+    d2, k = model_tree.query(q, k=1)
+    r2 = d2 if nq is None else np.abs(np.einsum("ij,ij->i", q - model[k], nq))
+    explained = float(np.mean((r2 <= near) & (d2 <= max(near, 2.0 * model_spacing))))
+    return {"fit_residual_mm": float(np.median(r)), "coverage": coverage, "scan_explained": explained,
+            "scan_spacing_mm": scan_spacing, "model_spacing_mm": model_spacing,
+            "seen_radius_mm": max(gates.seen_radius_mm, 2.5 * scan_spacing)}
 
 
 def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = None, views=None,
@@ -153,7 +191,6 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     cfg = resolve_config(config)
     if (scan is None) == (views is None):
         raise InputError(None, "give exactly one of a scan or a views folder")
-    check_points_on_reference(points, reference, cfg.gates.max_point_offset_mm)
     t_start = time.perf_counter()
     cloud, timings, counts = acquire(scan, views, calibration, cfg, on_stage)
     if len(cloud) < 100:
@@ -172,7 +209,6 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     ref_cam = apply(T, reference.points)
     sp_rigid = apply(T, points.xyz)
     scan_tree = cKDTree(cloud.points)
-    near = cfg.gates.near_mm
 
     t0 = time.perf_counter()
     if cfg.stages == "full":
@@ -190,16 +226,11 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     timings["fine_registration"] = time.perf_counter() - t0
 
     # ---- quality measures
-    d_model, _ = scan_tree.query(model, k=1)
-    fit_residual = float(np.median(d_model))
-    coverage = float(np.mean(d_model <= near))
-    model_tree = cKDTree(model)
-    spacing = float(np.median(model_tree.query(model, k=2)[0][:, 1]))
-    scan_sub = cloud.points[:: max(1, len(cloud.points) // 20000)]
-    explained = _near_fraction(scan_sub, model_tree, max(near, 1.5 * spacing))
+    fq = fit_quality(model, cloud, scan_tree, cfg.gates)
+    fit_residual, coverage, explained = fq["fit_residual_mm"], fq["coverage"], fq["scan_explained"]
     if cfg.stages == "rigid":
         sigma = np.full(len(points), float(coarse.fit_rmse_mm))
-    seen = np.array([len(ix) for ix in scan_tree.query_ball_point(sp_cam, cfg.gates.seen_radius_mm)])
+    seen = np.array([len(ix) for ix in scan_tree.query_ball_point(sp_cam, fq["seen_radius_mm"])])
     disp = np.linalg.norm(sp_cam - sp_rigid, axis=1)
     cert = getattr(coarse, "certificate", None)
     gq = GateInputs(
@@ -233,6 +264,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         "coverage": coverage,
         "scan_explained": explained,
         "scan_points": int(len(cloud)),
+        "scan_spacing_mm": fq["scan_spacing_mm"],
+        "seen_radius_mm": fq["seen_radius_mm"],
         "max_displacement_mm": float(disp.max()) if len(disp) else 0.0,
         "max_sigma_mm": float(np.max(sigma)) if len(sigma) else 0.0,
         "per_point": [{"id": pid, "displacement_mm": float(disp[i]), "seen_points": int(seen[i])}
@@ -251,5 +284,6 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         timings_s=timings,
         parameters=cfg.model_dump(mode="json"),
         table_angle_deg=float(table_angle_deg),
-        extras={"scan": cloud, "model_deformed": model, "reference_camera": ref_cam, "coarse": coarse},
+        extras={"scan": cloud, "model_deformed": model, "reference_camera": ref_cam, "coarse": coarse,
+                "gate_inputs": gq},
     )

@@ -61,7 +61,7 @@ def load_inputs(reference: Path, points: Path, scan: Path | None, views: Path | 
         ref = build_reference(data, config=cfg.reference, cache_dir=cache or DEFAULT_CACHE)
     except InputError as e:
         raise InputError(reference, e.problem) from None
-    check_points_on_reference(sp, ref, cfg.gates.max_point_offset_mm, points)
+    check_points_on_reference(sp, data, cfg.gates.max_point_offset_mm, points)
     if viewset is not None:  # load all views up front so a bad file fails before any work
         views_loaded = [(a, viewset.load(i)) for i, a in enumerate(viewset.angles_deg)]
     else:

@@ -1,0 +1,182 @@
+"""Fault campaign (issue 8): does batloc give a correct answer or say clearly that it cannot?
+
+Random simulated cases — module type, deformation (stack change up to ~2 cm), yaw, depth noise
+up to 3x nominal, 1-5 % flying pixels, missing views — with deliberately wrong inputs mixed in
+(a reference of another module type, a scan of the turntable only, a one-sided partial scan, a
+wrong turntable calibration). Each run is classified:
+
+- correct: status ok and every support point within 2 mm of truth (robot frame);
+- rejected: status rejected (exit 3) or refused as bad input (exit 2);
+- silently wrong: status ok but some point more than 2 mm off. The goal is zero.
+
+A plant has a few module types, each with its CAD reference made once: the campaign draws from
+four module types so the references are cached, as in production.
+
+    .venv/bin/python bench/fault_campaign.py [--cases 200] [--preset B]
+
+Writes bench/results/fault_campaign.md and .json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _env import machine_header, md_table  # noqa: E402
+
+TOL_MM = 2.0
+BAD_KINDS = ("wrong_module", "turntable_only", "partial_scan", "wrong_calibration")
+
+
+def module_types():
+    from batloc.sim import ModuleSpec
+
+    return [ModuleSpec.pouch(12), ModuleSpec.pouch(10, cell_width_mm=280.0),
+            ModuleSpec.prismatic(8), ModuleSpec.prismatic(6, cell_width_mm=140.0)]
+
+
+def draw_case(i: int, rng: np.random.Generator, bad_fraction: float):
+    from batloc.sim import SimConfig
+
+    types = module_types()
+    mt = int(rng.integers(len(types)))
+    cfg = SimConfig(
+        calibration_captures=False,
+        swelling_bias=float(rng.uniform(-0.2, 0.9)),
+        depth_noise_mm=float(0.1 * rng.uniform(1.0, 3.0)),
+        flying_pixel_fraction=float(rng.uniform(0.01, 0.05)),
+    )
+    n_missing = int(rng.choice([0, 0, 0, 1, 2]))
+    bad = str(rng.choice(BAD_KINDS)) if rng.random() < bad_fraction else "none"
+    return {"index": i, "module_type": mt, "config": cfg, "missing_views": n_missing, "bad": bad,
+            "seed": 1000 + i}
+
+
+def run_one(spec: dict, preset: str, cache: Path, rng: np.random.Generator) -> dict:
+    from batloc.config import get_preset
+    from batloc.errors import InputError
+    from batloc.evaluate import Truth, point_errors
+    from batloc.io import Calibration
+    from batloc.pipeline import localize
+    from batloc.reference import build_reference
+    from batloc.sim import simulate_case
+    from batloc.transforms import make_transform
+
+    types = module_types()
+    case = simulate_case(spec["seed"], module=types[spec["module_type"]], config=spec["config"])
+    cfg = get_preset(preset)
+    ref_type = spec["module_type"]
+    if spec["bad"] == "wrong_module":
+        ref_type = (ref_type + 1 + int(rng.integers(len(types) - 1))) % len(types)
+        from batloc.sim import simulate_case as _sim, SimConfig
+
+        other = _sim(0, module=types[ref_type], config=SimConfig(calibration_captures=False, stride=8))
+        ref_mesh, pts = other.reference_mesh, other.points
+    else:
+        ref_mesh, pts = case.reference_mesh, case.points
+    ref = build_reference(ref_mesh, cfg.reference, cache_dir=cache)
+    views = list(case.views)
+    keep = np.sort(rng.choice(len(views), size=len(views) - spec["missing_views"], replace=False))
+    views = [views[k] for k in keep]
+    calib = case.calibration
+    if spec["bad"] == "turntable_only":
+        masks = [case.view_is_module[k] for k in keep]
+        views = [(a, c.subset(~m)) for (a, c), m in zip(views, masks)]
+    elif spec["bad"] == "partial_scan":
+        views = views[:2]
+    elif spec["bad"] == "wrong_calibration":
+        from scipy.spatial.transform import Rotation
+
+        d = make_transform(Rotation.from_rotvec(np.deg2rad(2.0) * np.array([1.0, 0.0, 0.0])).as_matrix(),
+                           [0.0, 5.0, 0.0])
+        calib = Calibration(calib.camera_to_robot, calib.object_to_camera @ d)
+    out = {k: v for k, v in spec.items() if k != "config"}
+    out.update(noise_mm=spec["config"].depth_noise_mm, flying=spec["config"].flying_pixel_fraction,
+               stack_change_mm=float(case.params["stack_length_change_mm"]), n_views=len(views))
+    t0 = time.perf_counter()
+    try:
+        res = localize(ref, pts, views=views, calibration=calib, config=cfg)
+    except InputError as e:
+        out.update(outcome="refused", status="input_error", reasons=[str(e)], time_s=time.perf_counter() - t0)
+        return out
+    out["time_s"] = time.perf_counter() - t0
+    out["status"], out["reasons"] = res.status, list(res.reasons)
+    if spec["bad"] == "wrong_module":
+        err = np.array([np.inf])  # no answer can be right for a reference of another module
+    else:
+        err = point_errors(res, Truth(case.truth.ids, {"robot": case.truth.robot}), "robot").errors_mm
+    out["max_err_mm"] = float(np.max(err))
+    out["median_err_mm"] = float(np.median(err))
+    if res.status != "ok":
+        out["outcome"] = "rejected"
+    else:
+        out["outcome"] = "correct" if np.all(err <= TOL_MM) else "silently_wrong"
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", type=int, default=200)
+    ap.add_argument("--preset", default="B")
+    ap.add_argument("--bad-fraction", type=float, default=0.2)
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "fault_campaign.md"))
+    a = ap.parse_args(argv)
+    header = machine_header()
+    rng = np.random.default_rng(2026)
+    cache = Path(a.out).parent / ".cache"
+    rows = []
+    t0 = time.perf_counter()
+    for i in range(a.cases):
+        spec = draw_case(i, rng, a.bad_fraction)
+        r = run_one(spec, a.preset, cache, np.random.default_rng(i))
+        rows.append(r)
+        print(f"{i:4d} {r['bad']:17s} views {r['n_views']} noise {r['noise_mm']:.2f} -> {r['outcome']:14s} "
+              f"max {r.get('max_err_mm', float('nan')):.2f} mm {'; '.join(r['reasons'])[:110]}", flush=True)
+    wall = time.perf_counter() - t0
+
+    def count(sel, outcome):
+        return sum(1 for r in rows if sel(r) and r["outcome"] == outcome)
+
+    good = lambda r: r["bad"] == "none"  # noqa: E731
+    bad = lambda r: r["bad"] != "none"  # noqa: E731
+    n_good, n_bad = sum(map(good, rows)), sum(map(bad, rows))
+    table = [["good inputs", n_good, count(good, "correct"), count(good, "rejected") + count(good, "refused"),
+              count(good, "silently_wrong")],
+             ["wrong inputs", n_bad, count(bad, "correct"), count(bad, "rejected") + count(bad, "refused"),
+              count(bad, "silently_wrong")]]
+    by_bad = [[k, sum(r["bad"] == k for r in rows), sum(r["bad"] == k and r["outcome"] in ("rejected", "refused")
+                                                        for r in rows),
+               sum(r["bad"] == k and r["outcome"] == "silently_wrong" for r in rows)] for k in BAD_KINDS]
+    reasons: dict = {}
+    for r in rows:
+        if good(r) and r["outcome"] in ("rejected", "refused"):
+            for s in r["reasons"]:
+                key = s.split("(")[0].split(":")[0][:70]
+                reasons[key] = reasons.get(key, 0) + 1
+    wrong = [[r["index"], r["bad"], r["module_type"], r["n_views"], f"{r['noise_mm']:.2f}", f"{r['max_err_mm']:.2f}"]
+             for r in rows if r["outcome"] == "silently_wrong"]
+    text = ["# Fault campaign\n", header,
+            f"- {a.cases} cases, preset {a.preset}, {a.bad_fraction:.0%} with deliberately wrong inputs; "
+            f"tolerance {TOL_MM} mm on every support point (robot frame); wall {wall / 60:.1f} min\n",
+            f"- reproduce: `.venv/bin/python bench/fault_campaign.py --cases {a.cases} --preset {a.preset}`\n",
+            "\n## Outcomes\n",
+            md_table(["inputs", "cases", "correct", "rejected or refused", "silently wrong"], table),
+            f"\nRejection rate on good inputs: {1 - count(good, 'correct') / max(n_good, 1) - count(good, 'silently_wrong') / max(n_good, 1):.1%}\n",
+            "\n## Wrong inputs by kind\n", md_table(["kind", "cases", "rejected or refused", "silently wrong"], by_bad),
+            "\n## Why good inputs were rejected\n",
+            md_table(["reason", "cases"], sorted(([k, v] for k, v in reasons.items()), key=lambda x: -x[1])),
+            "\n## Silently wrong cases\n",
+            md_table(["case", "bad input", "module type", "views", "noise mm", "max error mm"], wrong) if wrong
+            else "None.\n"]
+    Path(a.out).write_text("".join(text))
+    Path(a.out).with_suffix(".json").write_text(json.dumps(rows, indent=1, default=str))
+    print("".join(text[4:6]))
+
+
+if __name__ == "__main__":
+    main()

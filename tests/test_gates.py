@@ -1,0 +1,111 @@
+"""Every quality gate trips on a real bad case, and passes a good one."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from batloc.gates import GateConfig, evaluate_gates
+from batloc.io import Cloud, SupportPoints
+from batloc.pipeline import localize
+from batloc.reference import ReferenceConfig, build_reference
+
+
+@pytest.fixture(scope="module")
+def pouch():
+    from batloc.sim import small_case
+
+    return small_case(seed=5, kind="pouch", stride=6)
+
+
+@pytest.fixture(scope="module")
+def pouch_ref(pouch):
+    return build_reference(pouch.reference_mesh, ReferenceConfig(spacing_mm=3.0))
+
+
+@pytest.fixture(scope="module")
+def good(pouch, pouch_ref):
+    return localize(pouch_ref, pouch.points, views=pouch.views, calibration=pouch.calibration)
+
+
+def _tripped(res):
+    return {k for k, v in res.quality["gates"].items() if not v["ok"]}
+
+
+def test_good_case_passes_every_gate(good):
+    assert good.status == "ok", good.reasons
+    assert not _tripped(good)
+
+
+def test_wrong_module_type_rejected(pouch):
+    from batloc.sim import small_case
+
+    other = small_case(seed=6, kind="prismatic", stride=6)
+    ref = build_reference(other.reference_mesh, ReferenceConfig(spacing_mm=3.0))
+    pts = SupportPoints(other.points.ids, other.points.xyz)
+    res = localize(ref, pts, views=pouch.views, calibration=pouch.calibration)
+    assert res.status == "rejected"
+    assert _tripped(res) & {"rigid_inliers", "fit_residual_mm", "coverage", "scan_explained", "rigid_rmse_mm",
+                            "flip_margin"}
+    assert "camera" not in res.to_dict()["points"][0]
+
+
+def test_partial_scan_rejected(pouch, pouch_ref):
+    views = [v for v in pouch.views if v[0] in (0.0, 45.0)]  # one side only
+    res = localize(pouch_ref, pouch.points, views=views, calibration=pouch.calibration)
+    assert res.status == "rejected"
+    assert _tripped(res) & {"coverage", "min_seen_points"}
+
+
+def test_turntable_only_scan_refused(pouch, pouch_ref):
+    from batloc.errors import InputError
+
+    views = [(a, c.subset(~m)) for (a, c), m in zip(pouch.views, pouch.view_is_module)]
+    try:
+        res = localize(pouch_ref, pouch.points, views=views, calibration=pouch.calibration)
+    except InputError as e:  # nothing left after segmentation: refused as bad input
+        assert "scan points" in str(e)
+    else:
+        assert res.status == "rejected"
+
+
+def test_heavy_noise_rejected(pouch, pouch_ref):
+    rng = np.random.default_rng(0)
+    P = pouch.scan.points
+    noisy = Cloud(P + rng.normal(0, 2.5, P.shape))
+    res = localize(pouch_ref, pouch.points, scan=noisy, calibration=pouch.calibration)
+    assert res.status == "rejected"
+    assert "fit_residual_mm" in _tripped(res)
+
+
+def test_unseen_support_point_rejected(pouch, pouch_ref):
+    # a point on the module's bottom face: the module stands on the table there
+    P = pouch.points
+    pts = SupportPoints(P.ids + ("under",), np.vstack([P.xyz, [[0.0, 0.0, 0.0]]]))
+    res = localize(pouch_ref, pts, views=pouch.views, calibration=pouch.calibration)
+    assert res.status == "rejected"
+    assert "min_seen_points" in _tripped(res)
+    under = [p for p in res.quality["per_point"] if p["id"] == "under"][0]
+    assert under["seen_points"] < GateConfig().min_seen_points
+
+
+@pytest.mark.parametrize("field,value,gate", [
+    ("max_displacement_mm", 1.0, "max_displacement_mm"),  # the stack grew: points moved more than 1 mm
+    ("max_sigma_mm", 1e-3, "max_sigma_mm"),
+    ("min_rigid_inliers", 10**6, "rigid_inliers"),
+    ("max_fit_residual_mm", 1e-3, "fit_residual_mm"),
+    ("min_coverage", 0.9999, "coverage"),
+])
+def test_each_threshold_is_live(good, field, value, gate):
+    q = good.extras["gate_inputs"]
+    base = evaluate_gates(q, GateConfig())
+    assert base.ok
+    rep = evaluate_gates(q, GateConfig(**{field: value}))
+    assert not rep.ok and not rep.checks[gate]["ok"] and len(rep.reasons) >= 1
+
+
+def test_nan_sigma_is_not_accepted(good):
+    q = good.extras["gate_inputs"]
+    s = q.sigma_mm.copy()
+    s[0] = np.nan
+    rep = evaluate_gates(dataclasses.replace(q, sigma_mm=s), GateConfig())
+    assert not rep.checks["max_sigma_mm"]["ok"]
