@@ -58,6 +58,22 @@ def _board_extent(board: Board, border: float) -> tuple[float, float, float, flo
     return -s - border, cols * s + border, -s - border, rows * s + border
 
 
+def _outline(board: Board, border: float) -> np.ndarray:
+    """The board's four outer corners (4, 3) in the board frame."""
+    x0, x1, y0, y1 = _board_extent(board, border)
+    return np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], float)
+
+
+def _in_view(camera: CameraModel, p_cam: np.ndarray, margin: float = 0.03) -> bool:
+    """True when camera-frame points (N, 3) are in front and inside the image by ``margin`` (of the width)."""
+    if not np.all(p_cam[:, 2] > 0):
+        return False
+    uv = camera.project(p_cam)
+    m = margin * camera.width
+    return bool(np.all((uv[:, 0] > m) & (uv[:, 0] < camera.width - m) & (uv[:, 1] > m)
+                       & (uv[:, 1] < camera.height - m)))
+
+
 def board_mesh(board: Board, border: float) -> tuple[np.ndarray, np.ndarray]:
     """Board body in the board frame: printed face in the plane z = 0 facing +z, inner corner
     (0, 0) at the origin, x along the columns, thickness below (z < 0)."""
@@ -121,27 +137,53 @@ def _render(cap, scene_meshes_ids: dict, board: Board, border: float, board_to_s
     return np.repeat(np.clip(np.round(img), 0, 255).astype(np.uint8)[..., None], 3, axis=2)
 
 
-def _board(config: SimConfig, square_mm: float | None = None) -> Board:
-    return Board(tuple(config.board_inner_corners), square_mm or config.board_square_mm, config.board_thickness_mm)
+def _board(config: SimConfig, which: str) -> Board:
+    if which == "turntable":
+        return Board(tuple(config.turntable_board_corners), config.turntable_board_square_mm,
+                     config.board_thickness_mm)
+    return Board(tuple(config.handeye_board_corners), config.handeye_board_square_mm, config.board_thickness_mm)
+
+
+def _turntable_boards(config: SimConfig):
+    """The configured turntable board, then smaller ones (for a camera aimed high at a tall module)."""
+    yield _board(config, "turntable")
+    for cols, rows, sq in ((5, 4, 28.0), (5, 4, 22.0), (4, 3, 20.0)):  # odd x even: no 180° symmetry
+        yield Board((cols, rows), sq, config.board_thickness_mm)
+
+
+def _place_on_table(board: Board, border: float, object_to_camera: np.ndarray, camera: CameraModel,
+                    angles, rng: np.random.Generator, tries: int = 200) -> np.ndarray | None:
+    """A board_to_object pose lying on the table off the axis (so the axis is observable) and in
+    view at every angle; None when none is found."""
+    cols, rows = board.inner_corners
+    centre_b = np.array([(cols - 1) / 2, (rows - 1) / 2, 0.0]) * board.square_mm
+    outline = _outline(board, border)
+    for trial in range(tries):
+        R = rot_z(rng.uniform(0, 360))[:3, :3]
+        r, phi = rng.uniform(40, 90) * (1 - trial / tries), rng.uniform(0, 2 * np.pi)
+        t = np.array([r * np.cos(phi), r * np.sin(phi), board.thickness_mm]) - R @ centre_b
+        T = make_transform(R, t)
+        if all(_in_view(camera, transform_points(object_to_camera @ rot_z(a) @ T, outline)) for a in angles):
+            return T
+    return None
 
 
 def turntable_scene(object_to_camera: np.ndarray, camera_to_robot: np.ndarray, camera: CameraModel,
                     config: SimConfig, rng: np.random.Generator) -> CalibrationScene:
     """The board lying on the (empty) turntable, off the axis, captured at equally spaced angles."""
-    board = _board(config)
     border = config.board_border_mm
-    cols, rows = board.inner_corners
-    centre_b = np.array([(cols - 1) / 2, (rows - 1) / 2, 0.0]) * board.square_mm
-    yaw = rng.uniform(0, 360)
-    r, phi = rng.uniform(40, 90), rng.uniform(0, 2 * np.pi)
-    R = rot_z(yaw)[:3, :3]
-    t = np.array([r * np.cos(phi), r * np.sin(phi), board.thickness_mm]) - R @ centre_b
-    board_to_object = make_transform(R, t)
+    angles = list(np.arange(config.n_turntable_captures) * 360.0 / config.n_turntable_captures)
+    board_to_object = None
+    for board in _turntable_boards(config):
+        board_to_object = _place_on_table(board, border, object_to_camera, camera, angles, rng)
+        if board_to_object is not None:
+            break
+    if board_to_object is None:
+        raise RuntimeError("no checkerboard fits in the field of view at every table angle")
     Vb, Fb = board_mesh(board, border)
     scene = make_scene([table_mesh(config), (transform_points(board_to_object, Vb), Fb)])
     ids = {"table": 0, "board": 1}
     camera_to_object = np.linalg.inv(object_to_camera)
-    angles = list(np.arange(config.n_turntable_captures) * 360.0 / config.n_turntable_captures)
     caps, poses = [], []
     for a in angles:
         c2s = rot_z(-a) @ camera_to_object
@@ -157,9 +199,8 @@ def _handeye_pose(board: Board, border: float, camera: CameraModel, camera_to_ob
                   config: SimConfig, rng: np.random.Generator) -> np.ndarray:
     """A board_to_camera pose facing the camera, tilted, inside the field of view, clear of the
     table (at least ``handeye_clearance_mm`` above its top)."""
-    cols, rows = board.inner_corners
     x0, x1, y0, y1 = _board_extent(board, border)
-    outline = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], float)
+    outline = _outline(board, border)
     centre_b = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
     for _ in range(1000):
         R0 = np.diag([1.0, -1.0, -1.0])  # printed face toward the camera
@@ -172,12 +213,8 @@ def _handeye_pose(board: Board, border: float, camera: CameraModel, camera_to_ob
         T = make_transform(R, c - R @ centre_b)
         corners = transform_points(T, outline)
         above = transform_points(camera_to_object, corners)[:, 2].min() > config.handeye_clearance_mm
-        if above and camera.in_image(corners).all():
-            uvc = camera.project(corners)
-            m = 0.03 * camera.width
-            if (uvc[:, 0] > m).all() and (uvc[:, 0] < camera.width - m).all() \
-                    and (uvc[:, 1] > m).all() and (uvc[:, 1] < camera.height - m).all():
-                return T
+        if above and _in_view(camera, corners):
+            return T
     raise RuntimeError("could not place the hand-eye board in the field of view")
 
 
@@ -185,7 +222,7 @@ def handeye_scene(object_to_camera: np.ndarray, camera_to_robot: np.ndarray, cam
                   config: SimConfig, rng: np.random.Generator) -> CalibrationScene:
     """The board on the robot flange, shown to the fixed camera at ``n_handeye_captures`` poses
     (the empty turntable in the background)."""
-    board = _board(config, config.handeye_square_mm)
+    board = _board(config, "handeye")
     border = config.board_border_mm
     # the board's mount: 60 mm in front of the flange, turned, its centre near the flange axis
     x0, x1, y0, y1 = _board_extent(board, border)

@@ -131,11 +131,12 @@ class SimConfig(BaseModel):
     calib_stride: int = Field(3, ge=1)
     n_turntable_captures: int = Field(8, ge=3)
     n_handeye_captures: int = Field(14, ge=3)
-    board_inner_corners: tuple[int, int] = (9, 6)
-    board_square_mm: float = 30.0
+    turntable_board_corners: tuple[int, int] = (7, 4)  # inner corners (cols, rows) on the table; odd x even: no 180° symmetry
+    turntable_board_square_mm: float = 32.0
+    handeye_board_corners: tuple[int, int] = (9, 6)    # the board on the robot flange
+    handeye_board_square_mm: float = 20.0
     board_thickness_mm: float = 3.0
-    board_border_mm: float = 25.0
-    handeye_square_mm: float = 20.0                  # the (smaller) board on the robot flange
+    board_border_mm: float = 15.0                      # white margin around the squares
     handeye_distance_mm: tuple[float, float] = (380.0, 650.0)
     handeye_clearance_mm: float = 30.0               # board kept this far above the table top
     handeye_tilt_deg: tuple[float, float] = (10.0, 35.0)
