@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import InputError
 from ..io import Board
 from ..transforms import make_transform, rot_z
 from ._linalg import transform_points
@@ -179,7 +180,8 @@ def turntable_scene(object_to_camera: np.ndarray, camera_to_robot: np.ndarray, c
         if board_to_object is not None:
             break
     if board_to_object is None:
-        raise RuntimeError("no checkerboard fits in the field of view at every table angle")
+        raise InputError(None, "no checkerboard fits in the camera's view at every table angle; "
+                         "simulate without calibration captures or with fewer turntable captures")
     Vb, Fb = board_mesh(board, border)
     scene = make_scene([table_mesh(config), (transform_points(board_to_object, Vb), Fb)])
     ids = {"table": 0, "board": 1}
@@ -215,7 +217,8 @@ def _handeye_pose(board: Board, border: float, camera: CameraModel, camera_to_ob
         above = transform_points(camera_to_object, corners)[:, 2].min() > config.handeye_clearance_mm
         if above and _in_view(camera, corners):
             return T
-    raise RuntimeError("could not place the hand-eye board in the field of view")
+    raise InputError(None, "could not place the hand-eye board in the camera's view; "
+                     "simulate without calibration captures")
 
 
 def handeye_scene(object_to_camera: np.ndarray, camera_to_robot: np.ndarray, camera: CameraModel,

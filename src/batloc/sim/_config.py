@@ -106,6 +106,7 @@ class SimConfig(BaseModel):
     image_height: int = 1200
     focal_px: float = 1745.0                         # ~780 x 480 mm field of view at 700 mm
     working_distance_mm: float = 700.0               # camera centre to the module centre
+    max_height_fraction: float = 0.47                # taller modules: the camera moves back
     elevation_deg: tuple[float, float] = (25.0, 35.0)  # drawn per seed
     camera_tilt_deg: float = 2.0                     # random mounting tilt of the optical axis
     # noise

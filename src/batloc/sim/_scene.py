@@ -15,7 +15,7 @@ from ._linalg import transform_points
 from ._config import ModuleSpec, SimConfig
 from ._mesh import cylinder
 
-__all__ = ["Cell", "draw_cell", "table_mesh", "clamp_mesh", "axis_angle"]
+__all__ = ["Cell", "draw_cell", "working_distance", "table_mesh", "clamp_mesh", "axis_angle"]
 
 
 def axis_angle(axis, angle_deg: float) -> np.ndarray:
@@ -38,6 +38,7 @@ class Cell:
     camera_to_robot : the camera in the robot base frame
     yaw_deg, offset_mm : the placement's yaw and horizontal offset (2,) from the axis
     elevation_deg : camera elevation above the table plane
+    working_distance_mm : camera centre to the module's centre
     """
 
     reference_to_object: np.ndarray
@@ -46,6 +47,13 @@ class Cell:
     yaw_deg: float
     offset_mm: np.ndarray
     elevation_deg: float
+    working_distance_mm: float
+
+
+def working_distance(spec: ModuleSpec, config: SimConfig) -> float:
+    """Camera centre to module centre (mm): ``working_distance_mm``, farther for a module too tall
+    to leave the table around the axis in view (height > ``max_height_fraction`` of the distance)."""
+    return float(max(config.working_distance_mm, spec.height_mm / config.max_height_fraction))
 
 
 def draw_cell(spec: ModuleSpec, config: SimConfig, rng: np.random.Generator) -> Cell:
@@ -59,7 +67,8 @@ def draw_cell(spec: ModuleSpec, config: SimConfig, rng: np.random.Generator) -> 
     el = float(rng.uniform(*config.elevation_deg))
     target = np.array([0.0, 0.0, 0.5 * spec.height_mm])
     e = np.radians(el)
-    centre = target + config.working_distance_mm * np.array([np.cos(e), 0.0, np.sin(e)])
+    dist = working_distance(spec, config)
+    centre = target + dist * np.array([np.cos(e), 0.0, np.sin(e)])
     z = (target - centre) / np.linalg.norm(target - centre)
     x = np.cross(z, [0.0, 0.0, 1.0])
     x /= np.linalg.norm(x)
@@ -77,7 +86,7 @@ def draw_cell(spec: ModuleSpec, config: SimConfig, rng: np.random.Generator) -> 
     object_to_robot = make_transform(rot_z(base_yaw)[:3, :3],
                                      [rng.uniform(600, 900), rng.uniform(-300, 300), rng.uniform(-150, -50)])
     camera_to_robot = object_to_robot @ camera_to_object
-    return Cell(reference_to_object, object_to_camera, camera_to_robot, yaw, off, el)
+    return Cell(reference_to_object, object_to_camera, camera_to_robot, yaw, off, el, dist)
 
 
 def table_mesh(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:

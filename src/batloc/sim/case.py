@@ -254,7 +254,7 @@ def simulate_case(seed: int = 0, module: ModuleSpec | None = None, config: SimCo
         "offset_mm": {"vector": cell.offset_mm, "norm": float(np.linalg.norm(cell.offset_mm))},
         "camera": {"width": camera.width, "height": camera.height, "fx": camera.fx, "fy": camera.fy,
                    "cx": camera.cx, "cy": camera.cy, "stride": cfg.stride,
-                   "elevation_deg": cell.elevation_deg, "working_distance_mm": cfg.working_distance_mm},
+                   "elevation_deg": cell.elevation_deg, "working_distance_mm": cell.working_distance_mm},
         "noise": {"depth_noise_mm": cfg.depth_noise_mm, "flying_pixel_fraction": cfg.flying_pixel_fraction,
                   "dropout_deg": [cfg.dropout_start_deg, cfg.dropout_end_deg]},
         "true": {"reference_to_object": r2o, "object_to_camera": o2c, "camera_to_robot": cell.camera_to_robot,
