@@ -41,17 +41,17 @@ def med(xs) -> float:
 def detect(scene, cfg: BoardConfig):
     """Detections, their times (s) and the indices of the captures where the board was found
     (the twin sometimes lets the board leave the image: those captures are skipped, counted)."""
-    dets, times, used = [], [], []
+    dets, times, used, t_missing = [], [], [], 0.0
     for k, (xyz, rgb) in enumerate(scene.captures):
         t = time.perf_counter()
         try:
             dets.append(detect_board(xyz, rgb, scene.board, config=cfg))
         except InputError:
+            t_missing += time.perf_counter() - t
             continue
-        finally:
-            times.append(time.perf_counter() - t)
+        times.append(time.perf_counter() - t)
         used.append(k)
-    return dets, times, used
+    return dets, times, used, t_missing
 
 
 def noisy_poses(poses, rng, sigma_mm, sigma_deg):
@@ -82,8 +82,8 @@ def main(argv=None) -> int:
         O2C, C2R = tts.object_to_camera, hes.camera_to_robot
         for lift in lifts:
             bcfg = BoardConfig(lift=lift)
-            d_tt, t_dtt, u_tt = detect(tts, bcfg)
-            d_he, t_dhe, u_he = detect(hes, bcfg)
+            d_tt, t_dtt, u_tt, miss_tt = detect(tts, bcfg)
+            d_he, t_dhe, u_he, miss_he = detect(hes, bcfg)
             angles = [tts.angles_deg[i] for i in u_tt]
             poses = [hes.flange_to_robot[i] for i in u_he]
             t = time.perf_counter()
@@ -97,9 +97,14 @@ def main(argv=None) -> int:
                                   translation_error(tt.object_to_camera, O2C), tt.residual_mm, tt.axis_std_deg])
             errs = {m: (rotation_error_deg(X, C2R), translation_error(X, C2R)) for m, (X, _) in he.per_method.items()}
             errs["refined"] = (rotation_error_deg(he.camera_to_robot, C2R), translation_error(he.camera_to_robot, C2R))
+            hc = fit_hand_eye(d_he, poses, hes.board, config=HandEyeConfig(board=bcfg, refine_on="corners"))
+            errs["refined (corners)"] = (rotation_error_deg(hc.camera_to_robot, C2R),
+                                         translation_error(hc.camera_to_robot, C2R))
             rows_he[lift].append((seed, errs, he.rms_mm, float(he.residual_rot_deg.max()), he.method))
             rows_time[lift].append([med(t_dtt), med(t_dhe), t_tt, t_he,
-                                    sum(t_dtt) + t_tt, sum(t_dhe) + t_he])
+                                    sum(t_dtt) / len(t_dtt) * 8 + t_tt, sum(t_dhe) / len(t_dhe) * 14 + t_he,
+                                    (miss_tt + miss_he) / max(1, len(tts.captures) + len(hes.captures)
+                                                              - len(u_tt) - len(u_he))])
             if lift == "plane":
                 if len(d_tt) == len(tts.captures):  # subsets of a complete turn only
                     for n in (3, 4, 8):
@@ -111,8 +116,11 @@ def main(argv=None) -> int:
                 for smm, sdeg in ((0.05, 0.005), (0.2, 0.02)):
                     noisy = noisy_poses(poses, rng, smm, sdeg)
                     r = fit_hand_eye(d_he, noisy, hes.board)
+                    rc = fit_hand_eye(d_he, noisy, hes.board, config=HandEyeConfig(refine_on="corners"))
                     e = {m: (rotation_error_deg(X, C2R), translation_error(X, C2R)) for m, (X, _) in r.per_method.items()}
                     e["refined"] = (rotation_error_deg(r.camera_to_robot, C2R), translation_error(r.camera_to_robot, C2R))
+                    e["refined (corners)"] = (rotation_error_deg(rc.camera_to_robot, C2R),
+                                              translation_error(rc.camera_to_robot, C2R))
                     rows_noise.append((seed, smm, sdeg, e, r.rms_mm))
         print(f"seed {seed} done", file=sys.stderr)
 
@@ -132,7 +140,7 @@ def main(argv=None) -> int:
                            rows_tt[lift] + [["median", "", *np.median(R, axis=0).tolist()],
                                             ["max", "", *R.max(axis=0).tolist()]]))
         md.append(f"\n## Eye-to-hand, lift = `{lift}` (rotation err ° / translation err mm)\n")
-        names = list(HAND_EYE_METHODS) + ["refined"]
+        names = list(HAND_EYE_METHODS) + ["refined", "refined (corners)"]
         table = []
         for seed, errs, rms, rotmax, best in rows_he[lift]:
             table.append([seed] + [f"{errs[m][0]:.4f} / {errs[m][1]:.3f}" for m in names]
@@ -140,16 +148,24 @@ def main(argv=None) -> int:
         mx = [max(r[1][m][0] for r in rows_he[lift]) for m in names]
         mt = [max(r[1][m][1] for r in rows_he[lift]) for m in names]
         table.append(["max"] + [f"{a:.4f} / {b:.3f}" for a, b in zip(mx, mt)] + ["", "", ""])
+        md.append("`refined` = the default refinement (per-pose rotation/translation discrepancies, each "
+                  "weighted by its RMS); `refined (corners)` = 3D corner residuals. Corner RMS and pose "
+                  "residual columns are the default's.\n\n")
         md.append(md_table(["seed"] + names + ["corner RMS (mm)", "max pose rot residual (°)", "seed method"], table))
     md.append("\n## Time per stage (median over seeds, s)\n")
     trow = []
     for lift in lifts:
-        T = np.median(np.array(rows_time[lift]), axis=0)
+        A = np.array(rows_time[lift])
+        T = np.median(A, axis=0)
+        T[-1] = A[:, -1].max()
         trow.append([lift, *T.tolist()])
     md.append(md_table(["lift", "detect+lift+pose per turntable capture", "per hand-eye capture",
                         "turntable joint fit", "hand-eye (5 closed forms + refinement)",
-                        "turntable total (8 captures)", "hand-eye total (14 captures)"], trow))
-    md.append("\nCLI totals add reading the .npz captures (~0.1 s each) and Python start-up.\n")
+                        "turntable total (8 captures)", "hand-eye total (14 captures)",
+                        "per capture without the board (max)"], trow))
+    md.append("\nTotals: mean detection time × 8 (or 14) + the fit. A capture where the board is not found "
+              "costs more (OpenCV's full search after its fast check fails; 0 where none failed). "
+              "The CLI adds reading the .npz captures and Python start-up.\n")
     md.append("\n## Turntable with fewer angles (lift = plane; evenly spread subsets of the seeds whose 8 "
               "captures all show the board)\n")
     N = np.array(rows_n, dtype=float)
@@ -160,10 +176,14 @@ def main(argv=None) -> int:
     nt = []
     for smm, sdeg in sorted({(r[1], r[2]) for r in rows_noise}):
         sel = [r for r in rows_noise if r[1] == smm and r[2] == sdeg]
-        names = list(HAND_EYE_METHODS) + ["refined"]
+        names = list(HAND_EYE_METHODS) + ["refined", "refined (corners)"]
         nt.append([f"{smm} mm, {sdeg}°"] + [f"{max(r[3][m][0] for r in sel):.4f} / {max(r[3][m][1] for r in sel):.3f}"
                                               for m in names] + [max(r[4] for r in sel)])
-    md.append(md_table(["flange pose noise (σ per axis)"] + list(HAND_EYE_METHODS) + ["refined", "corner RMS (mm)"], nt))
+    md.append(md_table(["flange pose noise (σ per axis)"] + list(HAND_EYE_METHODS)
+                       + ["refined", "refined (corners)", "corner RMS (mm)"], nt))
+    md.append("\nThe flange poses get a random rigid error per pose (σ per axis as given), as a real robot's "
+              "absolute accuracy would. The corner refinement treats the poses as exact and lets their "
+              "errors leak into the camera pose; the default pose-weighted refinement does not.\n")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("".join(md))
     print(args.out)

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 from _calib_synth import handeye_scene
 
-from batloc.calibration import HAND_EYE_METHODS, calibrate_hand_eye, detect_board, fit_hand_eye
+from batloc.calibration import HAND_EYE_METHODS, HandEyeConfig, calibrate_hand_eye, detect_board, fit_hand_eye
+from batloc.calibration._se3 import rotvec_to_matrix
 from batloc.calibration._board import board_symmetries, reorient
 from batloc.cli import main
 from batloc.errors import InputError, RejectedError
-from batloc.io import read_calibration, read_captures, write_captures
+from batloc.io import Board, read_calibration, read_captures, write_captures
 from batloc.transforms import make_transform, rot_z, rotation_error_deg, translation_error
 
 
@@ -34,15 +35,33 @@ def test_hand_eye_accuracy_all_methods(scene):
     assert rotation_error_deg(he.board_to_flange, B2F) < 0.05
     assert translation_error(he.board_to_flange, B2F) < 0.2
     assert set(he.per_method) == set(HAND_EYE_METHODS)
+    corners = fit_hand_eye(dets, poses, board, config=HandEyeConfig(refine_on="corners"))
+    assert rotation_error_deg(corners.camera_to_robot, C2R) < 0.03
     for name, (X, per) in he.per_method.items():
         assert per.shape == (10,)
         assert rotation_error_deg(X, C2R) < 0.2, name
         assert translation_error(X, C2R) < 2.0, name
-        # the refinement minimises the corner residual: never worse than a closed form
-        assert he.rms_mm <= np.sqrt(np.mean(per**2)) + 1e-9
+        # the corner refinement minimises the corner residual: never worse than a closed form
+        assert corners.rms_mm <= np.sqrt(np.mean(per**2)) + 1e-9
     assert he.residual_mm.shape == he.residual_rot_deg.shape == (10,)
     assert he.rms_mm < 0.15 and he.residual_rot_deg.max() < 0.05
     assert he.n_used == 10 and he.n_corners == 540
+
+
+def test_refinement_with_robot_pose_errors(scene):
+    """Flange poses with 0.2 mm / 0.02° errors (a real robot's): the pose-weighted refinement
+    stays at the closed forms' level while the corner refinement lets them leak into X."""
+    board, caps, poses, C2R, B2F, dets = scene
+    rng = np.random.default_rng(11)
+    noisy = [F @ make_transform(rotvec_to_matrix(rng.normal(0, np.deg2rad(0.02), 3)), rng.normal(0, 0.2, 3))
+             for F in poses]
+    he = fit_hand_eye(dets, noisy, board)
+    corners = fit_hand_eye(dets, noisy, board, config=HandEyeConfig(refine_on="corners"))
+    park = he.per_method["park"][0]
+    err = rotation_error_deg(he.camera_to_robot, C2R)
+    assert err < 0.06 and translation_error(he.camera_to_robot, C2R) < 1.0
+    assert err < 2.0 * rotation_error_deg(park, C2R)
+    assert 2.0 * err < rotation_error_deg(corners.camera_to_robot, C2R)
 
 
 def test_single_method_without_refinement(scene):
@@ -61,6 +80,19 @@ def test_ambiguous_orientation_is_resolved_from_the_robot_motion(scene):
     he = fit_hand_eye(mixed, poses, board)
     assert rotation_error_deg(he.camera_to_robot, C2R) < 0.03
     assert translation_error(he.camera_to_robot, C2R) < 0.2
+
+
+def test_symmetric_board_is_resolved():
+    """An 8 x 6 board (no colour-defined origin), renumbered at random: still calibrates."""
+    board, caps, poses, C2R, B2F = handeye_scene(seed=4, n_poses=6, board=Board((8, 6), 20.0, 3.0))
+    dets = [detect_board(x, r, board) for x, r in caps]
+    assert all(d.ambiguous for d in dets)
+    flip = board_symmetries(board)[1]
+    mixed = [reorient(d, flip, board) if k in (1, 2, 4) else d for k, d in enumerate(dets)]
+    for ds in (dets, mixed):
+        he = fit_hand_eye(ds, poses, board)
+        assert rotation_error_deg(he.camera_to_robot, C2R) < 0.05
+        assert translation_error(he.camera_to_robot, C2R) < 0.3
 
 
 def test_bad_pose_is_rejected_naming_the_file(scene):

@@ -68,6 +68,21 @@ def test_ambiguous_orientation_is_resolved_from_the_angles(scene):
     assert translation_error(tt.object_to_camera, O2C) < 0.1
 
 
+def test_symmetric_board_at_quarter_turns():
+    """An 8 x 6 board (no colour-defined origin) at 90° steps: a 180° renumbering changes the
+    turn's sign, not its size, so the resolution must use the signed turn about the table."""
+    board, caps, angles, O2C, B2O = turntable_scene(seed=3, angles=(0, 90, 180, 270),
+                                                    board=Board((8, 6), 20.0, 3.0))
+    dets = [detect_board(x, r, board) for x, r in caps]
+    assert all(d.ambiguous for d in dets)
+    flip = board_symmetries(board)[1]
+    for pattern in ((0, 1, 0, 1), (0, 0, 1, 1), (1, 0, 0, 1)):
+        mixed = [reorient(d, flip, board) if f else d for d, f in zip(dets, pattern)]
+        tt = fit_turntable(mixed, angles, board)
+        assert _axis_err_deg(tt.axis_camera, O2C) < 0.03
+        assert translation_error(tt.object_to_camera, O2C) < 0.15
+
+
 def test_bad_angles(scene):
     board, caps, angles, O2C, B2O, dets = scene
     with pytest.raises(InputError, match="negate angles_deg"):

@@ -12,7 +12,7 @@ import pytest
 from batloc.calibration import calibrate_hand_eye, calibrate_turntable
 from batloc.cli import main
 from batloc.io import read_calibration, read_captures, write_captures
-from batloc.transforms import rotation_error_deg, translation_error
+from batloc.transforms import apply, rotation_error_deg, translation_error
 
 
 @pytest.fixture(scope="module")
@@ -28,13 +28,16 @@ def twin(tmp_path_factory):
     return case, root
 
 
-def _board_frame_to_twin(board) -> np.ndarray:
-    """batloc.calibration's board frame -> the twin's (same corners; the twin's y runs the other
-    way along the rows and its z points out of the printed face)."""
-    rows = board.inner_corners[1]
-    S = np.diag([1.0, -1.0, -1.0, 1.0])
-    S[1, 3] = (rows - 1) * board.square_mm
-    return S
+def _corner_gap_mm(T_ours, T_twin, board) -> float:
+    """Largest distance from a board corner placed by our pose to the nearest corner placed by
+    the twin's: the two board frames differ by a symmetry of the grid (the twin's z leaves the
+    printed face; ours enters it, and a board with cols + rows even has no colour-defined
+    origin), so the corners are compared as sets."""
+    from scipy.spatial import cKDTree
+
+    Q = board.object_points()
+    d, _ = cKDTree(apply(T_twin, Q)).query(apply(T_ours, Q))
+    return float(d.max())
 
 
 def test_turntable_on_the_twin(twin):
@@ -46,9 +49,7 @@ def test_turntable_on_the_twin(twin):
     assert axis_err < 0.05
     assert rotation_error_deg(tt.object_to_camera, O2C) < 0.05
     assert translation_error(tt.object_to_camera, O2C) < 0.3
-    B2O = sc.board_to_object @ _board_frame_to_twin(sc.board)
-    assert rotation_error_deg(tt.board_to_object, B2O) < 0.1
-    assert translation_error(tt.board_to_object, B2O) < 0.3
+    assert _corner_gap_mm(tt.board_to_object, sc.board_to_object, sc.board) < 0.3
     assert tt.residual_mm < 0.5
 
 
@@ -59,9 +60,7 @@ def test_hand_eye_on_the_twin_and_cli(twin, tmp_path):
     C2R = sc.camera_to_robot
     assert rotation_error_deg(he.camera_to_robot, C2R) < 0.1
     assert translation_error(he.camera_to_robot, C2R) < 0.5
-    B2F = sc.board_to_flange @ _board_frame_to_twin(sc.board)
-    assert rotation_error_deg(he.board_to_flange, B2F) < 0.1
-    assert translation_error(he.board_to_flange, B2F) < 0.5
+    assert _corner_gap_mm(he.board_to_flange, sc.board_to_flange, sc.board) < 0.5
     # both calibrations through the CLI into one file, compared with the twin's calibration
     out = tmp_path / "calibration.json"
     assert main(["calibrate", "turntable", str(root / "turntable"), "--out", str(out)]) == 0

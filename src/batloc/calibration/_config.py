@@ -105,6 +105,11 @@ class HandEyeConfig(BaseModel):
     skip_undetected : bool
         Drop captures where the board is not found (listed in the result's ``skipped``)
         instead of refusing the folder; the remaining poses must still spread.
+    refine_on : {"poses", "corners"}
+        What the non-linear refinement minimises: ``"poses"`` (default) the per-pose rotation
+        and board-centre translation discrepancies of ``X B_k = F_k Y``, each weighted by its
+        own RMS (robust to robot pose errors); ``"corners"`` the 3D corner residuals in the
+        camera frame (optimal only when the robot poses are exact).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -117,3 +122,4 @@ class HandEyeConfig(BaseModel):
     max_rot_residual_deg: float = Field(1.0, gt=0)
     max_pose_rms_mm: float = Field(3.0, gt=0)
     skip_undetected: bool = False
+    refine_on: Literal["poses", "corners"] = "poses"

@@ -6,8 +6,12 @@ The checkerboard is fixed to the robot flange; one organized capture per robot p
 the capture, ``F_k`` = flange_to_robot): the AX = XB problem. OpenCV's closed forms
 (``cv2.calibrateHandEye``: Tsai, Park, Horaud, Andreff, Daniilidis; given the inverted robot
 poses, robot -> flange, as eye-to-hand needs) give a first X; Y is then the mean of
-``F_k^-1 X B_k``; a non-linear least-squares fit over X and Y (12 dof) minimises the 3D
-corner residuals of all poses in the camera frame, where the measurement noise lives.
+``F_k^-1 X B_k``; a non-linear least-squares fit over X and Y (12 dof) refines them. By
+default it minimises the per-pose discrepancies of ``X B_k = F_k Y`` (rotation and board-centre
+translation, each weighted by its own RMS, re-estimated), which stays right when the robot's
+poses have errors of their own; ``HandEyeConfig(refine_on="corners")`` minimises the 3D corner
+residuals in the camera frame instead (best only with exact robot poses: with 0.2 mm / 0.02°
+pose noise it is ~3x worse in rotation than the pose form, see bench/results/calibration.md).
 """
 from __future__ import annotations
 
@@ -19,7 +23,7 @@ import numpy as np
 
 from ..errors import InputError, RejectedError
 from ..io import Board, CaptureSet
-from ..transforms import make_transform
+from ..transforms import make_transform, project_to_so3
 from ._board import BoardDetection, board_symmetries, reorient
 from ._config import HandEyeConfig
 from ._detect_all import detect_all
@@ -117,10 +121,21 @@ def _check_spread(poses: np.ndarray, cfg: HandEyeConfig, where: Path | None):
                          "different axes")
 
 
+def _screw(M: np.ndarray) -> tuple[float, float]:
+    """Screw invariants of a rigid motion (4, 4): rotation angle (degrees) and the translation
+    along its axis (mm; 0 for rotations under 1°, whose axis is ill-defined)."""
+    v = matrix_to_rotvec(M[:3, :3])
+    a = float(np.linalg.norm(v))
+    pitch = float(v @ M[:3, 3] / a) if a > np.deg2rad(1.0) else 0.0
+    return float(np.degrees(a)), pitch
+
+
 def _resolve_orientation(dets: list[BoardDetection], poses: np.ndarray, board: Board,
                          cfg: HandEyeConfig) -> list[BoardDetection]:
     """For boards whose orientation the colours could not fix: the corner numbering whose
-    relative rotations match the robot's (AX = XB keeps the rotation angle of each motion)."""
+    motions match the robot's. ``X B_k B_l^-1 X^-1 = F_k F_l^-1``, so both motions share their
+    screw invariants (rotation angle and translation along the axis); a wrongly numbered board
+    breaks them."""
     if not any(d.ambiguous for d in dets):
         return dets
     perms = board_symmetries(board)
@@ -134,9 +149,9 @@ def _resolve_orientation(dets: list[BoardDetection], poses: np.ndarray, board: B
         for c in cands:
             e = 0.0
             for l in fixed:
-                want = _angle_deg(poses[l][:3, :3] @ poses[k][:3, :3].T)
-                got = _angle_deg(out[l].board_to_camera[:3, :3] @ c.board_to_camera[:3, :3].T)
-                e += abs(got - want)
+                ang_f, pitch_f = _screw(poses[k] @ invert(poses[l]))
+                ang_b, pitch_b = _screw(c.board_to_camera @ invert(out[l].board_to_camera))
+                e += abs(ang_f - ang_b) + abs(pitch_f - pitch_b)  # 1° ~ 1 mm
             errs.append(e)
         out[k] = cands[int(np.argmin(errs))]
         fixed.append(k)
@@ -174,23 +189,54 @@ def _closed_form(method: str, dets, poses) -> np.ndarray:
         [T[:3, :3] for T in R2F], [T[:3, 3].reshape(3, 1) for T in R2F],
         [d.board_to_camera[:3, :3] for d in dets], [d.board_to_camera[:3, 3].reshape(3, 1) for d in dets],
         method=flag)
-    X = make_transform(np.asarray(R), np.asarray(t).ravel())
-    if not np.all(np.isfinite(X)):
+    R, t = np.asarray(R, dtype=float), np.asarray(t, dtype=float).ravel()
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
         raise ValueError(f"{method} gave a non-finite solution")
-    return X
+    if np.linalg.det(R) < 0.5 or not np.allclose(R.T @ R, np.eye(3), atol=1e-3):
+        raise ValueError(f"{method} gave no rotation (det {np.linalg.det(R):.3g}): inconsistent poses")
+    return make_transform(project_to_so3(R), t)
 
 
 def _board_to_flange(X, dets, poses) -> np.ndarray:
     return mean_pose(np.stack([invert(F) @ X @ d.board_to_camera for d, F in zip(dets, poses)]))
 
 
-def _refine(X0, Y0, poses, Q, kk, ii, meas, cfg: HandEyeConfig):
+def _refine_corners(X0, Y0, poses, Q, kk, ii, meas, cfg: HandEyeConfig):
+    """Least squares over X and Y of the 3D corner residuals (camera frame, mm)."""
     def residuals(p, kk, ii, meas):
         return (_predict(perturb(X0, p[:6]), perturb(Y0, p[6:]), poses, Q, kk, ii) - meas).ravel()
 
     sol, kk, ii, meas = fit_corners(residuals, 12, kk, ii, meas, cfg.board, "hand-eye")
-    p = sol.x
-    return perturb(X0, p[:6]), perturb(Y0, p[6:]), kk, ii, meas
+    return perturb(X0, sol.x[:6]), perturb(Y0, sol.x[6:])
+
+
+def _pose_residuals(X, Y, B, poses, qc):
+    """Per pose: rotation vector (rad) and displacement of the board centre ``qc`` (mm) of the
+    discrepancy ``(X B_k)^-1 F_k Y`` (identity when the pose fits), shapes (K, 3) and (K, 3)."""
+    E = invert(X[None] @ B) @ poses @ Y[None]
+    return matrix_to_rotvec(E[:, :3, :3]), np.einsum("kij,j->ki", E[:, :3, :3], qc) + E[:, :3, 3] - qc
+
+
+def _refine_poses(X0, Y0, B, poses, qc, rounds: int = 3):
+    """Least squares over X and Y of the per-pose rotation and translation discrepancies, each
+    weighted by its own RMS (re-estimated each round): robot pose errors, which the corner
+    residuals cannot model, then do not leak from the translations into the rotation."""
+    from scipy.optimize import least_squares
+
+    X, Y = X0, Y0
+    for _ in range(rounds):
+        rv, tq = _pose_residuals(X, Y, B, poses, qc)
+        s_r = max(float(np.sqrt(np.mean(rv**2))), 1e-7)
+        s_t = max(float(np.sqrt(np.mean(tq**2))), 1e-5)
+        Xs, Ys = X, Y
+
+        def residuals(p):
+            rv, tq = _pose_residuals(perturb(Xs, p[:6]), perturb(Ys, p[6:]), B, poses, qc)
+            return np.concatenate([(rv / s_r).ravel(), (tq / s_t).ravel()])
+
+        sol = least_squares(residuals, np.zeros(12), x_scale="jac", method="lm", xtol=1e-12, ftol=1e-12)
+        X, Y = perturb(Xs, sol.x[:6]), perturb(Ys, sol.x[6:])
+    return X, Y
 
 
 def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board, *,
@@ -255,8 +301,12 @@ def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board
     best = min(scores, key=scores.get)
     X = per_method[best][0]
     Y = _board_to_flange(X, dets, poses)
-    if refine:
-        X, Y, kk, ii, meas = _refine(X, Y, poses, Q, kk, ii, meas, cfg)
+    if refine and cfg.refine_on == "corners":
+        X, Y = _refine_corners(X, Y, poses, Q, kk, ii, meas, cfg)
+    elif refine:
+        cols, rows = board.inner_corners
+        qc = np.array([(cols - 1) / 2, (rows - 1) / 2, 0.0]) * board.square_mm
+        X, Y = _refine_poses(X, Y, np.stack([d.board_to_camera for d in dets]), poses, qc)
     per, rot, r = _per_pose(X, Y, poses, dets, Q, kk, ii, meas)
     rms = float(np.sqrt(np.mean(r**2)))
     label = str(where) if where is not None else "hand-eye captures"

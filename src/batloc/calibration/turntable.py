@@ -112,48 +112,61 @@ def _check_angles(angles: np.ndarray, cfg: TurntableConfig, where: Path | None):
                          f"least {cfg.min_span_deg:.0f}° of table rotation")
 
 
-def _rel_angle_deg(Ta: np.ndarray, Tb: np.ndarray) -> float:
-    return float(np.degrees(np.linalg.norm(matrix_to_rotvec(Tb[:3, :3] @ Ta[:3, :3].T))))
+def _up(dets: list[BoardDetection]) -> np.ndarray:
+    """The table's upward normal in the camera frame: the board lies flat with its printed
+    face (which the camera sees, board z pointing into it) up."""
+    n = -np.mean([d.board_to_camera[:3, 2] for d in dets], axis=0)
+    return n / np.linalg.norm(n)
+
+
+def _turn_deg(Ta: np.ndarray, Tb: np.ndarray, up: np.ndarray) -> float:
+    """Signed rotation (degrees, right-hand about ``up``) taking pose ``Ta`` to ``Tb``."""
+    return float(np.degrees(matrix_to_rotvec(Tb[:3, :3] @ Ta[:3, :3].T) @ up))
 
 
 def _resolve_orientation(dets: list[BoardDetection], angles: np.ndarray, board: Board,
                          cfg: TurntableConfig) -> list[BoardDetection]:
     """Pick, for boards whose orientation the colours could not fix, the corner numbering
-    whose rotation from a reference capture matches the table angles."""
+    whose signed turn from a reference capture matches the table angles (a wrong numbering is
+    off by 180° or 90°)."""
     if not any(d.ambiguous for d in dets):
         return dets
     ref = next((i for i, d in enumerate(dets) if not d.ambiguous), 0)
+    up = _up(dets)
     perms = board_symmetries(board)
     out = list(dets)
     for k, d in enumerate(dets):
         if k == ref or not d.ambiguous:
             continue
-        want = abs(float(_wrap(angles[k] - angles[ref])))
         cands = [reorient(d, p, board, cfg.board) for p in perms]
-        errs = [abs(_rel_angle_deg(dets[ref].board_to_camera, c.board_to_camera) - want) for c in cands]
+        errs = [abs(float(_wrap(_turn_deg(dets[ref].board_to_camera, c.board_to_camera, up)
+                                - (angles[k] - angles[ref])))) for c in cands]
         out[k] = cands[int(np.argmin(errs))]
     return out
 
 
-def _check_consistency(dets, angles, cfg: TurntableConfig):
-    """Refuse a capture whose board rotation disagrees with ``angles_deg`` (names the file)."""
+def _check_consistency(dets, angles, cfg: TurntableConfig, where: Path | None):
+    """Refuse a capture whose board turn disagrees with ``angles_deg`` (names the file), and
+    angles that turn the table clockwise seen from above."""
     K = len(dets)
-    bad = np.zeros((K, K), bool)
-    info = {}
-    for k in range(K):
-        for l in range(k + 1, K):
-            got = _rel_angle_deg(dets[k].board_to_camera, dets[l].board_to_camera)
-            want = abs(float(_wrap(angles[l] - angles[k])))
-            if abs(got - want) > cfg.max_angle_mismatch_deg:
-                bad[k, l] = bad[l, k] = True
-                info[(k, l)] = info[(l, k)] = (got, want)
+    up = _up(dets)
+    got = np.array([[_turn_deg(dets[k].board_to_camera, dets[l].board_to_camera, up) for l in range(K)]
+                    for k in range(K)])
+    want = angles[None, :] - angles[:, None]
+    off = np.abs(_wrap(got - want))
+    if np.all(np.abs(_wrap(got + want))[~np.eye(K, dtype=bool)] <= cfg.max_angle_mismatch_deg) \
+            and np.any(off > cfg.max_angle_mismatch_deg):
+        raise InputError(where, "with these angles_deg the table turns clockwise seen from above "
+                         "(left-handed about the upward axis); the contract's angles are right-handed "
+                         "about +z up: negate angles_deg")
+    bad = off > cfg.max_angle_mismatch_deg
     if bad.any():
         k = int(np.argmax(bad.sum(axis=1)))
         l = int(np.nonzero(bad[k])[0][0])
-        got, want = info[(k, l)]
-        raise InputError(dets[k].file, f"the board turned by {got:.1f}° between this capture and "
-                         f"{dets[l].file.name if dets[l].file else l}, but angles_deg says {want:.1f}° "
-                         "(wrong angle for this file, or the board moved on the table)")
+        raise InputError(dets[k].file, f"the board turned by {got[l, k]:.1f}° between "
+                         f"{dets[l].file.name if dets[l].file else l} and this capture, but angles_deg "
+                         f"says {float(_wrap(want[l, k])):.1f}° (wrong angle for this file, or the board "
+                         "moved on the table)")
 
 
 def _initial_axis(dets, angles) -> tuple[np.ndarray, np.ndarray]:
@@ -268,13 +281,10 @@ def fit_turntable(detections: list[BoardDetection], angles_deg, board: Board, *,
         raise InputError(where, f"{len(detections)} detections but {len(angles)} angles")
     _check_angles(angles, cfg, where)
     dets = _resolve_orientation(list(detections), angles, board, cfg)
-    _check_consistency(dets, angles, cfg)
+    _check_consistency(dets, angles, cfg, where)
     a0, c0 = _initial_axis(dets, angles)
-    up = -dets[0].board_to_camera[:3, 2]  # the printed face, seen by the camera, faces up
-    if a0 @ up <= 0:
-        raise InputError(where, "with these angles_deg the table turns clockwise seen from above "
-                         "(left-handed about the upward axis); the contract's angles are right-handed "
-                         "about +z up: negate angles_deg")
+    if a0 @ _up(dets) <= 0:  # cannot happen after the consistency check; kept as a guard
+        raise InputError(where, "the table axis points down from the board: negate angles_deg")
     a, c, B0, rms, per, axis_std, n_corners = _joint_fit(dets, angles, board, a0, c0, cfg)
     O2C = _object_to_camera(a, c, B0, board.thickness_mm)
     tilt = float(np.degrees(np.arccos(np.clip(-B0[:3, 2] @ a, -1.0, 1.0))))
