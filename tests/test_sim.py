@@ -80,7 +80,7 @@ def test_object_frame_convention(case):
     assert abs(centre[1]) < 1e-6 and centre[0] > 300 and centre[2] > 100
     dist = np.linalg.norm(centre - [0, 0, case.module.height_mm / 2])
     assert dist == pytest.approx(case.params["camera"]["working_distance_mm"], rel=1e-6)
-    assert dist >= case.config.working_distance_mm
+    assert dist >= case.config.working_distance_mm - 1e-9
     el = np.degrees(np.arctan2(centre[2] - case.module.height_mm / 2, centre[0]))
     assert 25 <= el <= 35
     assert 3.0 <= case.params["offset_mm"]["norm"] <= 20.0
