@@ -150,3 +150,24 @@ def handeye_scene(seed=0, n_poses=10, board=None, **kw):
         poses.append(F2R)
         caps.append(render_capture(board, R2C @ B2R, rng, **kw))
     return board, caps, poses, C2R, B2F
+
+
+def write_folder(folder, board: Board, captures, *, angles_deg=None, flange_to_robot=None):
+    """A captures folder as the contract gives it, written uncompressed (fast; the library's
+    compressed writer, ``batloc.io.write_captures``, is exercised by the twin tests)."""
+    import json
+    from pathlib import Path
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    names = []
+    for i, (xyz, rgb) in enumerate(captures):
+        names.append(f"capture_{i:02d}.npz")
+        np.savez(folder / names[-1], xyz=np.asarray(xyz, np.float32), rgb=np.asarray(rgb, np.uint8))
+    d = {"board": {"inner_corners": list(board.inner_corners), "square_mm": board.square_mm,
+                   "thickness_mm": board.thickness_mm}, "files": names}
+    if angles_deg is not None:
+        d["angles_deg"] = [float(a) for a in angles_deg]
+    if flange_to_robot is not None:
+        d["flange_to_robot"] = [np.asarray(T).tolist() for T in flange_to_robot]
+    (folder / "captures.json").write_text(json.dumps(d))

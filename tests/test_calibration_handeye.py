@@ -7,14 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _calib_synth import handeye_scene
+from _calib_synth import handeye_scene, write_folder
 
 from batloc.calibration import HAND_EYE_METHODS, HandEyeConfig, calibrate_hand_eye, detect_board, fit_hand_eye
-from batloc.calibration._se3 import rotvec_to_matrix
 from batloc.calibration._board import board_symmetries, reorient
+from batloc.calibration._se3 import rotvec_to_matrix
 from batloc.cli import main
 from batloc.errors import InputError, RejectedError
-from batloc.io import Board, read_calibration, read_captures, write_captures
+from batloc.io import Board, read_calibration, read_captures
 from batloc.transforms import make_transform, rot_z, rotation_error_deg, translation_error
 
 
@@ -120,7 +120,7 @@ def test_bad_input(scene):
 def test_calibrate_hand_eye_folder_and_cli_merge(scene, tmp_path, capsys):
     board, caps, poses, C2R, B2F, dets = scene
     he_dir = tmp_path / "handeye"
-    write_captures(he_dir, board, caps, flange_to_robot=poses)
+    write_folder(he_dir, board, caps, flange_to_robot=poses)
     he = calibrate_hand_eye(read_captures(he_dir))
     assert rotation_error_deg(he.camera_to_robot, C2R) < 0.03
     # merge into an existing (turntable) calibration file
@@ -161,7 +161,7 @@ def test_rejected_calibration_exits_3(scene, tmp_path, capsys):
     bad = list(poses)
     bad[2] = bad[2] @ make_transform(None, [10.0, 0.0, 0.0])
     d = tmp_path / "he"
-    write_captures(d, board, caps, flange_to_robot=bad)
+    write_folder(d, board, caps, flange_to_robot=bad)
     assert main(["calibrate", "hand-eye", str(d), "--out", str(tmp_path / "c.json")]) == 3
     assert "capture_02.npz" in capsys.readouterr().err
     assert not (tmp_path / "c.json").exists()

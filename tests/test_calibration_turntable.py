@@ -3,16 +3,17 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
-from _calib_synth import turntable_scene
+from _calib_synth import turntable_scene, write_folder
 
 from batloc.calibration import TurntableConfig, calibrate_turntable, detect_board, fit_turntable
 from batloc.calibration._board import board_symmetries, reorient
 from batloc.cli import main
 from batloc.errors import InputError, RejectedError
-from batloc.io import Board, read_calibration, read_captures, write_captures
+from batloc.io import Board, read_calibration, read_captures
 from batloc.transforms import rotation_error_deg, translation_error
 
 
@@ -27,7 +28,7 @@ def scene():
 def folder(scene, tmp_path_factory):
     board, caps, angles, *_ = scene
     d = tmp_path_factory.mktemp("tt") / "turntable"
-    write_captures(d, board, caps, angles_deg=angles)
+    write_folder(d, board, caps, angles_deg=angles)
     return d
 
 
@@ -89,7 +90,7 @@ def test_bad_angles(scene):
         fit_turntable(dets, [-a for a in angles], board)
     wrong = list(angles)
     wrong[3] += 20.0
-    dets_f = [replace(d, file=__import__("pathlib").Path(f"capture_{k:02d}.npz")) for k, d in enumerate(dets)]
+    dets_f = [replace(d, file=Path(f"capture_{k:02d}.npz")) for k, d in enumerate(dets)]
     with pytest.raises(InputError, match=r"capture_03\.npz: the board turned by"):
         fit_turntable(dets_f, wrong, board)
     with pytest.raises(InputError, match="at least 3 table angles"):
@@ -165,7 +166,7 @@ def test_skip_undetected(folder, scene, tmp_path):
     board, caps, angles, O2C, B2O, dets = scene
     d = tmp_path / "four"
     four = [caps[0], caps[1], (caps[2][0], np.zeros_like(caps[2][1])), caps[3]]
-    write_captures(d, board, four, angles_deg=angles[:4])
+    write_folder(d, board, four, angles_deg=angles[:4])
     out = tmp_path / "c.json"
     assert main(["calibrate", "turntable", str(d), "--out", str(out)]) == 2
     assert main(["calibrate", "turntable", str(d), "--skip-undetected", "--out", str(out)]) == 0

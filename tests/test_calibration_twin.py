@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _calib_synth import write_folder
 
 from batloc.calibration import calibrate_hand_eye, calibrate_turntable
 from batloc.cli import main
@@ -19,12 +20,12 @@ from batloc.transforms import apply, rotation_error_deg, translation_error
 def twin(tmp_path_factory):
     from batloc.sim import SimConfig, simulate_case
 
-    case = simulate_case(seed=5, config=SimConfig(stride=16, n_turntable_captures=5,
-                                                  n_handeye_captures=8, calib_stride=4))
+    case = simulate_case(seed=5, config=SimConfig(stride=16, n_views=1, n_turntable_captures=4,
+                                                  n_handeye_captures=6, calib_stride=4))
     root = tmp_path_factory.mktemp("twin")
-    for name, sc in (("turntable", case.turntable_captures), ("handeye", case.handeye_captures)):
-        write_captures(root / name, sc.board, sc.captures, angles_deg=sc.angles_deg,
-                       flange_to_robot=sc.flange_to_robot)
+    tt, he = case.turntable_captures, case.handeye_captures
+    write_captures(root / "turntable", tt.board, tt.captures, angles_deg=tt.angles_deg)  # the library's writer
+    write_folder(root / "handeye", he.board, he.captures, flange_to_robot=he.flange_to_robot)  # fast
     return case, root
 
 
