@@ -56,7 +56,10 @@ def downsample_indices(P: np.ndarray, n: int, voxel: float, rng: np.random.Gener
         return np.arange(N)
     if voxel > 0:
         keys = np.floor((P - P.min(axis=0)) / voxel).astype(np.int64)
-        _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        key = keys[:, 0]
+        for d in range(1, keys.shape[1]):  # one integer per voxel (no overflow below 2^63 cells)
+            key = key * (int(keys[:, d].max()) + 1) + keys[:, d]
+        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
         w = 1.0 / counts[inv.ravel()]
         w /= w.sum()
         idx = rng.choice(N, size=n, replace=False, p=w)

@@ -38,8 +38,12 @@ def _log_terms(alpha: np.ndarray, sigma2: float, omega: float, vol: float, D: in
 
 
 def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
-                vol: float, block_entries: int = 2_000_000) -> EStats:
-    """Exact E-step, O(M N D) time, O(M * block) memory."""
+                vol: float, block_entries: int = 2_000_000, normals=None) -> EStats:
+    """Exact E-step, O(M N D) time, O(M * block) memory.
+
+    ``normals``: optional ``(nx (N, 3), ny (M, 3), tau)``; multiplies ``phi_mn`` by the axial
+    normal-agreement factor ``exp((|nx_n . ny_m| - 1) / tau)``.
+    """
     N, D = X.shape
     M = len(Yh)
     logc, lout = _log_terms(alpha, sigma2, omega, vol, D)
@@ -53,6 +57,9 @@ def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray,
         L = sqdist(Yh, Xb)
         L *= inv2s
         L += logc[:, None]
+        if normals is not None:
+            nx, ny, tau = normals
+            L += (np.abs(ny @ nx[i:i + step].T) - 1.0) / tau
         a = L.max(axis=0)
         np.maximum(a, lout, out=a)
         L -= a[None, :]
@@ -67,23 +74,38 @@ def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray,
     return EStats(nu, nup, PX)
 
 
+def knn(X: np.ndarray, Yh: np.ndarray, k: int, radius: float, workers: int = 1) -> np.ndarray:
+    """Indices (N, k) of the ``k`` nearest points of ``Yh`` to each ``X`` within ``radius``
+    (``len(Yh)`` where fewer are found)."""
+    k = min(k, len(Yh))
+    _, idx = cKDTree(Yh).query(X, k=k, distance_upper_bound=radius, workers=workers)
+    return idx[:, None] if k == 1 else idx
+
+
 def estep_kdtree(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
-                 vol: float, k: int, radius: float, workers: int = -1) -> EStats:
+                 vol: float, k: int, radius: float, workers: int = 1, normals=None,
+                 idx: np.ndarray | None = None) -> EStats:
     """E-step over the ``k`` nearest source points of each target point within ``radius``.
 
     O(N k) memory; the terms left out are those of farther points (Gaussian tails).
+    ``idx``: neighbour lists from :func:`knn` to reuse (distances are recomputed exactly
+    from the current ``Yh``, and the ``radius`` cut applied again). ``normals`` as in
+    :func:`estep_dense`.
     """
     N, D = X.shape
     M = len(Yh)
-    k = min(k, M)
     logc, lout = _log_terms(alpha, sigma2, omega, vol, D)
-    tree = cKDTree(Yh)
-    dist, idx = tree.query(X, k=k, distance_upper_bound=radius, workers=workers)
-    if k == 1:
-        dist, idx = dist[:, None], idx[:, None]
-    found = idx < M
-    idx_safe = np.where(found, idx, 0)
-    L = np.where(found, logc[idx_safe] - 0.5 * dist * dist / sigma2, -np.inf)
+    if idx is None:
+        idx = knn(X, Yh, k, radius, workers)
+    idx_safe = np.where(idx < M, idx, 0)
+    diff = Yh[idx_safe] - X[:, None, :]
+    d2 = np.einsum("nkd,nkd->nk", diff, diff)
+    found = (idx < M) & (d2 <= radius * radius)
+    L = logc[idx_safe] - 0.5 * d2 / sigma2
+    if normals is not None:
+        nx, ny, tau = normals
+        L += (np.abs(np.einsum("nkd,nd->nk", ny[idx_safe], nx)) - 1.0) / tau
+    L = np.where(found, L, -np.inf)
     a = L.max(axis=1)
     a = np.maximum(a, lout)
     a = np.where(np.isfinite(a), a, 0.0)
@@ -94,8 +116,7 @@ def estep_kdtree(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray
     den = np.where(den > 0, den, 1.0)
     P = E / den[:, None]
     flat_i = idx_safe.ravel()
-    flat_p = P.ravel()
-    nu = np.bincount(flat_i, weights=flat_p, minlength=M)
+    nu = np.bincount(flat_i, weights=P.ravel(), minlength=M)
     PX = np.empty((M, D))
     for d in range(D):
         PX[:, d] = np.bincount(flat_i, weights=(P * X[:, d:d + 1]).ravel(), minlength=M)

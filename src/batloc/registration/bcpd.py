@@ -37,7 +37,7 @@ from scipy.special import digamma
 
 from ..errors import InputError
 from ._downsample import downsample_indices, parse_downsample
-from ._estep import EStats, estep_dense, estep_kdtree, estep_nystrom
+from ._estep import EStats, estep_dense, estep_kdtree, estep_nystrom, knn
 from ._gp import interpolate, posterior_var_from_features
 from ._nystrom import KernelBasis, exact_basis, nystrom_basis
 
@@ -75,9 +75,14 @@ class BCPDConfig(BaseModel):
     transform: Literal["similarity", "rigid", "none"] = Field(
         "similarity", description="global part: s,R,t (reference); R,t with s=1 in data units; none")
     use_covariance: bool = Field(False, description="posterior covariance in the updates [-a]")
+    normal_tau: float = Field(
+        0.2, gt=0.0, description="with normals given: matching weight exp((|n_x . n_y| - 1) / tau)")
     kdtree_sigma: float = Field(0.15, gt=0.0, description="sigma below which the KD-tree takes over [-f]")
     kdtree_k: int = Field(40, ge=1, description="neighbours per target point in the KD-tree E-step")
     kdtree_radius: float = Field(7.0, gt=0.0, description="KD-tree search radius, in units of sigma [-d]")
+    kdtree_reuse: int = Field(
+        8, ge=1, description="reuse KD-tree neighbour lists up to this many loops (rebuilt sooner "
+        "when a source point moved more than sigma/2)")
     dense_max_points: int = Field(3000, ge=2, description="above this M, G defaults to Nystrom")
     dense_max_pairs: int = Field(16_000_000, ge=1, description="above M*N this, P defaults to Nystrom+KD-tree")
     auto_nystrom_g: int = Field(300, ge=2, description="Nystrom samples for G chosen automatically")
@@ -178,14 +183,36 @@ class _State:
     sigma2: float
 
 
-def _estep(cfg: BCPDConfig, Xn, yh, st: _State, alpha, vol, nys_p, rng) -> tuple[EStats, str]:
+@dataclass
+class _Neighbours:
+    """KD-tree neighbour lists kept between loops while the source moves little."""
+
+    idx: np.ndarray | None = None
+    yh: np.ndarray | None = None
+    radius: float = 0.0
+    age: int = 0
+
+    def get(self, X, yh, k, radius, sigma, max_age):
+        stale = (self.idx is None or self.age >= max_age or radius > self.radius
+                 or float(np.max(np.abs(yh - self.yh))) > 0.5 * sigma)
+        if stale:
+            self.idx, self.yh, self.radius, self.age = knn(X, yh, k, radius), yh.copy(), radius, 0
+        self.age += 1
+        return self.idx
+
+
+def _estep(cfg: BCPDConfig, Xn, yh, st: _State, alpha, vol, nys_p, rng, nrm, nbrs: _Neighbours
+           ) -> tuple[EStats, str]:
     sigma = np.sqrt(st.sigma2)
+    normals = None if nrm is None else (nrm[0], nrm[1] @ st.R.T, cfg.normal_tau)
     if cfg.kdtree and sigma < cfg.kdtree_sigma:
-        return estep_kdtree(Xn, yh, st.sigma2, alpha, cfg.omega, vol, cfg.kdtree_k,
-                            cfg.kdtree_radius * sigma), "kdtree"
+        radius = cfg.kdtree_radius * sigma
+        idx = nbrs.get(Xn, yh, cfg.kdtree_k, radius, sigma, cfg.kdtree_reuse)
+        return estep_kdtree(Xn, yh, st.sigma2, alpha, cfg.omega, vol, cfg.kdtree_k, radius,
+                            normals=normals, idx=idx), "kdtree"
     if nys_p is not None:
         return estep_nystrom(Xn, yh, st.sigma2, alpha, cfg.omega, vol, nys_p, rng), "nystrom"
-    return estep_dense(Xn, yh, st.sigma2, alpha, cfg.omega, vol), "dense"
+    return estep_dense(Xn, yh, st.sigma2, alpha, cfg.omega, vol, normals=normals), "dense"
 
 
 def _solve_w(Q, lam, nu, rhs, c, lmbd):
@@ -217,7 +244,8 @@ def _rotation(Sxu: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- main
-def bcpd(X, Y, config: BCPDConfig | None = None, query=None) -> BCPDResult:
+def bcpd(X, Y, config: BCPDConfig | None = None, query=None, *, normals_x=None, normals_y=None
+         ) -> BCPDResult:
     """Register source ``Y`` onto target ``X`` with BCPD (or BCPD++ with ``config.downsample``).
 
     Parameters
@@ -232,6 +260,11 @@ def bcpd(X, Y, config: BCPDConfig | None = None, query=None) -> BCPDResult:
         Extra points in the source's frame (e.g. support points) to carry along with the
         deformation by Gaussian-process interpolation (BCPD++); they do not take part in the
         registration.
+    normals_x, normals_y : array_like, shape (N, D) and (M, D), optional
+        Unit surface normals of target and source (sign free). Given both, the matching
+        probabilities also weigh normal agreement, ``exp((|n_x . R n_y| - 1) / normal_tau)``
+        (a von Mises-Fisher-like factor of fixed concentration; not in the reference program):
+        points on a face are not drawn to a neighbouring face at right angles.
 
     Returns
     -------
@@ -246,14 +279,22 @@ def bcpd(X, Y, config: BCPDConfig | None = None, query=None) -> BCPDResult:
     """
     cfg = config or BCPDConfig()
     if cfg.blas_threads is None:
-        return _bcpd(X, Y, cfg, query)
+        return _bcpd(X, Y, cfg, query, normals_x, normals_y)
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=cfg.blas_threads, user_api="blas"):
-        return _bcpd(X, Y, cfg, query)
+        return _bcpd(X, Y, cfg, query, normals_x, normals_y)
 
 
-def _bcpd(X, Y, cfg: BCPDConfig, query) -> BCPDResult:
+def _unit_normals(n, name: str, rows: int, D: int) -> np.ndarray:
+    n = _as_points(n, name, D)
+    if len(n) != rows:
+        raise InputError(None, f"{name} has {len(n)} rows, expected {rows}")
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.where(norm > 0, norm, 1.0)
+
+
+def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
     t_start = time.perf_counter()
     tim = dict.fromkeys(("normalize", "downsample", "kernel", "loop", "estep", "mstep",
                          "interpolate", "total"), 0.0)
@@ -262,6 +303,11 @@ def _bcpd(X, Y, cfg: BCPDConfig, query) -> BCPDResult:
     Y = _as_points(Y, "source Y", D)
     M = len(Y)
     Qry = None if query is None else _as_points(query, "query", D)
+    if (normals_x is None) != (normals_y is None):
+        raise InputError(None, "give normals for both point sets or for neither")
+    if normals_x is not None:
+        normals_x = _unit_normals(normals_x, "normals_x", N, D)
+        normals_y = _unit_normals(normals_y, "normals_y", M, D)
     rng = np.random.default_rng(cfg.seed)
 
     (mx, sx), (my, sy) = _normalisation(X, Y, cfg.normalize)
@@ -279,6 +325,7 @@ def _bcpd(X, Y, cfg: BCPDConfig, query) -> BCPDResult:
         if spec.source:
             y_index = downsample_indices(Yn, spec.n, spec.voxel, rng)
     Xr, Yr = Xn[x_index], Yn[y_index]
+    nrm = None if normals_x is None else (normals_x[x_index], normals_y[y_index])
     Nr, Mr = len(Xr), len(Yr)
     tim["downsample"] = time.perf_counter() - t0
 
@@ -330,6 +377,7 @@ def _bcpd(X, Y, cfg: BCPDConfig, query) -> BCPDResult:
     converged = False
     n_iter = 0
     cho = ls = None
+    nbrs = _Neighbours()
     for it in range(cfg.max_iter):
         n_iter = it + 1
         te = time.perf_counter()
@@ -337,7 +385,7 @@ def _bcpd(X, Y, cfg: BCPDConfig, query) -> BCPDResult:
         if cfg.use_covariance and it > 0:
             a_eff = alpha * np.exp(-0.5 * st.s ** 2 * D * sig2m / st.sigma2)
             a_eff = np.maximum(a_eff, np.finfo(float).tiny)
-        est, mode = _estep(cfg_loop, Xr, yh, st, a_eff, vol, nys_p, rng)
+        est, mode = _estep(cfg_loop, Xr, yh, st, a_eff, vol, nys_p, rng, nrm, nbrs)
         tm = time.perf_counter()
         tim["estep"] += tm - te
         nu, PX = est.nu, est.PX

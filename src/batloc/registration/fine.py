@@ -25,9 +25,14 @@ log = logging.getLogger(__name__)
 __all__ = ["FineConfig", "FineResult", "fine_register", "DEFAULT_FINE_BCPD"]
 
 #: BCPD settings of the fine stage (mm data; lengths in the config are normalised units).
+#: Tuned on the digital twin (bench/bench_fine.py): joint normalisation by the scan's spread,
+#: rigid global part (s = 1: the coarse stage fixed the scale), a stiff smooth prior
+#: (beta = 16 normalised units, i.e. wider than the module), Nystrom for G and for P while
+#: sigma is large, then the KD-tree; normal agreement in the matching.
 DEFAULT_FINE_BCPD = BCPDConfig(
-    omega=0.05, lmbd=50.0, beta=2.0, gamma=10.0, tol=1e-4, max_iter=200, min_iter=30,
-    normalize="x", transform="rigid", kdtree=True, kdtree_sigma=0.1, kdtree_k=24,
+    omega=0.05, lmbd=50.0, beta=16.0, gamma=10.0, tol=1e-5, max_iter=300, min_iter=30,
+    normalize="x", transform="rigid", nystrom_g=150, nystrom_p=100, kdtree=True,
+    kdtree_sigma=0.3, kdtree_k=24, normal_tau=0.1,
 )
 
 
@@ -42,9 +47,11 @@ class FineConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    n_points: int = Field(1500, ge=10)
+    n_points: int = Field(5000, ge=10)
     voxel_mm: float = Field(4.0, ge=0.0)
     coverage_radius_mm: float = Field(2.0, gt=0.0)
+    use_normals: bool = Field(True, description="weigh normal agreement in the matching")
+    normal_k: int = Field(16, ge=3, description="neighbours for normals estimated by PCA")
     seed: int = 0
     bcpd: BCPDConfig = DEFAULT_FINE_BCPD
 
@@ -80,6 +87,29 @@ class FineResult:
     timings: dict = field(default_factory=dict)
 
 
+def _pca_normals(sub: np.ndarray, cloud: np.ndarray, tree: cKDTree | None, k: int) -> np.ndarray:
+    """Unit normals (n, 3) of the points ``sub`` from the PCA of their ``k`` nearest neighbours
+    in ``cloud`` (sign arbitrary)."""
+    if tree is None:
+        tree = cKDTree(cloud)
+    k = min(k, len(cloud))
+    _, idx = tree.query(sub, k=k)
+    nb = cloud[idx] - cloud[idx].mean(axis=1, keepdims=True)
+    C = np.einsum("nki,nkj->nij", nb, nb)
+    _, vec = np.linalg.eigh(C)
+    return vec[:, :, 0]
+
+
+def _normals_for(idx: np.ndarray, pts: np.ndarray, normals, k: int, tree: cKDTree | None = None
+                 ) -> np.ndarray:
+    if normals is not None:
+        n = np.asarray(normals, dtype=float)
+        if n.shape == pts.shape and np.all(np.isfinite(n[idx])):
+            return n[idx]
+        log.warning("fine: normals of shape %s do not fit the points %s; estimating them", n.shape, pts.shape)
+    return _pca_normals(pts[idx], pts, tree, k)
+
+
 def _points(a, name: str) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     if a.ndim != 2 or a.shape[1] != 3 or len(a) == 0:
@@ -103,7 +133,8 @@ def fine_register(reference, scan, query, config: FineConfig | None = None, *,
         Support points in the camera frame after the coarse pose, mm.
     config : FineConfig, optional
     reference_normals, scan_normals : array_like (M, 3) / (N, 3), optional
-        Accepted for the interface; not used by the current method.
+        Surface normals (sign free); with ``config.use_normals`` the missing ones are estimated
+        by PCA over ``normal_k`` neighbours, at the downsampled points only.
 
     Returns
     -------
@@ -118,14 +149,19 @@ def fine_register(reference, scan, query, config: FineConfig | None = None, *,
     iy = downsample_indices(ref, cfg.n_points, cfg.voxel_mm, rng)
     ix = downsample_indices(scn, cfg.n_points, cfg.voxel_mm, rng)
     t1 = time.perf_counter()
-    res = bcpd(scn[ix], ref[iy], cfg.bcpd, query=qry)
+    nx = ny = None
+    scan_tree = cKDTree(scn)
+    if cfg.use_normals:
+        ny = _normals_for(iy, ref, reference_normals, cfg.normal_k)
+        nx = _normals_for(ix, scn, scan_normals, cfg.normal_k, scan_tree)
+    t1b = time.perf_counter()
+    res = bcpd(scn[ix], ref[iy], cfg.bcpd, query=qry, normals_x=nx, normals_y=ny)
     t2 = time.perf_counter()
-    tree = cKDTree(scn)
-    dist, _ = tree.query(res.y, k=1, workers=-1)
+    dist, _ = scan_tree.query(res.y, k=1)
     residual = float(np.median(dist))
     coverage = float(np.mean(dist <= cfg.coverage_radius_mm))
     t3 = time.perf_counter()
-    tim = {"downsample": t1 - t0, "bcpd": t2 - t1, "quality": t3 - t2, "total": t3 - t0}
+    tim = {"downsample": t1 - t0, "normals": t1b - t1, "bcpd": t2 - t1b, "quality": t3 - t2, "total": t3 - t0}
     tim.update({f"bcpd_{k}": v for k, v in res.timings.items()})
     log.info("fine: %d loops, residual %.3f mm, coverage %.3f, %.2f s", res.n_iter, residual,
              coverage, tim["total"])
