@@ -62,6 +62,36 @@ def noisy_poses(poses, rng, sigma_mm, sigma_deg):
     return out
 
 
+#: Robot flange pose errors (σ per axis: mm, degrees) of the noise study.
+NOISE_LEVELS = ((0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.5, 0.05))
+
+
+def plot_noise(rows_noise, path: Path) -> None:
+    """PNG: median camera_to_robot error vs robot pose noise, closed forms and refinements."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    levels = sorted({r[1] for r in rows_noise})
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for name, style in (("park", "o--"), ("tsai", "s--"), ("daniilidis", "^--"), ("refined", "o-"),
+                        ("refined (corners)", "x-")):
+        for j, ax in enumerate(axes):
+            med_err = [np.median([r[3][name][j] for r in rows_noise if r[1] == lv]) for lv in levels]
+            ax.plot(levels, med_err, style, label=name)
+    axes[0].set_ylabel("rotation error (°)")
+    axes[1].set_ylabel("translation error (mm)")
+    for ax in axes:
+        ax.set_xlabel("flange pose noise σ (mm per axis; degrees = mm / 10)")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle("Eye-to-hand camera_to_robot error vs robot pose errors (median over twin seeds)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=5)
@@ -113,7 +143,7 @@ def main(argv=None) -> int:
                         rows_n.append([seed, len(idx), axis_err(r.axis_camera, O2C),
                                        translation_error(r.object_to_camera, O2C)])
                 rng = np.random.default_rng(seed)
-                for smm, sdeg in ((0.05, 0.005), (0.2, 0.02)):
+                for smm, sdeg in NOISE_LEVELS:
                     noisy = noisy_poses(poses, rng, smm, sdeg)
                     r = fit_hand_eye(d_he, noisy, hes.board)
                     rc = fit_hand_eye(d_he, noisy, hes.board, config=HandEyeConfig(refine_on="corners"))
@@ -172,7 +202,8 @@ def main(argv=None) -> int:
     nrows = [[int(n), float(np.median(N[N[:, 1] == n, 2])), float(N[N[:, 1] == n, 2].max()),
               float(np.median(N[N[:, 1] == n, 3]))] for n in sorted(set(N[:, 1]))]
     md.append(md_table(["captures", "axis err median (°)", "axis err max (°)", "trans err median (mm)"], nrows))
-    md.append("\n## Eye-to-hand with noisy robot poses (lift = plane; max over seeds of rot err ° / trans err mm)\n")
+    md.append("\n## Eye-to-hand with noisy robot poses (lift = plane; max over seeds of rot err ° / trans err mm; "
+              "one noise draw per seed and level)\n")
     nt = []
     for smm, sdeg in sorted({(r[1], r[2]) for r in rows_noise}):
         sel = [r for r in rows_noise if r[1] == smm and r[2] == sdeg]
@@ -185,6 +216,9 @@ def main(argv=None) -> int:
               "absolute accuracy would. The corner refinement treats the poses as exact and lets their "
               "errors leak into the camera pose; the default pose-weighted refinement does not.\n")
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    png = args.out.with_name(args.out.stem + "_robot_noise.png")
+    plot_noise(rows_noise, png)
+    md.append(f"\n![camera_to_robot error vs robot pose noise]({png.name})\n")
     args.out.write_text("".join(md))
     print(args.out)
     return 0

@@ -97,6 +97,10 @@ def test_bad_angles(scene):
         fit_turntable(dets[:2], angles[:2], board)
     with pytest.raises(InputError, match="repeats a table angle"):
         fit_turntable(dets[:3], [0.0, 360.0, 60.0], board)
+    from batloc.calibration.turntable import _initial_axis
+
+    with pytest.raises(InputError, match="half turns alone"):  # (after the consistency check)
+        _initial_axis(dets[:3], np.array([0.0, 180.0, 1.0]), None)
     with pytest.raises(InputError, match="span only"):
         fit_turntable(dets[:3], [0.0, 5.0, 10.0], board)
     with pytest.raises(InputError, match="3 detections but 4 angles"):

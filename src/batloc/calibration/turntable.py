@@ -169,7 +169,7 @@ def _check_consistency(dets, angles, cfg: TurntableConfig, where: Path | None):
                          "moved on the table)")
 
 
-def _initial_axis(dets, angles) -> tuple[np.ndarray, np.ndarray]:
+def _initial_axis(dets, angles, where: Path | None) -> tuple[np.ndarray, np.ndarray]:
     """Axis direction (3,) from the relative rotations and a point on it (3,) (camera frame)."""
     num = np.zeros(3)
     den = 0.0
@@ -186,6 +186,9 @@ def _initial_axis(dets, angles) -> tuple[np.ndarray, np.ndarray]:
             den += d * d
             A.append(np.eye(3) - T[:3, :3])
             b.append(T[:3, 3])
+    if den == 0.0 or not np.linalg.norm(num) > 0:
+        raise InputError(where, "no two table angles differ by between 3° and 175°; the axis cannot "
+                         "be found from half turns alone: add captures at intermediate angles")
     a = num / np.linalg.norm(num)
     c, *_ = np.linalg.lstsq(np.vstack(A), np.concatenate(b), rcond=None)
     # lstsq's minimum-norm solution is the axis point closest to the camera centre
@@ -282,7 +285,7 @@ def fit_turntable(detections: list[BoardDetection], angles_deg, board: Board, *,
     _check_angles(angles, cfg, where)
     dets = _resolve_orientation(list(detections), angles, board, cfg)
     _check_consistency(dets, angles, cfg, where)
-    a0, c0 = _initial_axis(dets, angles)
+    a0, c0 = _initial_axis(dets, angles, where)
     if a0 @ _up(dets) <= 0:  # cannot happen after the consistency check; kept as a guard
         raise InputError(where, "the table axis points down from the board: negate angles_deg")
     a, c, B0, rms, per, axis_std, n_corners = _joint_fit(dets, angles, board, a0, c0, cfg)
