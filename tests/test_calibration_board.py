@@ -126,3 +126,23 @@ def test_fit_pinhole_recovers_intrinsics():
     # a camera pose helper sanity check: look_at gives a rigid transform looking along +z
     C2W = look_at([0, 0, 0], [0, 0, 5], up=(0, -1, 0))
     np.testing.assert_allclose(C2W[:3, 2], [0, 0, 1])
+
+
+def test_no_returns_on_black_squares():
+    """Structured light often gets no return from the black squares: the plane lift still
+    finds every corner from the white squares around it; the bilinear lift loses them."""
+    rng = np.random.default_rng(8)
+    T = _facing_pose(20.0, tilt_deg=35.0)
+    xyz, rgb = render_capture(BOARD, T, rng)
+    xyz = xyz.copy()
+    xyz[rgb[..., 0] < 90] = np.nan
+    det = detect_board(xyz, rgb, BOARD)
+    assert det.n_inliers == 54
+    assert rotation_error_deg(det.board_to_camera, T) < 0.05
+    assert translation_error(det.board_to_camera, T) < 0.1
+    try:
+        bil = detect_board(xyz, rgb, BOARD, config=BoardConfig(lift="bilinear"))
+    except InputError as e:  # too few corners left
+        assert "consistent 3D points" in str(e)
+    else:
+        assert bil.n_inliers < 45
