@@ -253,7 +253,7 @@ def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board
     method : {"all", "tsai", "park", "horaud", "andreff", "daniilidis"}
         Closed-form seed; ``"all"`` runs every method and seeds from the lowest residual.
     refine : bool
-        Run the non-linear refinement of the corner residuals.
+        Run the non-linear refinement (``config.refine_on`` says of what).
     config : HandEyeConfig, optional
     folder : str or Path, optional
         Named in errors.
@@ -265,6 +265,8 @@ def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board
     RejectedError
         Implausible residual (overall RMS, a pose's RMS, or a pose's rotation residual).
     """
+    import cv2
+
     cfg = config or HandEyeConfig()
     where = None if folder is None else Path(folder)
     m = method.lower()
@@ -282,14 +284,8 @@ def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board
     for name in (HAND_EYE_METHODS if m == "all" else (m,)):
         try:
             X = _closed_form(name, dets, poses)
-        except (ValueError, np.linalg.LinAlgError) as e:
+        except (ValueError, np.linalg.LinAlgError, cv2.error) as e:
             log.warning("hand-eye %s failed: %s", name, e)
-            per_method[name] = (np.full((4, 4), np.nan), np.full(len(dets), np.nan))
-            continue
-        except Exception as e:  # cv2.error is not a subclass of anything more specific
-            if type(e).__name__ != "error":
-                raise
-            log.warning("hand-eye %s failed in OpenCV: %s", name, e)
             per_method[name] = (np.full((4, 4), np.nan), np.full(len(dets), np.nan))
             continue
         per, _, _ = _per_pose(X, _board_to_flange(X, dets, poses), poses, dets, Q, kk, ii, meas)
