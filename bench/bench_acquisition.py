@@ -54,6 +54,7 @@ def accuracy(case, cloud: Cloud) -> dict:
     d_cov, _ = cKDTree(P).query(case.scan.points[~np.concatenate([f[m] for f, m in zip(case.view_flying,
                                                                                            case.view_is_module)])])
     return {"points": len(P), "surf_mean": float(d_surf.mean()), "surf_p95": float(np.percentile(d_surf, 95)),
+            "off1": int((d_surf > 1.0).sum()),
             "merge_mean": float(d_merge.mean()), "background": int((~is_mod[i]).sum()),
             "flying": int(flying[i].sum()), "coverage2": float(np.mean(d_cov < 2.0)),
             "normal_deg": float(np.degrees(np.arccos(np.clip(np.median(cos), -1, 1))))}
@@ -119,22 +120,6 @@ def open3d_baseline(case, cfg: PreprocessConfig, reps: int) -> tuple[dict, Cloud
     return {"preprocessing": float(t[0]), "merging": float(t[1]), "total": float(t.sum())}, out
 
 
-def raycast_visible(V, F, P, N_out, eyes, max_incidence_deg=85.0):
-    import open3d as o3d
-
-    scene = _scene(V, F)
-    vis = np.zeros(len(P), bool)
-    for e in eyes:
-        d = P - e
-        dist = np.linalg.norm(d, axis=1)
-        u = d / dist[:, None]
-        rays = np.hstack([np.broadcast_to(e, P.shape), u]).astype(np.float32)
-        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        facing = np.einsum("ij,ij->i", N_out, -u) > np.cos(np.deg2rad(max_incidence_deg))
-        vis |= (np.abs(t - dist) < 0.05) & facing
-    return vis
-
-
 def reference_rows(case) -> tuple[list, list]:
     V, F = case.reference_mesh
     r2o, T_oc = case.reference_to_object, case.object_to_camera
@@ -148,7 +133,10 @@ def reference_rows(case) -> tuple[list, list]:
         P, N = sample_mesh(V, F, base)
         t_sample = time.perf_counter() - t0
         N = N * (sign or 1)
-        truth = raycast_visible(V, F, P, N, twin_eyes)
+        # truth: exact ray casting from the twin's own cameras (tests/test_reference.py checks this
+        # ray caster against an independent one)
+        truth, _, _ = visible_mask(P, N, np.array(twin_eyes), ReferenceConfig(visibility="raycast"),
+                                   outward=True, mesh=(V, F))
         variants = [("hpr", 100.0), ("hpr", 1000.0), ("hpr", 10000.0), ("raycast", 0.0)]
         if spacing != 2.0:
             variants = [("hpr", base.hpr_radius_factor), ("raycast", 0.0)]
@@ -174,18 +162,26 @@ def reference_rows(case) -> tuple[list, list]:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--kinds", nargs="+", default=["prismatic", "pouch"], help="module kind per seed (cycled)")
+    ap.add_argument("--dense-stride", type=int, default=2, help="an extra, denser case (0: none) where the "
+                    "1 mm voxel really thins the views, for the filter-order comparison")
     ap.add_argument("--reps", type=int, default=5)
     args = ap.parse_args(argv)
     header = machine_header()
     la0 = os.getloadavg()
     sim_cfg = SimConfig(calibration_captures=False)
-    cases = [simulate_case(s, None, sim_cfg) for s in args.seeds]
+    cases = [simulate_case(s, None, sim_cfg, kind=args.kinds[i % len(args.kinds)]) for i, s in enumerate(args.seeds)]
+    if args.dense_stride:
+        cases.append(simulate_case(args.seeds[0], None, SimConfig(calibration_captures=False,
+                                                                  stride=args.dense_stride),
+                                   kind=args.kinds[0]))
     fast = PreprocessConfig()
     slow = PreprocessConfig(order="filter_first")
     time_rows, acc_rows, count_rows, ratio_rows = [], [], [], []
     for case in cases:
         raw = [len(c) for _, c in case.views]
-        label = f"seed {case.seed} ({case.module.kind}, {np.mean(raw) / 1e3:.0f}k raw/view)"
+        label = (f"seed {case.seed} ({case.module.kind}, stride {case.config.stride}, "
+                 f"{np.mean(raw) / 1e3:.0f}k raw/view)")
         res_o3d_t, o3d_cloud = open3d_baseline(case, fast, args.reps)
         for name, cfg in (("ours, downsample first", fast), ("ours, filter first", slow)):
             med, n, res = run_merge(case, cfg, args.reps)
@@ -193,15 +189,15 @@ def main(argv=None):
                               med["preprocessing"], med["transform"] + med["homogenise"], med["dbscan"],
                               med["merging"], med["total"], med["latency"], med["cpu"]])
             a = accuracy(case, res.cloud)
-            acc_rows.append([label, name, a["points"], a["surf_mean"], a["surf_p95"], a["merge_mean"],
+            acc_rows.append([label, name, a["points"], a["surf_mean"], a["surf_p95"], a["off1"], a["merge_mean"],
                              a["background"], a["flying"], a["coverage2"], a["normal_deg"]])
             if name.endswith("downsample first"):
                 count_rows.append([label, n["raw"], n["cropped"], n["downsampled"], n["inliers"], n["merged"],
                                    n["homogenised"], n["module"], res.n_clusters])
                 ours_total = med["total"]
         a = accuracy(case, o3d_cloud)
-        acc_rows.append([label, "Open3D filters", a["points"], a["surf_mean"], a["surf_p95"], a["merge_mean"],
-                         a["background"], a["flying"], a["coverage2"], a["normal_deg"]])
+        acc_rows.append([label, "Open3D filters", a["points"], a["surf_mean"], a["surf_p95"], a["off1"],
+                         a["merge_mean"], a["background"], a["flying"], a["coverage2"], a["normal_deg"]])
         time_rows.append([label, "Open3D filters", "", "", "", res_o3d_t["preprocessing"], "", "",
                           res_o3d_t["merging"], res_o3d_t["total"], "", ""])
         ratio_rows.append([label, res_o3d_t["total"] / ours_total])
@@ -212,7 +208,8 @@ def main(argv=None):
           f"- load average at the end: {la1[0]:.2f} / {la1[1]:.2f} / {la1[2]:.2f}\n",
           f"- command: `.venv/bin/python bench/bench_acquisition.py --seeds {' '.join(map(str, args.seeds))} "
           f"--reps {args.reps}`\n",
-          f"- twin: `simulate_case(seed, SimConfig(calibration_captures=False))`: stride {sim_cfg.stride}, "
+          f"- twin: `simulate_case(seed, SimConfig(calibration_captures=False), kind=...)`: stride {sim_cfg.stride} "
+          f"(plus one case at stride {args.dense_stride} where the voxel thins the views), "
           f"{sim_cfg.n_views} views, depth noise {sigma} mm (growing at oblique incidence), "
           f"{sim_cfg.flying_pixel_fraction:.0%} flying pixels\n",
           "- config: `PreprocessConfig()` defaults (voxel 1 mm, SOR k=10 / 2 sigma, merge voxel 1 mm, "
@@ -224,15 +221,19 @@ def main(argv=None):
           "CPU time of the whole merge (both cores).\n\n",
           md_table(["case", "pipeline", "crop", "voxel", "SOR+normals", "preprocessing", "transform+homogenise",
                     "DBSCAN", "merging", "total", "latency", "cpu"], time_rows),
+          "\nFilter order: `downsample first` = crop, 1 mm voxel, then SOR + normals on the voxel centroids; "
+          "`filter first` = crop, SOR + normals on every cropped return, then the voxel (normals averaged). At "
+          "stride 3 the returns are ~1.2 mm apart, so the 1 mm voxel barely thins them and both orders cost "
+          "the same; the denser case shows the gain, and the accuracy table shows the two orders agree.\n"
           "\nOpen3D baseline / ours (total time, same run): " +
           ", ".join(f"{r[0]}: {r[1]:.2f}x" for r in ratio_rows) + "\n",
           "\n## Accuracy against the twin's truth\n",
-          "`surface` = distance to the true deformed surface; `vs true merge` = mean nearest distance to the "
+          "`surface` = distance (mm) to the true deformed surface; `> 1 mm off` = points farther than 1 mm from it; `vs true merge` = mean nearest distance to the "
           "twin's merged module returns (noisy; the issue's measure); `background` / `flying` = result points "
           "whose nearest raw return is table/clamp or a flying pixel; `coverage` = share of the true merge "
           "(flying pixels excluded) within 2 mm of the result; `normal` = median angle to the true normal.\n\n",
-          md_table(["case", "pipeline", "points", "surface mean", "surface p95", "vs true merge", "background",
-                    "flying", "coverage", "normal (deg)"], acc_rows),
+          md_table(["case", "pipeline", "points", "surface mean", "surface p95", "> 1 mm off", "vs true merge",
+                    "background", "flying", "coverage", "normal (deg)"], acc_rows),
           "\n## Points per stage (ours, downsample first; summed over views)\n\n",
           md_table(["case", "raw", "cropped", "voxel", "SOR inliers", "merged", "homogenised", "module",
                     "clusters"], count_rows),

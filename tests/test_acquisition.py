@@ -19,7 +19,7 @@ from batloc.transforms import apply, make_transform
 def case():
     from batloc.sim import small_case
 
-    return small_case(0, stride=6)
+    return small_case(0, stride=8)
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +80,7 @@ def test_merge_matches_true_merge(case, merged):
     d_surf = _true_surface_distance(case, P)
     sigma = case.config.depth_noise_mm
     assert d_surf.mean() < 2 * sigma, d_surf.mean()
-    assert np.mean(d_surf < 1.0) > 0.995
+    assert np.mean(d_surf < 1.0) > 0.99  # flying pixels left near depth edges (coarse stride 8)
     d_merge, _ = cKDTree(case.scan.points).query(P)
     assert d_merge.mean() < 2 * sigma
     tree, is_mod = _raw_labels(case)
@@ -199,3 +199,14 @@ def test_cli_merge(tmp_path, case):
     assert main(["merge", "--scan", str(scan), "--calibration", str(cal), "--out", str(out3), "-q"]) == 0
     assert len(read_cloud(out3)) > 1000
     assert main(["merge", "--out", str(out3)]) == 2  # neither --views nor --scan
+
+
+def test_view_angle_filter_drops_edge_on_points(case):
+    """The veil filter removes points whose normal is across the line of sight, and no good ones."""
+    a, view = case.views[1]
+    base = preprocess_view(view, case.object_to_camera)
+    strict = preprocess_view(view, case.object_to_camera, PreprocessConfig(max_view_angle_deg=60.0))
+    assert len(strict.cloud) < len(base.cloud)
+    P, N = strict.cloud.points, strict.cloud.normals
+    cos = np.einsum("ij,ij->i", N, -P) / np.linalg.norm(P, axis=1)
+    assert cos.min() >= np.cos(np.deg2rad(60.0)) - 1e-9

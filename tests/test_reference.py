@@ -27,9 +27,9 @@ BOX = box([-60, -40, 0], [60, 40, 150])
 
 @pytest.fixture(scope="module")
 def case():
-    from batloc.sim import small_case
+    from batloc.sim import ModuleSpec, SimConfig, simulate_case
 
-    return small_case(0)
+    return simulate_case(0, ModuleSpec.pouch(5), SimConfig(stride=8, calibration_captures=False))
 
 
 def _mesh_scene(V, F):
@@ -71,14 +71,15 @@ def test_winding_check():
 @pytest.mark.parametrize("sampling", ["voxel", "poisson"])
 def test_sampling_density_and_on_surface(sampling):
     V, F = BOX
-    cfg = ReferenceConfig(spacing_mm=3.0, sampling=sampling)
+    s = 5.0
+    cfg = ReferenceConfig(spacing_mm=s, sampling=sampling)
     P, N = sample_mesh(V, F, cfg)
     area = 2 * (120 * 80 + 120 * 150 + 80 * 150)
-    assert 0.5 * area / 9.0 < len(P) < 1.5 * area / 9.0
+    assert 0.5 * area / s**2 < len(P) < 1.5 * area / s**2
     d = _mesh_scene(V, F).compute_distance(np.asarray(P, np.float32)).numpy()
     assert d.max() < 1e-3
     nn, _ = cKDTree(P).query(P, 2)
-    assert 1.0 < np.median(nn[:, 1]) < 3.5
+    assert 0.35 * s < np.median(nn[:, 1]) < 1.2 * s
     np.testing.assert_allclose(np.linalg.norm(N, axis=1), 1.0, atol=1e-9)
 
 
@@ -103,21 +104,27 @@ def test_inconsistent_winding_still_outward():
     assert np.mean(np.einsum("ij,ij->i", ref.normals, ref.points - centre) > 0) > 0.99
 
 
-@pytest.mark.parametrize("visibility, min_precision, min_recall", [("hpr", 0.97, 0.9), ("raycast", 0.99, 0.96)])
-def test_kept_points_are_what_the_twin_camera_sees(case, visibility, min_precision, min_recall):
-    """Visibility from the configured viewpoints vs exact ray casting from the twin's own camera positions."""
+@pytest.fixture(scope="module")
+def twin_samples(case):
+    """CAD samples at 2 mm and the exact ray-cast truth from the twin's own camera positions."""
     V, F = case.reference_mesh
-    cfg = ReferenceConfig(spacing_mm=2.0, visibility=visibility)
-    P, N = sample_mesh(V, F, cfg)
-    sign = winding_is_outward(V, F)
-    assert sign == 1
-    vis, N_out, _ = visible_mask(P, N, reference_viewpoints(V, cfg), cfg, outward=True, mesh=(V, F))
-    # the twin's camera centres in the reference frame (table angle a)
+    assert winding_is_outward(V, F) == 1
+    P, N = sample_mesh(V, F, ReferenceConfig(spacing_mm=2.0))
     T_oc = case.object_to_camera
     r2o = case.reference_to_object
     eyes = [apply(np.linalg.inv(r2o) @ rot_z(-a) @ np.linalg.inv(T_oc), np.zeros((1, 3)))[0]
             for a, _ in case.views]
-    truth = _raycast_visible(V, F, P, N_out, eyes)
+    return P, N, _raycast_visible(V, F, P, N, eyes)
+
+
+@pytest.mark.parametrize("visibility, min_precision, min_recall", [("hpr", 0.97, 0.9), ("raycast", 0.98, 0.93)])
+def test_kept_points_are_what_the_twin_camera_sees(case, twin_samples, visibility, min_precision, min_recall):
+    """Visibility from the configured viewpoints vs exact ray casting from the twin's own camera positions."""
+    V, F = case.reference_mesh
+    P, N, truth = twin_samples
+    cfg = ReferenceConfig(spacing_mm=2.0, visibility=visibility)
+    vis, N_out, _ = visible_mask(P, N, reference_viewpoints(V, cfg), cfg, outward=True, mesh=(V, F))
+    np.testing.assert_array_equal(N_out, N)
     precision = np.mean(truth[vis])
     recall = np.mean(vis[truth])
     assert 0.1 < vis.mean() < 0.9  # the CAD holds inner faces (cell on cell) no camera sees

@@ -35,6 +35,9 @@ class PreprocessConfig(BaseModel):
     sor_neighbors: int = Field(10, ge=2, le=64, description="k of the k-NN mean distance")
     sor_std_ratio: float = Field(2.0, gt=0, description="remove points whose k-NN mean distance exceeds "
                                  "mean + sor_std_ratio * std")
+    max_view_angle_deg: float = Field(
+        90.0, gt=0, le=90, description="remove points whose normal is more than this from the line of sight "
+        "(flying-pixel veils at depth edges); 90 disables")
     neighbor_cell_factor: float = Field(2.5, gt=0, description="neighbour search cell = factor x voxel_mm")
     # merging
     merge_voxel_mm: float = Field(1.0, gt=0, description="voxel size that homogenises the merged density")

@@ -107,7 +107,10 @@ class Merger:
         if self._finished:
             raise RuntimeError("Merger.finish() was already called; start a new Merger")
         self._t_last_arrival = time.perf_counter()
-        v = preprocess_view(cloud, self._T_oc, self._cfg)
+        try:
+            v = preprocess_view(cloud, self._T_oc, self._cfg)
+        except InputError as e:
+            raise InputError(e.path, f"view at table angle {float(angle_deg):g} deg: {e.problem}") from None
         t0 = time.perf_counter()
         # p_cam0 = T_oc @ Rz(-angle) @ T_co @ p_cam
         T = self._T_oc @ rot_z(-float(angle_deg)) @ self._T_co

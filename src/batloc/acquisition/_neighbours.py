@@ -11,6 +11,8 @@ Private to :mod:`batloc.acquisition`.
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from numba import njit, prange
 
@@ -179,8 +181,10 @@ def knn_stats(points: np.ndarray, k: int, cell_mm: float) -> tuple[np.ndarray, n
     ukeys, starts = np.unique(ks, return_index=True)
     ucells = cells[order[starts]]
     starts = np.append(starts, n).astype(np.int64)
-    md_s, nr_s = _knn_kernel(np.ascontiguousarray(P[order]), ukeys, starts, ucells, dims.astype(np.int64),
-                             int(k), float(cell_mm))
+    with warnings.catch_warnings():  # numba says once that this machine's TBB is too old (it uses OpenMP)
+        warnings.filterwarnings("ignore", message=".*TBB.*")
+        md_s, nr_s = _knn_kernel(np.ascontiguousarray(P[order]), ukeys, starts, ucells, dims.astype(np.int64),
+                                 int(k), float(cell_mm))
     mean_dist = np.empty(n)
     normals = np.empty((n, 3))
     mean_dist[order] = md_s

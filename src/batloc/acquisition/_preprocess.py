@@ -121,11 +121,16 @@ def _outliers_and_normals(P: np.ndarray, cfg: PreprocessConfig, origin: np.ndarr
     mu, sd = float(mean_d.mean()), float(mean_d.std())
     keep = mean_d <= mu + cfg.sor_std_ratio * sd
     to_cam = origin - P
-    flip = np.einsum("ij,ij->i", N, to_cam) < 0
-    N[flip] *= -1.0
+    dot = np.einsum("ij,ij->i", N, to_cam)
+    N[dot < 0] *= -1.0
     bad = ~np.any(N != 0, axis=1)  # fewer than 2 neighbours: face the camera
     if bad.any():
         N[bad] = to_cam[bad] / np.linalg.norm(to_cam[bad], axis=1, keepdims=True)
+    if cfg.max_view_angle_deg < 90.0:
+        # veil / flying pixels: a "surface" seen edge-on (its normal across the line of sight) is the
+        # mixed-pixel streak along the rays at a depth edge; a real surface there gives no return
+        cos = np.abs(dot) / np.linalg.norm(to_cam, axis=1)
+        keep &= cos >= np.cos(np.deg2rad(cfg.max_view_angle_deg))
     return keep, N, spacing
 
 
