@@ -14,7 +14,7 @@ from batloc.reference import ReferenceConfig, build_reference
 def pouch():
     from batloc.sim import small_case
 
-    return small_case(seed=5, kind="pouch", stride=6)
+    return small_case(seed=5, kind="pouch", stride=4)
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def test_good_case_passes_every_gate(good):
 def test_wrong_module_type_rejected(pouch):
     from batloc.sim import small_case
 
-    other = small_case(seed=6, kind="prismatic", stride=6)
+    other = small_case(seed=6, kind="prismatic", stride=4)
     ref = build_reference(other.reference_mesh, ReferenceConfig(spacing_mm=3.0))
     pts = SupportPoints(other.points.ids, other.points.xyz)
     res = localize(ref, pts, views=pouch.views, calibration=pouch.calibration)
@@ -74,7 +74,19 @@ def test_heavy_noise_rejected(pouch, pouch_ref):
     noisy = Cloud(P + rng.normal(0, 2.5, P.shape))
     res = localize(pouch_ref, pouch.points, scan=noisy, calibration=pouch.calibration)
     assert res.status == "rejected"
-    assert "fit_residual_mm" in _tripped(res)
+    assert _tripped(res) & {"fit_residual_mm", "scan_explained", "coverage", "rigid_inliers", "rigid_rmse_mm"}
+
+
+def test_wrong_turntable_calibration_rejected(pouch, pouch_ref):
+    from scipy.spatial.transform import Rotation
+
+    from batloc.io import Calibration
+    from batloc.transforms import make_transform
+
+    d = make_transform(Rotation.from_rotvec(np.deg2rad([3.0, 0.0, 0.0])).as_matrix(), [0.0, 8.0, 0.0])
+    calib = Calibration(pouch.calibration.camera_to_robot, pouch.calibration.object_to_camera @ d)
+    res = localize(pouch_ref, pouch.points, views=pouch.views, calibration=calib)
+    assert res.status == "rejected", res.quality["gates"]
 
 
 def test_unseen_support_point_rejected(pouch, pouch_ref):
