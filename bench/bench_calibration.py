@@ -34,6 +34,13 @@ def axis_err(a, O2C) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ O2C[:3, 2], -1, 1))))
 
 
+def point_err(X, C2R, dets) -> float:
+    """Distance (mm) between the estimated and true robot-frame positions of the centre of the
+    captured working volume (the mean board origin in the camera frame)."""
+    p = np.mean([d.board_to_camera[:3, 3] for d in dets], axis=0)
+    return float(np.linalg.norm(X[:3, :3] @ p + X[:3, 3] - C2R[:3, :3] @ p - C2R[:3, 3]))
+
+
 def med(xs) -> float:
     return float(statistics.median(xs))
 
@@ -130,7 +137,8 @@ def main(argv=None) -> int:
             hc = fit_hand_eye(d_he, poses, hes.board, config=HandEyeConfig(board=bcfg, refine_on="corners"))
             errs["refined (corners)"] = (rotation_error_deg(hc.camera_to_robot, C2R),
                                          translation_error(hc.camera_to_robot, C2R))
-            rows_he[lift].append((seed, errs, he.rms_mm, float(he.residual_rot_deg.max()), he.method))
+            rows_he[lift].append((seed, errs, he.rms_mm, float(he.residual_rot_deg.max()), he.method,
+                                  point_err(he.camera_to_robot, C2R, d_he), he.point_std_mm))
             rows_time[lift].append([med(t_dtt), med(t_dhe), t_tt, t_he,
                                     sum(t_dtt) / len(t_dtt) * 8 + t_tt, sum(t_dhe) / len(t_dhe) * 14 + t_he,
                                     (miss_tt + miss_he) / max(1, len(tts.captures) + len(hes.captures)
@@ -151,7 +159,8 @@ def main(argv=None) -> int:
                     e["refined"] = (rotation_error_deg(r.camera_to_robot, C2R), translation_error(r.camera_to_robot, C2R))
                     e["refined (corners)"] = (rotation_error_deg(rc.camera_to_robot, C2R),
                                               translation_error(rc.camera_to_robot, C2R))
-                    rows_noise.append((seed, smm, sdeg, e, r.rms_mm))
+                    rows_noise.append((seed, smm, sdeg, e, r.rms_mm, point_err(r.camera_to_robot, C2R, d_he),
+                                       r.point_std_mm))
         print(f"seed {seed} done", file=sys.stderr)
 
     md = ["# Calibration: turntable axis and eye-to-hand on the digital twin\n", header,
@@ -172,16 +181,18 @@ def main(argv=None) -> int:
         md.append(f"\n## Eye-to-hand, lift = `{lift}` (rotation err ° / translation err mm)\n")
         names = list(HAND_EYE_METHODS) + ["refined", "refined (corners)"]
         table = []
-        for seed, errs, rms, rotmax, best in rows_he[lift]:
+        for seed, errs, rms, rotmax, best, perr, pstd in rows_he[lift]:
             table.append([seed] + [f"{errs[m][0]:.4f} / {errs[m][1]:.3f}" for m in names]
-                         + [rms, rotmax, best])
+                         + [rms, rotmax, best, perr, pstd])
         mx = [max(r[1][m][0] for r in rows_he[lift]) for m in names]
         mt = [max(r[1][m][1] for r in rows_he[lift]) for m in names]
-        table.append(["max"] + [f"{a:.4f} / {b:.3f}" for a, b in zip(mx, mt)] + ["", "", ""])
+        table.append(["max"] + [f"{a:.4f} / {b:.3f}" for a, b in zip(mx, mt)] + ["", "", "", "", ""])
         md.append("`refined` = the default refinement (per-pose rotation/translation discrepancies, each "
-                  "weighted by its RMS); `refined (corners)` = 3D corner residuals. Corner RMS and pose "
-                  "residual columns are the default's.\n\n")
-        md.append(md_table(["seed"] + names + ["corner RMS (mm)", "max pose rot residual (°)", "seed method"], table))
+                  "weighted by its RMS); `refined (corners)` = 3D corner residuals. Corner RMS, pose "
+                  "residual, point err (true error at the working volume's centre, robot frame) and point std "
+                  "(`HandEyeCalibration.point_std_mm`, from the fit's covariance) are the default's.\n\n")
+        md.append(md_table(["seed"] + names + ["corner RMS (mm)", "max pose rot residual (°)", "seed method",
+                                               "point err (mm)", "point std (mm)"], table))
     md.append("\n## Time per stage (median over seeds, s)\n")
     trow = []
     for lift in lifts:
@@ -209,9 +220,11 @@ def main(argv=None) -> int:
         sel = [r for r in rows_noise if r[1] == smm and r[2] == sdeg]
         names = list(HAND_EYE_METHODS) + ["refined", "refined (corners)"]
         nt.append([f"{smm} mm, {sdeg}°"] + [f"{max(r[3][m][0] for r in sel):.4f} / {max(r[3][m][1] for r in sel):.3f}"
-                                              for m in names] + [max(r[4] for r in sel)])
+                                              for m in names] + [max(r[4] for r in sel)]
+                  + [float(np.sqrt(np.mean([r[5] ** 2 for r in sel]))), float(np.mean([r[6] for r in sel]))])
     md.append(md_table(["flange pose noise (σ per axis)"] + list(HAND_EYE_METHODS)
-                       + ["refined", "refined (corners)", "corner RMS (mm)"], nt))
+                       + ["refined", "refined (corners)", "corner RMS (mm)", "point err RMS (mm)",
+                          "point std mean (mm)"], nt))
     md.append("\nThe flange poses get a random rigid error per pose (σ per axis as given), as a real robot's "
               "absolute accuracy would. The corner refinement treats the poses as exact and lets their "
               "errors leak into the camera pose; the default pose-weighted refinement does not.\n")

@@ -46,6 +46,7 @@ def test_hand_eye_accuracy_all_methods(scene):
     assert he.residual_mm.shape == he.residual_rot_deg.shape == (10,)
     assert he.rms_mm < 0.15 and he.residual_rot_deg.max() < 0.05
     assert he.n_used == 10 and he.n_corners == 540
+    assert 0 < he.point_std_mm < 0.1 and 0 < he.rot_std_deg < 0.02
 
 
 def test_refinement_with_robot_pose_errors(scene):
@@ -60,6 +61,7 @@ def test_refinement_with_robot_pose_errors(scene):
     park = he.per_method["park"][0]
     err = rotation_error_deg(he.camera_to_robot, C2R)
     assert err < 0.06 and translation_error(he.camera_to_robot, C2R) < 1.0
+    assert err < 4 * he.rot_std_deg  # the reported uncertainty covers the robot's errors
     assert err < 2.0 * rotation_error_deg(park, C2R)
     assert 2.0 * err < rotation_error_deg(corners.camera_to_robot, C2R)
 
@@ -68,6 +70,7 @@ def test_single_method_without_refinement(scene):
     board, caps, poses, C2R, B2F, dets = scene
     he = fit_hand_eye(dets, poses, board, method="Park", refine=False)
     assert he.method == "park" and not he.refined and list(he.per_method) == ["park"]
+    assert np.isnan(he.point_std_mm) and np.isnan(he.rot_std_deg)
     np.testing.assert_allclose(he.camera_to_robot, he.per_method["park"][0])
     assert rotation_error_deg(he.camera_to_robot, C2R) < 0.2
 

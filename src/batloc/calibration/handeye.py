@@ -65,6 +65,12 @@ class HandEyeCalibration:
         Poses used.
     n_corners : int
         Corners used in the final fit.
+    rot_std_deg : float
+        Standard deviation of the camera's rotation from the refinement's covariance (degrees;
+        NaN without refinement).
+    point_std_mm : float
+        Standard deviation of a point at the centre of the captured working volume mapped into
+        the robot frame by ``camera_to_robot`` (mm; NaN without refinement).
     files : tuple of Path
         The captures used.
     skipped : tuple of Path
@@ -81,6 +87,8 @@ class HandEyeCalibration:
     refined: bool
     n_used: int
     n_corners: int
+    rot_std_deg: float
+    point_std_mm: float
     files: tuple[Path, ...]
     skipped: tuple[Path, ...] = ()
 
@@ -89,6 +97,7 @@ class HandEyeCalibration:
         return {"n_poses": self.n_used, "skipped": [str(p) for p in self.skipped],
                 "n_corners": self.n_corners, "method": self.method,
                 "refined": self.refined, "rms_mm": round(self.rms_mm, 4),
+                "rot_std_deg": round(self.rot_std_deg, 5), "point_std_mm": round(self.point_std_mm, 4),
                 "residual_mm": [round(float(r), 4) for r in self.residual_mm],
                 "residual_rot_deg": [round(float(r), 4) for r in self.residual_rot_deg],
                 "per_method_rms_mm": {k: round(float(np.sqrt(np.nanmean(v[1] ** 2))), 4)
@@ -201,13 +210,31 @@ def _board_to_flange(X, dets, poses) -> np.ndarray:
     return mean_pose(np.stack([invert(F) @ X @ d.board_to_camera for d, F in zip(dets, poses)]))
 
 
-def _refine_corners(X0, Y0, poses, Q, kk, ii, meas, cfg: HandEyeConfig):
-    """Least squares over X and Y of the 3D corner residuals (camera frame, mm)."""
+def _uncertainty(sol, X_lin: np.ndarray, p_cam: np.ndarray) -> tuple[float, float]:
+    """Standard deviations from a least-squares fit over ``perturb(X_lin, p[:6])``: of X's
+    rotation (degrees) and of a camera-frame point ``p_cam`` mapped into the robot frame (mm)."""
+    J, r = sol.jac, sol.fun
+    dof = max(1, r.size - J.shape[1])
+    try:
+        cov = np.linalg.inv(J.T @ J) * float(r @ r) / dof
+    except np.linalg.LinAlgError:
+        return float("nan"), float("nan")
+    q = X_lin[:3, :3] @ p_cam
+    Jp = np.hstack([-np.array([[0, -q[2], q[1]], [q[2], 0, -q[0]], [-q[1], q[0], 0]]), np.eye(3)])
+    rot = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
+    return rot, float(np.sqrt(max(np.trace(Jp @ cov[:6, :6] @ Jp.T), 0.0)))
+
+
+def _refine_corners(X0, Y0, poses, Q, kk, ii, meas, cfg: HandEyeConfig, p_cam):
+    """Least squares over X and Y of the 3D corner residuals (camera frame, mm).
+
+    Returns X, Y and the uncertainty of :func:`_uncertainty` (optimistic: it takes the
+    corners as independent, which robot pose errors make them not)."""
     def residuals(p, kk, ii, meas):
         return (_predict(perturb(X0, p[:6]), perturb(Y0, p[6:]), poses, Q, kk, ii) - meas).ravel()
 
     sol, kk, ii, meas = fit_corners(residuals, 12, kk, ii, meas, cfg.board, "hand-eye")
-    return perturb(X0, sol.x[:6]), perturb(Y0, sol.x[6:])
+    return perturb(X0, sol.x[:6]), perturb(Y0, sol.x[6:]), _uncertainty(sol, X0, p_cam)
 
 
 def _pose_residuals(X, Y, B, poses, qc):
@@ -217,10 +244,12 @@ def _pose_residuals(X, Y, B, poses, qc):
     return matrix_to_rotvec(E[:, :3, :3]), np.einsum("kij,j->ki", E[:, :3, :3], qc) + E[:, :3, 3] - qc
 
 
-def _refine_poses(X0, Y0, B, poses, qc, rounds: int = 3):
+def _refine_poses(X0, Y0, B, poses, qc, p_cam, rounds: int = 3):
     """Least squares over X and Y of the per-pose rotation and translation discrepancies, each
     weighted by its own RMS (re-estimated each round): robot pose errors, which the corner
-    residuals cannot model, then do not leak from the translations into the rotation."""
+    residuals cannot model, then do not leak from the translations into the rotation.
+
+    Returns X, Y and the uncertainty of :func:`_uncertainty`."""
     from scipy.optimize import least_squares
 
     X, Y = X0, Y0
@@ -236,7 +265,7 @@ def _refine_poses(X0, Y0, B, poses, qc, rounds: int = 3):
 
         sol = least_squares(residuals, np.zeros(12), x_scale="jac", method="lm", xtol=1e-12, ftol=1e-12)
         X, Y = perturb(Xs, sol.x[:6]), perturb(Ys, sol.x[6:])
-    return X, Y
+    return X, Y, _uncertainty(sol, Xs, p_cam)
 
 
 def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board, *,
@@ -297,12 +326,15 @@ def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board
     best = min(scores, key=scores.get)
     X = per_method[best][0]
     Y = _board_to_flange(X, dets, poses)
+    cols, rows = board.inner_corners
+    qc = np.array([(cols - 1) / 2, (rows - 1) / 2, 0.0]) * board.square_mm
+    B = np.stack([d.board_to_camera for d in dets])
+    p_cam = (B[:, :3, :3] @ qc + B[:, :3, 3]).mean(axis=0)  # centre of the working volume
+    std = (float("nan"), float("nan"))
     if refine and cfg.refine_on == "corners":
-        X, Y = _refine_corners(X, Y, poses, Q, kk, ii, meas, cfg)
+        X, Y, std = _refine_corners(X, Y, poses, Q, kk, ii, meas, cfg, p_cam)
     elif refine:
-        cols, rows = board.inner_corners
-        qc = np.array([(cols - 1) / 2, (rows - 1) / 2, 0.0]) * board.square_mm
-        X, Y = _refine_poses(X, Y, np.stack([d.board_to_camera for d in dets]), poses, qc)
+        X, Y, std = _refine_poses(X, Y, B, poses, qc, p_cam)
     per, rot, r = _per_pose(X, Y, poses, dets, Q, kk, ii, meas)
     rms = float(np.sqrt(np.mean(r**2)))
     label = str(where) if where is not None else "hand-eye captures"
@@ -322,7 +354,8 @@ def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board
     return HandEyeCalibration(
         camera_to_robot=X, board_to_flange=Y, method=best, per_method=per_method,
         residual_rot_deg=rot, residual_mm=per, rms_mm=rms, refined=refine, n_used=len(dets),
-        n_corners=len(kk), files=tuple(d.file for d in dets if d.file is not None))
+        n_corners=len(kk), rot_std_deg=std[0], point_std_mm=std[1],
+        files=tuple(d.file for d in dets if d.file is not None))
 
 
 def calibrate_hand_eye(captures: CaptureSet, method: str = "all", *, refine: bool = True,
