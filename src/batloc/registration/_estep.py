@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from ._kernels import sqdist
@@ -82,45 +83,84 @@ def knn(X: np.ndarray, Yh: np.ndarray, k: int, radius: float, workers: int = 1) 
     return idx[:, None] if k == 1 else idx
 
 
+@njit(cache=True, nogil=True)
+def _neighbour_estep(X, Yh, idx, logc, lout, inv2s, r2, nx, ny, inv_tau, use_normals):  # pragma: no cover
+    """Numba kernel of :func:`estep_kdtree` (one pass over the N x k neighbour lists)."""
+    N, K = idx.shape
+    M, D = Yh.shape
+    nu = np.zeros(M)
+    PX = np.zeros((M, D))
+    nup = np.zeros(N)
+    L = np.empty(K)
+    for n in range(N):
+        a = lout
+        for j in range(K):
+            m = idx[n, j]
+            L[j] = -np.inf
+            if m >= M:
+                continue
+            d2 = 0.0
+            for d in range(D):
+                t = Yh[m, d] - X[n, d]
+                d2 += t * t
+            if d2 > r2:
+                continue
+            v = logc[m] - d2 * inv2s
+            if use_normals:
+                dot = 0.0
+                for d in range(D):
+                    dot += ny[m, d] * nx[n, d]
+                v += (abs(dot) - 1.0) * inv_tau
+            L[j] = v
+            if v > a:
+                a = v
+        if a == -np.inf:
+            continue
+        den = np.exp(lout - a)
+        for j in range(K):
+            if L[j] > -np.inf:
+                L[j] = np.exp(L[j] - a)
+                den += L[j]
+            else:
+                L[j] = 0.0
+        tot = 0.0
+        for j in range(K):
+            if L[j] > 0.0:
+                p = L[j] / den
+                m = idx[n, j]
+                nu[m] += p
+                for d in range(D):
+                    PX[m, d] += p * X[n, d]
+                tot += p
+        nup[n] = tot
+    return nu, nup, PX
+
+
 def estep_kdtree(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
                  vol: float, k: int, radius: float, workers: int = 1, normals=None,
                  idx: np.ndarray | None = None) -> EStats:
     """E-step over the ``k`` nearest source points of each target point within ``radius``.
 
-    O(N k) memory; the terms left out are those of farther points (Gaussian tails).
+    O(N k) time and memory; the terms left out are those of farther points (Gaussian tails).
     ``idx``: neighbour lists from :func:`knn` to reuse (distances are recomputed exactly
     from the current ``Yh``, and the ``radius`` cut applied again). ``normals`` as in
     :func:`estep_dense`.
     """
-    N, D = X.shape
-    M = len(Yh)
+    D = X.shape[1]
     logc, lout = _log_terms(alpha, sigma2, omega, vol, D)
     if idx is None:
         idx = knn(X, Yh, k, radius, workers)
-    idx_safe = np.where(idx < M, idx, 0)
-    diff = Yh[idx_safe] - X[:, None, :]
-    d2 = np.einsum("nkd,nkd->nk", diff, diff)
-    found = (idx < M) & (d2 <= radius * radius)
-    L = logc[idx_safe] - 0.5 * d2 / sigma2
-    if normals is not None:
+    if normals is None:
+        nx = ny = np.zeros((1, D))
+        inv_tau, use = 0.0, False
+    else:
         nx, ny, tau = normals
-        L += (np.abs(np.einsum("nkd,nd->nk", ny[idx_safe], nx)) - 1.0) / tau
-    L = np.where(found, L, -np.inf)
-    a = L.max(axis=1)
-    a = np.maximum(a, lout)
-    a = np.where(np.isfinite(a), a, 0.0)
-    E = np.exp(L - a[:, None])
-    den = E.sum(axis=1)
-    if omega > 0:
-        den += np.exp(lout - a)
-    den = np.where(den > 0, den, 1.0)
-    P = E / den[:, None]
-    flat_i = idx_safe.ravel()
-    nu = np.bincount(flat_i, weights=P.ravel(), minlength=M)
-    PX = np.empty((M, D))
-    for d in range(D):
-        PX[:, d] = np.bincount(flat_i, weights=(P * X[:, d:d + 1]).ravel(), minlength=M)
-    return EStats(nu, P.sum(axis=1), PX)
+        inv_tau, use = 1.0 / tau, True
+    nu, nup, PX = _neighbour_estep(np.ascontiguousarray(X), np.ascontiguousarray(Yh),
+                                   np.ascontiguousarray(idx, dtype=np.int64), logc, float(lout),
+                                   0.5 / sigma2, radius * radius, np.ascontiguousarray(nx),
+                                   np.ascontiguousarray(ny), inv_tau, use)
+    return EStats(nu, nup, PX)
 
 
 def estep_nystrom(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,

@@ -48,6 +48,7 @@ class FineConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     n_points: int = Field(5000, ge=10)
+    n_scan_points: int | None = Field(None, ge=10, description="scan points kept (None: n_points)")
     voxel_mm: float = Field(4.0, ge=0.0)
     coverage_radius_mm: float = Field(2.0, gt=0.0)
     use_normals: bool = Field(True, description="weigh normal agreement in the matching")
@@ -147,7 +148,7 @@ def fine_register(reference, scan, query, config: FineConfig | None = None, *,
     qry = _points(query, "query") if len(np.asarray(query)) else np.zeros((0, 3))
     rng = np.random.default_rng(cfg.seed)
     iy = downsample_indices(ref, cfg.n_points, cfg.voxel_mm, rng)
-    ix = downsample_indices(scn, cfg.n_points, cfg.voxel_mm, rng)
+    ix = downsample_indices(scn, cfg.n_scan_points or cfg.n_points, cfg.voxel_mm, rng)
     t1 = time.perf_counter()
     nx = ny = None
     scan_tree = cKDTree(scn)
