@@ -87,6 +87,11 @@ def test_merge_matches_true_merge(case, merged):
     _, i = tree.query(P)
     leftovers = int((~is_mod[i]).sum())
     assert leftovers <= 0.002 * len(P), leftovers  # table, clamp posts, flying pixels
+    # the clamp posts (background above the table) are in the crop volume: DBSCAN must drop them
+    raw_obj = apply(np.linalg.inv(case.object_to_camera), tree.data)
+    posts = ~is_mod & (raw_obj[:, 2] > 5.0) & (np.hypot(raw_obj[:, 0], raw_obj[:, 1]) < 250.0)
+    assert posts.sum() > 500  # the twin really has them in view
+    assert int(posts[i].sum()) <= 0.001 * len(P)
     # coverage: the true merge is (nearly) all within 2 mm of the result
     d_cov, _ = cKDTree(P).query(case.scan.points)
     assert np.mean(d_cov < 2.0) > 0.98
@@ -118,7 +123,10 @@ def test_streaming_equals_batch_and_timings(case, merged):
     assert res.n_views == len(case.views)
     t = res.timings_s
     assert t["preprocessing"] > 0 and t["merging"] > 0
-    assert 0 < res.time_left_after_last_view_s < t["preprocessing"] + t["merging"] + 1.0
+    # latency after the last view = its preprocessing + the merge (not the whole acquisition)
+    lat = res.time_left_after_last_view_s
+    assert t["homogenise"] + t["dbscan"] <= lat <= v.timings_s["total"] + t["merging"] + 0.05
+    assert lat < t["preprocessing"] + t["merging"]
     with pytest.raises(RuntimeError):
         m.add_view(case.views[0][1], 0.0)
 
