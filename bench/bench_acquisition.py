@@ -26,6 +26,7 @@ from batloc.sim import SimConfig, simulate_case  # noqa: E402
 from batloc.transforms import apply, rot_z  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "acquisition.md"
+COLD: dict = {}  # the first Merger of the process pays the one-time load of the compiled kernels and Open3D
 
 
 def _scene(V, F):
@@ -71,6 +72,7 @@ def run_merge(case, cfg: PreprocessConfig, reps: int) -> tuple[dict, dict, objec
             m.add_view(c, a)
         res = m.finish()
         cpu = time.process_time() - c0
+        COLD.setdefault("warm_up", res.timings_s["warm_up"])
         if r:
             rows.append({**res.timings_s, "total": res.timings_s["preprocessing"] + res.timings_s["merging"],
                          "latency": res.time_left_after_last_view_s, "cpu": cpu})
@@ -182,7 +184,6 @@ def main(argv=None):
         raw = [len(c) for _, c in case.views]
         label = (f"seed {case.seed} ({case.module.kind}, stride {case.config.stride}, "
                  f"{np.mean(raw) / 1e3:.0f}k raw/view)")
-        res_o3d_t, o3d_cloud = open3d_baseline(case, fast, args.reps)
         for name, cfg in (("ours, downsample first", fast), ("ours, filter first", slow)):
             med, n, res = run_merge(case, cfg, args.reps)
             time_rows.append([label, name, med["crop"], med["downsample"], med["outliers_normals"],
@@ -195,6 +196,7 @@ def main(argv=None):
                 count_rows.append([label, n["raw"], n["cropped"], n["downsampled"], n["inliers"], n["merged"],
                                    n["homogenised"], n["module"], res.n_clusters])
                 ours_total = med["total"]
+        res_o3d_t, o3d_cloud = open3d_baseline(case, fast, args.reps)
         a = accuracy(case, o3d_cloud)
         acc_rows.append([label, "Open3D filters", a["points"], a["surf_mean"], a["surf_p95"], a["off1"],
                          a["merge_mean"], a["background"], a["flying"], a["coverage2"], a["normal_deg"]])
@@ -225,6 +227,10 @@ def main(argv=None):
           "`filter first` = crop, SOR + normals on every cropped return, then the voxel (normals averaged). At "
           "stride 3 the returns are ~1.2 mm apart, so the 1 mm voxel barely thins them and both orders cost "
           "the same; the denser case shows the gain, and the accuracy table shows the two orders agree.\n"
+          f"\nOne-time cost per process, not in the table: the first `Merger` loads the compiled kernels "
+          f"in {COLD.get('warm_up', float('nan')):.2f} s here (`timings_s['warm_up']`; Open3D was already "
+          "imported by the twin, add ~1 s in a fresh process), before any view arrives; the table's runs "
+          "are warm.\n"
           "\nOpen3D baseline / ours (total time, same run): " +
           ", ".join(f"{r[0]}: {r[1]:.2f}x" for r in ratio_rows) + "\n",
           "\n## Accuracy against the twin's truth\n",

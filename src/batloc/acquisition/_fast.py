@@ -6,10 +6,12 @@ threads contend with the neighbour kernel's on a 2-core machine (measured: 80 ms
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numba import njit
 
-__all__ = ["transform_points", "cylinder_coords"]
+__all__ = ["transform_points", "cylinder_coords", "warm_up"]
 
 
 @njit(cache=True)
@@ -53,3 +55,18 @@ def cylinder_coords(T_camera_to_object: np.ndarray, points: np.ndarray, radius: 
     T = np.asarray(T_camera_to_object, dtype=np.float64)
     return _cyl(np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(T[:3, :3]),
                 np.ascontiguousarray(T[:3, 3]), float(radius) ** 2, float(z_lo), float(z_hi))
+
+
+@functools.lru_cache(maxsize=None)
+def warm_up() -> None:
+    """Load the compiled kernels (numba's on-disk cache) and Open3D once per process (~1-2 s the
+    first time, free afterwards), so that the first view is not charged for it."""
+    import open3d  # noqa: F401  (DBSCAN)
+
+    from ._neighbours import estimate_spacing, knn_stats
+
+    P = np.random.default_rng(0).uniform(0.0, 10.0, (64, 3))
+    cylinder_coords(np.eye(4), P, 5.0, -1.0, 11.0)
+    transform_points(np.eye(4), P)
+    knn_stats(P, 4, 2.0)
+    estimate_spacing(P)

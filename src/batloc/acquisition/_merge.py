@@ -13,7 +13,7 @@ from ..io import Cloud, ViewSet
 from ..transforms import check_rigid, rot_z
 from ._cluster import module_mask
 from ._config import PreprocessConfig
-from ._fast import transform_points
+from ._fast import transform_points, warm_up
 from ._preprocess import ViewResult, preprocess_view
 from ._voxel import voxel_downsample
 
@@ -41,7 +41,9 @@ class MergeResult:
         DBSCAN; the cloud's size).
     timings_s : dict of str to float
         ``preprocessing`` (all views), ``merging`` (transform, homogenise, DBSCAN) and the parts:
-        ``crop``, ``downsample``, ``outliers_normals``, ``transform``, ``homogenise``, ``dbscan``.
+        ``crop``, ``downsample``, ``outliers_normals``, ``transform``, ``homogenise``, ``dbscan``; and
+        ``warm_up``, loading the compiled kernels (once per process, when the merger is made,
+        before any view: counted in neither preprocessing nor merging).
     time_left_after_last_view_s : float
         Seconds from the arrival of the last view to the finished merge (its preprocessing plus
         the merging): the latency a turntable cell sees when views are processed as they come.
@@ -75,6 +77,9 @@ class Merger:
     """
 
     def __init__(self, object_to_camera: np.ndarray, config: PreprocessConfig = _DEFAULT):
+        t0 = time.perf_counter()
+        warm_up()  # before the first view arrives (the table is still turning to it)
+        self._t_warm = time.perf_counter() - t0
         self._T_oc = check_rigid(object_to_camera, None, "object_to_camera")
         self._T_co = np.linalg.inv(self._T_oc)
         self._cfg = config
@@ -127,7 +132,7 @@ class Merger:
         self._finished = True
         res = _finish(self._pts, self._nrm, self._views, self._cfg, self._t_transform)
         t_end = time.perf_counter()
-        return MergeResult(res.cloud, res.n_views, res.n_points, res.timings_s,
+        return MergeResult(res.cloud, res.n_views, res.n_points, {**res.timings_s, "warm_up": self._t_warm},
                            float(t_end - self._t_last_arrival), res.n_clusters)
 
 
@@ -241,6 +246,8 @@ def preprocess_scan(cloud: Cloud, object_to_camera: np.ndarray | None = None,
     MergeResult
         ``n_views`` is 1.
     """
+    t_warm = time.perf_counter()
+    warm_up()
     t_arrival = time.perf_counter()
     T = None if object_to_camera is None else check_rigid(object_to_camera, None, "object_to_camera")
     v = preprocess_view(cloud, T, config)
@@ -257,5 +264,5 @@ def preprocess_scan(cloud: Cloud, object_to_camera: np.ndarray | None = None,
             away = P - P.mean(axis=0)
         N = np.where((np.einsum("ij,ij->i", N, away) < 0)[:, None], -N, N)
     res = _finish([P], [N], [v], config, time.perf_counter() - t0)
-    return MergeResult(res.cloud, 1, res.n_points, res.timings_s, float(time.perf_counter() - t_arrival),
-                       res.n_clusters)
+    return MergeResult(res.cloud, 1, res.n_points, {**res.timings_s, "warm_up": t_arrival - t_warm},
+                       float(time.perf_counter() - t_arrival), res.n_clusters)
