@@ -11,13 +11,15 @@ where ``p_mn = (1-w) a_m phi_mn / (w / V + (1-w) sum_m' a_m' phi_m'n)`` and
 in column blocks (O(M * block) memory), the KD-tree variant keeps ``k`` neighbours per target
 point (O(N k)), the Nystrom variant uses ``J`` landmark points (O((M + N) J)).
 The dense and KD-tree variants work in the log domain per column, so nothing underflows
-when sigma is small.
+when sigma is small. The KD-tree variant is a serial numba kernel; the dense one stays in
+numpy, whose vectorised ``exp`` is faster than a scalar loop.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 from numba import njit
 from scipy.spatial import cKDTree
 
@@ -36,6 +38,14 @@ def _log_terms(alpha: np.ndarray, sigma2: float, omega: float, vol: float, D: in
     logc = np.log1p(-omega) + np.log(alpha) - 0.5 * D * np.log(2.0 * np.pi * sigma2)
     lout = np.log(omega / vol) if omega > 0 else -np.inf
     return logc, lout
+
+
+def _normal_args(normals, D: int):
+    if normals is None:
+        z = np.zeros((1, D))
+        return z, z, 0.0, False
+    nx, ny, tau = normals
+    return np.ascontiguousarray(nx), np.ascontiguousarray(ny), 1.0 / tau, True
 
 
 def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
@@ -150,16 +160,10 @@ def estep_kdtree(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray
     logc, lout = _log_terms(alpha, sigma2, omega, vol, D)
     if idx is None:
         idx = knn(X, Yh, k, radius, workers)
-    if normals is None:
-        nx = ny = np.zeros((1, D))
-        inv_tau, use = 0.0, False
-    else:
-        nx, ny, tau = normals
-        inv_tau, use = 1.0 / tau, True
+    nx, ny, inv_tau, use = _normal_args(normals, D)
     nu, nup, PX = _neighbour_estep(np.ascontiguousarray(X), np.ascontiguousarray(Yh),
                                    np.ascontiguousarray(idx, dtype=np.int64), logc, float(lout),
-                                   0.5 / sigma2, radius * radius, np.ascontiguousarray(nx),
-                                   np.ascontiguousarray(ny), inv_tau, use)
+                                   0.5 / sigma2, radius * radius, nx, ny, inv_tau, use)
     return EStats(nu, nup, PX)
 
 
@@ -178,21 +182,19 @@ def estep_nystrom(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarra
     Z = pool[rng.choice(len(pool), size=J, replace=False)]
     inv2s = -0.5 / sigma2
     Kzz = np.exp(sqdist(Z, Z) * inv2s)
-    L, U = np.linalg.eigh(Kzz)
-    keep = L > 1e-10 * L.max()
-    Uw = U[:, keep] / np.sqrt(L[keep])          # Kzz^+ = Uw Uw^T
-    Fy = np.exp(sqdist(Yh, Z) * inv2s) @ Uw     # (M, r): K_YZ Kzz^(-1/2)
-    Fx = np.exp(sqdist(X, Z) * inv2s) @ Uw      # (N, r)
+    Kzz[np.diag_indices(J)] += 1e-8 * J  # jitter: Kzz is near singular once sigma is small
+    cho = scipy.linalg.cho_factor(Kzz, lower=True, check_finite=False)
+    Kxz = np.exp(sqdist(X, Z) * inv2s)   # (N, J)
+    Kyz = np.exp(sqdist(Yh, Z) * inv2s)  # (M, J)
     norm = (2.0 * np.pi * sigma2) ** (-0.5 * D)
-    s_n = Fx @ (Fy.T @ alpha)                    # sum_m a_m exp(..)
-    s_n = np.maximum(s_n, 0.0)
+    # products right to left: O((M + N) J (1 + D) + J^3), never (M + N) J^2
+    s_n = np.maximum(Kxz @ scipy.linalg.cho_solve(cho, Kyz.T @ alpha, check_finite=False), 0.0)
     den = (1.0 - omega) * norm * s_n + (omega / vol if omega > 0 else 0.0)
     tiny = np.finfo(float).tiny
-    c_n = (1.0 - omega) * norm / np.maximum(den, tiny)
-    c_n = np.where(den > tiny, c_n, 0.0)
+    c_n = np.where(den > tiny, (1.0 - omega) * norm / np.maximum(den, tiny), 0.0)
     nup = c_n * s_n
-    G = Fx.T @ np.column_stack([c_n, c_n[:, None] * X])   # (r, 1 + D)
-    H = (Fy @ G) * alpha[:, None]                            # (M, 1 + D)
+    G = scipy.linalg.cho_solve(cho, Kxz.T @ np.column_stack([c_n, c_n[:, None] * X]), check_finite=False)
+    H = (Kyz @ G) * alpha[:, None]                           # (M, 1 + D)
     nu = np.maximum(H[:, 0], 0.0)
     PX = np.where(H[:, :1] > 0, H[:, 1:], 0.0)
     return EStats(nu, nup, PX)

@@ -10,16 +10,33 @@ The kernel ``k(y, y')`` of the displacement prior, as the reference program defi
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 KERNELS = ("gauss", "imq", "rq")
 
 
+@njit(cache=True, nogil=True)
+def _sqdist(A, B):  # pragma: no cover
+    n, D = A.shape
+    m = B.shape[0]
+    out = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            s = 0.0
+            for d in range(D):
+                t = A[i, d] - B[j, d]
+                s += t * t
+            out[i, j] = s
+    return out
+
+
 def sqdist(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Squared Euclidean distances, shape (len(A), len(B)), clipped at 0."""
-    d2 = np.einsum("ij,ij->i", A, A)[:, None] + np.einsum("ij,ij->i", B, B)[None, :]
-    d2 -= 2.0 * (A @ B.T)
-    np.maximum(d2, 0.0, out=d2)
-    return d2
+    """Squared Euclidean distances, shape (len(A), len(B)).
+
+    Computed from the differences (exact to rounding, unlike |a|^2 + |b|^2 - 2 a.b), in a
+    numba loop: for D = 2 or 3 that is ~3x faster than the GEMM form.
+    """
+    return _sqdist(np.ascontiguousarray(A, dtype=np.float64), np.ascontiguousarray(B, dtype=np.float64))
 
 
 def kernel_from_sqdist(d2: np.ndarray, beta: float, kind: str) -> np.ndarray:
