@@ -158,3 +158,12 @@ def test_module_drawn_from_the_seed_and_explicit_specs():
     assert c.module == spec and c.module.height_mm == pytest.approx(6 * 26 + 5 * 1.5 + 30)
     with pytest.raises(ValueError):
         ModuleSpec(kind="cylindrical")
+
+
+def test_small_case_matches_simulate_case_for_a_seed():
+    a = small_case(seed=4, kind="prismatic", stride=16, n_views=2)
+    b = simulate_case(4, config=SimConfig(stride=12, n_views=3, calibration_captures=False), kind="prismatic")
+    assert a.module == b.module
+    np.testing.assert_array_equal(a.deformation.cell_scales, b.deformation.cell_scales)
+    np.testing.assert_array_equal(a.reference_to_object, b.reference_to_object)
+    np.testing.assert_array_equal(a.calibration.object_to_camera, b.calibration.object_to_camera)
