@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _env import machine_header, md_table  # noqa: E402
 
 from batloc.registration.bcpd import BCPDConfig  # noqa: E402
-from batloc.registration.fine import DEFAULT_FINE_BCPD, FineConfig, fine_register  # noqa: E402
+from batloc.registration.fine import FineConfig, fine_register  # noqa: E402
 from batloc.transforms import apply, make_transform  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -45,9 +45,9 @@ SWOLLEN = {1, 4, 7}  # seeds simulated with swelling_bias 0.8 (large stack growt
 
 #: The fine-stage settings proposed for the presets (FineConfig values).
 PRESET_FINE = {
-    "A": FineConfig(n_points=2500, bcpd=DEFAULT_FINE_BCPD.model_copy(update={"lmbd": 20.0, "normal_tau": 0.05})),
-    "B": FineConfig(),
-    "C": FineConfig(n_points=8000),
+    "A": FineConfig(n_points=3500),
+    "B": FineConfig(),  # n_points=6500
+    "C": FineConfig(n_points=10000),
 }
 
 #: The original program's settings from issue 5, run by our implementation.
@@ -111,7 +111,7 @@ def run(d: dict, cfg: FineConfig, T: np.ndarray) -> dict:
     e = np.linalg.norm(r.query_deformed - d["truth"], axis=1)
     return dict(med=float(np.median(e)), p95=float(np.percentile(e, 95)), max=float(e.max()), time=wall,
                 n_iter=r.n_iter, resid=r.residual_mm, sigma=float(np.median(r.query_sigma_mm)),
-                within_2sigma=float(np.mean(e <= 2.0 * np.sqrt(3.0) * r.query_sigma_mm)))
+                within95=float(np.mean(e <= 2.796 * r.query_sigma_mm)))
 
 
 def summarise(name: str, runs: list[dict]) -> list:
@@ -120,14 +120,14 @@ def summarise(name: str, runs: list[dict]) -> list:
     return [name, float(np.mean(meds)), float(np.max(meds)), float(np.mean(p95)), float(np.max(p95)),
             float(np.median([r["time"] for r in runs])), float(np.max([r["time"] for r in runs])),
             float(np.median([r["n_iter"] for r in runs])), float(np.median([r["resid"] for r in runs])),
-            float(np.median([r["sigma"] for r in runs]))]
+            float(np.median([r["sigma"] for r in runs])), float(np.mean([r.get("within95", np.nan) for r in runs]))]
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
     ap.add_argument("--pose", choices=["coarse", "true"], default="coarse")
-    ap.add_argument("--sweep", type=int, nargs="+", default=[1000, 2000, 3000, 5000, 8000, 12000])
+    ap.add_argument("--sweep", type=int, nargs="+", default=[1000, 2000, 3500, 5000, 6500, 10000, 14000])
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "bcpd_fine.md"))
     a = ap.parse_args(argv)
     header = machine_header()
@@ -170,7 +170,8 @@ def main(argv=None):
 
     _plot(sweep_rows, orig_sweep, Path(a.out).with_name("bcpd_fig6.png"))
     cols = ["method", "median err mm (mean over cases)", "median err (worst case)", "P95 err mm (mean)",
-            "P95 (worst case)", "fine stage s (median)", "s (max)", "loops", "residual mm", "sigma mm (median)"]
+            "P95 (worst case)", "fine stage s (median)", "s (max)", "loops", "residual mm", "sigma mm (median)",
+            "errors within 2.8 sigma"]
     pc_cols = ["method"] + [f"seed {d['seed']} med/P95" for d in cases]
     pc_rows = [[name] + [f"{r['med']:.2f}/{r['p95']:.2f}" for r in runs] for name, runs in per_case.items()]
     la = os.getloadavg()
@@ -183,6 +184,11 @@ def main(argv=None):
         "## Cases\n\n" + md_table(["seed", "stack growth mm", "reference pts", "scan pts", "support pts",
                                    "pose err deg", "pose err mm", "rigid median err mm", "rigid P95 mm"], case_rows) +
         "\n## Methods\n\n" + md_table(cols, rows) + "\n" + md_table(pc_cols, pc_rows) +
+        "\n`sigma mm` is the posterior std per coordinate of the support points (`query_sigma_mm`); "
+        "`errors within 2.8 sigma` is the fraction of support points whose 3D error is inside the radius "
+        "that would hold 95 % of them if the posterior were right (isotropic Gaussian). It is far below "
+        "0.95: the posterior only sees the noise of the matching, not the sliding along faces that "
+        "dominates the error, so it is an optimistic, relative error bar.\n"
         "\nThe original program itself is not available here; its numbers from issue 5 on a 14 mm case with the "
         "true pose were median 1.43 mm, P95 2.35 mm in about 100 s on 2 cores.\n\n"
         "## Settings\n\n" + preset_lines + f"- original's settings: `{ORIGINAL!r}`\n\n"

@@ -32,6 +32,7 @@ from typing import Literal
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.blas
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from scipy.special import digamma
 
@@ -223,8 +224,9 @@ def _solve_w(Q, lam, nu, rhs, c, lmbd):
     """
     r = len(lam)
     ls = np.sqrt(lam)
-    A = Q.T @ (nu[:, None] * Q)
-    B = c * (ls[:, None] * A * ls[None, :])
+    # lower triangle of c L^1/2 Q^T diag(nu) Q L^1/2 + lmbd I by one symmetric rank-k update
+    Qs = Q * np.sqrt(np.maximum(nu, 0.0))[:, None] * ls[None, :]
+    B = scipy.linalg.blas.dsyrk(c, Qs, trans=1, lower=1)
     B[np.diag_indices(r)] += lmbd
     cho = scipy.linalg.cho_factor(B, lower=True, check_finite=False)
     w = c * ls[:, None] * scipy.linalg.cho_solve(cho, ls[:, None] * (Q.T @ rhs), check_finite=False)

@@ -30,7 +30,7 @@ __all__ = ["FineConfig", "FineResult", "fine_register", "DEFAULT_FINE_BCPD"]
 #: (beta = 16 normalised units, i.e. wider than the module), Nystrom for G and for P while
 #: sigma is large, then the KD-tree; normal agreement in the matching.
 DEFAULT_FINE_BCPD = BCPDConfig(
-    omega=0.05, lmbd=50.0, beta=16.0, gamma=10.0, tol=1e-5, max_iter=300, min_iter=30,
+    omega=0.05, lmbd=20.0, beta=16.0, gamma=10.0, tol=1e-5, max_iter=300, min_iter=30,
     normalize="x", transform="rigid", nystrom_g=150, nystrom_p=100, kdtree=True,
     kdtree_sigma=0.3, kdtree_k=24, normal_tau=0.1,
 )
@@ -47,7 +47,7 @@ class FineConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    n_points: int = Field(5000, ge=10)
+    n_points: int = Field(6500, ge=10)
     n_scan_points: int | None = Field(None, ge=10, description="scan points kept (None: n_points)")
     voxel_mm: float = Field(4.0, ge=0.0)
     coverage_radius_mm: float = Field(2.0, gt=0.0)
