@@ -93,3 +93,16 @@ def test_too_few_correspondences_is_invalid_not_an_error():
     assert not r.valid
     np.testing.assert_array_equal(r.transform, np.eye(4))
     assert r.inliers.size == 0
+
+
+def test_certify_through_teaser_register(shared_data):
+    z = np.load(shared_data / "teaser_reference/synthetic/bunny_N500_out90_k1.npz")
+    cfg = TeaserConfig(noise_bound=float(z["noise_bound"]), certify=True,
+                       certify_max_tims=100)
+    r = teaser_register(z["src"], z["dst"], cfg)
+    assert r.certificate is not None and r.certificate.certified
+    assert r.certificate.suboptimality <= cfg.certify_tolerance
+    assert r.timings["certification"] > 0
+    skipped = teaser_register(z["src"], z["dst"], cfg.model_copy(update={"certify_max_tims": 10}))
+    assert skipped.certificate is not None and not skipped.certificate.certified
+    assert teaser_register(z["src"], z["dst"], cfg.model_copy(update={"certify": False})).certificate is None

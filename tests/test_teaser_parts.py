@@ -130,3 +130,44 @@ def test_gnc_yaw_only(rng):
     b[:30] = rng.normal(size=(30, 3))
     Rest, _, _ = gnc_tls_rotation(a, b, noise_bound=0.01, yaw_axis=u)
     np.testing.assert_allclose(Rest, R, atol=1e-6)
+
+
+def _cert_case(shared_data, name):
+    d = shared_data / "teaser_reference/repo/test/teaser/data" / name
+    par = dict(line.split(": ") for line in (d / "parameters.txt").read_text().strip().splitlines())
+    v1 = np.loadtxt(d / "v1.csv", delimiter=",").T
+    v2 = np.loadtxt(d / "v2.csv", delimiter=",").T
+    ld = lambda f: np.loadtxt(d / f, delimiter=",")  # noqa: E731
+    return v1, v2, float(par["noise_bound"]), float(par["cbar2"]), ld("R_est.csv"), ld("theta_est.csv"), \
+        ld("suboptimality_traj.csv").ravel()
+
+
+@pytest.mark.parametrize("name", ["certification_small_instances/case_1",
+                                  "certification_small_instances/case_2",
+                                  "certification_small_instances/case_3",
+                                  "certification_large_instances/case_1"])
+def test_certifier_certifies_where_the_original_did(shared_data, name):
+    from batloc.registration._certify import certify_rotation
+    from batloc.transforms import rotation_error_deg
+
+    v1, v2, nb, cbar2, R_est, theta, traj = _cert_case(shared_data, name)
+    R, inl, _ = gnc_tls_rotation(v1, v2, nb, cbar2)
+    assert rotation_error_deg(R, R_est) < 1e-3                      # same GNC-TLS estimate
+    np.testing.assert_array_equal(np.where(inl, 1.0, -1.0), theta)   # same inlier labels
+    assert traj[-1] < 1e-9                                           # the original certified it
+    c = certify_rotation(v1, v2, R, nb, cbar2, max_iterations=200, tolerance=1e-6)
+    assert c.certified and c.suboptimality <= 1e-6
+    assert c.iterations <= 3 * len(traj) + 5
+
+
+def test_certifier_refuses_a_wrong_rotation_and_bounds_a_hard_case(shared_data):
+    from batloc.registration._certify import certify_rotation
+
+    v1, v2, nb, cbar2, R_est, theta, traj = _cert_case(shared_data, "certification_small_instances/case_2")
+    R_bad = rotation_about_axis(np.array([0.0, 0.0, 1.0]), 0.5) @ R_est
+    bad = certify_rotation(v1, v2, R_bad, nb, cbar2, max_iterations=100, tolerance=1e-6)
+    assert not bad.certified and bad.suboptimality > 0.05
+    v1, v2, nb, cbar2, R_est, theta, traj = _cert_case(shared_data, "certification_large_instances/case_2")
+    hard = certify_rotation(v1, v2, R_est, nb, cbar2, max_iterations=60, tolerance=1e-6)
+    assert not hard.certified                           # the original: 0.0076 after 1000 iterations
+    assert 1e-3 < hard.suboptimality < 10 * traj[59]

@@ -89,6 +89,9 @@ class TeaserConfig(BaseModel):
         Douglas-Rachford iterations of the certifier.
     certify_tolerance : float
         Relative suboptimality at or below which the rotation counts as certified.
+    certify_max_tims : int
+        Above this many rotation TIMs the certifier is not run (its matrices are 4(K+1)
+        square); the certificate then says ``certified=False``, ``suboptimality=inf``.
     rotation_prior : RotationPrior or None
         Restrict the rotation (upright search); None: all of SO(3).
     """
@@ -107,6 +110,7 @@ class TeaserConfig(BaseModel):
     certify: bool = False
     certify_max_iterations: int = Field(200, ge=1)
     certify_tolerance: float = Field(1e-3, ge=0.0)
+    certify_max_tims: int = Field(300, ge=1)
     rotation_prior: RotationPrior | None = None
 
 
@@ -318,7 +322,11 @@ def teaser_register(src: np.ndarray, dst: np.ndarray, config: TeaserConfig | Non
     timings["translation"] = t4 - t3
 
     cert = None
-    if cfg.certify:
+    if cfg.certify and len(A) > cfg.certify_max_tims:
+        log.warning("certification skipped: %d rotation TIMs > certify_max_tims=%d",
+                    len(A), cfg.certify_max_tims)
+        cert = Certificate(False, float("inf"), 0)
+    elif cfg.certify:
         from ._certify import certify_rotation
 
         cert = certify_rotation(A, B, R, thr / np.sqrt(cfg.cbar2), cfg.cbar2,
