@@ -7,16 +7,18 @@ the point's cell, so the search is exact for every neighbour closer than ``cell`
 with fewer than ``k`` neighbours there counts the missing ones at ``2 * cell`` (it is isolated:
 an outlier whatever the exact distance).
 
+Single-threaded on purpose: on the shared 2-core machine a parallel version was no faster
+(measured 1.29 s vs 1.18 s wall, 0.51 vs 0.47 s CPU for 8 views at load 6.8) and took three times
+as long to compile on a fresh checkout (6 s vs 2 s).
+
 Private to :mod:`batloc.acquisition`.
 """
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
-__all__ = ["knn_stats", "smallest_eigvec_sym3", "estimate_spacing"]
+__all__ = ["knn_stats", "estimate_spacing", "grid_index"]
 
 
 @njit(cache=True, inline="always")
@@ -58,16 +60,27 @@ def _smallest_eigvec(a00, a01, a02, a11, a12, a22):
 
 
 @njit(cache=True)
-def smallest_eigvec_sym3(C):
-    """Smallest-eigenvalue unit eigenvectors of symmetric matrices ``C`` (M, 3, 3) -> (M, 3)."""
-    out = np.empty((C.shape[0], 3))
-    for i in range(C.shape[0]):
-        x, y, z = _smallest_eigvec(C[i, 0, 0], C[i, 0, 1], C[i, 0, 2], C[i, 1, 1], C[i, 1, 2], C[i, 2, 2])
-        out[i, 0], out[i, 1], out[i, 2] = x, y, z
-    return out
+def cell_ranges(u, ukeys, starts, ucells, dims, rs, re):
+    """Sorted-point ranges of the 27 cells around occupied cell ``u`` (9 runs of 3 keys)."""
+    n_cells = ukeys.shape[0]
+    ny, nz = dims[1], dims[2]
+    nr = 0
+    ci, cj, ck = ucells[u, 0], ucells[u, 1], ucells[u, 2]
+    for di in range(-1, 2):
+        for dj in range(-1, 2):
+            k0 = ((ci + di) * ny + (cj + dj)) * nz + (ck - 1)
+            a = np.searchsorted(ukeys, k0)
+            b = a
+            while b < n_cells and ukeys[b] <= k0 + 2:
+                b += 1
+            if b > a:
+                rs[nr] = starts[a]
+                re[nr] = starts[b]
+                nr += 1
+    return nr
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def _knn_kernel(P, ukeys, starts, ucells, dims, k, cell):
     """``P`` sorted by cell key; ``ukeys``/``starts`` index the occupied cells (ascending)."""
     n = P.shape[0]
@@ -75,25 +88,12 @@ def _knn_kernel(P, ukeys, starts, ucells, dims, k, cell):
     meand = np.empty(n)
     normals = np.empty((n, 3))
     far = 2.0 * cell
-    ny, nz = dims[1], dims[2]
-    for u in prange(n_cells):
+    for u in range(n_cells):
         bd = np.empty(k + 1)  # k best squared distances (sorted ascending)
         bi = np.empty(k + 1, dtype=np.int64)
         rs = np.empty(9, dtype=np.int64)  # candidate ranges: 9 columns of 3 consecutive keys
         re = np.empty(9, dtype=np.int64)
-        nr = 0
-        ci, cj, ck = ucells[u, 0], ucells[u, 1], ucells[u, 2]
-        for di in range(-1, 2):
-            for dj in range(-1, 2):
-                k0 = ((ci + di) * ny + (cj + dj)) * nz + (ck - 1)
-                a = np.searchsorted(ukeys, k0)
-                b = a
-                while b < n_cells and ukeys[b] <= k0 + 2:
-                    b += 1
-                if b > a:
-                    rs[nr] = starts[a]
-                    re[nr] = starts[b]
-                    nr += 1
+        nr = cell_ranges(u, ukeys, starts, ucells, dims, rs, re)
         for i in range(starts[u], starts[u + 1]):
             px, py, pz = P[i, 0], P[i, 1], P[i, 2]
             m = 0
@@ -150,6 +150,33 @@ def _knn_kernel(P, ukeys, starts, ucells, dims, k, cell):
     return meand, normals
 
 
+def grid_index(points: np.ndarray, cell_mm: float):
+    """Sort points into a hashed grid of ``cell_mm`` cells.
+
+    Returns
+    -------
+    order : ndarray (N,), int
+        Points sorted by cell key (``points[order]`` is what the kernels read).
+    ukeys : ndarray (C,), int
+        Occupied cells' keys, ascending (``key = (i * ny + j) * nz + k``).
+    starts : ndarray (C + 1,), int
+        Cell ``u`` holds sorted points ``starts[u]:starts[u + 1]``.
+    ucells : ndarray (C, 3), int
+        Occupied cells' integer coordinates (at least 1, so that -1 neighbours exist).
+    dims : ndarray (3,), int
+    """
+    P = np.asarray(points, dtype=np.float64)
+    lo = P.min(axis=0)
+    cells = np.floor((P - lo) / cell_mm).astype(np.int64) + 1
+    dims = cells.max(axis=0) + 2
+    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    order = np.argsort(keys, kind="stable")
+    ukeys, starts = np.unique(keys[order], return_index=True)
+    ucells = cells[order[starts]]
+    starts = np.append(starts, len(P)).astype(np.int64)
+    return order.astype(np.int64), ukeys, starts, ucells, dims.astype(np.int64)
+
+
 def knn_stats(points: np.ndarray, k: int, cell_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """Mean distance to the ``k`` nearest neighbours and the PCA normal, per point.
 
@@ -159,8 +186,10 @@ def knn_stats(points: np.ndarray, k: int, cell_mm: float) -> tuple[np.ndarray, n
     k : int
         Neighbours per point (excluding the point itself).
     cell_mm : float
-        Grid cell size; neighbours closer than this are always found. Choose it so that ``k``
-        neighbours lie within it on a surface of the cloud's density (e.g. 2.5 x spacing).
+        Grid cell size; neighbours closer than this are always found (farther ones only within
+        the 27 cells around the point: a k-NN search bounded by the block, like a hybrid
+        radius/k search). Choose it so that most points have ``k`` neighbours within it
+        (e.g. 2.5 x spacing).
 
     Returns
     -------
@@ -172,19 +201,8 @@ def knn_stats(points: np.ndarray, k: int, cell_mm: float) -> tuple[np.ndarray, n
     n = len(P)
     if n == 0:
         return np.empty(0), np.empty((0, 3))
-    lo = P.min(axis=0)
-    cells = np.floor((P - lo) / cell_mm).astype(np.int64) + 1
-    dims = cells.max(axis=0) + 2
-    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-    order = np.argsort(keys, kind="stable")
-    ks = keys[order]
-    ukeys, starts = np.unique(ks, return_index=True)
-    ucells = cells[order[starts]]
-    starts = np.append(starts, n).astype(np.int64)
-    with warnings.catch_warnings():  # numba says once that this machine's TBB is too old (it uses OpenMP)
-        warnings.filterwarnings("ignore", message=".*TBB.*")
-        md_s, nr_s = _knn_kernel(np.ascontiguousarray(P[order]), ukeys, starts, ucells, dims.astype(np.int64),
-                                 int(k), float(cell_mm))
+    order, ukeys, starts, ucells, dims = grid_index(P, cell_mm)
+    md_s, nr_s = _knn_kernel(np.ascontiguousarray(P[order]), ukeys, starts, ucells, dims, int(k), float(cell_mm))
     mean_dist = np.empty(n)
     normals = np.empty((n, 3))
     mean_dist[order] = md_s
