@@ -207,13 +207,15 @@ def _plot(sweep, orig, path: Path):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    for rows, label, m in ((sweep, "ours (preset B settings)", "o-"), (orig, "original's settings", "s--")):
+    for rows, label, m, col in ((sweep, "ours (preset B settings)", "o-", "C0"),
+                                (orig, "original's settings", "s--", "C3")):
         t = [r[5] for r in rows]
-        ax[0].plot(t, [r[1] for r in rows], m, label=f"{label}: median")
-        ax[0].plot(t, [r[3] for r in rows], m, alpha=0.5, label=f"{label}: P95")
+        ax[0].plot(t, [r[1] for r in rows], m, color=col, label=f"{label}: median")
+        ax[0].plot(t, [r[3] for r in rows], m, color=col, alpha=0.4, label=f"{label}: P95")
         for r in rows:
             ax[0].annotate(r[0], (r[5], r[1]), fontsize=7)
-        ax[1].plot([int(r[0]) for r in rows], t, m, label=label)
+        ax[1].plot([int(r[0]) for r in rows], t, m, color=col, label=label)
+    ax[0].set_yscale("log")
     ax[0].set_xlabel("fine stage runtime, s (median over cases)")
     ax[0].set_ylabel("support-point error, mm (mean over cases)")
     ax[0].axhline(1.0, color="gray", lw=0.5)

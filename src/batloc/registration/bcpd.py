@@ -40,7 +40,7 @@ from ..errors import InputError
 from ._downsample import downsample_indices, parse_downsample
 from ._estep import EStats, estep_dense, estep_kdtree, estep_nystrom, knn
 from ._gp import interpolate, posterior_var_from_features
-from ._nystrom import KernelBasis, exact_basis, nystrom_basis
+from ._nystrom import exact_basis, nystrom_basis
 
 log = logging.getLogger(__name__)
 
@@ -234,7 +234,7 @@ def _solve_w(Q, lam, nu, rhs, c, lmbd):
 
 
 def _posterior_S(cho, ls) -> np.ndarray:
-    r = len(ls)
+    """``S = L^1/2 B^-1 L^1/2`` from the Cholesky factor of ``B`` (see :func:`_solve_w`)."""
     return ls[:, None] * scipy.linalg.cho_solve(cho, np.diag(ls), check_finite=False)
 
 
