@@ -39,11 +39,16 @@ class PipelineConfig(BaseModel):
 
 
 def _presets() -> dict[str, PipelineConfig]:
-    base = PipelineConfig()
+    """A: short runtime, B: compromise, C: high accuracy (the paper's three presets).
+
+    They differ where the time goes: the number of points BCPD++ registers (the paper's Fig. 6
+    axis; bench/results/bcpd_fine.md) and the per-view voxel. Every other default is B's.
+    """
+    fine = FineConfig()
     return {
-        "A": base.model_copy(update={"name": "A"}),
-        "B": base.model_copy(update={"name": "B"}),
-        "C": base.model_copy(update={"name": "C"}),
+        "A": PipelineConfig(name="A", fine=fine.model_copy(update={"n_points": 3500})),
+        "B": PipelineConfig(name="B", fine=fine.model_copy(update={"n_points": 6500})),
+        "C": PipelineConfig(name="C", fine=fine.model_copy(update={"n_points": 10000})),
     }
 
 
