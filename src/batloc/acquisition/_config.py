@@ -20,8 +20,10 @@ class PreprocessConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     # coarse segmentation (object frame)
-    crop_radius_mm: float = Field(200.0, gt=0, description="crop cylinder radius about the turntable axis")
-    crop_z_max_mm: float = Field(450.0, gt=0, description="crop height above the table top")
+    crop_radius_mm: float = Field(250.0, gt=0, description="crop cylinder radius about the turntable axis "
+                                  "(the twin's largest modules reach ~195 mm off the axis)")
+    crop_z_max_mm: float = Field(500.0, gt=0, description="crop height above the table top (the twin's "
+                                 "tallest modules reach ~390 mm)")
     table_margin_mm: float = Field(1.5, ge=0, description="points this close to the table plane are table")
     refine_table: bool = Field(True, description="refit the table plane to the points within table_band_mm")
     table_band_mm: float = Field(4.0, gt=0, description="band about z = 0 used to refit the table plane")
@@ -38,7 +40,8 @@ class PreprocessConfig(BaseModel):
     max_view_angle_deg: float = Field(
         90.0, gt=0, le=90, description="remove points whose normal is more than this from the line of sight "
         "(flying-pixel veils at depth edges); 90 disables")
-    neighbor_cell_factor: float = Field(2.5, gt=0, description="neighbour search cell = factor x voxel_mm")
+    neighbor_cell_factor: float = Field(2.5, gt=0, description="neighbour search cell = factor x the larger of "
+                                        "voxel_mm and the view's median point spacing")
     # merging
     merge_voxel_mm: float = Field(1.0, gt=0, description="voxel size that homogenises the merged density")
     dbscan_voxel_mm: float = Field(3.0, gt=0, description="DBSCAN runs on voxel centroids of this size; "
