@@ -21,7 +21,7 @@ class PreprocessConfig(BaseModel):
 
     # coarse segmentation (object frame)
     crop_radius_mm: float = Field(250.0, gt=0, description="crop cylinder radius about the turntable axis "
-                                  "(the twin's largest modules reach ~195 mm off the axis)")
+                                  "(the twin's largest modules reach ~181 mm off the axis)")
     crop_z_max_mm: float = Field(500.0, gt=0, description="crop height above the table top (the twin's "
                                  "tallest modules reach ~390 mm)")
     table_margin_mm: float = Field(1.5, ge=0, description="points this close to the table plane are table")
