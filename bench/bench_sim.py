@@ -74,7 +74,7 @@ def main() -> None:
              "Default `SimConfig()`: 8 views at stride 3 (648 x 400 rays a view), calibration captures at stride 3 "
              "(8 turntable, 14 hand-eye). Module drawn from the seed.\n\n## Cases\n\n")
     text += md_table(["seed", "kind", "cells", "stack change mm", "raw pts/view (median)", "module pts/view (median)",
-                      "scan pts (merged)", "visible support pts", "median |noise| mm (module, no flying)",
+                      "scan pts (merged)", "visible support pts", "median abs depth error mm (module, no flying)",
                       "flying %", "turntable boards found", "hand-eye boards found"], rows)
     text += "\n## Time (s) and size\n\n"
     text += md_table(["seed", "views", "calibration captures", "simulate_case total", "write_case", "case MB",

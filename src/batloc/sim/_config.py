@@ -127,6 +127,7 @@ class SimConfig(BaseModel):
     clamp: bool = True
     clamp_post_radius_mm: float = 10.0
     clamp_clearance_mm: float = 15.0
+    clamp_post_y_fraction: float = 0.3               # posts at y = +-fraction * cell height (in front of the straps)
     # calibration scenes
     calibration_captures: bool = True
     calib_stride: int = Field(3, ge=1)

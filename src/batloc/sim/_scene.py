@@ -98,7 +98,8 @@ def clamp_mesh(spec: ModuleSpec, config: SimConfig, reference_to_object: np.ndar
     """Clamp posts at both +-x ends of the module (two each), fixed to the table (object frame)."""
     W2 = spec.cell_width_mm / 2 + spec.end_plate_margin_mm
     x = W2 + config.clamp_clearance_mm + config.clamp_post_radius_mm
-    ys = (-0.3 * spec.cell_height_mm, 0.3 * spec.cell_height_mm)
+    fy = config.clamp_post_y_fraction
+    ys = (-fy * spec.cell_height_mm, fy * spec.cell_height_mm)
     h = 0.6 * spec.height_mm
     Vs, Fs, n = [], [], 0
     for sx in (-1, 1):
