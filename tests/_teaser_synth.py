@@ -21,10 +21,16 @@ def bunny_mesh(shared_data):
 
 
 def surface_points(mesh, n: int, rng) -> np.ndarray:
+    """n points uniform on the (normalised: bounding-box centre, largest side 1) mesh surface."""
     V = np.asarray(mesh.vertices)
     F = np.asarray(mesh.triangles)
     lo, hi = V.min(0), V.max(0)
-    V = (V - (lo + hi) / 2) / (hi - lo).max()
+    return mesh_surface_points((V - (lo + hi) / 2) / (hi - lo).max(), F, n, rng)
+
+
+def mesh_surface_points(V: np.ndarray, F: np.ndarray, n: int, rng) -> np.ndarray:
+    """n points uniform on the surface of the mesh (V (n, 3), F (m, 3)): area-weighted
+    triangles, uniform barycentric coordinates."""
     tri = V[F]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     f = rng.choice(len(F), size=n, p=area / area.sum())

@@ -55,3 +55,19 @@ def test_bad_up_axis():
     ref, scan, T, up = scene(rng, n_ref=20000, n_scan=20000)
     with pytest.raises(InputError):
         coarse_register(Cloud(ref), Cloud(scan), up_camera=[0.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("seed,kind", [(1, "prismatic")])
+def test_twin_module_undeformed(seed, kind):
+    """The digital twin (batloc.sim) with zero deformation: the rigid truth is exact."""
+    from batloc.reference import ReferenceConfig, build_reference
+    from batloc.sim import small_case
+
+    case = small_case(seed, kind=kind, thickness_tolerance=0.0, bulge_mm=(0.0, 0.0))
+    ref = build_reference(case.reference_mesh, ReferenceConfig(spacing_mm=3.0), cache_dir=None)
+    o2c = case.calibration.object_to_camera
+    T = o2c @ case.reference_to_object
+    r = coarse_register(ref, case.scan, CoarseConfig(), up_camera=o2c[:3, 2])
+    assert rotation_error_deg(r.reference_to_camera, T) < 1.0
+    assert translation_error(r.reference_to_camera, T) < 1.0
+    assert r.fitness > 0.6 and r.flip_margin > 0.05

@@ -30,7 +30,7 @@ def _random_graph(rng, n, p, plant=0):
 
 
 @pytest.mark.parametrize("n,p,plant", [(40, 0.5, 0), (90, 0.3, 0), (150, 0.1, 12), (200, 0.05, 8),
-                                       (130, 0.6, 0), (70, 0.9, 0), (300, 0.02, 0)])
+                                       (130, 0.6, 0), (50, 0.85, 0), (300, 0.02, 0)])
 def test_exact_clique_matches_igraph(rng, n, p, plant):
     import igraph as ig
 

@@ -9,11 +9,14 @@ its surface, and only terminals, busbars and seams tell the ends apart. Therefor
 - with ``restrict_upright`` and ``up_camera`` (the turntable axis in the camera frame) the
   search is restricted to yaw about the up axis plus a tilt of at most ``max_tilt_deg``
   (the clamp keeps the module upright, reference +z along the table's up axis);
-- after TEASER++ the pose and its symmetric rivals (180 degrees about the reference's up
-  axis through the model centre, and, in a full SO(3) search, about its other two axes) are
-  each refined by ICP and scored by their fitness (fraction of reference points that have
-  a scan point within ``fit_threshold_factor`` voxels); the best one wins, and
-  ``flip_margin = 1 - rival_fitness / fitness`` says how distinct it is (0: ambiguous).
+- TEASER++ is run ``n_hypotheses`` times, each time without the previous max clique (a stack
+  of identical cells can make a wrong clique the largest); each pose and its symmetric rivals
+  (180 degrees about the reference's up axis through the model centre, and, in a full SO(3)
+  search, about its other two axes) are pre-scored, the best ``max_refined`` refined by ICP
+  and scored by their fitness (fraction of reference points that have a scan point within
+  ``fit_threshold_factor`` voxels); the best one wins, and
+  ``flip_margin = 1 - rival_fitness / fitness`` (rival: the best candidate that ended at a
+  different pose) says how distinct it is (0: ambiguous).
 """
 from __future__ import annotations
 
@@ -62,6 +65,14 @@ class CoarseConfig(BaseModel):
         Score the symmetric rivals and keep the best candidate.
     fit_threshold_factor : float
         Distance (voxels) within which a reference point counts as fitted.
+    n_hypotheses : int
+        TEASER++ runs: after the first, each run drops the previous max clique, so that a
+        wrong clique made by a repeated structure (identical cells) cannot hide the right one.
+    max_refined : int
+        Candidates (hypotheses and their flips, pre-scored at the ICP distance) refined by ICP.
+    rival_min_angle_deg, rival_min_shift_factor : float
+        A candidate counts as a rival of the chosen pose only when it ended more than this
+        angle or this many voxels away from it (several hypotheses may converge to one pose).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -77,6 +88,10 @@ class CoarseConfig(BaseModel):
     refine_iterations: int = Field(30, ge=1)
     flip_check: bool = True
     fit_threshold_factor: float = Field(0.5, gt=0.0)
+    n_hypotheses: int = Field(3, ge=1)
+    max_refined: int = Field(3, ge=1)
+    rival_min_angle_deg: float = Field(5.0, gt=0.0)
+    rival_min_shift_factor: float = Field(2.0, gt=0.0)
 
 
 @dataclass(frozen=True)
@@ -107,8 +122,11 @@ class CoarseResult:
     rival_fitness : float
         Fitness of the best rival (NaN when none was scored).
     chosen : str
-        Which candidate won: ``"teaser"`` or the rival's name (e.g. ``"flip_up"``).
+        Which candidate won: ``"teaser"`` (first hypothesis), ``"teaser_2"``, ...,
+        possibly with a flip suffix (e.g. ``"teaser+flip_up"``).
     teaser : TeaserResult
+        The TEASER++ result of the chosen hypothesis (its inliers index the correspondences
+        given to that run).
     timings : dict of str to float
         Seconds: ``features``, ``matching``, ``teaser``, ``refine``, ``total``.
     """
@@ -218,40 +236,76 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
                               max_angle_deg=cfg.max_tilt_deg)
     tcfg = cfg.teaser.model_copy(update={"noise_bound": cfg.noise_bound_factor * voxel,
                                          "rotation_prior": prior})
-    tres = teaser_register(f_ref.points[corr.src_idx], f_scan.points[corr.dst_idx], tcfg)
+    src_all = f_ref.points[corr.src_idx]
+    dst_all = f_scan.points[corr.dst_idx]
+    tres = teaser_register(src_all, dst_all, tcfg)
+    hypotheses = [("teaser", tres)]
+    # further hypotheses: TEASER++ again without the previous cliques (a repeated structure,
+    # e.g. a stack of identical cells, can make a wrong clique the largest)
+    left = np.ones(len(corr), dtype=bool)
+    prev = tres
+    for h in range(1, cfg.n_hypotheses):
+        if not prev.valid:
+            break
+        idx = np.flatnonzero(left)
+        left[idx[prev.max_clique]] = False
+        idx = np.flatnonzero(left)
+        if len(idx) < 3:
+            break
+        prev = teaser_register(src_all[idx], dst_all[idx], tcfg)
+        if prev.valid:
+            hypotheses.append((f"teaser_{h + 1}", prev))
     t3 = time.perf_counter()
 
     src_pcd = _to_o3d(f_ref.points, f_ref.normals)
     dst_pcd = _to_o3d(f_scan.points, f_scan.normals)
     tree = cKDTree(f_scan.points)
     thr = cfg.fit_threshold_factor * voxel
-    T0 = tres.transform
-    candidates = [("teaser", T0)]
-    if cfg.flip_check and tres.valid:
-        centre = f_ref.points.mean(axis=0)
-        axes = [("flip_up", up_ref)]
-        if prior is None:
-            e = np.eye(3)
-            others = e[np.argsort(np.abs(e @ up_ref))[:2]]
-            others = [o - (o @ up_ref) * up_ref for o in others]
-            axes += [(f"flip_{k}", o / np.linalg.norm(o)) for k, o in zip("ab", others)]
-        candidates += [(name, T0 @ _flip(ax, centre)) for name, ax in axes]
+    centre = f_ref.points.mean(axis=0)
+    axes = [("flip_up", up_ref)]
+    if prior is None:
+        e = np.eye(3)
+        others = e[np.argsort(np.abs(e @ up_ref))[:2]]
+        others = [o - (o @ up_ref) * up_ref for o in others]
+        axes += [(f"flip_{k}", o / np.linalg.norm(o)) for k, o in zip("ab", others)]
+    candidates = []
+    for name, hres in hypotheses:
+        if not hres.valid:
+            continue
+        candidates.append((name, hres.transform))
+        if cfg.flip_check:
+            candidates += [(f"{name}+{fname}", hres.transform @ _flip(ax, centre)) for fname, ax in axes]
+    if not candidates:
+        candidates = [("teaser", tres.transform)]
+    # cheap pre-score (loose threshold) of every candidate, ICP on the best few
+    pre = [(_score(tree, f_ref.points, T, cfg.refine_distance_factor * voxel)[0], k)
+           for k, (_, T) in enumerate(candidates)]
+    pre.sort(key=lambda x: (-x[0], x[1]))
+    keep = [k for _, k in pre[:cfg.max_refined]]
     scored = []
-    for name, T in candidates:
+    for k in keep:
+        name, T = candidates[k]
         Tr = _refine(src_pcd, dst_pcd, T, cfg, voxel) if tres.valid else T
         fit, rmse = _score(tree, f_ref.points, Tr, thr)
-        scored.append((fit, -len(scored), name, Tr, rmse))
-    scored.sort(key=lambda s: (s[0], s[1]), reverse=True)
+        scored.append((fit, -k, name, Tr, rmse))
+    scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
     fit, _, chosen, T_best, rmse = scored[0]
-    rival = scored[1][0] if len(scored) > 1 else float("nan")
+    # the best rival is the best-fitting candidate that ended at a different pose
+    rival = float("nan")
+    for f2, _, _, T2, _ in scored[1:]:
+        D = np.linalg.inv(T_best) @ T2
+        ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
+        if ang > cfg.rival_min_angle_deg or np.linalg.norm(D[:3, 3]) > cfg.rival_min_shift_factor * voxel:
+            rival = f2
+            break
     margin = 1.0 if not np.isfinite(rival) else (0.0 if fit <= 0 else max(0.0, 1.0 - rival / fit))
     if chosen != "teaser":
-        log.info("coarse: rival %s fits better than the TEASER++ pose (%.3f vs %.3f)",
-                 chosen, fit, next(s[0] for s in scored if s[2] == "teaser"))
+        log.info("coarse: candidate %s fits best (%.3f)", chosen, fit)
     t4 = time.perf_counter()
     timings = {"features": t1 - t0, "matching": t2 - t1, "teaser": t3 - t2, "refine": t4 - t3,
                "total": t4 - t0}
     n_c = len(corr)
-    return CoarseResult(T_best, bool(tres.valid), n_c, len(tres.inliers),
-                        len(tres.inliers) / n_c if n_c else 0.0, tres.max_clique_size,
-                        tres.certificate, fit, rmse, margin, rival, chosen, tres, timings)
+    hres = dict(hypotheses).get(chosen.split("+")[0], tres)
+    return CoarseResult(T_best, bool(tres.valid), n_c, len(hres.inliers),
+                        len(hres.inliers) / n_c if n_c else 0.0, hres.max_clique_size,
+                        hres.certificate, fit, rmse, margin, rival, chosen, hres, timings)

@@ -51,11 +51,11 @@ class FeatureConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    voxel_mm: float = Field(6.0, gt=0.0)
+    voxel_mm: float = Field(8.0, gt=0.0)
     normal_radius_factor: float = Field(2.5, gt=0.0)
     feature_radius_factor: float = Field(5.0, gt=0.0)
     max_nn_normal: int = Field(30, ge=3)
-    max_nn_feature: int = Field(60, ge=3)
+    max_nn_feature: int = Field(40, ge=3)
     orient: Literal["centroid", "camera", "keep"] = "centroid"
     mutual: bool = True
     top_k: int = Field(1, ge=1)

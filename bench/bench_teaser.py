@@ -1,0 +1,256 @@
+"""TEASER++ (ours) against the original C++ and against Open3D RANSAC and KISS-Matcher.
+
+Part A, speed and agreement with the original: the 60 inputs in
+``teaser_reference/synthetic`` (bunny units, noise bound 0.01), ours (exact and heuristic
+max clique) timed as the median of 5 calls after a warm-up, beside the original C++ TEASER++
+times recorded in ``teaser_reference/results`` (median of 3 fresh solvers, same machine kind);
+ratio = ours / C++ (below 1: ours is faster).
+
+Part B, robustness sweep in mm: the bunny scaled to 200 mm and a twin module's CAD surface
+(~300 mm), N = 100..5000 correspondences, 50/90/95/99 % outliers (uniform in a ball of the
+object's size around t), inlier noise uniform in a 0.1 mm ball (noise bound 0.1 mm), rotation
+uniform on SO(3). Success: rotation error < 1 deg and translation error < 1 mm. Every method gets
+the same correspondences in the same run: ours (exact), ours (heuristic), Open3D
+``registration_ransac_based_on_correspondence``, KISS-Matcher's ``solve`` (its robust
+solver on given correspondences).
+
+Writes bench/results/teaser_sweep.md.  Run: ``.venv/bin/python bench/bench_teaser.py [--trials T] [--quick]``
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / "tests"))
+from _env import machine_header, md_table  # noqa: E402
+from _teaser_synth import ball, mesh_surface_points, random_rotation  # noqa: E402
+
+from batloc.io import write_text_atomic  # noqa: E402
+from batloc.registration.teaser import TeaserConfig, teaser_register  # noqa: E402
+from batloc.transforms import rotation_error_deg  # noqa: E402
+
+OUT = HERE / "results" / "teaser_sweep.md"
+NS = (100, 500, 1000, 2000, 5000)
+RATES = (50, 90, 95, 99)
+
+
+def shared_data() -> Path:
+    env = os.environ.get("BATLOC_SHARED_DATA")
+    return Path(env) if env else HERE.parent.parent / "shared" / "data"
+
+
+def _median_time(fn, n=5):
+    ts = []
+    out = None
+    for _ in range(n):
+        t0 = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), out
+
+
+# --------------------------------------------------------------------------- part A
+def part_a(base: Path, repeats: int) -> str:
+    res = base / "results"
+    ref = {}
+    for name in ("upstream_PMC_EXACT_1thread", "upstream_PMC_EXACT", "patched_PMC_HEU_1thread"):
+        for line in open(res / f"{name}.jsonl"):
+            row = json.loads(line)
+            ref[(name, row["file"])] = row
+    files = sorted({f for (_, f) in ref}, key=lambda f: (int(f.split("_N")[1].split("_")[0]),
+                                                          int(f.split("_out")[1].split("_")[0]), f))
+    z0 = np.load(base / files[0])
+    teaser_register(z0["src"], z0["dst"], TeaserConfig(noise_bound=0.01))  # warm-up (kernel load)
+    per = {}
+    for f in files:
+        z = np.load(base / f)
+        nb = float(z["noise_bound"])
+        out = {}
+        for mode in ("exact", "heuristic"):
+            cfg = TeaserConfig(noise_bound=nb, clique=mode)
+            t, r = _median_time(lambda: teaser_register(z["src"], z["dst"], cfg), repeats)
+            ok = rotation_error_deg(r.rotation, z["R_gt"]) < 1 and np.linalg.norm(r.translation - z["t_gt"]) < nb
+            out[mode] = (t, ok, r.max_clique_size)
+        per[f] = out
+    rows = []
+    for n in NS:
+        for rate in RATES:
+            fs = [f for f in files if f"_N{n}_out{rate}_" in f]
+            ours_e = statistics.median(per[f]["exact"][0] for f in fs)
+            ours_h = statistics.median(per[f]["heuristic"][0] for f in fs)
+            c1 = statistics.median(ref[("upstream_PMC_EXACT_1thread", f)]["time_s"] for f in fs)
+            c2 = statistics.median(ref[("upstream_PMC_EXACT", f)]["time_s"] for f in fs)
+            ch = statistics.median(ref[("patched_PMC_HEU_1thread", f)]["time_s"] for f in fs)
+            ok_e = sum(per[f]["exact"][1] for f in fs)
+            ok_h = sum(per[f]["heuristic"][1] for f in fs)
+            ok_c = sum(ref[("upstream_PMC_EXACT_1thread", f)]["rot_err_deg"] < 1
+                       and ref[("upstream_PMC_EXACT_1thread", f)]["trans_err"] < 0.01 for f in fs)
+            same_clique = sum(per[f]["exact"][2] == ref[("upstream_PMC_EXACT_1thread", f)]["max_clique_size"] for f in fs)
+            rows.append([n, rate, f"{ok_e}/3", f"{ok_h}/3", f"{ok_c}/3", f"{same_clique}/3", ours_e, c1, c2,
+                         ours_e / c1, ours_e / c2, ours_h, ch, ours_h / ch])
+    ratios_e = [r[9] for r in rows]
+    ratios_h = [r[13] for r in rows]
+    worst = max(rows, key=lambda r: r[9])
+    return ("## Part A: the original's 60 inputs (teaser_reference/synthetic), time and ratio to the C++\n\n"
+            f"Ours: median of {repeats} calls per input, then the median over the 3 instances; C++: the recorded "
+            "medians (results/*.jsonl). ok = rotation < 1 deg and translation < noise bound vs the truth. "
+            "'same clique' = our exact max clique has the original's size.\n\n"
+            f"**Ratio ours/C++ (exact vs upstream PMC_EXACT, 1 thread): median {statistics.median(ratios_e):.2f}, "
+            f"max {max(ratios_e):.2f} (N={worst[0]}, {worst[1]} %); heuristic vs PMC_HEU 1 thread: median "
+            f"{statistics.median(ratios_h):.2f}, max {max(ratios_h):.2f}.** Below 1 = ours faster.\n\n"
+            + md_table(["N", "outl %", "ok exact", "ok heur", "ok C++", "same clique", "ours exact s",
+                        "C++ exact 1t s", "C++ exact 2t s", "ratio 1t", "ratio 2t", "ours heur s",
+                        "C++ PMC_HEU 1t s", "ratio heur"], rows))
+
+
+# --------------------------------------------------------------------------- part B
+def _bunny_mm(base: Path, n: int, rng) -> np.ndarray:
+    from _teaser_synth import bunny_mesh, surface_points
+
+    return 200.0 * surface_points(bunny_mesh(base.parent), n, rng)
+
+
+def _module_surface():
+    from batloc.sim import small_case
+
+    V, F = small_case(0).reference_mesh
+    return np.asarray(V, float), np.asarray(F, int)
+
+
+def _surface(V, F, n, rng):
+    p = mesh_surface_points(V, F, n, rng)
+    return p - p.mean(0)
+
+
+def _problem(src, rate, rng, nb):
+    n = len(src)
+    size = float(np.ptp(src, axis=0).max())
+    R = random_rotation(rng)
+    t = rng.uniform(-size, size, 3)
+    n_in = n - int(round(rate / 100 * n))
+    mask = np.zeros(n, bool)
+    mask[rng.choice(n, n_in, replace=False)] = True
+    dst = src @ R.T + t + ball(rng, n, nb)
+    dst[~mask] = t + ball(rng, int((~mask).sum()), size)
+    return dst, R, t
+
+
+def _ransac(src, dst, nb, max_iter):
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
+    b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(dst))
+    idx = np.arange(len(src), dtype=np.int32)
+    corr = o3d.utility.Vector2iVector(np.stack([idx, idx], 1))
+    d = 3 * nb
+    r = reg.registration_ransac_based_on_correspondence(
+        a, b, corr, d, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9)], reg.RANSACConvergenceCriteria(max_iter, 0.999))
+    T = np.asarray(r.transformation)
+    return T[:3, :3], T[:3, 3]
+
+
+def _kiss(src, dst, nb):
+    import kiss_matcher
+
+    c = kiss_matcher.KISSMatcherConfig(1.0)
+    c.solver_noise_bound = nb
+    c.robin_noise_bound = nb
+    m = kiss_matcher.KISSMatcher(c)
+    sol = m.solve(np.ascontiguousarray(src.T), np.ascontiguousarray(dst.T))
+    if not sol.valid:
+        return np.eye(3), np.full(3, np.inf)
+    return np.asarray(sol.rotation), np.asarray(sol.translation).ravel()
+
+
+def part_b(base: Path, trials: int, ns, ransac_iter: int) -> str:
+    nb = 0.1
+    methods = {
+        "ours exact": lambda s, d: (lambda r: (r.rotation, r.translation))(
+            teaser_register(s, d, TeaserConfig(noise_bound=nb, clique="exact", clique_time_limit_s=10))),
+        "ours heuristic": lambda s, d: (lambda r: (r.rotation, r.translation))(
+            teaser_register(s, d, TeaserConfig(noise_bound=nb, clique="heuristic"))),
+        "Open3D RANSAC": lambda s, d: _ransac(s, d, nb, ransac_iter),
+    }
+    kiss_note = ""
+    try:
+        import kiss_matcher  # noqa: F401
+
+        methods["KISS-Matcher"] = lambda s, d: _kiss(s, d, nb)
+    except ImportError as e:  # say why in the table
+        kiss_note = f"KISS-Matcher not available: {e}\n\n"
+    V, F = _module_surface()
+    objects = {"bunny 200 mm": lambda n, rng: _bunny_mm(base, n, rng),
+               "module (twin CAD)": lambda n, rng: _surface(V, F, n, rng)}
+    teaser_register(np.random.default_rng(0).normal(size=(50, 3)), np.random.default_rng(1).normal(size=(50, 3)))
+    rows = []
+    for oname, gen in objects.items():
+        for n in ns:
+            for rate in RATES:
+                stats = {m: [[], []] for m in methods}
+                for k in range(trials):
+                    rng = np.random.default_rng([n, rate, k, len(oname)])
+                    src = gen(n, rng)
+                    dst, R, t = _problem(src, rate, rng, nb)
+                    for m, fn in methods.items():
+                        t0 = time.perf_counter()
+                        Re, te = fn(src, dst)
+                        dt = time.perf_counter() - t0
+                        ok = rotation_error_deg(Re, R) < 1.0 and float(np.linalg.norm(te - t)) < 1.0
+                        stats[m][0].append(ok)
+                        stats[m][1].append(dt)
+                row = [oname, n, rate, n - int(round(rate / 100 * n))]
+                for m in methods:
+                    row += [f"{sum(stats[m][0])}/{trials}", statistics.median(stats[m][1])]
+                rows.append(row)
+                print(oname, n, rate, row[4:], flush=True)
+    hdr = ["object", "N", "outl %", "inliers"]
+    for m in methods:
+        hdr += [f"{m} ok", f"{m} s"]
+    return ("## Part B: robustness sweep in mm (same correspondences for every method, same run)\n\n"
+            f"{trials} trials per cell; time = median per call. RANSAC: 3-point samples, edge-length checker 0.9, "
+            f"inlier distance {3 * nb} mm, at most {ransac_iter} iterations, confidence 0.999. KISS-Matcher "
+            f"{_kiss_version()}: KISSMatcherConfig(1.0) with solver/robin noise bounds = {nb} mm, ``solve`` on "
+            "the given correspondences (its own FPFH front end is not used).\n\n" + kiss_note
+            + md_table(hdr, rows))
+
+
+def _kiss_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("kiss-matcher")
+    except Exception:  # noqa: BLE001 - only for the label
+        return "(not installed)"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--trials", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--ransac-iter", type=int, default=100000)
+    ap.add_argument("--quick", action="store_true", help="N = 100, 1000 only in part B")
+    args = ap.parse_args()
+    base = shared_data() / "teaser_reference"
+    header = machine_header()
+    a = part_a(base, args.repeats)
+    print(a, flush=True)
+    b = part_b(base, args.trials, (100, 1000) if args.quick else NS, args.ransac_iter)
+    text = ("# TEASER++ benchmark (bench/bench_teaser.py)\n\n" + header
+            + f"- load average at end: {os.getloadavg()[0]:.2f}\n\n" + a + "\n" + b)
+    write_text_atomic(OUT, text)
+    print(f"wrote {OUT}")
+
+
+if __name__ == "__main__":
+    main()
