@@ -189,9 +189,13 @@ def estep_nystrom(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarra
     norm = (2.0 * np.pi * sigma2) ** (-0.5 * D)
     # products right to left: O((M + N) J (1 + D) + J^3), never (M + N) J^2
     s_n = np.maximum(Kxz @ scipy.linalg.cho_solve(cho, Kyz.T @ alpha, check_finite=False), 0.0)
+    # a target point whose affinity the low-rank form puts at ~0 (far from everything, or lost
+    # to the approximation) is dropped rather than given a huge weight 1 / s_n
+    s_n[s_n < 1e-10 * max(float(s_n.max()), np.finfo(float).tiny)] = 0.0
     den = (1.0 - omega) * norm * s_n + (omega / vol if omega > 0 else 0.0)
-    tiny = np.finfo(float).tiny
-    c_n = np.where(den > tiny, (1.0 - omega) * norm / np.maximum(den, tiny), 0.0)
+    c_n = np.zeros(N)
+    ok = den > 0
+    c_n[ok] = (1.0 - omega) * norm / den[ok]
     nup = c_n * s_n
     G = scipy.linalg.cho_solve(cho, Kxz.T @ np.column_stack([c_n, c_n[:, None] * X]), check_finite=False)
     H = (Kyz @ G) * alpha[:, None]                           # (M, 1 + D)

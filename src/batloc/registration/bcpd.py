@@ -81,6 +81,9 @@ class BCPDConfig(BaseModel):
     kdtree_sigma: float = Field(0.15, gt=0.0, description="sigma below which the KD-tree takes over [-f]")
     kdtree_k: int = Field(40, ge=1, description="neighbours per target point in the KD-tree E-step")
     kdtree_radius: float = Field(7.0, gt=0.0, description="KD-tree search radius, in units of sigma [-d]")
+    kdtree_stall: int = Field(
+        10, ge=1, description="with kdtree and nystrom_p: switch to the KD-tree once sigma (< 0.5) has "
+        "not improved by 1 % in this many Nystrom loops (the Nystrom E-step cannot resolve small sigma)")
     kdtree_reuse: int = Field(
         8, ge=1, description="reuse KD-tree neighbour lists up to this many loops (rebuilt sooner "
         "when a source point moved more than sigma/2)")
@@ -192,6 +195,7 @@ class _Neighbours:
     yh: np.ndarray | None = None
     radius: float = 0.0
     age: int = 0
+    forced: bool = False  # the Nystrom E-step stalled: KD-tree from now on
 
     def get(self, X, yh, k, radius, sigma, max_age):
         stale = (self.idx is None or self.age >= max_age or radius > self.radius
@@ -206,7 +210,7 @@ def _estep(cfg: BCPDConfig, Xn, yh, st: _State, alpha, vol, nys_p, rng, nrm, nbr
            ) -> tuple[EStats, str]:
     sigma = np.sqrt(st.sigma2)
     normals = None if nrm is None else (nrm[0], nrm[1] @ st.R.T, cfg.normal_tau)
-    if cfg.kdtree and sigma < cfg.kdtree_sigma:
+    if cfg.kdtree and (sigma < cfg.kdtree_sigma or nbrs.forced):
         radius = cfg.kdtree_radius * sigma
         idx = nbrs.get(Xn, yh, cfg.kdtree_k, radius, sigma, cfg.kdtree_reuse)
         return estep_kdtree(Xn, yh, st.sigma2, alpha, cfg.omega, vol, cfg.kdtree_k, radius,
@@ -380,6 +384,7 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
     n_iter = 0
     cho = ls = None
     nbrs = _Neighbours()
+    best_nys, since_best = np.inf, 0
     for it in range(cfg.max_iter):
         n_iter = it + 1
         te = time.perf_counter()
@@ -427,9 +432,23 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
         s2 = (float(est.nup @ xx) - 2.0 * float(np.sum(PX * yh))
               + float(nu @ np.einsum("ij,ij->i", yh, yh))) / (Np * D)
         s2 += st.s ** 2 * sbar2
-        st.sigma2 = max(s2, 1e-16)
+        if not (np.isfinite(s2) and s2 > 1e-16):
+            # only an approximate E-step (Nystrom) can make this happen: keep sigma, hand over
+            log.warning("BCPD loop %d (%s): sigma^2 update %.3g is not positive; kept %.3g", n_iter,
+                        mode, s2, st.sigma2)
+            nbrs.forced = cfg_loop.kdtree
+            s2 = st.sigma2
+        st.sigma2 = s2
         tim["mstep"] += time.perf_counter() - tm
         sigma = np.sqrt(st.sigma2)
+        if mode == "nystrom" and cfg_loop.kdtree and sigma < 0.5:
+            if sigma < 0.99 * best_nys:
+                best_nys, since_best = sigma, 0
+            else:
+                since_best += 1
+                if since_best >= cfg.kdtree_stall:
+                    log.debug("loop %d: Nystrom stalled at sigma=%.4g; KD-tree from now on", n_iter, sigma)
+                    nbrs.forced = True
         if log.isEnabledFor(logging.DEBUG):
             log.debug("loop %d (%s): sigma=%.6g s=%.6g Np=%.1f", n_iter, mode, sigma, st.s, Np)
         if n_iter >= cfg.min_iter and (sigma < cfg.tol or abs(sigma - sigma_prev) < cfg.tol):
