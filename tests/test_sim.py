@@ -50,6 +50,9 @@ def test_visible_truth_points_lie_on_the_scan(case):
     # ~1.2 mm pixel footprint at stride 3: most points have a return well within 1 mm; points seen
     # only at oblique incidence (sparser sampling) within 1.5 mm
     assert np.quantile(d, 0.9) < 1.0 and np.max(d) < 1.5, f"nearest-scan distances {np.sort(d)[-5:]} mm"
+    n = [len(i) for i in tree.query_ball_point(case.truth.camera, 3.0)]
+    np.testing.assert_array_equal(case.truth.scan_support, n)
+    assert np.all(case.truth.scan_support[case.truth.visible] >= 1)
 
 
 def test_scan_is_views_merged_with_true_calibration(case):

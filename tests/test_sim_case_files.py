@@ -72,6 +72,7 @@ def test_truth_csv_and_case_json(written):
     assert d["stack_length_change_mm"] == pytest.approx(case.deformation.stack_length_change_mm)
     assert set(d["displacement_mm"]) == set(case.points.ids)
     assert set(d["visible"]) == set(case.points.ids)
+    assert d["scan_points_within_3mm"] == {pid: int(n) for pid, n in zip(case.truth.ids, case.truth.scan_support)}
 
 
 def test_cli_simulate(tmp_path, capsys):

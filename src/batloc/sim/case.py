@@ -21,9 +21,13 @@ from ._deform import Deformation, draw_deformation
 from ._modules import build_module
 from ._scene import clamp_mesh, draw_cell, table_mesh
 
-__all__ = ["SimCase", "Truth", "simulate_case", "small_case", "write_case", "TRUTH_HEADER"]
+__all__ = ["SimCase", "Truth", "simulate_case", "small_case", "write_case", "TRUTH_HEADER",
+           "SCAN_SUPPORT_RADIUS_MM"]
 
 log = logging.getLogger(__name__)
+
+#: Radius (mm) of :attr:`Truth.scan_support`.
+SCAN_SUPPORT_RADIUS_MM = 3.0
 
 TRUTH_HEADER = "id,robot_x,robot_y,robot_z,camera_x,camera_y,camera_z,object_x,object_y,object_z"
 
@@ -41,6 +45,8 @@ class Truth:
     robot, camera, object : ndarray, shape (N, 3), at table angle 0
     visible : ndarray, shape (N,) bool, seen (unoccluded, not at grazing incidence) by >= 1 view
     visible_views : ndarray, shape (N, n_views) bool, per view
+    scan_support : ndarray, shape (N,) int, scan points (noise and flying pixels included) within
+        ``SCAN_SUPPORT_RADIUS_MM`` of the true position: how well the scan covers each point
     """
 
     ids: tuple[str, ...]
@@ -49,6 +55,7 @@ class Truth:
     object: np.ndarray
     visible: np.ndarray
     visible_views: np.ndarray
+    scan_support: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -227,7 +234,10 @@ def simulate_case(seed: int = 0, module: ModuleSpec | None = None, config: SimCo
     vis_views = _visibility(scene, p_obj, angles, c2o, camera, cfg)
     p_cam = transform_points(o2c, p_obj)
     p_rob = transform_points(cell.camera_to_robot, p_cam)
-    truth = Truth(geo.point_ids, p_rob, p_cam, p_obj, vis_views.any(axis=1), vis_views)
+    from scipy.spatial import cKDTree
+
+    support = np.array([len(n) for n in cKDTree(scan.points).query_ball_point(p_cam, SCAN_SUPPORT_RADIUS_MM)])
+    truth = Truth(geo.point_ids, p_rob, p_cam, p_obj, vis_views.any(axis=1), vis_views, support)
     tm["truth"] = time.perf_counter() - t2
 
     t3 = time.perf_counter()
@@ -320,5 +330,6 @@ def write_case(case: SimCase, out_dir: str | Path) -> Path:
     io.write_text_atomic(out / "truth.csv", "\n".join(rows) + "\n")
     params = dict(case.params)
     params["visible"] = {pid: bool(v) for pid, v in zip(t.ids, t.visible)}
+    params[f"scan_points_within_{SCAN_SUPPORT_RADIUS_MM:g}mm"] = {pid: int(n) for pid, n in zip(t.ids, t.scan_support)}
     io.write_json_atomic(out / "case.json", params)
     return out
