@@ -225,3 +225,14 @@ def test_normals_term(rng):
     cfg = BCPDConfig(lmbd=50.0, beta=2.0, gamma=3.0, normalize="x", transform="rigid")
     res = bcpd(X, Y, cfg, normals_x=nx, normals_y=ny)
     assert np.median(np.linalg.norm(res.y - X, axis=1)) < 0.2
+
+
+def test_field_transform_matches_query(rng):
+    Y = _surface(rng, 400)
+    X = Y + [0.5, 0.0, 1.0]
+    Q = _surface(rng, 30)
+    res = bcpd(X, Y, BCPDConfig(gamma=3.0, downsample="B,200,0.05", seed=1), query=Q)
+    P, std = res.deformation.transform(Q, return_std=True)
+    np.testing.assert_allclose(P, res.query_y, atol=1e-9)
+    np.testing.assert_allclose(std, res.query_std, atol=1e-12)
+    np.testing.assert_allclose(res.deformation.transform(Y), res.y, atol=1e-9)

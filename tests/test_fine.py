@@ -50,6 +50,9 @@ def test_fine_register_follows_stack_growth(rng):
     assert 0.9 <= res.coverage <= 1.0
     assert np.all(res.query_sigma_mm > 0) and np.all(np.isfinite(res.query_sigma_mm))
     assert res.n_iter >= 1 and res.timings["total"] > 0
+    # the same deformation for any other points (e.g. the full-density model for display)
+    np.testing.assert_allclose(res.deformation.transform(query), res.query_deformed, atol=1e-8)
+    assert res.deformation.transform(ref).shape == ref.shape
 
 
 def test_fine_register_rejects_bad_arrays(rng):

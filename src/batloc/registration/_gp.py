@@ -12,6 +12,8 @@ points, ``k(0)/lambda`` far from them).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ._nystrom import KernelBasis
@@ -35,3 +37,40 @@ def interpolate(query: np.ndarray, basis: KernelBasis, w: np.ndarray, S: np.ndar
     """
     F = basis.features(query)
     return F @ w, posterior_var_from_features(F, S, basis, lmbd)
+
+
+@dataclass(frozen=True)
+class DisplacementField:
+    """The registered deformation as a function of any source-frame point (BCPD++).
+
+    ``transform(P)`` maps points ``P`` (K, D) given in the source's units and frame to the
+    target's: ``sx * (s (p_n + v(p_n)) R^T + t) + mx`` with ``p_n = (p - my) / sy`` and ``v`` the
+    posterior mean of the displacement; with ``return_std`` also the per-coordinate posterior
+    std (K,) in target units.
+    """
+
+    basis: KernelBasis
+    w: np.ndarray
+    S: np.ndarray
+    lmbd: float
+    mx: np.ndarray
+    sx: float
+    my: np.ndarray
+    sy: float
+    s: float
+    R: np.ndarray
+    t: np.ndarray
+
+    def transform(self, P, return_std: bool = False, chunk: int = 50_000):
+        """Deformed points (K, D) in target units (and their std (K,) with ``return_std``)."""
+        P = np.asarray(P, dtype=float)
+        out = np.empty_like(P)
+        std = np.empty(len(P)) if return_std else None
+        for i in range(0, len(P), chunk):
+            pn = (P[i:i + chunk] - self.my) / self.sy
+            F = self.basis.features(pn)
+            out[i:i + chunk] = self.sx * (self.s * (pn + F @ self.w) @ self.R.T + self.t) + self.mx
+            if return_std:
+                var = posterior_var_from_features(F, self.S, self.basis, self.lmbd)
+                std[i:i + chunk] = np.sqrt(var) * self.sx * self.s
+        return (out, std) if return_std else out

@@ -39,7 +39,7 @@ from scipy.special import digamma
 from ..errors import InputError
 from ._downsample import downsample_indices, parse_downsample
 from ._estep import EStats, estep_dense, estep_kdtree, estep_nystrom, knn
-from ._gp import interpolate, posterior_var_from_features
+from ._gp import DisplacementField, interpolate, posterior_var_from_features
 from ._nystrom import exact_basis, nystrom_basis
 
 log = logging.getLogger(__name__)
@@ -126,6 +126,9 @@ class BCPDResult:
     y_index : ndarray (M',)    source rows that were registered (all rows unless downsampled)
     x_index : ndarray (N',)    target rows that were registered
     rank_g : int               rank of the kernel basis used for G
+    deformation : DisplacementField  the deformation of any other source-frame points:
+                               ``deformation.transform(P[, return_std=True])`` (e.g. a full-density
+                               model for display)
     timings : dict             seconds: normalize, downsample, kernel, loop, estep, mstep,
                                interpolate, total
     """
@@ -145,6 +148,7 @@ class BCPDResult:
     y_index: np.ndarray
     x_index: np.ndarray
     rank_g: int
+    deformation: DisplacementField
     timings: dict = field(default_factory=dict)
 
 
@@ -490,4 +494,5 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
         n_iter=n_iter, converged=converged, point_var=var_all * unit * unit,
         query_y=qy, query_std=np.sqrt(varq) * unit, y_index=y_index, x_index=x_index,
         rank_g=int(len(lam)), timings=tim,
+        deformation=DisplacementField(basis, w, S, cfg.lmbd, mx, sx, my, sy, st.s, st.R.copy(), st.t.copy()),
     )

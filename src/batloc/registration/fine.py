@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from ._downsample import downsample_indices
+from ._gp import DisplacementField
 from .bcpd import BCPDConfig, bcpd
 
 log = logging.getLogger(__name__)
@@ -72,6 +73,9 @@ class FineResult:
                                       ``coverage_radius_mm`` of the scan
     n_iter : int                      BCPD loops
     s, R, t : the similarity part found by BCPD (s = 1 under ``transform="rigid"``)
+    deformation : DisplacementField   the deformation of any camera-frame point of the posed
+                                      reference: ``deformation.transform(P)`` (K, 3), e.g. the
+                                      full-density reference for display (~0.1 s per 100k points)
     timings : dict                    seconds: downsample, bcpd, quality, total (+ BCPD's own)
     """
 
@@ -85,6 +89,7 @@ class FineResult:
     s: float
     R: np.ndarray
     t: np.ndarray
+    deformation: DisplacementField
     timings: dict = field(default_factory=dict)
 
 
@@ -169,5 +174,5 @@ def fine_register(reference, scan, query, config: FineConfig | None = None, *,
     return FineResult(
         query_deformed=res.query_y, query_sigma_mm=res.query_std, source_deformed=res.y,
         source_index=iy, residual_mm=residual, coverage=coverage, n_iter=res.n_iter,
-        s=res.s, R=res.R, t=res.t, timings=tim,
+        s=res.s, R=res.R, t=res.t, deformation=res.deformation, timings=tim,
     )
