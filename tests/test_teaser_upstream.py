@@ -73,3 +73,14 @@ def test_repeated_calls_are_independent(bunny30, shared_data):
     assert cfg == TeaserConfig(noise_bound=0.01, estimate_scaling=True)   # config not mutated
     with pytest.raises(Exception):
         cfg.noise_bound = 1.0  # frozen
+
+
+def test_unknown_or_invalid_settings_are_refused_not_ignored():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError):
+        TeaserConfig(inlier_selection_mode="PMC_HEU")          # not a setting of ours: refused
+    with pytest.raises(ValidationError):
+        TeaserConfig(clique="kcore")
+    with pytest.raises(ValidationError):
+        TeaserConfig(noise_bound=0.0)

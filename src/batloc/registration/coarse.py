@@ -69,7 +69,8 @@ class CoarseConfig(BaseModel):
         TEASER++ runs: after the first, each run drops the previous max clique, so that a
         wrong clique made by a repeated structure (identical cells) cannot hide the right one.
     max_refined : int
-        Candidates (hypotheses and their flips, pre-scored at the ICP distance) refined by ICP.
+        Candidates refined by ICP: the best pre-scored one (pre-score: fitness at the ICP
+        distance) and the next best at distinct poses (so its flip rival is scored too).
     rival_min_angle_deg, rival_min_shift_factor : float
         A candidate counts as a rival of the chosen pose only when it ended more than this
         angle or this many voxels away from it (several hypotheses may converge to one pose).
@@ -85,11 +86,11 @@ class CoarseConfig(BaseModel):
     max_tilt_deg: float = Field(10.0, ge=0.0, le=90.0)
     refine: Literal["point_to_plane", "point_to_point", "none"] = "point_to_plane"
     refine_distance_factor: float = Field(2.0, gt=0.0)
-    refine_iterations: int = Field(30, ge=1)
+    refine_iterations: int = Field(20, ge=1)
     flip_check: bool = True
     fit_threshold_factor: float = Field(0.5, gt=0.0)
     n_hypotheses: int = Field(3, ge=1)
-    max_refined: int = Field(3, ge=1)
+    max_refined: int = Field(2, ge=1)
     rival_min_angle_deg: float = Field(5.0, gt=0.0)
     rival_min_shift_factor: float = Field(2.0, gt=0.0)
 
@@ -162,6 +163,13 @@ def _flip(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = centre - R @ centre
     return T
+
+
+def _distinct(T1: np.ndarray, T2: np.ndarray, cfg: "CoarseConfig", voxel: float) -> bool:
+    """True when two poses differ by more than the rival thresholds (angle or shift)."""
+    D = np.linalg.inv(T1) @ T2
+    ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
+    return bool(ang > cfg.rival_min_angle_deg or np.linalg.norm(D[:3, 3]) > cfg.rival_min_shift_factor * voxel)
 
 
 def _to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
@@ -281,7 +289,14 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     pre = [(_score(tree, f_ref.points, T, cfg.refine_distance_factor * voxel)[0], k)
            for k, (_, T) in enumerate(candidates)]
     pre.sort(key=lambda x: (-x[0], x[1]))
-    keep = [k for _, k in pre[:cfg.max_refined]]
+    # refine the best candidate and the best ones at poses distinct from those kept (so the
+    # flip rival is always refined and scored, not a near-copy of the best)
+    keep = [pre[0][1]]
+    for _, k in pre[1:]:
+        if len(keep) >= cfg.max_refined:
+            break
+        if all(_distinct(candidates[k][1], candidates[j][1], cfg, voxel) for j in keep):
+            keep.append(k)
     scored = []
     for k in keep:
         name, T = candidates[k]
@@ -291,13 +306,7 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
     fit, _, chosen, T_best, rmse = scored[0]
     # the best rival is the best-fitting candidate that ended at a different pose
-    rival = float("nan")
-    for f2, _, _, T2, _ in scored[1:]:
-        D = np.linalg.inv(T_best) @ T2
-        ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
-        if ang > cfg.rival_min_angle_deg or np.linalg.norm(D[:3, 3]) > cfg.rival_min_shift_factor * voxel:
-            rival = f2
-            break
+    rival = next((f2 for f2, _, _, T2, _ in scored[1:] if _distinct(T_best, T2, cfg, voxel)), float("nan"))
     margin = 1.0 if not np.isfinite(rival) else (0.0 if fit <= 0 else max(0.0, 1.0 - rival / fit))
     if chosen != "teaser":
         log.info("coarse: candidate %s fits best (%.3f)", chosen, fit)

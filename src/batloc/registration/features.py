@@ -47,6 +47,10 @@ class FeatureConfig(BaseModel):
         Candidates per source point.
     max_correspondences : int
         Cap; the pairs with the smallest feature distance are kept.
+    knn_eps : float
+        Approximate KD-tree search (``cKDTree.query(eps=...)``): a returned neighbour is within
+        ``1 + knn_eps`` times the true nearest distance. 0 = exact. The default 1 was 2-3x
+        faster than exact on the twin's FPFH (33-D) with the same correspondence counts.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -60,6 +64,7 @@ class FeatureConfig(BaseModel):
     mutual: bool = True
     top_k: int = Field(1, ge=1)
     max_correspondences: int = Field(1500, ge=3)
+    knn_eps: float = Field(1.0, ge=0.0)
 
 
 @dataclass(frozen=True)
@@ -189,7 +194,7 @@ def match_features(src: Features, dst: Features, config: FeatureConfig | None = 
     cfg = config if config is not None else FeatureConfig()
     k = min(cfg.top_k, len(dst), len(src))
     tree_d = cKDTree(dst.descriptors)
-    dist, j = tree_d.query(src.descriptors, k=k)
+    dist, j = tree_d.query(src.descriptors, k=k, eps=cfg.knn_eps)
     dist = dist.reshape(len(src), k)
     j = j.reshape(len(src), k)
     i = np.repeat(np.arange(len(src)), k)
@@ -197,7 +202,7 @@ def match_features(src: Features, dst: Features, config: FeatureConfig | None = 
     dist = dist.ravel()
     if cfg.mutual:
         tree_s = cKDTree(src.descriptors)
-        _, back = tree_s.query(dst.descriptors, k=k)
+        _, back = tree_s.query(dst.descriptors, k=k, eps=cfg.knn_eps)
         back = back.reshape(len(dst), k)
         ok = (back[j] == i[:, None]).any(axis=1)
         i, j, dist = i[ok], j[ok], dist[ok]
