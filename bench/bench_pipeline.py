@@ -26,14 +26,29 @@ PAPER = {"A": (6.05, 2.1), "B": (8.82, 1.54), "C": (14.01, 1.35)}  # total s (8-
 STAGES = ("preprocessing", "merging", "coarse_registration", "fine_registration", "total")
 
 
-def run_case(seed: int, kind: str, presets, swelling_bias: float, cache: Path):
+def draw_case(seed: int, kind: str, target_mm: float, band=(10.0, 20.0)):
+    """A twin case whose stack changes by ``band`` mm: the swelling bias is set from the drawn module
+    so the expected change is ``target_mm``; a draw outside the band is redrawn (next sub-seed)."""
+    from batloc.sim import ModuleSpec, SimConfig, simulate_case
+
+    for k in range(6):
+        spec = ModuleSpec.draw(np.random.default_rng([seed, k]), kind)
+        stack = spec.n_cells * spec.cell_thickness_mm
+        cfg = SimConfig(calibration_captures=False)
+        bias = float(np.clip(target_mm / (stack * cfg.thickness_tolerance), -0.9, 0.9))
+        case = simulate_case(seed * 10 + k, module=spec,
+                             config=cfg.model_copy(update={"swelling_bias": bias}))
+        if band[0] <= abs(case.params["stack_length_change_mm"]) <= band[1]:
+            return case
+    return case
+
+
+def run_case(seed: int, kind: str, presets, target_mm: float, cache: Path):
     from batloc.evaluate import Truth, point_errors
     from batloc.pipeline import localize
     from batloc.reference import build_reference
-    from batloc.sim import SimConfig, simulate_case
 
-    case = simulate_case(seed, kind=kind, config=SimConfig(calibration_captures=False,
-                                                           swelling_bias=swelling_bias))
+    case = draw_case(seed, kind, target_mm)
     truth = Truth(case.truth.ids, {"camera": case.truth.camera, "robot": case.truth.robot})
     rows = []
     for p in presets:
@@ -63,8 +78,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-kind", type=int, default=5)
     ap.add_argument("--presets", default="A,B,C")
-    ap.add_argument("--swelling-bias", type=float, default=0.7,
-                    help="mean cell swelling in units of the tolerance (0.7: ~+10 %% per cell, stack +1-2 cm)")
+    ap.add_argument("--stack-change", type=float, default=14.0,
+                    help="expected stack length change (mm); cases outside 10-20 mm are redrawn")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "table2.md"))
     a = ap.parse_args(argv)
     presets = a.presets.split(",")
@@ -74,7 +89,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     for kind in ("pouch", "prismatic"):
         for seed in range(a.per_kind):
-            rows += run_case(100 + seed, kind, presets, a.swelling_bias, cache)
+            rows += run_case(100 + seed, kind, presets, a.stack_change, cache)
     wall = time.perf_counter() - t0
 
     summary = []
@@ -88,8 +103,8 @@ def main(argv=None):
                 + [r["timings"][k] for k in STAGES] + [r["median_mm"], r["p95_mm"], r["max_mm"], r["mean_sigma_mm"]]
                 for r in rows]
     text = ["# Table 2 reproduction: presets A/B/C on the digital twin\n", header,
-            f"- cases: {a.per_kind} pouch + {a.per_kind} prismatic modules, random yaw and offset, swelling bias "
-            f"{a.swelling_bias} (stack change {min(r['stack_change_mm'] for r in rows):.1f} to "
+            f"- cases: {a.per_kind} pouch + {a.per_kind} prismatic modules, random yaw and offset, cells "
+            f"within +-15 % swelling toward a {a.stack_change:.0f} mm stack change (actual {min(r['stack_change_mm'] for r in rows):.1f} to "
             f"{max(r['stack_change_mm'] for r in rows):.1f} mm), 8 views of "
             f"~{np.mean([r['raw_points_per_view'] for r in rows]) / 1000:.0f}k raw points each\n",
             f"- errors: support points against truth in the robot frame, all points of each module; times are "

@@ -22,6 +22,7 @@ def test_cloud_roundtrip(tmp_path, box_points, ext):
     np.testing.assert_allclose(c.points, box_points, atol=1e-5)
     np.testing.assert_allclose(c.normals, n, atol=1e-5)
     assert not list(tmp_path.glob(".*"))  # no temporary left behind
+    assert p.stat().st_mode & 0o044  # readable by others, like any file the user writes
 
 
 def test_missing_empty_and_garbage(tmp_path):
