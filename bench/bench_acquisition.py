@@ -61,26 +61,20 @@ def accuracy(case, cloud: Cloud) -> dict:
             "normal_deg": float(np.degrees(np.arccos(np.clip(np.median(cos), -1, 1))))}
 
 
-def run_merge(case, cfg: PreprocessConfig, reps: int) -> tuple[dict, dict, object]:
-    """Median per-stage wall times over ``reps`` runs (a first run warms the compiled kernels)."""
-    rows = []
-    res = None
-    for r in range(reps + 1):
-        c0 = time.process_time()
-        m = Merger(case.object_to_camera, cfg)
-        for a, c in case.views:
-            m.add_view(c, a)
-        res = m.finish()
-        cpu = time.process_time() - c0
-        COLD.setdefault("warm_up", res.timings_s["warm_up"])
-        if r:
-            rows.append({**res.timings_s, "total": res.timings_s["preprocessing"] + res.timings_s["merging"],
-                         "latency": res.time_left_after_last_view_s, "cpu": cpu})
-    med = {k: float(np.median([row[k] for row in rows])) for k in rows[0]}
-    return med, res.n_points, res
+def run_ours(case, cfg: PreprocessConfig) -> tuple[dict, object]:
+    """One streaming merge: per-stage wall times, latency and process CPU time."""
+    c0 = time.process_time()
+    m = Merger(case.object_to_camera, cfg)
+    for a, c in case.views:
+        m.add_view(c, a)
+    res = m.finish()
+    cpu = time.process_time() - c0
+    COLD.setdefault("warm_up", res.timings_s["warm_up"])
+    return {**res.timings_s, "total": res.timings_s["preprocessing"] + res.timings_s["merging"],
+            "latency": res.time_left_after_last_view_s, "cpu": cpu}, res
 
 
-def open3d_baseline(case, cfg: PreprocessConfig, reps: int) -> tuple[dict, Cloud]:
+def run_open3d(case, cfg: PreprocessConfig) -> tuple[dict, Cloud]:
     """The textbook Open3D chain per view (crop as ours, SOR, normals, voxel), then merge voxel and
     Open3D DBSCAN on all points: the same steps with the library's own filters."""
     import open3d as o3d
@@ -88,38 +82,46 @@ def open3d_baseline(case, cfg: PreprocessConfig, reps: int) -> tuple[dict, Cloud
     from batloc.acquisition import crop_mask
 
     T = case.object_to_camera
-    times = []
-    out = None
+    t0 = time.perf_counter()
+    pts, nrm = [], []
+    for a, c in case.views:
+        m, _, _ = crop_mask(c.points, T, cfg)
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c.points[m]))
+        pcd, _ = pcd.remove_statistical_outlier(cfg.sor_neighbors, cfg.sor_std_ratio)
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(cfg.sor_neighbors + 1))
+        pcd.orient_normals_towards_camera_location(np.zeros(3))
+        pcd = pcd.voxel_down_sample(cfg.voxel_mm)
+        pcd.transform(T @ rot_z(-a) @ np.linalg.inv(T))
+        pts.append(np.asarray(pcd.points))
+        nrm.append(np.asarray(pcd.normals))
+    t1 = time.perf_counter()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(pts)))
+    pcd.normals = o3d.utility.Vector3dVector(np.concatenate(nrm))
+    pcd = pcd.voxel_down_sample(cfg.merge_voxel_mm)
+    lab = np.asarray(pcd.cluster_dbscan(2.0 * cfg.merge_voxel_mm * 1.5, 4))
+    keep = lab == np.argmax(np.bincount(lab[lab >= 0]))
+    P = np.asarray(pcd.points)[keep]
+    N = np.asarray(pcd.normals)[keep]
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    t2 = time.perf_counter()
+    return {"preprocessing": t1 - t0, "merging": t2 - t1, "total": t2 - t0}, Cloud(P, N)
+
+
+def interleaved(case, configs: dict, reps: int) -> dict:
+    """Median timings of every pipeline, the repetitions interleaved (ours, ours, Open3D, ours, ...) so
+    that load changes on the shared machine hit all alike; a first round warms up."""
+    runs = {name: [] for name in (*configs, "Open3D filters")}
+    last = {}
     for r in range(reps + 1):
-        t0 = time.perf_counter()
-        pts, nrm = [], []
-        for a, c in case.views:
-            m, _, _ = crop_mask(c.points, T, cfg)
-            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c.points[m]))
-            pcd, _ = pcd.remove_statistical_outlier(cfg.sor_neighbors, cfg.sor_std_ratio)
-            pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(cfg.sor_neighbors + 1))
-            pcd.orient_normals_towards_camera_location(np.zeros(3))
-            pcd = pcd.voxel_down_sample(cfg.voxel_mm)
-            Tm = T @ rot_z(-a) @ np.linalg.inv(T)
-            pcd.transform(Tm)
-            pts.append(np.asarray(pcd.points))
-            nrm.append(np.asarray(pcd.normals))
-        t1 = time.perf_counter()
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(pts)))
-        pcd.normals = o3d.utility.Vector3dVector(np.concatenate(nrm))
-        pcd = pcd.voxel_down_sample(cfg.merge_voxel_mm)
-        lab = np.asarray(pcd.cluster_dbscan(2.0 * cfg.merge_voxel_mm * 1.5, 4))
-        big = np.argmax(np.bincount(lab[lab >= 0]))
-        keep = lab == big
-        P = np.asarray(pcd.points)[keep]
-        N = np.asarray(pcd.normals)[keep]
-        N /= np.linalg.norm(N, axis=1, keepdims=True)
-        t2 = time.perf_counter()
+        for name, cfg in configs.items():
+            t, last[name] = run_ours(case, cfg)
+            if r:
+                runs[name].append(t)
+        t, last["Open3D filters"] = run_open3d(case, configs[next(iter(configs))])
         if r:
-            times.append((t1 - t0, t2 - t1))
-        out = Cloud(P, N)
-    t = np.median(np.array(times), axis=0)
-    return {"preprocessing": float(t[0]), "merging": float(t[1]), "total": float(t.sum())}, out
+            runs["Open3D filters"].append(t)
+    return {name: ({k: float(np.median([row[k] for row in rows])) for k in rows[0]}, last[name])
+            for name, rows in runs.items()}
 
 
 def reference_rows(case) -> tuple[list, list]:
@@ -161,6 +163,21 @@ def reference_rows(case) -> tuple[list, list]:
     return rows, build
 
 
+def order_note(time_rows, acc_rows) -> str:
+    """One sentence on the two filter orders in the densest case (CPU and outliers, from the tables)."""
+    dense = [r for r in time_rows if "stride 2" in r[0] or "stride 1" in r[0]]
+    if len(dense) < 2:
+        return ""
+    t_fast, t_slow = dense[0][11], dense[1][11]
+    acc = [r for r in acc_rows if r[0] == dense[0][0]]
+    a_fast, a_slow = acc[0], acc[1]
+    return (f"In the denser case ({dense[0][0]}) downsampling first takes {t_fast:.2f} s CPU instead of "
+            f"{t_slow:.2f} s ({1 - t_fast / t_slow:.0%} less); its mean distance to the true surface is "
+            f"{a_fast[3]:.3f} vs {a_slow[3]:.3f} mm and {a_fast[5] / a_fast[2]:.2%} vs {a_slow[5] / a_slow[2]:.2%} "
+            "of its points lie over 1 mm off (more flying pixels survive an outlier filter that sees voxel "
+            "centroids): a small loss next to the noise, for the time saved.")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
@@ -184,25 +201,25 @@ def main(argv=None):
         raw = [len(c) for _, c in case.views]
         label = (f"seed {case.seed} ({case.module.kind}, stride {case.config.stride}, "
                  f"{np.mean(raw) / 1e3:.0f}k raw/view)")
-        for name, cfg in (("ours, downsample first", fast), ("ours, filter first", slow)):
-            med, n, res = run_merge(case, cfg, args.reps)
-            time_rows.append([label, name, med["crop"], med["downsample"], med["outliers_normals"],
-                              med["preprocessing"], med["transform"] + med["homogenise"], med["dbscan"],
-                              med["merging"], med["total"], med["latency"], med["cpu"]])
-            a = accuracy(case, res.cloud)
+        out = interleaved(case, {"ours, downsample first": fast, "ours, filter first": slow}, args.reps)
+        for name, (med, res) in out.items():
+            if name == "Open3D filters":
+                time_rows.append([label, name, "", "", "", med["preprocessing"], "", "", med["merging"],
+                                  med["total"], "", ""])
+                cloud = res
+            else:
+                time_rows.append([label, name, med["crop"], med["downsample"], med["outliers_normals"],
+                                  med["preprocessing"], med["transform"] + med["homogenise"], med["dbscan"],
+                                  med["merging"], med["total"], med["latency"], med["cpu"]])
+                cloud = res.cloud
+            a = accuracy(case, cloud)
             acc_rows.append([label, name, a["points"], a["surf_mean"], a["surf_p95"], a["off1"], a["merge_mean"],
                              a["background"], a["flying"], a["coverage2"], a["normal_deg"]])
-            if name.endswith("downsample first"):
-                count_rows.append([label, n["raw"], n["cropped"], n["downsampled"], n["inliers"], n["merged"],
-                                   n["homogenised"], n["module"], res.n_clusters])
-                ours_total = med["total"]
-        res_o3d_t, o3d_cloud = open3d_baseline(case, fast, args.reps)
-        a = accuracy(case, o3d_cloud)
-        acc_rows.append([label, "Open3D filters", a["points"], a["surf_mean"], a["surf_p95"], a["off1"],
-                         a["merge_mean"], a["background"], a["flying"], a["coverage2"], a["normal_deg"]])
-        time_rows.append([label, "Open3D filters", "", "", "", res_o3d_t["preprocessing"], "", "",
-                          res_o3d_t["merging"], res_o3d_t["total"], "", ""])
-        ratio_rows.append([label, res_o3d_t["total"] / ours_total])
+        res = out["ours, downsample first"][1]
+        n = res.n_points
+        count_rows.append([label, n["raw"], n["cropped"], n["downsampled"], n["inliers"], n["merged"],
+                           n["homogenised"], n["module"], res.n_clusters])
+        ratio_rows.append([label, out["Open3D filters"][0]["total"] / out["ours, downsample first"][0]["total"]])
     ref_rows, build_rows = reference_rows(cases[0])
     la1 = os.getloadavg()
     sigma = sim_cfg.depth_noise_mm
@@ -220,18 +237,18 @@ def main(argv=None):
           "Goal: preprocessing + merging under 1 s for 8 views of ~185k raw points (the paper: 2.0 s on "
           "8 cores). `latency` = time left after the last view arrives (its preprocessing + the merge), "
           "what a turntable cell waits when views are processed while the table turns. `cpu` = process "
-          "CPU time of the whole merge (both cores).\n\n",
+          "CPU time of the whole merge (all threads).\n\n",
           md_table(["case", "pipeline", "crop", "voxel", "SOR+normals", "preprocessing", "transform+homogenise",
                     "DBSCAN", "merging", "total", "latency", "cpu"], time_rows),
           "\nFilter order: `downsample first` = crop, 1 mm voxel, then SOR + normals on the voxel centroids; "
           "`filter first` = crop, SOR + normals on every cropped return, then the voxel (normals averaged). At "
           "stride 3 the returns are ~1.2 mm apart, so the 1 mm voxel barely thins them and both orders cost "
-          "the same; the denser case shows the gain, and the accuracy table shows the two orders agree.\n"
+          "and score the same. " + order_note(time_rows, acc_rows) + "\n"
           f"\nOne-time cost per process, not in the table: the first `Merger` loads the compiled kernels "
           f"in {COLD.get('warm_up', float('nan')):.2f} s here (`timings_s['warm_up']`; Open3D was already "
           "imported by the twin, add ~1 s in a fresh process), before any view arrives; the table's runs "
           "are warm.\n"
-          "\nOpen3D baseline / ours (total time, same run): " +
+          "\nOpen3D baseline / ours (total wall time, repetitions interleaved in one run): " +
           ", ".join(f"{r[0]}: {r[1]:.2f}x" for r in ratio_rows) + "\n",
           "\n## Accuracy against the twin's truth\n",
           "`surface` = distance (mm) to the true deformed surface; `> 1 mm off` = points farther than 1 mm from it; `vs true merge` = mean nearest distance to the "
