@@ -20,7 +20,7 @@ class PreprocessConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     # coarse segmentation (object frame)
-    crop_radius_mm: float = Field(250.0, gt=0, description="crop cylinder radius about the turntable axis "
+    crop_radius_mm: float = Field(200.0, gt=0, description="crop cylinder radius about the turntable axis "
                                   "(the twin's largest modules reach ~181 mm off the axis)")
     crop_z_max_mm: float = Field(500.0, gt=0, description="crop height above the table top (the twin's "
                                  "tallest modules reach ~390 mm)")
