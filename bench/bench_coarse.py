@@ -59,7 +59,13 @@ def _ransac(ref, scan, cfg: CoarseConfig):
         src, dst, corr, d, reg.TransformationEstimationPointToPoint(False), 3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
         reg.RANSACConvergenceCriteria(100000, 0.999))
-    return np.asarray(res.transformation), time.perf_counter() - t0
+    T = np.asarray(res.transformation)
+    dt = time.perf_counter() - t0
+    from batloc.registration.coarse import _refine, _to_o3d
+
+    T_icp = _refine(_to_o3d(fr.points, fr.normals), _to_o3d(fs.points, fs.normals), T, cfg,
+                    cfg.features.voxel_mm)
+    return T, T_icp, dt
 
 
 def main():
@@ -88,10 +94,12 @@ def main():
         rc = coarse_register(ref, case.scan, cfg, up_camera=up, reference_features=f_ref)
         rows_cached.append([seed, rotation_error_deg(rc.reference_to_camera, T),
                             translation_error(rc.reference_to_camera, T), rc.timings["total"]])
-        Tr, tr = _ransac(ref, case.scan, cfg)
-        rows_ransac.append([seed, rotation_error_deg(Tr, T), translation_error(Tr, T), tr,
+        Tr, Tri, tr = _ransac(ref, case.scan, cfg)
+        er_i, et_i = rotation_error_deg(Tri, T), translation_error(Tri, T)
+        rows_ransac.append([seed, rotation_error_deg(Tr, T), translation_error(Tr, T), tr, er_i, et_i,
+                            "yes" if er_i < 1 and et_i < 1 else "NO",
                             rotation_error_deg(r.teaser.transform, T), translation_error(r.teaser.transform, T),
-                            r.teaser.timings["total"]])
+                            r.teaser.timings["total"], er, et])
         case_d, ref_d, T_d, up_d, _ = _case(seed, args.stride, deformed=True)
         rd = coarse_register(ref_d, case_d.scan, cfg, up_camera=up_d)
         d = case_d.deformation
@@ -124,11 +132,14 @@ def main():
             "\n## With the reference features precomputed (one reference, many scans)\n\n",
             f"median total {np.median([r[3] for r in rows_cached]):.3f} s\n\n",
             md_table(["seed", "rot err deg", "t err mm", "total s"], rows_cached),
-            "\n## Open3D RANSAC on the same correspondences vs TEASER++ alone (before flip check / ICP)\n\n",
+            "\n## Open3D RANSAC on the same correspondences vs TEASER++\n\n",
             "RANSAC: registration_ransac_based_on_correspondence, 3-point samples, edge-length 0.9 and distance "
-            "checkers, 100000 iterations, confidence 0.999.\n\n",
-            md_table(["seed", "RANSAC rot deg", "RANSAC t mm", "RANSAC s", "TEASER++ rot deg", "TEASER++ t mm",
-                      "TEASER++ s"], rows_ransac),
+            "checkers, 100000 iterations, confidence 0.999, then the same point-to-plane ICP (no flip check, no "
+            "upright prior). TEASER++ columns: the chosen hypothesis before ICP (noise bound 8 mm, so only a "
+            "coarse pose) and the final coarse_register result.\n\n",
+            md_table(["seed", "RANSAC rot deg", "RANSAC t mm", "RANSAC s", "RANSAC+ICP rot deg", "RANSAC+ICP t mm",
+                      "RANSAC+ICP ok", "TEASER++ rot deg", "TEASER++ t mm", "TEASER++ s", "final rot deg",
+                      "final t mm"], rows_ransac),
             "\n## Deformed modules (twin default deformation): error vs the rigid placement\n\n",
             "The module is deformed (cells swell, faces bulge), so the rigid truth is only approximate; "
             "the last column is the largest true displacement of a support point by the deformation.\n\n",

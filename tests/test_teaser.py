@@ -106,3 +106,9 @@ def test_certify_through_teaser_register(shared_data):
     skipped = teaser_register(z["src"], z["dst"], cfg.model_copy(update={"certify_max_tims": 10}))
     assert skipped.certificate is not None and not skipped.certificate.certified
     assert teaser_register(z["src"], z["dst"], cfg.model_copy(update={"certify": False})).certificate is None
+
+
+def test_warm_up_runs():
+    from batloc.registration.teaser import warm_up
+
+    assert warm_up() >= 0.0

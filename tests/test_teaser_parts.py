@@ -171,3 +171,16 @@ def test_certifier_refuses_a_wrong_rotation_and_bounds_a_hard_case(shared_data):
     hard = certify_rotation(v1, v2, R_est, nb, cbar2, max_iterations=60, tolerance=1e-6)
     assert not hard.certified                           # the original: 0.0076 after 1000 iterations
     assert 1e-3 < hard.suboptimality < 10 * traj[59]
+
+
+def test_column_voting_equals_per_column(rng):
+    from batloc.registration._voting import adaptive_voting_columns
+
+    v = np.concatenate([rng.normal([1.0, -2.0, 0.5], 0.003, (40, 3)), rng.uniform(-5, 5, (60, 3))])
+    est, inl = adaptive_voting_columns(v, 0.01)
+    mask = np.ones(len(v), bool)
+    for d in range(3):
+        x, ok = adaptive_voting(v[:, d], 0.01)
+        assert est[d] == pytest.approx(x)
+        mask &= ok
+    np.testing.assert_array_equal(inl, mask)

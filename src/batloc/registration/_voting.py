@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["adaptive_voting"]
+__all__ = ["adaptive_voting", "adaptive_voting_columns"]
 
 
 @njit(cache=True)
@@ -84,6 +84,38 @@ def _vote(values, bounds, cbar2):
     return best_x, best_cost
 
 
+@njit(cache=True)
+def _vote_columns(values, bound, cbar2):
+    k, d = values.shape
+    est = np.empty(d)
+    inl = np.ones(k, dtype=np.bool_)
+    b = np.full(k, bound)
+    lim = bound * np.sqrt(cbar2) * (1 + 1e-12)
+    for c in range(d):
+        col = values[:, c].copy()
+        est[c], _ = _vote(col, b, cbar2)
+        for i in range(k):
+            if abs(col[i] - est[c]) > lim:
+                inl[i] = False
+    return est, inl
+
+
+def adaptive_voting_columns(values: np.ndarray, bound: float, cbar2: float = 1.0
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`adaptive_voting` of each column of ``values`` (K, D) with one bound.
+
+    Returns
+    -------
+    estimate : ndarray, shape (D,)
+    inliers : ndarray of bool, shape (K,)
+        Inlier in every column.
+    """
+    v = np.ascontiguousarray(values, dtype=np.float64)
+    if len(v) == 0:
+        return np.full(v.shape[1], np.nan), np.zeros(0, dtype=bool)
+    return _vote_columns(v, max(float(bound), 1e-15), float(cbar2))
+
+
 def adaptive_voting(values: np.ndarray, bounds: np.ndarray | float, cbar2: float = 1.0
                     ) -> tuple[float, np.ndarray]:
     """Globally optimal TLS estimate of a scalar from bounded measurements.
@@ -105,7 +137,8 @@ def adaptive_voting(values: np.ndarray, bounds: np.ndarray | float, cbar2: float
         ``|values - estimate| <= bounds * sqrt(cbar2)``.
     """
     v = np.ascontiguousarray(values, dtype=np.float64).ravel()
-    b = np.broadcast_to(np.asarray(bounds, dtype=np.float64), v.shape).copy()
+    b = (np.full(v.shape, float(bounds)) if np.ndim(bounds) == 0
+         else np.ascontiguousarray(bounds, dtype=np.float64).ravel())
     if v.size == 0:
         return float("nan"), np.zeros(0, dtype=bool)
     b = np.maximum(b, 1e-15)

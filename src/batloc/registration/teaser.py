@@ -31,11 +31,11 @@ from ..errors import InputError
 from ._gnc import gnc_tls_rotation, rotation_between
 from ._maxclique import max_clique
 from ._tims import consistency_graph, graph_from_pairs, pair_scales
-from ._voting import adaptive_voting
+from ._voting import adaptive_voting, adaptive_voting_columns
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RotationPrior", "TeaserConfig", "TeaserResult", "Certificate", "teaser_register"]
+__all__ = ["RotationPrior", "TeaserConfig", "TeaserResult", "Certificate", "teaser_register", "warm_up"]
 
 
 class RotationPrior(BaseModel):
@@ -311,12 +311,7 @@ def teaser_register(src: np.ndarray, dst: np.ndarray, config: TeaserConfig | Non
     timings["rotation"] = t3 - t2
 
     # -- translation by component-wise adaptive voting over the clique
-    tv = b[clique] - scale * (a[clique] @ R.T)
-    t = np.empty(3)
-    tin = np.ones(len(clique), dtype=bool)
-    for d in range(3):
-        t[d], ok = adaptive_voting(tv[:, d], nb, cfg.cbar2)
-        tin &= ok
+    t, tin = adaptive_voting_columns(b[clique] - scale * (a[clique] @ R.T), nb, cfg.cbar2)
     trans_in = clique[tin]
     t4 = time.perf_counter()
     timings["translation"] = t4 - t3
@@ -340,3 +335,17 @@ def teaser_register(src: np.ndarray, dst: np.ndarray, config: TeaserConfig | Non
     timings["total"] = time.perf_counter() - t0
     return TeaserResult(T, float(scale), True, rot_in, trans_in, trans_in, clique, len(clique),
                         cl.optimal, cl.timed_out, len(ti), cert, n, cfg, timings)
+
+
+def warm_up() -> float:
+    """Load the compiled kernels (numba, cached on disk after the first compilation) by solving
+    a tiny problem with every code path (exact and heuristic clique, prior, scale); call it once
+    at start-up so the first real registration is not slowed by it. Returns the seconds spent."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(12, 3))
+    b = a + 0.001 * rng.normal(size=(12, 3))
+    teaser_register(a, b, TeaserConfig(noise_bound=0.01))
+    teaser_register(a, b, TeaserConfig(noise_bound=0.01, clique="heuristic", estimate_scaling=True,
+                                       rotation_prior=RotationPrior(max_angle_deg=10.0)))
+    return time.perf_counter() - t0
