@@ -41,5 +41,5 @@ def register(app: typer.Typer) -> None:
         ref = build_reference(source, cfg, cache_dir=cache, object_to_camera=o2c)
         write_cloud(out, ref)
         if not quiet:
-            typer.echo(f"wrote {out}: {len(ref):,} reference points at {cfg.spacing_mm:g} mm spacing "
+            typer.echo(f"wrote {out}: {len(ref):,} reference points with outward normals "
                        f"({time.perf_counter() - t0:.2f} s)", err=True)
