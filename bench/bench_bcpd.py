@@ -105,12 +105,15 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="skip the large cases (face, armadillo)")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--dense-monkey", action="store_true", help="also the dense monkey (minutes)")
+    ap.add_argument("--only", nargs="+", default=None, help="run only the variants containing these words")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "bcpd_reference.md"))
     a = ap.parse_args(argv)
     header = machine_header()
     cases = [c for c in CASES if not (a.quick and c[-1])]
     if a.dense_monkey:
         cases.append(DENSE_MONKEY)
+    if a.only:
+        cases = [c for c in cases if any(w in f"{c[0]} {c[1]}" for w in a.only)]
     rows = []
     for c in cases:
         print(f"{c[0]} {c[1]} ...", file=sys.stderr, flush=True)
@@ -130,7 +133,8 @@ def main(argv=None):
             "source to the nearest target point. With -J/-K/-D the result depends on the random draws, so "
             "ours and the reference's differ by about the spread of the method; dense runs are deterministic.\n"
             f"- command: `.venv/bin/python bench/bench_bcpd.py{' --quick' if a.quick else ''} --reps {a.reps}"
-            f"{' --dense-monkey' if a.dense_monkey else ''}`\n\n" + md_table(cols, rows))
+            f"{' --dense-monkey' if a.dense_monkey else ''}{' --only ' + ' '.join(a.only) if a.only else ''}"
+            f"{' --out ' + a.out if a.out != ap.get_default('out') else ''}`\n\n" + md_table(cols, rows))
     Path(a.out).write_text(text)
     print(text)
 
