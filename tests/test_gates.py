@@ -14,7 +14,7 @@ from batloc.reference import ReferenceConfig, build_reference
 def pouch():
     from batloc.sim import small_case
 
-    return small_case(seed=5, kind="pouch", stride=4)
+    return small_case(seed=5, kind="pouch", stride=4, clamp_post_y_fraction=0.45)  # no strap hidden by a post
 
 
 @pytest.fixture(scope="module")

@@ -20,6 +20,7 @@ from .gates import GateConfig
 from .reference import ReferenceConfig
 from .registration.coarse import CoarseConfig
 from .registration.fine import FineConfig
+from .uncertainty import UncertaintyConfig
 
 __all__ = ["PipelineConfig", "PRESETS", "get_preset", "resolve_config", "load_config"]
 
@@ -35,6 +36,7 @@ class PipelineConfig(BaseModel):
     preprocess: PreprocessConfig = PreprocessConfig()
     coarse: CoarseConfig = CoarseConfig()
     fine: FineConfig = FineConfig()
+    uncertainty: UncertaintyConfig = UncertaintyConfig()
     gates: GateConfig = GateConfig()
 
 

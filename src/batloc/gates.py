@@ -29,9 +29,9 @@ class GateConfig(BaseModel):
     min_scan_explained: float = Field(0.85, description="least fraction of scan points near the fitted model")
     near_mm: float = Field(2.0, description="distance that counts as 'nearby' for coverage and explanation")
     max_displacement_mm: float = Field(25.0, description="largest physically plausible support-point displacement")
-    max_sigma_mm: float = Field(1.5, description="largest accepted support-point uncertainty (1 sigma)")
+    max_sigma_mm: float = Field(1.0, description="largest accepted support-point uncertainty (1 sigma)")
     seen_radius_mm: float = Field(3.0, description="a support point needs scan points within this radius...")
-    min_seen_points: int = Field(5, description="...at least this many, else it lies where the scan saw nothing")
+    min_seen_points: int = Field(3, description="...at least this many, else it lies where the scan saw nothing")
     max_point_offset_mm: float = Field(5.0, description="support points farther than this from the reference "
                                        "surface are refused as bad input")
 

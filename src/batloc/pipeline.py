@@ -25,6 +25,7 @@ from .gates import GateInputs, evaluate_gates
 from .io import Calibration, Cloud, SupportPoints, ViewSet
 from .result import LocalizationResult, LocalizedPoints
 from .transforms import apply, rot_z
+from .uncertainty import calibrated_sigma
 
 log = logging.getLogger(__name__)
 
@@ -228,9 +229,13 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     # ---- quality measures
     fq = fit_quality(model, cloud, scan_tree, cfg.gates)
     fit_residual, coverage, explained = fq["fit_residual_mm"], fq["coverage"], fq["scan_explained"]
-    if cfg.stages == "rigid":
-        sigma = np.full(len(points), float(coarse.fit_rmse_mm))
     seen = np.array([len(ix) for ix in scan_tree.query_ball_point(sp_cam, fq["seen_radius_mm"])])
+    if cfg.stages == "rigid":  # no deformation model: the rigid fit's RMS is the honest error bar
+        sigma_post = np.full(len(points), float(coarse.fit_rmse_mm))
+        sigma = sigma_post
+    else:
+        sigma_post = sigma
+        sigma = calibrated_sigma(sigma_post, seen, cfg.uncertainty)
     disp = np.linalg.norm(sp_cam - sp_rigid, axis=1)
     cert = getattr(coarse, "certificate", None)
     gq = GateInputs(
@@ -268,7 +273,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         "seen_radius_mm": fq["seen_radius_mm"],
         "max_displacement_mm": float(disp.max()) if len(disp) else 0.0,
         "max_sigma_mm": float(np.max(sigma)) if len(sigma) else 0.0,
-        "per_point": [{"id": pid, "displacement_mm": float(disp[i]), "seen_points": int(seen[i])}
+        "per_point": [{"id": pid, "displacement_mm": float(disp[i]), "seen_points": int(seen[i]),
+                       "sigma_posterior_mm": float(sigma_post[i])}
                       for i, pid in enumerate(points.ids)],
         "gates": report.checks,
         "acquisition": counts,

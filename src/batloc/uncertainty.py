@@ -1,0 +1,42 @@
+"""Per-point uncertainty that the robot can trust.
+
+BCPD's posterior covariance (``FineResult.query_sigma_mm``) only knows the matching noise; on
+battery modules the error is dominated by points sliding along flat faces, which the posterior
+does not see (bench/results/bcpd_fine.md: 2.8 posterior sigmas hold a few % of the errors, not
+95 %). batloc therefore reports a calibrated standard deviation per coordinate::
+
+    sigma^2 = (k_post * sigma_post)^2 + floor^2 + visibility^2 / (n_seen + 1)
+
+``n_seen`` is the number of scan points within the unseen-region gate's radius of the located
+point: the error grows where the scan barely saw the surface. ``floor`` and ``visibility`` were
+fitted by maximum likelihood (a Maxwell law for the 3D error) on 1,023 support points of 12
+digital-twin cases (seeds 300-305 of bench/bench_pipeline.py's draw, preset B); ``k_post`` is
+kept at 1 so the reported sigma never falls below the posterior. A local surface-flatness term
+was tried and did not predict the error (correlation -0.06), so it is not in the model. The fit
+is checked on other cases in bench/results/table2.md ("errors within 2.8 sigma"). It is a model
+of *this* twin: recalibrate it on a real cell's ground truth before trusting it there.
+"""
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = ["UncertaintyConfig", "calibrated_sigma"]
+
+
+class UncertaintyConfig(BaseModel):
+    """Coefficients of the calibrated uncertainty (mm unless stated)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    posterior_scale: float = Field(1.0, ge=0, description="k_post: multiplies BCPD's posterior std")
+    floor_mm: float = Field(0.29, ge=0, description="error floor of every point")
+    visibility_mm: float = Field(2.41, ge=0, description="term that grows as fewer scan points see the point")
+
+
+def calibrated_sigma(sigma_post: np.ndarray, n_seen: np.ndarray, cfg: UncertaintyConfig) -> np.ndarray:
+    """The reported standard deviation per coordinate (mm) of each support point; see the module doc."""
+    sp = np.asarray(sigma_post, float)
+    var = (cfg.posterior_scale * sp) ** 2 + cfg.floor_mm ** 2 \
+        + cfg.visibility_mm ** 2 / (np.asarray(n_seen, float) + 1.0)
+    return np.sqrt(var)
