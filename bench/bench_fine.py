@@ -41,7 +41,7 @@ from batloc.transforms import apply, make_transform  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("BATLOC_BENCH_CACHE", Path(tempfile.gettempdir()) / "batloc-bench-cache"))
-SWOLLEN = {1, 4, 7}  # seeds simulated with swelling_bias 0.8 (large stack growth)
+SWOLLEN = {1, 4, 7, 11}  # seeds simulated with swelling_bias 0.8 (large stack growth)
 
 #: The fine-stage settings proposed for the presets (FineConfig values).
 PRESET_FINE = {
@@ -63,10 +63,10 @@ def _rotvec(v):
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
-def load_case(seed: int) -> dict:
+def load_case(seed: int, kind: str = "pouch") -> dict:
     """Simulated case (arrays only), with reference cloud, acquired scan and both poses."""
     CACHE.mkdir(parents=True, exist_ok=True)
-    f = CACHE / f"fine_case_{seed}.pkl"
+    f = CACHE / (f"fine_case_{seed}.pkl" if kind == "pouch" else f"fine_case_{kind}_{seed}.pkl")
     if f.exists():
         with open(f, "rb") as fh:
             return pickle.load(fh)
@@ -78,7 +78,8 @@ def load_case(seed: int) -> dict:
 
     pcfg = get_preset("B")
     simkw = {"swelling_bias": 0.8} if seed in SWOLLEN else {}
-    case = simulate_case(seed, config=SimConfig(calibration_captures=False, **simkw), kind="pouch", n_cells=12)
+    case = simulate_case(seed, config=SimConfig(calibration_captures=False, **simkw), kind=kind,
+                         n_cells=12 if kind == "pouch" else None)
     ref = build_reference(case.reference_mesh, pcfg.reference, cache_dir=CACHE / "reference")
     cloud, _, _ = acquire(None, case.views, case.calibration, pcfg)
     t0 = time.perf_counter()
@@ -127,11 +128,13 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
     ap.add_argument("--pose", choices=["coarse", "true"], default="coarse")
+    ap.add_argument("--kind", choices=["pouch", "prismatic"], default="pouch",
+                    help="module kind (pouch: 12 cells; prismatic: cell count drawn from the seed)")
     ap.add_argument("--sweep", type=int, nargs="+", default=[1000, 2000, 3500, 5000, 6500, 10000, 14000])
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "bcpd_fine.md"))
     a = ap.parse_args(argv)
     header = machine_header()
-    cases = [load_case(s) for s in a.seeds]
+    cases = [load_case(s, a.kind) for s in a.seeds]
     poses = [pose_of(d, a.pose) for d in cases]
     case_rows = []
     for d, T in zip(cases, poses):
@@ -168,7 +171,8 @@ def main(argv=None):
         orig_sweep.append(summarise(f"{n}", runs))
         print("orig", orig_sweep[-1], file=sys.stderr, flush=True)
 
-    _plot(sweep_rows, orig_sweep, Path(a.out).with_name("bcpd_fig6.png"))
+    png = "bcpd_fig6.png" if a.kind == "pouch" else f"bcpd_fig6_{a.kind}.png"
+    _plot(sweep_rows, orig_sweep, Path(a.out).with_name(png))
     cols = ["method", "median err mm (mean over cases)", "median err (worst case)", "P95 err mm (mean)",
             "P95 (worst case)", "fine stage s (median)", "s (max)", "loops", "residual mm", "sigma mm (median)",
             "errors within 2.8 sigma"]
@@ -177,9 +181,11 @@ def main(argv=None):
     la = os.getloadavg()
     preset_lines = "".join(f"- preset {k}: `{v!r}`\n" for k, v in PRESET_FINE.items())
     text = (
-        "# Fine stage (BCPD++) on simulated modules: support-point error against truth\n\n" + header +
+        f"# Fine stage (BCPD++) on simulated {a.kind} modules: support-point error against truth\n\n" + header +
         f"- load average at end: {la[0]:.2f} / {la[1]:.2f} / {la[2]:.2f}\n"
-        f"- command: `.venv/bin/python bench/bench_fine.py --seeds {' '.join(map(str, a.seeds))} --pose {a.pose}`\n"
+        f"- command: `.venv/bin/python bench/bench_fine.py --seeds {' '.join(map(str, a.seeds))} --pose {a.pose} "
+        f"--kind {a.kind} --sweep {' '.join(map(str, a.sweep))}"
+        f"{' --out ' + a.out if a.out != ap.get_default('out') else ''}`\n"
         f"- pose: {'the coarse stage (FPFH + TEASER++ + ICP)' if a.pose == 'coarse' else 'true pose with a 0.5 deg / 1 mm perturbation'}\n\n"
         "## Cases\n\n" + md_table(["seed", "stack growth mm", "reference pts", "scan pts", "support pts",
                                    "pose err deg", "pose err mm", "rigid median err mm", "rigid P95 mm"], case_rows) +
@@ -195,7 +201,7 @@ def main(argv=None):
         "## Fig. 6: runtime vs error as the number of downsampled points varies (preset B's other settings)\n\n" +
         md_table(["n_points"] + cols[1:], sweep_rows) +
         "\nSame sweep with the original's settings:\n\n" + md_table(["n_points"] + cols[1:], orig_sweep) +
-        "\n![Fig. 6](bcpd_fig6.png)\n")
+        f"\n![Fig. 6]({png})\n")
     Path(a.out).write_text(text)
     print(text)
 
