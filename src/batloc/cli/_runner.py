@@ -58,7 +58,8 @@ def load_inputs(reference: Path, points: Path, scan: Path | None, views: Path | 
                          "(run `batloc calibrate turntable`)")
     kind, data = io.read_reference_input(reference)
     try:
-        ref = build_reference(data, config=cfg.reference, cache_dir=cache or DEFAULT_CACHE)
+        o2c = None if calib is None else calib.object_to_camera  # crops a scanned reference's background
+        ref = build_reference(data, config=cfg.reference, cache_dir=cache or DEFAULT_CACHE, object_to_camera=o2c)
     except InputError as e:
         raise InputError(reference, e.problem) from None
     check_points_on_reference(sp, data, cfg.gates.max_point_offset_mm, points)
