@@ -72,7 +72,8 @@ def part_a(base: Path, repeats: int) -> str:
     teaser_register(z0["src"], z0["dst"], TeaserConfig(noise_bound=0.01))  # warm-up (kernel load)
     per = {}
     for f in files:
-        z = np.load(base / f)
+        with np.load(base / f) as npz:  # read once: NpzFile decompresses on every access
+            z = {k: npz[k] for k in npz.files}
         nb = float(z["noise_bound"])
         out = {}
         for mode in ("exact", "heuristic"):
@@ -219,7 +220,7 @@ def part_b(base: Path, trials: int, ns, ransac_iter: int) -> str:
         hdr += [f"{m} ok", f"{m} s"]
     return ("## Part B: robustness sweep in mm (same correspondences for every method, same run)\n\n"
             f"{trials} trials per cell; time = median per call. RANSAC: 3-point samples, edge-length checker 0.9, "
-            f"inlier distance {3 * nb} mm, at most {ransac_iter} iterations, confidence 0.999. KISS-Matcher "
+            f"inlier distance {3 * nb:.2g} mm, at most {ransac_iter} iterations, confidence 0.999. KISS-Matcher "
             f"{_kiss_version()}: KISSMatcherConfig(1.0) with solver/robin noise bounds = {nb} mm, ``solve`` on "
             "the given correspondences (its own FPFH front end is not used).\n\n" + kiss_note
             + md_table(hdr, rows))
@@ -237,15 +238,20 @@ def _kiss_version() -> str:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--trials", type=int, default=3)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=21)
     ap.add_argument("--ransac-iter", type=int, default=100000)
     ap.add_argument("--quick", action="store_true", help="N = 100, 1000 only in part B")
+    ap.add_argument("--part-a-only", action="store_true", help="rewrite only part A (keeps part B of the file)")
     args = ap.parse_args()
     base = shared_data() / "teaser_reference"
     header = machine_header()
     a = part_a(base, args.repeats)
     print(a, flush=True)
-    b = part_b(base, args.trials, (100, 1000) if args.quick else NS, args.ransac_iter)
+    if args.part_a_only and OUT.exists():
+        old = OUT.read_text()
+        b = old[old.index("## Part B"):]
+    else:
+        b = part_b(base, args.trials, (100, 1000) if args.quick else NS, args.ransac_iter)
     text = ("# TEASER++ benchmark (bench/bench_teaser.py)\n\n" + header
             + f"- load average at end: {os.getloadavg()[0]:.2f}\n\n" + a + "\n" + b)
     write_text_atomic(OUT, text)
