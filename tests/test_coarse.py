@@ -71,3 +71,9 @@ def test_twin_module_undeformed(seed, kind):
     assert rotation_error_deg(r.reference_to_camera, T) < 1.0
     assert translation_error(r.reference_to_camera, T) < 1.0
     assert r.fitness > 0.6 and r.flip_margin > 0.05
+    # precomputed reference features give the same result
+    from batloc.registration.features import compute_features
+
+    f_ref = compute_features(ref, CoarseConfig().features)
+    r2 = coarse_register(ref, case.scan, CoarseConfig(), up_camera=o2c[:3, 2], reference_features=f_ref)
+    np.testing.assert_allclose(r2.reference_to_camera, r.reference_to_camera, atol=1e-9)
