@@ -106,6 +106,7 @@ def run_one(spec: dict, preset: str, cache: Path, rng: np.random.Generator) -> d
         return out
     out["time_s"] = time.perf_counter() - t0
     out["status"], out["reasons"] = res.status, list(res.reasons)
+    out["quality"] = {k: v for k, v in res.quality.items() if isinstance(v, (int, float)) and v is not None}
     if spec["bad"] == "wrong_module":
         err = np.array([np.inf])  # no answer can be right for a reference of another module
     else:

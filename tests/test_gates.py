@@ -121,3 +121,15 @@ def test_nan_sigma_is_not_accepted(good):
     s[0] = np.nan
     rep = evaluate_gates(dataclasses.replace(q, sigma_mm=s), GateConfig())
     assert not rep.checks["max_sigma_mm"]["ok"]
+
+
+def test_narrower_module_of_the_same_kind_rejected(pouch):
+    """A reference 8 % narrower than the scanned module: the stack fits, the width does not."""
+    from batloc.sim import SimConfig, simulate_case
+
+    spec = pouch.module.model_copy(update={"cell_width_mm": pouch.module.cell_width_mm * 0.92})
+    other = simulate_case(0, module=spec, config=SimConfig(stride=16, calibration_captures=False))
+    ref = build_reference(other.reference_mesh, ReferenceConfig(spacing_mm=3.0))
+    res = localize(ref, other.points, views=pouch.views, calibration=pouch.calibration)
+    assert res.status == "rejected"
+    assert "max_lateral_displacement_mm" in _tripped(res), res.quality["gates"]

@@ -29,6 +29,8 @@ class GateConfig(BaseModel):
     min_scan_explained: float = Field(0.85, description="least fraction of scan points near the fitted model")
     near_mm: float = Field(2.0, description="distance that counts as 'nearby' for coverage and explanation")
     max_displacement_mm: float = Field(25.0, description="largest physically plausible support-point displacement")
+    max_lateral_displacement_mm: float = Field(6.0, description="largest displacement across the stack axis: "
+                                               "cells swell in thickness and bulge a few mm, they do not widen")
     max_sigma_mm: float = Field(1.0, description="largest accepted support-point uncertainty (1 sigma)")
     seen_radius_mm: float = Field(3.0, description="a support point needs scan points within this radius...")
     min_seen_points: int = Field(3, description="...at least this many, else it lies where the scan saw nothing")
@@ -50,6 +52,7 @@ class GateInputs:
     coverage: float | None
     scan_explained: float | None
     displacement_mm: np.ndarray
+    lateral_displacement_mm: np.ndarray
     sigma_mm: np.ndarray
     seen_points: np.ndarray
     ids: tuple[str, ...]
@@ -114,6 +117,12 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
     bad = ~(d <= cfg.max_displacement_mm)
     gate("max_displacement_mm", float(np.nanmax(d)) if d.size else 0.0, cfg.max_displacement_mm, not bad.any(),
          f"Support point(s) {_ids(q.ids, bad)} moved more than the plausible {cfg.max_displacement_mm} mm.")
+    d = np.asarray(q.lateral_displacement_mm, float)
+    bad = ~(d <= cfg.max_lateral_displacement_mm)
+    gate("max_lateral_displacement_mm", float(np.nanmax(d)) if d.size else 0.0, cfg.max_lateral_displacement_mm,
+         not bad.any(),
+         f"Support point(s) {_ids(q.ids, bad)} moved more than {cfg.max_lateral_displacement_mm} mm across the "
+         "stack axis: the module is wider or narrower than the reference (another module type?).")
     s = np.asarray(q.sigma_mm, float)
     bad = ~(s <= cfg.max_sigma_mm)
     gate("max_sigma_mm", float(np.nanmax(s)) if s.size else 0.0, cfg.max_sigma_mm, not bad.any(),

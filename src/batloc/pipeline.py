@@ -236,7 +236,11 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     else:
         sigma_post = sigma
         sigma = calibrated_sigma(sigma_post, seen, cfg.uncertainty)
-    disp = np.linalg.norm(sp_cam - sp_rigid, axis=1)
+    dvec = sp_cam - sp_rigid
+    disp = np.linalg.norm(dvec, axis=1)
+    axis = T[:3, :3] @ np.asarray(cfg.coarse.reference_up, float)  # the stack axis, camera frame
+    axis /= np.linalg.norm(axis)
+    lateral = np.linalg.norm(dvec - np.outer(dvec @ axis, axis), axis=1)
     cert = getattr(coarse, "certificate", None)
     gq = GateInputs(
         rigid_valid=bool(coarse.valid),
@@ -249,6 +253,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         coverage=coverage,
         scan_explained=explained,
         displacement_mm=disp,
+        lateral_displacement_mm=lateral,
         sigma_mm=sigma,
         seen_points=seen,
         ids=points.ids,
@@ -272,6 +277,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         "scan_spacing_mm": fq["scan_spacing_mm"],
         "seen_radius_mm": fq["seen_radius_mm"],
         "max_displacement_mm": float(disp.max()) if len(disp) else 0.0,
+        "max_lateral_displacement_mm": float(lateral.max()) if len(lateral) else 0.0,
         "max_sigma_mm": float(np.max(sigma)) if len(sigma) else 0.0,
         "per_point": [{"id": pid, "displacement_mm": float(disp[i]), "seen_points": int(seen[i]),
                        "sigma_posterior_mm": float(sigma_post[i])}
