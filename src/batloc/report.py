@@ -36,15 +36,30 @@ def _errors(result: LocalizationResult, truth) -> np.ndarray | None:
     return point_errors(result, truth, frame).errors_mm
 
 
+def _display(result: LocalizationResult):
+    """Map camera-frame points into the object frame (z up) when the result has it, for pictures
+    a person reads with the module standing upright; else the camera frame."""
+    P = result.points
+    if P.object is None or len(P.ids) < 3:
+        return (lambda X: X), "camera"
+    A, B = P.camera - P.camera.mean(0), P.object - P.object.mean(0)
+    U, _, Vt = np.linalg.svd(A.T @ B)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = (U @ D @ Vt).T
+    t = P.object.mean(0) - P.camera.mean(0) @ R.T
+    return (lambda X: np.asarray(X) @ R.T + t), "object"
+
+
 def _figure(result: LocalizationResult, err):
     import plotly.graph_objects as go
 
     ex = result.extras
+    to_disp, frame = _display(result)
     fig = go.Figure()
     for name, P, color, size in (("scan", ex.get("scan").points if ex.get("scan") is not None else None, "#9aa5b1", 1.2),
                                  ("reference (rigid)", ex.get("reference_camera"), "#f4a261", 1.2),
                                  ("deformed model", ex.get("model_deformed"), "#2a9d8f", 2.0)):
-        S = _sub(P)
+        S = to_disp(_sub(P))
         if len(S):
             fig.add_trace(go.Scatter3d(x=S[:, 0], y=S[:, 1], z=S[:, 2], mode="markers", name=name,
                                        marker=dict(size=size, color=color, opacity=0.5)))
@@ -53,13 +68,14 @@ def _figure(result: LocalizationResult, err):
         if result.quality.get("per_point") else np.zeros(len(P.ids))
     text = [f"{pid}<br>displacement {disp[i]:.2f} mm<br>sigma {P.sigma_mm[i]:.2f} mm"
             + ("" if err is None else f"<br>error {err[i]:.2f} mm") for i, pid in enumerate(P.ids)]
+    C = to_disp(P.camera)
     fig.add_trace(go.Scatter3d(
-        x=P.camera[:, 0], y=P.camera[:, 1], z=P.camera[:, 2], mode="markers", name="support points",
+        x=C[:, 0], y=C[:, 1], z=C[:, 2], mode="markers", name="support points",
         text=text, hoverinfo="text",
         marker=dict(size=4 + 4 * np.clip(P.sigma_mm, 0, 2), color=disp, colorscale="Viridis",
                     colorbar=dict(title="displacement mm"), line=dict(width=0))))
-    fig.update_layout(scene=dict(aspectmode="data", xaxis_title="x cam (mm)", yaxis_title="y cam (mm)",
-                                 zaxis_title="z cam (mm)"), margin=dict(l=0, r=0, t=30, b=0), height=700,
+    fig.update_layout(scene=dict(aspectmode="data", xaxis_title=f"x {frame} (mm)", yaxis_title=f"y {frame} (mm)",
+                                 zaxis_title=f"z {frame} (mm)"), margin=dict(l=0, r=0, t=30, b=0), height=700,
                       title=f"batloc result: {result.status}, preset {result.preset}")
     return fig, disp
 
@@ -77,21 +93,22 @@ def _pngs(out: Path, result: LocalizationResult, disp: np.ndarray, err):
     import matplotlib.pyplot as plt
 
     ex = result.extras
+    to_disp, frame = _display(result)
     fig = plt.figure(figsize=(11, 5))
-    for k, (elev, azim) in enumerate(((20, -60), (20, 120))):
+    for k, (elev, azim) in enumerate(((25, -60), (25, 120))):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        S = _sub(ex["scan"].points if ex.get("scan") is not None else None, 8000)
+        S = to_disp(_sub(ex["scan"].points if ex.get("scan") is not None else None, 8000))
         if len(S):
             ax.scatter(S[:, 0], S[:, 1], S[:, 2], s=0.3, c="#9aa5b1", alpha=0.4)
-        M = _sub(ex.get("model_deformed"), 4000)
+        M = to_disp(_sub(ex.get("model_deformed"), 4000))
         if len(M):
             ax.scatter(M[:, 0], M[:, 1], M[:, 2], s=0.5, c="#2a9d8f", alpha=0.5)
-        C = result.points.camera
+        C = to_disp(result.points.camera)
         sc = ax.scatter(C[:, 0], C[:, 1], C[:, 2], s=18, c=disp, cmap="viridis")
         ax.view_init(elev=elev, azim=azim)
-        ax.set_xlabel("x")
-        ax.set_ylabel("y")
-        ax.set_zlabel("z")
+        ax.set_xlabel(f"x {frame}")
+        ax.set_ylabel(f"y {frame}")
+        ax.set_zlabel(f"z {frame}")
         ax.set_box_aspect(np.ptp(S, axis=0) if len(S) else (1, 1, 1))
     fig.colorbar(sc, ax=fig.axes, shrink=0.6, label="displacement (mm)")
     fig.suptitle(f"scan (grey), deformed model (green), support points — {result.status}")
