@@ -66,7 +66,7 @@ def run_case(seed: int, kind: str, presets, target_mm: float, cache: Path):
             "timings": {k: float(res.timings_s.get(k, 0.0)) for k in STAGES},
             "median_mm": float(np.median(e)), "p95_mm": float(np.percentile(e, 95)), "max_mm": float(e.max()),
             "mean_sigma_mm": float(np.mean(res.points.sigma_mm)),
-            "sigma_coverage_2s": float(np.mean(e <= 2 * np.sqrt(3) * res.points.sigma_mm)),
+            "sigma_coverage_2s": float(np.mean(e <= 2.8 * res.points.sigma_mm)),
         })
         print(f"{kind:9s} seed {seed} {p}: {res.status:8s} total {rows[-1]['timings']['total']:.2f} s, "
               f"median {rows[-1]['median_mm']:.2f} P95 {rows[-1]['p95_mm']:.2f} max {rows[-1]['max_mm']:.2f} mm",
@@ -98,7 +98,8 @@ def main(argv=None):
         med = lambda k: float(np.median([r["timings"][k] for r in rs]))  # noqa: E731
         summary.append([p, f"{sum(r['status'] == 'ok' for r in rs)}/{len(rs)}"] + [med(k) for k in STAGES] + [
             float(np.median([r["median_mm"] for r in rs])), float(np.median([r["p95_mm"] for r in rs])),
-            float(np.max([r["max_mm"] for r in rs])), PAPER[p][0], PAPER[p][1]])
+            float(np.max([r["max_mm"] for r in rs])),
+            float(np.mean([r["sigma_coverage_2s"] for r in rs])), PAPER[p][0], PAPER[p][1]])
     per_case = [[r["kind"], r["seed"], r["preset"], r["status"], f"{r['stack_change_mm']:.1f}", r["merged_points"]]
                 + [r["timings"][k] for k in STAGES] + [r["median_mm"], r["p95_mm"], r["max_mm"], r["mean_sigma_mm"]]
                 for r in rows]
@@ -112,8 +113,12 @@ def main(argv=None):
             f"- reproduce: `.venv/bin/python bench/bench_pipeline.py --per-kind {a.per_kind}` ({wall / 60:.1f} min)\n",
             "\n## Summary (medians over cases)\n",
             md_table(["preset", "ok", "preprocessing s", "merging s", "coarse s", "fine s", "total s",
-                      "median mm", "P95 mm", "max mm (worst case)", "paper total s (8 cores)", "paper error mm"],
+                      "median mm", "P95 mm", "max mm (worst case)", "errors within 2.8 sigma",
+                      "paper total s (8 cores)", "paper error mm"],
                      summary),
+            "\n`errors within 2.8 sigma`: fraction of support points whose 3D error is inside 2.8 reported sigmas "
+            "(95 % if the reported per-coordinate sigma were exact); the uncertainty model was fitted on other "
+            "seeds (batloc.uncertainty).\n",
             "\n## Every case\n",
             md_table(["kind", "seed", "preset", "status", "stack change mm", "merged pts", "prep s", "merge s",
                       "coarse s", "fine s", "total s", "median mm", "P95 mm", "max mm", "mean sigma mm"], per_case)]

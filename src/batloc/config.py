@@ -44,13 +44,15 @@ def _presets() -> dict[str, PipelineConfig]:
     """A: short runtime, B: compromise, C: high accuracy (the paper's three presets).
 
     They differ where the time goes: the number of points BCPD++ registers (the paper's Fig. 6
-    axis; bench/results/bcpd_fine.md) and the per-view voxel. Every other default is B's.
+    axis; bench/results/bcpd_fine.md shows the error falling until ~10k points and flattening
+    after). Every other default is shared. Totals on this 2-core machine stay well inside the
+    issue's budgets (A <= 2 s, B <= 3 s, C <= 6 s; bench/results/table2.md).
     """
     fine = FineConfig()
     return {
-        "A": PipelineConfig(name="A", fine=fine.model_copy(update={"n_points": 3500})),
-        "B": PipelineConfig(name="B", fine=fine.model_copy(update={"n_points": 6500})),
-        "C": PipelineConfig(name="C", fine=fine.model_copy(update={"n_points": 10000})),
+        "A": PipelineConfig(name="A", fine=fine.model_copy(update={"n_points": 5000})),
+        "B": PipelineConfig(name="B", fine=fine.model_copy(update={"n_points": 10000})),
+        "C": PipelineConfig(name="C", fine=fine.model_copy(update={"n_points": 14000})),
     }
 
 
