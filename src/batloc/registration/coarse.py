@@ -190,16 +190,50 @@ def _score(tree, ref_pts: np.ndarray, T: np.ndarray, thr: float) -> tuple[float,
 
 
 def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) -> np.ndarray:
-    import open3d as o3d
+    """ICP (point-to-plane or point-to-point) from ``T``, in NumPy so that it is deterministic
+    (Open3D's parallel ICP changes the last digits from run to run).
+
+    Correspondences: each source point's nearest destination point within
+    ``refine_distance_factor * voxel``; stops after ``refine_iterations`` or when the update is
+    below 1e-9 (rad / mm).
+    """
+    from scipy.spatial import cKDTree
+
+    from ..transforms import make_transform, project_to_so3
 
     if cfg.refine == "none":
         return T
-    reg = o3d.pipelines.registration
-    est = (reg.TransformationEstimationPointToPlane() if cfg.refine == "point_to_plane"
-           else reg.TransformationEstimationPointToPoint())
-    res = reg.registration_icp(src_pcd, dst_pcd, cfg.refine_distance_factor * voxel, T, est,
-                               reg.ICPConvergenceCriteria(max_iteration=cfg.refine_iterations))
-    return np.asarray(res.transformation).copy()
+    src = np.asarray(src_pcd.points, dtype=float)
+    dst = np.asarray(dst_pcd.points, dtype=float)
+    dst_n = np.asarray(dst_pcd.normals, dtype=float) if dst_pcd.has_normals() else None
+    plane = cfg.refine == "point_to_plane" and dst_n is not None
+    tree = cKDTree(dst)
+    T = np.asarray(T, dtype=float).copy()
+    max_d = cfg.refine_distance_factor * voxel
+    for _ in range(cfg.refine_iterations):
+        P = src @ T[:3, :3].T + T[:3, 3]
+        d, j = tree.query(P, k=1, distance_upper_bound=max_d)
+        ok = np.isfinite(d)
+        if ok.sum() < 6:
+            break
+        p, q = P[ok], dst[j[ok]]
+        if plane:
+            n = dst_n[j[ok]]
+            A = np.hstack([np.cross(p, n), n])           # d/d(omega, t) of (R p + t - q) . n
+            r = np.einsum("ij,ij->i", q - p, n)
+            x = np.linalg.solve(A.T @ A + 1e-9 * np.eye(6), A.T @ r)
+            w, t = x[:3], x[3:]
+            W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+            dR = project_to_so3(np.eye(3) + W + 0.5 * W @ W)
+        else:
+            pc, qc = p.mean(0), q.mean(0)
+            dR = project_to_so3((q - qc).T @ (p - pc))
+            t = qc - dR @ pc
+            w = np.zeros(3) if np.allclose(dR, np.eye(3)) else np.array([np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))])
+        T = make_transform(dR, t) @ T
+        if np.linalg.norm(w) < 1e-9 and np.linalg.norm(t) < 1e-9:
+            break
+    return T
 
 
 def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None = None,
