@@ -29,7 +29,7 @@ from .uncertainty import calibrated_sigma
 
 log = logging.getLogger(__name__)
 
-__all__ = ["localize", "acquire", "to_frames", "check_points_on_reference", "StageCallback"]
+__all__ = ["localize", "acquire", "to_frames", "check_points_on_reference", "warm_up", "StageCallback"]
 
 #: Called with a stage name when the stage starts ("preprocessing", "coarse_registration", ...).
 StageCallback = Callable[[str], None]
@@ -74,6 +74,26 @@ def acquire(scan: Cloud | None, views, calibration: Calibration | None, config: 
         {"n_points": dict(res.n_points), "timings_parts_s": {k: v for k, v in t.items()
                                                              if k not in ("preprocessing", "merging")},
          "time_left_after_last_view_s": res.time_left_after_last_view_s}
+
+
+def warm_up() -> float:
+    """Compile and load every numba kernel of the pipeline on tiny inputs (the first call after a
+    fresh install compiles them, ~10 s; later processes load them from the on-disk cache in well
+    under a second). Call it once at start-up, before the turntable turns, so the first module's
+    stage timings are not inflated. Returns the seconds spent."""
+    from .acquisition._fast import warm_up as acquisition_warm_up
+    from .registration.bcpd import BCPDConfig, bcpd
+    from .registration.teaser import warm_up as teaser_warm_up
+
+    t0 = time.perf_counter()
+    acquisition_warm_up()
+    teaser_warm_up()
+    rng = np.random.default_rng(0)
+    Y = rng.normal(size=(60, 3))
+    bcpd(Y + 0.01, Y, BCPDConfig(kdtree=True, nystrom_g=20, nystrom_p=20, max_iter=40, min_iter=5),
+         query=Y[:3], normals_x=Y / np.linalg.norm(Y, axis=1, keepdims=True),
+         normals_y=Y / np.linalg.norm(Y, axis=1, keepdims=True))
+    return time.perf_counter() - t0
 
 
 def to_frames(ids, reference_xyz, camera_xyz, sigma_mm, calibration: Calibration | None,

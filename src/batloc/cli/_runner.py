@@ -84,6 +84,9 @@ def run_localize(*, reference, points, scan, views, calibration, preset, config,
         cfg = cfg.model_copy(update={"stages": stages})
     con = console(quiet)
     ref, sp, scan_cloud, views_loaded, calib = load_inputs(reference, points, scan, views, calibration, cfg, cache)
+    from ..pipeline import warm_up
+
+    log.info("kernels ready in %.2f s", warm_up())
     status, on_stage = _stage_status(con)
     with status if con.is_terminal and not con.quiet else contextlib.nullcontext():
         result = localize(ref, sp, scan=scan_cloud, views=views_loaded, calibration=calib, config=cfg,
@@ -127,6 +130,11 @@ def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> in
     ref, sp, _, views_loaded, calib = load_inputs(case_dir / "reference.stl", case_dir / "points.csv", None,
                                                   case_dir / "views", case_dir / "calibration.json", cfg,
                                                   out / "cache")
+    from ..pipeline import warm_up
+
+    t_warm = warm_up()
+    if not quiet:
+        so.print(f"compiled kernels ready in {t_warm:.1f} s (once per install; not in the timings)")
     status, on_stage = _stage_status(con)
     with status if con.is_terminal and not con.quiet else contextlib.nullcontext():
         result = localize(ref, sp, views=views_loaded, calibration=calib, config=cfg, on_stage=on_stage)
