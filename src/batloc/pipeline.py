@@ -24,7 +24,7 @@ from .errors import InputError
 from .gates import GateInputs, evaluate_gates
 from .io import Calibration, Cloud, SupportPoints, ViewSet
 from .result import LocalizationResult, LocalizedPoints
-from .transforms import apply, rot_z
+from .transforms import apply, make_transform, rot_z
 from .uncertainty import calibrated_sigma
 
 log = logging.getLogger(__name__)
@@ -77,22 +77,33 @@ def acquire(scan: Cloud | None, views, calibration: Calibration | None, config: 
 
 
 def warm_up() -> float:
-    """Compile and load every numba kernel of the pipeline on tiny inputs (the first call after a
-    fresh install compiles them, ~10 s; later processes load them from the on-disk cache in well
-    under a second). Call it once at start-up, before the turntable turns, so the first module's
-    stage timings are not inflated. Returns the seconds spent."""
+    """Compile and load every numba kernel of the pipeline by running its stages on a tiny
+    synthetic box (the first call after a fresh install compiles them, ~10 s; later processes
+    load them from the on-disk cache in well under a second). Call it once at start-up, before
+    the turntable turns, so the first module's stage timings are not inflated. Returns seconds."""
     from .acquisition._fast import warm_up as acquisition_warm_up
-    from .registration.bcpd import BCPDConfig, bcpd
+    from .registration.coarse import coarse_register
+    from .registration.fine import FineConfig, fine_register
     from .registration.teaser import warm_up as teaser_warm_up
 
     t0 = time.perf_counter()
     acquisition_warm_up()
     teaser_warm_up()
     rng = np.random.default_rng(0)
-    Y = rng.normal(size=(60, 3))
-    bcpd(Y + 0.01, Y, BCPDConfig(kdtree=True, nystrom_g=20, nystrom_p=20, max_iter=40, min_iter=5),
-         query=Y[:3], normals_x=Y / np.linalg.norm(Y, axis=1, keepdims=True),
-         normals_y=Y / np.linalg.norm(Y, axis=1, keepdims=True))
+    size = np.array([120.0, 60.0, 80.0])
+    axis = rng.integers(0, 3, 3000)
+    P = rng.uniform(-0.5, 0.5, (3000, 3)) * size
+    side = rng.choice([-0.5, 0.5], 3000)
+    P[np.arange(3000), axis] = side * size[axis]
+    N = np.zeros_like(P)
+    N[np.arange(3000), axis] = np.sign(side)
+    P[:300, 2] += 8.0 * (P[:300, 0] > 0)  # a step, so the box has features
+    ref = Cloud(P, N)
+    T = make_transform(rot_z(20.0)[:3, :3], [5.0, -3.0, 600.0])
+    scan = Cloud(apply(T, P), N @ T[:3, :3].T)
+    coarse_register(ref, scan, up_camera=np.array([0.0, 0.0, 1.0]))
+    fine_register(apply(T, P), scan.points, apply(T, P[:5]), FineConfig(n_points=400),
+                  reference_normals=N @ T[:3, :3].T, scan_normals=scan.normals)
     return time.perf_counter() - t0
 
 
