@@ -28,10 +28,12 @@ __all__ = ["FineConfig", "FineResult", "fine_register", "DEFAULT_FINE_BCPD"]
 #: BCPD settings of the fine stage (mm data; lengths in the config are normalised units).
 #: Tuned on the digital twin (bench/bench_fine.py): joint normalisation by the scan's spread,
 #: rigid global part (s = 1: the coarse stage fixed the scale), a stiff smooth prior
-#: (beta = 16 normalised units, i.e. wider than the module), Nystrom for G and for P while
+#: (beta = 8 normalised units; 16 was tuned on pouch modules, 8 is as good there and better on
+#: prismatic ones: P95 1.77 -> 1.60 mm, worst point 2.63 -> 2.17 mm on twin seeds 600-602,
+#: while 4 or 32 are worse), Nystrom for G and for P while
 #: sigma is large, then the KD-tree; normal agreement in the matching.
 DEFAULT_FINE_BCPD = BCPDConfig(
-    omega=0.05, lmbd=20.0, beta=16.0, gamma=10.0, tol=1e-5, max_iter=300, min_iter=30,
+    omega=0.05, lmbd=20.0, beta=8.0, gamma=10.0, tol=1e-5, max_iter=300, min_iter=30,
     normalize="x", transform="rigid", nystrom_g=150, nystrom_p=100, kdtree=True,
     kdtree_sigma=0.3, kdtree_k=24, normal_tau=0.1,
 )
