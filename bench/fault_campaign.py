@@ -107,6 +107,7 @@ def run_one(spec: dict, preset: str, cache: Path, rng: np.random.Generator) -> d
     out["time_s"] = time.perf_counter() - t0
     out["status"], out["reasons"] = res.status, list(res.reasons)
     out["quality"] = {k: v for k, v in res.quality.items() if isinstance(v, (int, float)) and v is not None}
+    out["tripped"] = [k for k, v in res.quality["gates"].items() if not v["ok"]]
     if spec["bad"] == "wrong_module":
         err = np.array([np.inf])  # no answer can be right for a reference of another module
     else:
@@ -156,8 +157,7 @@ def main(argv=None):
     reasons: dict = {}
     for r in rows:
         if good(r) and r["outcome"] in ("rejected", "refused"):
-            for s in r["reasons"]:
-                key = s.split("(")[0].split(":")[0][:70]
+            for key in r.get("tripped") or ["refused: " + r["reasons"][0][:60]]:
                 reasons[key] = reasons.get(key, 0) + 1
     wrong = [[r["index"], r["bad"], r["module_type"], r["n_views"], f"{r['noise_mm']:.2f}", f"{r['max_err_mm']:.2f}"]
              for r in rows if r["outcome"] == "silently_wrong"]
@@ -169,8 +169,8 @@ def main(argv=None):
             md_table(["inputs", "cases", "correct", "rejected or refused", "silently wrong"], table),
             f"\nRejection rate on good inputs: {1 - count(good, 'correct') / max(n_good, 1) - count(good, 'silently_wrong') / max(n_good, 1):.1%}\n",
             "\n## Wrong inputs by kind\n", md_table(["kind", "cases", "rejected or refused", "silently wrong"], by_bad),
-            "\n## Why good inputs were rejected\n",
-            md_table(["reason", "cases"], sorted(([k, v] for k, v in reasons.items()), key=lambda x: -x[1])),
+            "\n## Why good inputs were rejected (gates tripped; a case may trip several)\n",
+            md_table(["gate", "cases"], sorted(([k, v] for k, v in reasons.items()), key=lambda x: -x[1])),
             "\n## Silently wrong cases\n",
             md_table(["case", "bad input", "module type", "views", "noise mm", "max error mm"], wrong) if wrong
             else "None.\n"]
