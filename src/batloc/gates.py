@@ -113,20 +113,21 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
         gate("scan_explained", q.scan_explained, cfg.min_scan_explained, q.scan_explained >= cfg.min_scan_explained,
              f"Only {q.scan_explained:.0%} of the scan lies near the fitted model (< {cfg.min_scan_explained:.0%}): "
              "the scan shows something the reference does not have (another module type, clutter).")
-    d = np.asarray(q.displacement_mm, float)
-    bad = ~(d <= cfg.max_displacement_mm)
-    gate("max_displacement_mm", float(np.nanmax(d)) if d.size else 0.0, cfg.max_displacement_mm, not bad.any(),
-         f"Support point(s) {_ids(q.ids, bad)} moved more than the plausible {cfg.max_displacement_mm} mm.")
-    d = np.asarray(q.lateral_displacement_mm, float)
-    bad = ~(d <= cfg.max_lateral_displacement_mm)
-    gate("max_lateral_displacement_mm", float(np.nanmax(d)) if d.size else 0.0, cfg.max_lateral_displacement_mm,
-         not bad.any(),
-         f"Support point(s) {_ids(q.ids, bad)} moved more than {cfg.max_lateral_displacement_mm} mm across the "
-         "stack axis: the module is wider or narrower than the reference (another module type?).")
-    s = np.asarray(q.sigma_mm, float)
-    bad = ~(s <= cfg.max_sigma_mm)
-    gate("max_sigma_mm", float(np.nanmax(s)) if s.size else 0.0, cfg.max_sigma_mm, not bad.any(),
-         f"Support point(s) {_ids(q.ids, bad)} are uncertain beyond {cfg.max_sigma_mm} mm (1 sigma).")
+    def per_point_max(name, values, limit, says):
+        """A gate on every support point's value (NaN fails); ``says`` ends 'Support point(s) X ...'."""
+        v = np.asarray(values, float)
+        bad = ~(v <= limit)
+        top = (float(np.nanmax(v)) if not np.isnan(v).all() else float("nan")) if v.size else 0.0
+        gate(name, top, limit, not bad.any(),
+             f"Support point(s) {_ids(q.ids, bad)} {says}")
+
+    per_point_max("max_displacement_mm", q.displacement_mm, cfg.max_displacement_mm,
+                  f"moved more than the plausible {cfg.max_displacement_mm} mm.")
+    per_point_max("max_lateral_displacement_mm", q.lateral_displacement_mm, cfg.max_lateral_displacement_mm,
+                  f"moved more than {cfg.max_lateral_displacement_mm} mm across the stack axis: the module is "
+                  "wider or narrower than the reference (another module type?).")
+    per_point_max("max_sigma_mm", q.sigma_mm, cfg.max_sigma_mm,
+                  f"are uncertain beyond {cfg.max_sigma_mm} mm (1 sigma).")
     n = np.asarray(q.seen_points)
     bad = n < cfg.min_seen_points
     gate("min_seen_points", int(n.min()) if n.size else 0, cfg.min_seen_points, not bad.any(),
