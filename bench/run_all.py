@@ -27,6 +27,7 @@ BENCHES = {
     "fine": ([], ["--seeds", "0", "1", "--sweep", "2000", "6500", "10000"]),
     "pipeline": ([], ["--per-kind", "2"]),
     "peers": ([], ["--per-kind", "1"]),
+    "scaling": ([], []),
     "fault_campaign": ([], ["--cases", "30"]),
 }
 
