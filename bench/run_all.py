@@ -28,6 +28,7 @@ BENCHES = {
     "pipeline": ([], ["--per-kind", "2"]),
     "peers": ([], ["--per-kind", "1"]),
     "scaling": ([], []),
+    "robustness": ([], ["--modules", "2"]),
     "fault_campaign": ([], ["--cases", "30"]),
 }
 
