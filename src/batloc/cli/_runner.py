@@ -39,6 +39,18 @@ def timings_table(result):
     return t
 
 
+def localize_with_progress(con, ref, sp, **kwargs):
+    """Warm the compiled kernels, then run :func:`batloc.localize` under a status line that follows
+    its stages. Returns ``(result, warm_up_seconds)``; the warm-up is not in the result's timings."""
+    from ..pipeline import localize, warm_up
+
+    t_warm = warm_up()
+    status, on_stage = _stage_status(con)
+    with status if con.is_terminal and not con.quiet else contextlib.nullcontext():
+        result = localize(ref, sp, on_stage=on_stage, **kwargs)
+    return result, t_warm
+
+
 def load_inputs(reference: Path, points: Path, scan: Path | None, views: Path | None,
                 calibration: Path | None, cfg, cache: Path | None):
     """Read and validate every input file; returns (reference Cloud, SupportPoints, scan, views, calibration)."""
@@ -74,7 +86,6 @@ def run_localize(*, reference, points, scan, views, calibration, preset, config,
                  csv, report, cache, quiet) -> int:
     from ..config import load_config
     from ..errors import InputError
-    from ..pipeline import localize
     from ..result import write_result, write_result_csv
 
     if preset is not None and config is not None:
@@ -84,13 +95,9 @@ def run_localize(*, reference, points, scan, views, calibration, preset, config,
         cfg = cfg.model_copy(update={"stages": stages})
     con = console(quiet)
     ref, sp, scan_cloud, views_loaded, calib = load_inputs(reference, points, scan, views, calibration, cfg, cache)
-    from ..pipeline import warm_up
-
-    log.info("kernels ready in %.2f s", warm_up())
-    status, on_stage = _stage_status(con)
-    with status if con.is_terminal and not con.quiet else contextlib.nullcontext():
-        result = localize(ref, sp, scan=scan_cloud, views=views_loaded, calibration=calib, config=cfg,
-                          table_angle_deg=table_angle, on_stage=on_stage)
+    result, t_warm = localize_with_progress(con, ref, sp, scan=scan_cloud, views=views_loaded, calibration=calib,
+                                            config=cfg, table_angle_deg=table_angle)
+    log.info("kernels ready in %.2f s", t_warm)
     write_result(out, result)
     if csv is not None:
         write_result_csv(csv, result)
@@ -109,10 +116,8 @@ def run_localize(*, reference, points, scan, views, calibration, preset, config,
 
 
 def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> int:
-    from .. import io
     from ..config import get_preset
     from ..evaluate import point_errors, read_truth
-    from ..pipeline import localize
     from ..result import write_result
     from ..sim import simulate_case, write_case
 
@@ -130,14 +135,9 @@ def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> in
     ref, sp, _, views_loaded, calib = load_inputs(case_dir / "reference.stl", case_dir / "points.csv", None,
                                                   case_dir / "views", case_dir / "calibration.json", cfg,
                                                   out / "cache")
-    from ..pipeline import warm_up
-
-    t_warm = warm_up()
+    result, t_warm = localize_with_progress(con, ref, sp, views=views_loaded, calibration=calib, config=cfg)
     if not quiet:
         so.print(f"compiled kernels ready in {t_warm:.1f} s (once per install; not in the timings)")
-    status, on_stage = _stage_status(con)
-    with status if con.is_terminal and not con.quiet else contextlib.nullcontext():
-        result = localize(ref, sp, views=views_loaded, calibration=calib, config=cfg, on_stage=on_stage)
     write_result(out / "result.json", result)
     truth = read_truth(case_dir / "truth.csv")
     errs = point_errors(result, truth, "robot") if result.points.robot is not None else None
