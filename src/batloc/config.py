@@ -20,6 +20,7 @@ from .gates import GateConfig
 from .reference import ReferenceConfig
 from .registration.coarse import CoarseConfig
 from .registration.fine import FineConfig
+from .registration.stack import StackConfig
 from .uncertainty import UncertaintyConfig
 
 __all__ = ["PipelineConfig", "PRESETS", "get_preset", "resolve_config", "load_config"]
@@ -36,6 +37,7 @@ class PipelineConfig(BaseModel):
     preprocess: PreprocessConfig = PreprocessConfig()
     coarse: CoarseConfig = CoarseConfig()
     fine: FineConfig = FineConfig()
+    stack: StackConfig = StackConfig()
     uncertainty: UncertaintyConfig = UncertaintyConfig()
     gates: GateConfig = GateConfig()
 

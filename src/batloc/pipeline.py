@@ -219,6 +219,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
 
     from .registration.coarse import coarse_register
     from .registration.fine import fine_register
+    from .registration.stack import refine_along_stack
 
     cfg = resolve_config(config)
     if (scan is None) == (views is None):
@@ -241,6 +242,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     ref_cam = apply(T, reference.points)
     sp_rigid = apply(T, points.xyz)
     scan_tree = cKDTree(cloud.points)
+    stack_axis = T[:3, :3] @ np.asarray(cfg.coarse.reference_up, float)  # camera frame
+    stack_axis /= np.linalg.norm(stack_axis)
 
     t0 = time.perf_counter()
     if cfg.stages == "full":
@@ -252,6 +255,18 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         sigma = np.asarray(fine.query_sigma_mm)
         model = np.asarray(fine.source_deformed)
         fine_info = {"fine_iterations": int(getattr(fine, "n_iter", 0))}
+        if cfg.stack.enabled and ref_n is not None and cloud.normals is not None:
+            rng = np.random.default_rng(cfg.stack.seed)
+            m = len(ref_cam)
+            sub = np.sort(rng.choice(m, cfg.stack.max_model_points, replace=False)) \
+                if m > cfg.stack.max_model_points else np.arange(m)
+            stack = refine_along_stack(fine.deformation.transform(ref_cam[sub]), ref_n[sub], cloud.points,
+                                       cloud.normals, stack_axis, sp_cam, cfg.stack, scan_tree)
+            sp_cam = stack.apply(sp_cam)
+            model = stack.apply(model)
+            sigma = np.hypot(sigma, stack.query_std)
+            fine_info.update(stack_max_shift_mm=float(np.max(np.abs(stack.shift))),
+                             stack_correspondences=stack.n_correspondences)
     else:
         sp_cam, model = sp_rigid, ref_cam
         fine_info = {}
@@ -269,8 +284,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         sigma = calibrated_sigma(sigma_post, seen, cfg.uncertainty)
     dvec = sp_cam - sp_rigid
     disp = np.linalg.norm(dvec, axis=1)
-    axis = T[:3, :3] @ np.asarray(cfg.coarse.reference_up, float)  # the stack axis, camera frame
-    axis /= np.linalg.norm(axis)
+    axis = stack_axis
     lateral = np.linalg.norm(dvec - np.outer(dvec @ axis, axis), axis=1)
     cert = getattr(coarse, "certificate", None)
     gq = GateInputs(

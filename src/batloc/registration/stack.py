@@ -1,0 +1,231 @@
+"""Along-stack refinement: the fine stage's last step.
+
+Cells breathe along the stack: each cell's thickness changes on its own, so the displacement
+along the stack axis is a rough function of the stack coordinate (a random walk over the cells)
+while everything across the stack moves slowly. A smooth BCPD field (the prior must be stiff,
+or large flat faces slide) fits that walk with a near-linear stretch and leaves errors of
+several mm in the middle of a prismatic stack, where a housing hides the cells and only the
+terminals, busbar ends and cell grooves show where each cell sits (twin cases in
+bench/results/fault_campaign.md before this step: 37 of 167 good cases had a point > 2 mm off).
+
+This step fits that walk directly. Every cross-section of the module (a slab of the deformed
+reference at stack coordinate ``s``) gets one extra shift ``delta(s)`` along the axis, a
+piecewise-linear function on knots every ``knot_spacing_mm``. Point-to-plane ICP on the axis
+direction only: with correspondences ``(p_i, q_i, n_i)`` (model point, scan point, scan normal)
+the residual ``n_i . (q_i - p_i - delta(s_i) a)`` is linear in the knot values, so each loop
+solves the regularised normal equations::
+
+    (J^T W J / sigma_n^2 + D^T D / sigma_c^2 + I / sigma_p^2) delta = J^T W r / sigma_n^2
+
+with ``J_i = (n_i . a) * hat(s_i)`` (hat: the knots' interpolation weights), ``D`` the second
+difference (kinks allowed between cells), and the prior ``sigma_p`` on the BCPD estimate. Faces
+whose normal is across the axis carry no information and drop out by ``(n_i . a)^2``; where a
+whole stretch of the stack has none, ``delta`` is interpolated and its posterior standard
+deviation (the diagonal of the inverse) grows, which the reported uncertainty adds.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
+
+__all__ = ["StackConfig", "StackResult", "refine_along_stack"]
+
+log = logging.getLogger(__name__)
+
+
+class StackConfig(BaseModel):
+    """Settings of the along-stack refinement (mm)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    enabled: bool = True
+    knot_spacing_mm: float = Field(5.0, gt=0.0, description="spacing of the shift's knots along the stack")
+    max_distance_mm: float = Field(4.0, gt=0.0, description="correspondences farther apart are ignored")
+    neighbours: int = Field(8, ge=1, description="scan neighbours searched for one whose normal agrees")
+    min_normal_agreement: float = Field(0.8, ge=0.0, le=1.0, description="n_model . n_scan at least")
+    signed_normals: bool = Field(True, description="normals are oriented (the reference's outward, the "
+                                 "scan's toward the camera): a cell's top face never matches the next "
+                                 "cell's bottom face across a groove. False: sign free")
+    min_axis_normal: float = Field(0.25, ge=0.0, le=1.0, description="|n . axis| at least (faces across "
+                                   "the axis say nothing about it)")
+    huber_mm: float = Field(0.2, gt=0.0, description="residuals beyond this are down-weighted")
+    noise_mm: float = Field(0.3, gt=0.0, description="sigma_n: residual scale of one correspondence")
+    curvature_mm: float = Field(0.05, gt=0.0, description="sigma_c: allowed second difference per knot")
+    prior_mm: float = Field(4.0, gt=0.0, description="sigma_p: prior on the shift (the BCPD estimate's error)")
+    info_cap: float = Field(50.0, gt=0.0, description="correspondences are not independent: at most this "
+                            "many count per knot in the posterior")
+    iterations: int = Field(8, ge=1)
+    max_model_points: int = Field(60000, ge=100, description="model points used (random subset above)")
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class StackResult:
+    """Result of :func:`refine_along_stack` (camera frame, mm).
+
+    Attributes
+    ----------
+    query_shift : ndarray (K,)     shift along the axis of each query point
+    query_std : ndarray (K,)       its posterior standard deviation
+    knots_s : ndarray (B,)         knot positions (stack coordinate, mm)
+    shift : ndarray (B,)           the shift at the knots
+    shift_std : ndarray (B,)
+    axis : ndarray (3,)            unit stack axis, camera frame
+    n_correspondences : int        used in the last loop
+    n_iter : int
+    seconds : float
+    """
+
+    query_shift: np.ndarray
+    query_std: np.ndarray
+    knots_s: np.ndarray
+    shift: np.ndarray
+    shift_std: np.ndarray
+    axis: np.ndarray
+    n_correspondences: int
+    n_iter: int
+    seconds: float
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """Shift camera-frame points (K, 3) by the fitted ``delta(s)`` along the axis."""
+        P = np.asarray(points, float)
+        return P + np.interp(P @ self.axis, self.knots_s, self.shift)[:, None] * self.axis
+
+
+def _hat(s: np.ndarray, s0: float, h: float, B: int) -> tuple[np.ndarray, np.ndarray]:
+    """Left knot index and weight of the right knot for linear interpolation."""
+    u = np.clip((s - s0) / h, 0.0, B - 1 - 1e-9)
+    k = np.floor(u).astype(np.int64)
+    return k, u - k
+
+
+def _match(tree: cKDTree, cur: np.ndarray, Pn: np.ndarray, Xn: np.ndarray, cfg: "StackConfig"):
+    """For each model point the nearest of its ``neighbours`` scan points within
+    ``max_distance_mm`` whose normal agrees; returns (model rows, scan rows)."""
+    if len(cur) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    d, j = tree.query(cur, k=cfg.neighbours, distance_upper_bound=cfg.max_distance_mm)
+    d, j = d.reshape(len(cur), -1), j.reshape(len(cur), -1)
+    found = np.isfinite(d)
+    jc = np.where(found, j, 0)
+    agree = np.einsum("ikd,id->ik", Xn[jc], Pn)
+    if not cfg.signed_normals:
+        agree = np.abs(agree)
+    good = found & (agree >= cfg.min_normal_agreement)
+    first = np.argmax(good, axis=1)               # neighbours come sorted by distance
+    rows = np.flatnonzero(good[np.arange(len(cur)), first])
+    return rows, jc[rows, first[rows]]
+
+
+def _normal_equations(k, f, gi, ri, wi, B):
+    A = np.zeros((B, B))
+    b = np.zeros(B)
+    w0, w1 = (1.0 - f) * gi, f * gi
+    np.add.at(A, (k, k), wi * w0 * w0)
+    np.add.at(A, (k + 1, k + 1), wi * w1 * w1)
+    np.add.at(A, (k, k + 1), wi * w0 * w1)
+    np.add.at(A, (k + 1, k), wi * w0 * w1)
+    np.add.at(b, k, wi * w0 * ri)
+    np.add.at(b, k + 1, wi * w1 * ri)
+    return A, b
+
+
+def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
+                       config: StackConfig | None = None, scan_tree: cKDTree | None = None) -> StackResult:
+    """Fit the per-cross-section shift along the stack axis that best aligns model and scan.
+
+    Parameters
+    ----------
+    model : array_like, shape (M, 3)
+        The deformed reference (after BCPD), camera frame, mm.
+    model_normals : array_like, shape (M, 3)
+        Its normals, outward (sign free with ``config.signed_normals=False``).
+    scan, scan_normals : array_like, shape (N, 3)
+        The scan and its normals, toward the camera (so outward too).
+    axis : array_like, shape (3,)
+        The stack axis, camera frame.
+    query : array_like, shape (K, 3)
+        Points (the support points after BCPD) whose shift and its uncertainty are wanted.
+    config : StackConfig, optional
+    scan_tree : scipy.spatial.cKDTree, optional
+        A tree over ``scan`` already built.
+
+    Returns
+    -------
+    StackResult
+    """
+    cfg = config or StackConfig()
+    t0 = time.perf_counter()
+    a = np.asarray(axis, float)
+    a = a / np.linalg.norm(a)
+    P = np.asarray(model, float)
+    Pn = np.asarray(model_normals, float)
+    rng = np.random.default_rng(cfg.seed)
+    if len(P) > cfg.max_model_points:
+        keep = np.sort(rng.choice(len(P), cfg.max_model_points, replace=False))
+        P, Pn = P[keep], Pn[keep]
+    Pn = Pn / np.maximum(np.linalg.norm(Pn, axis=1, keepdims=True), 1e-12)
+    X = np.asarray(scan, float)
+    Xn = np.asarray(scan_normals, float)
+    Xn = Xn / np.maximum(np.linalg.norm(Xn, axis=1, keepdims=True), 1e-12)
+    Qp = np.asarray(query, float).reshape(-1, 3)
+    tree = scan_tree if scan_tree is not None else cKDTree(X)
+
+    # only model points whose normal has a component along the axis can say anything
+    useful = np.abs(Pn @ a) >= cfg.min_axis_normal
+    P, Pn = P[useful], Pn[useful]
+    s_all = np.r_[P @ a, Qp @ a]
+    h = cfg.knot_spacing_mm
+    s0 = float(s_all.min()) - h if len(s_all) else 0.0
+    B = int(np.ceil((float(s_all.max()) + h - s0) / h)) + 1 if len(s_all) else 2
+    knots = s0 + h * np.arange(B)
+    kp, fp = _hat(P @ a, s0, h, B)
+    Dm = np.zeros((B - 2, B))
+    idx = np.arange(B - 2)
+    Dm[idx, idx], Dm[idx, idx + 1], Dm[idx, idx + 2] = 1.0, -2.0, 1.0
+    R = Dm.T @ Dm / cfg.curvature_mm ** 2 + np.eye(B) / cfg.prior_mm ** 2
+    delta = np.zeros(B)
+    A_data = np.zeros((B, B))
+    n_corr, it = 0, 0
+    for it in range(1, cfg.iterations + 1):
+        cur = P + np.interp(P @ a, knots, delta)[:, None] * a
+        sel, jsel = _match(tree, cur, Pn, Xn, cfg)
+        n = Xn[jsel]
+        g = n @ a
+        ok3 = np.abs(g) >= cfg.min_axis_normal
+        sel, jsel, n, g = sel[ok3], jsel[ok3], n[ok3], g[ok3]
+        n_corr = len(sel)
+        if n_corr == 0:
+            break
+        q = X[jsel]
+        r_full = np.einsum("ij,ij->i", n, q - P[sel])          # residual at delta = 0
+        r_now = r_full - g * np.interp(P[sel] @ a, knots, delta)
+        wi = np.minimum(1.0, cfg.huber_mm / np.maximum(np.abs(r_now), 1e-12))
+        A_data, b = _normal_equations(kp[sel], fp[sel], g, r_full, wi, B)
+        new = np.linalg.solve(A_data / cfg.noise_mm ** 2 + R, b / cfg.noise_mm ** 2)
+        step = float(np.max(np.abs(new - delta)))
+        delta = new
+        if step < 0.01:
+            break
+    # posterior: correspondences on one face are not independent, so cap each knot's count
+    diag = np.diag(A_data).copy()
+    scale = np.ones(B)
+    cap = cfg.info_cap
+    big = diag > cap
+    scale[big] = np.sqrt(cap / diag[big])
+    A_post = A_data * np.outer(scale, scale)
+    C = np.linalg.inv(A_post / cfg.noise_mm ** 2 + R)
+    std = np.sqrt(np.maximum(np.diag(C), 0.0))
+    kq, fq = _hat(Qp @ a, s0, h, B)
+    q_shift = (1 - fq) * delta[kq] + fq * delta[kq + 1]
+    q_var = ((1 - fq) ** 2 * C[kq, kq] + fq ** 2 * C[kq + 1, kq + 1]
+             + 2 * fq * (1 - fq) * C[kq, kq + 1])
+    secs = time.perf_counter() - t0
+    log.info("stack refinement: %d knots, %d correspondences, %d loops, |shift| <= %.2f mm, %.2f s",
+             B, n_corr, it, float(np.max(np.abs(delta))) if B else 0.0, secs)
+    return StackResult(q_shift, np.sqrt(np.maximum(q_var, 0.0)), knots, delta, std, a, n_corr, it, secs)

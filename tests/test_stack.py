@@ -1,0 +1,99 @@
+"""The along-stack refinement recovers a per-cell shift from the faces that show it."""
+import numpy as np
+import pytest
+
+from batloc.registration.stack import StackConfig, refine_along_stack
+
+N_CELLS, PITCH, GAP = 8, 27.0, 3.0
+
+
+def _stack(rng, with_rings=True, n=40000):
+    """Points and normals of a stack of boxes (60 x 100 mm, 24 mm thick, 3 mm gaps): the side
+    faces (normals across z) and, with ``with_rings``, a 5 mm ring of each box's top and bottom
+    faces (normals along z: what grooves between cells show)."""
+    P, Nm = [], []
+    for i in range(N_CELLS):
+        z0, z1 = i * PITCH, i * PITCH + PITCH - GAP
+        m = n // (2 * N_CELLS)
+        # side faces x = +-30 and y = +-50
+        side = rng.integers(0, 4, m)
+        u = rng.uniform(-1, 1, m)
+        z = rng.uniform(z0, z1, m)
+        p = np.zeros((m, 3))
+        nn = np.zeros((m, 3))
+        sx = side < 2
+        sg = np.where(side % 2 == 0, 1.0, -1.0)
+        p[sx, 0], p[sx, 1] = 30 * sg[sx], 50 * u[sx]
+        p[~sx, 0], p[~sx, 1] = 30 * u[~sx], 50 * sg[~sx]
+        nn[sx, 0], nn[~sx, 1] = sg[sx], sg[~sx]
+        p[:, 2] = z
+        P.append(p)
+        Nm.append(nn)
+        if with_rings:
+            r = rng.uniform(-1, 1, (m, 2)) * [30, 50]
+            inner = (np.abs(r[:, 0]) < 25) & (np.abs(r[:, 1]) < 45)
+            r = r[~inner]
+            top = rng.random(len(r)) < 0.5
+            p = np.c_[r, np.where(top, z1, z0)]
+            P.append(p)
+            Nm.append(np.c_[np.zeros((len(r), 2)), np.where(top, 1.0, -1.0)])
+    return np.vstack(P), np.vstack(Nm)
+
+
+def _true_shift(z, scales):
+    """Shift along z of a stack whose cell i is scaled by scales[i] about its bottom (a random walk)."""
+    knots = np.arange(N_CELLS + 1) * PITCH
+    cum = np.r_[0.0, np.cumsum((scales - 1) * (PITCH - GAP))]
+    return np.interp(z, knots, cum)
+
+
+@pytest.fixture
+def scene():
+    rng = np.random.default_rng(3)
+    model, normals = _stack(rng)
+    scales = 1 + rng.uniform(-0.12, 0.12, N_CELLS)
+    scan_src, scan_n = _stack(rng)
+    scan = scan_src + _true_shift(scan_src[:, 2], scales)[:, None] * [0, 0, 1]
+    scan += rng.normal(0, 0.05, scan.shape)
+    zq = (np.arange(N_CELLS) + 0.5) * PITCH - GAP / 2
+    query = np.c_[np.full(N_CELLS, 30.0), np.zeros(N_CELLS), zq]
+    return model, normals, scan, scan_n, query, _true_shift(zq, scales)
+
+
+def test_recovers_per_cell_shift(scene):
+    model, normals, scan, scan_n, query, truth = scene
+    assert np.max(np.abs(truth)) > 2.0  # the walk is worth correcting
+    res = refine_along_stack(model, normals, scan, scan_n, [0, 0, 1], query)
+    err = np.abs(res.query_shift - truth)
+    assert np.max(err) < 0.35, err
+    assert res.n_correspondences > 1000
+    # the shifted query points are the query moved along the axis only
+    moved = res.apply(query)
+    np.testing.assert_allclose(moved[:, :2], query[:, :2])
+    np.testing.assert_allclose(moved[:, 2] - query[:, 2], res.query_shift, atol=1e-9)
+
+
+def test_axis_sign_and_length_do_not_matter(scene):
+    model, normals, scan, scan_n, query, truth = scene
+    a = refine_along_stack(model, normals, scan, scan_n, [0, 0, 1], query)
+    b = refine_along_stack(model, normals, scan, scan_n, [0, 0, -2.0], query)
+    np.testing.assert_allclose(a.apply(query), b.apply(query), atol=0.05)  # knot grids differ
+
+
+def test_no_information_keeps_estimate_and_says_so():
+    rng = np.random.default_rng(4)
+    model, normals = _stack(rng, with_rings=False)
+    scan, scan_n = _stack(rng, with_rings=False)
+    scan = scan + [0, 0, 2.0]
+    query = np.array([[30.0, 0.0, 100.0]])
+    cfg = StackConfig()
+    res = refine_along_stack(model, normals, scan, scan_n, [0, 0, 1], query, cfg)
+    assert res.n_correspondences == 0
+    assert abs(res.query_shift[0]) < 1e-9
+    assert res.query_std[0] > 0.5 * cfg.prior_mm  # the prior alone (its curvature term correlates knots)
+
+
+def test_information_lowers_the_posterior(scene):
+    model, normals, scan, scan_n, query, _ = scene
+    res = refine_along_stack(model, normals, scan, scan_n, [0, 0, 1], query)
+    assert np.all(res.query_std < 0.5 * StackConfig().prior_mm)
