@@ -9,7 +9,11 @@ perturbation instead). Then ``fine_register`` with
 - the presets' fine settings (A fast, B default, C accurate; ``PRESET_FINE`` below),
 - the original program's settings from issue 5 (``-g10 -b2 -l50 -w0.1``, 4000 points, default
   normalisation, similarity transform, no normals) run by our implementation,
-- a sweep of the number of downsampled points (the paper's Fig. 6: runtime vs error).
+- a sweep of the number of downsampled points (the paper's Fig. 6: runtime vs error), one curve
+  per kernel (gauss, imq, rq) and convergence setting, plus the original's settings.
+
+This is BCPD++ alone: the pipeline's along-stack step that follows it (bench_pipeline.py) is not
+in these numbers.
 
 Errors are |deformed support point - true camera position| over all support points of a case (mm);
 we quote the median and P95 of each case and their mean over cases. Runtimes: wall time of the whole
@@ -43,11 +47,21 @@ REPO = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("BATLOC_BENCH_CACHE", Path(tempfile.gettempdir()) / "batloc-bench-cache"))
 SWOLLEN = {1, 4, 7, 11}  # seeds simulated with swelling_bias 0.8 (large stack growth)
 
-#: The fine-stage settings proposed for the presets (FineConfig values).
-PRESET_FINE = {
-    "A": FineConfig(n_points=3500),
-    "B": FineConfig(),  # n_points=6500
-    "C": FineConfig(n_points=10000),
+def _preset_fine() -> dict:
+    from batloc.config import PRESETS
+
+    return {k: v.fine for k, v in PRESETS.items()}
+
+
+#: The presets' fine-stage settings, as shipped (batloc.config.PRESETS).
+PRESET_FINE = _preset_fine()
+
+#: Fig. 6's curves: preset B's settings with one thing changed (kernel or convergence).
+CURVES = {
+    "gauss (preset B)": {},
+    "imq kernel": {"kernel": "imq"},
+    "rq kernel": {"kernel": "rq"},
+    "loose convergence (tol 1e-4, min 10 loops)": {"tol": 1e-4, "min_iter": 10},
 }
 
 #: The original program's settings from issue 5, run by our implementation.
@@ -159,12 +173,16 @@ def main(argv=None):
         per_case[name] = runs
         rows.append(summarise(name, runs))
         print(rows[-1], file=sys.stderr, flush=True)
-    sweep_rows = []
     base = PRESET_FINE["B"]
-    for n in a.sweep:
-        runs = [run(d, base.model_copy(update={"n_points": n}), T) for d, T in zip(cases, poses)]
-        sweep_rows.append(summarise(f"{n}", runs))
-        print(sweep_rows[-1], file=sys.stderr, flush=True)
+    curves = {}
+    for label, upd in CURVES.items():
+        cfg_c = base.model_copy(update={"bcpd": base.bcpd.model_copy(update=upd)})
+        curves[label] = []
+        for n in a.sweep:
+            runs = [run(d, cfg_c.model_copy(update={"n_points": n}), T) for d, T in zip(cases, poses)]
+            curves[label].append(summarise(f"{n}", runs))
+            print(label, curves[label][-1], file=sys.stderr, flush=True)
+    sweep_rows = curves["gauss (preset B)"]
     orig_sweep = []
     for n in a.sweep:
         runs = [run(d, ORIGINAL.model_copy(update={"n_points": n}), T) for d, T in zip(cases, poses)]
@@ -172,7 +190,7 @@ def main(argv=None):
         print("orig", orig_sweep[-1], file=sys.stderr, flush=True)
 
     png = "bcpd_fig6.png" if a.kind == "pouch" else f"bcpd_fig6_{a.kind}.png"
-    _plot(sweep_rows, orig_sweep, Path(a.out).with_name(png))
+    _plot(curves, orig_sweep, Path(a.out).with_name(png))
     cols = ["method", "median err mm (mean over cases)", "median err (worst case)", "P95 err mm (mean)",
             "P95 (worst case)", "fine stage s (median)", "s (max)", "loops", "residual mm", "sigma mm (median)",
             "errors within 2.8 sigma"]
@@ -200,26 +218,30 @@ def main(argv=None):
         "## Settings\n\n" + preset_lines + f"- original's settings: `{ORIGINAL!r}`\n\n"
         "## Fig. 6: runtime vs error as the number of downsampled points varies (preset B's other settings)\n\n" +
         md_table(["n_points"] + cols[1:], sweep_rows) +
+        "".join(f"\nSame sweep, {label}:\n\n" + md_table(["n_points"] + cols[1:], rows_c)
+                for label, rows_c in curves.items() if rows_c is not sweep_rows) +
         "\nSame sweep with the original's settings:\n\n" + md_table(["n_points"] + cols[1:], orig_sweep) +
         f"\n![Fig. 6]({png})\n")
     Path(a.out).write_text(text)
     print(text)
 
 
-def _plot(sweep, orig, path: Path):
+def _plot(curves: dict, orig, path: Path):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    for rows, label, m, col in ((sweep, "ours (preset B settings)", "o-", "C0"),
-                                (orig, "original's settings", "s--", "C3")):
+    series = [(rows, label, "o-", f"C{i}") for i, (label, rows) in enumerate(curves.items())]
+    series.append((orig, "original's settings", "s--", "C7"))
+    for rows, label, m, col in series:
         t = [r[5] for r in rows]
         ax[0].plot(t, [r[1] for r in rows], m, color=col, label=f"{label}: median")
-        ax[0].plot(t, [r[3] for r in rows], m, color=col, alpha=0.4, label=f"{label}: P95")
-        for r in rows:
-            ax[0].annotate(r[0], (r[5], r[1]), fontsize=7)
+        ax[0].plot(t, [r[3] for r in rows], m, color=col, alpha=0.35, label=f"{label}: P95")
+        if col == "C0":
+            for r in rows:
+                ax[0].annotate(r[0], (r[5], r[1]), fontsize=7)
         ax[1].plot([int(r[0]) for r in rows], t, m, color=col, label=label)
     ax[0].set_yscale("log")
     ax[0].set_xlabel("fine stage runtime, s (median over cases)")

@@ -30,7 +30,11 @@ BENCHES = {
     "scaling": ([], []),
     "robustness": ([], ["--modules", "2"]),
     "fault_campaign": ([], ["--cases", "30"]),
+    "fit_uncertainty": ([], ["--seeds", "300-301"]),
+    "large_input": ([], ["--points", "2000000"]),
 }
+#: benchmarks whose script is not bench_NAME.py
+SCRIPTS = {"fault_campaign": "fault_campaign.py", "fit_uncertainty": "fit_uncertainty.py"}
 
 
 def main(argv=None) -> int:
@@ -42,7 +46,7 @@ def main(argv=None) -> int:
     for name, (full, quick) in BENCHES.items():
         if a.only and name not in a.only:
             continue
-        script = HERE / ("fault_campaign.py" if name == "fault_campaign" else f"bench_{name}.py")
+        script = HERE / SCRIPTS.get(name, f"bench_{name}.py")
         t0 = time.perf_counter()
         print(f"== {name}: {script.name} {' '.join(quick if a.quick else full)}", flush=True)
         rc = subprocess.call([sys.executable, str(script), *(quick if a.quick else full)])

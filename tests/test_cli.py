@@ -67,7 +67,7 @@ def _bad(tmp_path, name, text):
 
 @pytest.mark.parametrize("what", ["dup_ids", "missing_col", "empty_scan", "text_scan", "nonrigid_calib",
                                   "points_off", "preset_and_config", "bad_toml", "unknown_key",
-                                  "missing_view", "views_no_o2c"])
+                                  "missing_view", "views_no_o2c", "huge_scan"])
 def test_bad_inputs_exit_2(case_dir, tmp_path, capsys, what):
     out = tmp_path / "r.json"
     over = {}
@@ -98,6 +98,10 @@ def test_bad_inputs_exit_2(case_dir, tmp_path, capsys, what):
         shutil.copytree(case_dir / "views", v)
         (v / "view_03.ply").unlink()
         over.update({"--scan": None, "--views": v})
+    elif what == "huge_scan":  # refused from the header, before reading 60M points
+        over["--scan"] = _bad(tmp_path, "s.ply", "ply\nformat binary_little_endian 1.0\n"
+                              "element vertex 60000000\nproperty float x\nproperty float y\n"
+                              "property float z\nend_header\n")
     elif what == "views_no_o2c":
         over.update({"--scan": None, "--views": case_dir / "views",
                      "--calibration": _bad(tmp_path, "c.json", json.dumps({"units": "mm",

@@ -55,6 +55,15 @@ def test_truncated_ply(tmp_path, box_points):
         io.read_cloud(tmp_path / "t.ply")
 
 
+def test_too_many_points_refused(tmp_path, box_points):
+    for ext in (".ply", ".pcd", ".xyz"):
+        p = tmp_path / f"c{ext}"
+        io.write_cloud(p, box_points)
+        with pytest.raises(InputError, match=rf"c\{ext}.*has 500 points, more than the 499"):
+            io.read_cloud(p, max_points=499)
+        assert len(io.read_cloud(p, max_points=500)) == 500
+
+
 def test_truncated_pcd(tmp_path, box_points):
     p = tmp_path / "c.pcd"
     io.write_cloud(p, box_points)

@@ -59,6 +59,10 @@ __all__ = [
 MIN_EXTENT_MM = 2.0
 
 CLOUD_EXTS = (".ply", ".pcd", ".xyz")
+#: Largest cloud :func:`read_cloud` loads. A 50M-point PLY with normals takes ~3 GB while it is
+#: read (Open3D's arrays and NumPy's float64 copies); 20M points run end to end within ~2.5 GB
+#: (bench/results/large_input.md). Larger files are refused from their header, before loading.
+MAX_CLOUD_POINTS = 50_000_000
 MESH_EXTS = (".stl", ".obj", ".ply")
 
 
@@ -397,11 +401,12 @@ def _looks_like(path: Path, ext: str) -> bool:
 
 
 # --------------------------------------------------------------------------- clouds
-def read_cloud(path: str | Path, *, check_units: bool = True) -> Cloud:
+def read_cloud(path: str | Path, *, check_units: bool = True, max_points: int = MAX_CLOUD_POINTS) -> Cloud:
     """Read a point cloud (``.ply``, ``.pcd``, ``.xyz``) in mm.
 
     Rows with NaN/inf are dropped (a warning gives the count). Raises
-    :class:`InputError` for a missing, empty, unreadable, all-NaN or metre-scale file.
+    :class:`InputError` for a missing, empty, unreadable, all-NaN or metre-scale file, and for
+    one of more than ``max_points`` points (PLY/PCD: from the header, before reading the data).
     """
     path = _require_file(Path(path), "point cloud")
     ext = path.suffix.lower()
@@ -412,6 +417,9 @@ def read_cloud(path: str | Path, *, check_units: bool = True) -> Cloud:
     else:
         if not _looks_like(path, ext):
             raise InputError(path, f"is not a {ext} file (bad header)")
+        declared = _header_count(path, ext)
+        if declared is not None and declared > max_points:
+            _too_many(path, declared, max_points)
         problem = _ply_problem(path) if ext == ".ply" else _pcd_problem(path)
         if problem:
             raise InputError(path, problem)
@@ -429,10 +437,17 @@ def read_cloud(path: str | Path, *, check_units: bool = True) -> Cloud:
                              f"{len(pts)} could be read")
         normals = np.asarray(pcd.normals, dtype=float) if pcd.has_normals() else None
         colors = np.asarray(pcd.colors, dtype=float) if pcd.has_colors() else None
+    if len(pts) > max_points:
+        _too_many(path, len(pts), max_points)
     pts, normals, colors, _ = _check_finite(path, pts, normals, colors)
     if check_units:
         _check_units(path, pts)
     return Cloud(np.ascontiguousarray(pts), normals, colors)
+
+
+def _too_many(path: Path, n: int, max_points: int):
+    raise InputError(path, f"has {n:,} points, more than the {max_points:,} batloc reads; decimate or "
+                     "crop it first (e.g. Open3D's voxel_down_sample at 0.5 mm)")
 
 
 def write_cloud(path: str | Path, cloud: Cloud | np.ndarray, normals: np.ndarray | None = None,
