@@ -1,5 +1,5 @@
 """Robustness sweep (issue 7): outcome against depth noise, flying pixels (outliers), number of
-views and the module's yaw, one factor at a time from the twin's defaults, preset B.
+views and the module's initial yaw on the table, one factor at a time from the twin's defaults, preset B.
 
 Per setting, over the same modules (2 pouch + 2 prismatic): how many came back ok, how many of
 those had every support point within 2 mm of truth, and the median / worst error of the ok ones.
@@ -36,15 +36,15 @@ def main(argv=None):
     sweeps = [("depth noise x nominal", "depth_noise_mm", [(f"{k}x", {"depth_noise_mm": 0.1 * k}) for k in (1, 2, 3, 5)]),
               ("flying pixels", "flying", [(f"{p:.0%}", {"flying_pixel_fraction": p}) for p in (0.01, 0.03, 0.05, 0.1)]),
               ("views", "views", [(str(n), {"n_views": n}) for n in (8, 6, 4)]),
-              ("placement draw (seed offset; yaw and offset random)", "yaw", [(f"{y}", {"yaw": y}) for y in (0, 90, 180, 270)])]
+              ("initial yaw on the table (deg; offset drawn)", "yaw_deg",
+               [(f"{y}", {"yaw_deg": float(y)}) for y in (0, 45, 90, 135, 180, 225, 270, 315)])]
     rows = []
     for title, _, settings in sweeps:
         for label, over in settings:
             errs, ok, good = [], 0, 0
             for i, spec in enumerate(specs):
-                yaw = over.get("yaw")
-                sc = SimConfig(calibration_captures=False, **{k: v for k, v in over.items() if k != "yaw"})
-                case = simulate_case(700 + i if yaw is None else 700 + i + int(yaw), module=spec, config=sc)
+                sc = SimConfig(calibration_captures=False, **over)
+                case = simulate_case(700 + i, module=spec, config=sc)
                 ref = build_reference(case.reference_mesh, cfg.reference, cache_dir=cache)
                 res = localize(ref, case.points, views=case.views, calibration=case.calibration, config=cfg)
                 e = point_errors(res, Truth(case.truth.ids, {"robot": case.truth.robot}), "robot").errors_mm
@@ -58,7 +58,8 @@ def main(argv=None):
     text = ["# Robustness sweep (preset B)\n", header,
             f"- {len(specs)} modules per setting (pouch 12 cells, prismatic 8 cells; placement drawn per seed), one "
             "factor varied at a time from the twin's defaults (0.1 mm noise, 1 % flying pixels, 8 views). "
-            "'placement draw' rows use other seeds: the twin draws a random yaw and offset per seed.\n",
+            "The yaw rows fix the module's yaw on the table (the coarse stage sees it as the initial rotation); "
+            "the rest of each seed's draw is the same.\n",
             "- reproduce: `.venv/bin/python bench/bench_robustness.py`\n\n",
             md_table(["factor", "setting", "modules", "status ok", "ok and all points within 2 mm",
                       "median error of ok (mm)", "worst error of ok (mm)"], rows)]

@@ -60,7 +60,7 @@ MIN_EXTENT_MM = 2.0
 
 CLOUD_EXTS = (".ply", ".pcd", ".xyz")
 #: Largest cloud :func:`read_cloud` loads. A 50M-point PLY with normals takes ~3 GB while it is
-#: read (Open3D's arrays and NumPy's float64 copies); 20M points run end to end within ~2.5 GB
+#: read (Open3D's arrays and NumPy's float64 copies); 20M points run end to end within ~2.8 GB
 #: (bench/results/large_input.md). Larger files are refused from their header, before loading.
 MAX_CLOUD_POINTS = 50_000_000
 MESH_EXTS = (".stl", ".obj", ".ply")

@@ -121,6 +121,7 @@ class SimConfig(BaseModel):
     swelling_bias: float = Field(0.3, ge=-1, le=1)   # mean thickness change, in units of the tolerance
     bulge_mm: tuple[float, float] = (0.8, 2.0)       # side-face bulge amplitude range
     # placement on the turntable
+    yaw_deg: float | None = None                     # the module's yaw on the table (None: drawn uniformly)
     offset_mm: tuple[float, float] = (3.0, 20.0)     # module centre distance from the axis
     table_radius_mm: float = 700.0                   # large enough for ~185k returns a view
     table_thickness_mm: float = 20.0

@@ -58,7 +58,9 @@ def working_distance(spec: ModuleSpec, config: SimConfig) -> float:
 
 def draw_cell(spec: ModuleSpec, config: SimConfig, rng: np.random.Generator) -> Cell:
     """Draw the module placement, the camera pose and the robot base pose."""
-    yaw = float(rng.uniform(0, 360))
+    yaw = float(rng.uniform(0, 360))  # drawn even when fixed, so the rest of the draw is the same
+    if config.yaw_deg is not None:
+        yaw = float(config.yaw_deg)
     r = float(rng.uniform(*config.offset_mm))
     phi = rng.uniform(0, 2 * np.pi)
     off = r * np.array([np.cos(phi), np.sin(phi)])
