@@ -97,3 +97,14 @@ def test_information_lowers_the_posterior(scene):
     model, normals, scan, scan_n, query, _ = scene
     res = refine_along_stack(model, normals, scan, scan_n, [0, 0, 1], query)
     assert np.all(res.query_std < 0.5 * StackConfig().prior_mm)
+
+
+def test_misfit_flags_sections_that_do_not_move_as_one(scene):
+    model, normals, scan, scan_n, query, _ = scene
+    consistent = refine_along_stack(model, normals, scan, scan_n, [0, 0, 1], query)
+    torn = scan.copy()
+    torn[torn[:, 0] > 0, 2] += 1.5  # one half of every section moves 1.5 mm more than the other
+    split = refine_along_stack(model, normals, torn, scan_n, [0, 0, 1], query)
+    assert np.all(consistent.query_misfit < 0.25)
+    assert np.all(split.query_misfit > 0.5)
+    assert np.all(split.query_misfit > 2 * consistent.query_misfit)

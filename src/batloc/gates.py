@@ -31,7 +31,8 @@ class GateConfig(BaseModel):
     max_displacement_mm: float = Field(25.0, description="largest physically plausible support-point displacement")
     max_lateral_displacement_mm: float = Field(6.0, description="largest displacement across the stack axis: "
                                                "cells swell in thickness and bulge a few mm, they do not widen")
-    max_sigma_mm: float = Field(1.0, description="largest accepted support-point uncertainty (1 sigma)")
+    max_sigma_mm: float = Field(0.7, description="largest accepted support-point uncertainty (1 sigma): "
+                                "2 mm milling tolerance / 2.8, so the tolerance holds 95 % of such a point's errors")
     seen_radius_mm: float = Field(3.0, description="a support point needs scan points within this radius...")
     min_seen_points: int = Field(3, description="...at least this many, else it lies where the scan saw nothing")
     max_point_offset_mm: float = Field(5.0, description="support points farther than this from the reference "

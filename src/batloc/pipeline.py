@@ -264,7 +264,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
                                        cloud.normals, stack_axis, sp_cam, cfg.stack, scan_tree)
             sp_cam = stack.apply(sp_cam)
             model = stack.apply(model)
-            sigma = np.hypot(sigma, stack.query_std)
+            sigma = np.sqrt(sigma ** 2 + stack.query_std ** 2 + stack.query_misfit ** 2)
             fine_info.update(stack_max_shift_mm=float(np.max(np.abs(stack.shift))),
                              stack_correspondences=stack.n_correspondences)
     else:

@@ -1,21 +1,24 @@
 """Per-point uncertainty that the robot can trust.
 
-The registration's posterior (BCPD's, ``FineResult.query_sigma_mm``, combined with the
-along-stack step's, ``StackResult.query_std``) only knows the matching noise: 2.8 posterior
-sigmas hold about 10 % of the errors, not 95 % (bench/results/uncertainty_fit.md). batloc
-therefore reports a calibrated standard deviation per coordinate::
+The registration's own error bar per support point, ``sigma_post``, combines three terms:
+BCPD's posterior (``FineResult.query_sigma_mm``), the along-stack step's posterior
+(``StackResult.query_std``) and that step's misfit (``StackResult.query_misfit``: how far the
+faces of the point's cross-section still scatter about the fitted shift, i.e. how much the
+section fails to move as one). BCPD's posterior alone holds about 10 % of the errors within 2.8
+sigma instead of 95 %; the misfit is what predicts the large errors (correlation 0.41 with the
+3D error on 31 twin cases). batloc reports a calibrated standard deviation per coordinate::
 
     sigma^2 = (k_post * sigma_post)^2 + floor^2 + visibility^2 / (n_seen + 1)
 
 ``n_seen`` is the number of scan points within the unseen-region gate's radius of the located
-point: the error grows where the scan barely saw the surface. ``floor`` and ``visibility`` were
-fitted by maximum likelihood (a Maxwell law for the 3D error) by bench/fit_uncertainty.py on
-the support points of the digital-twin cases of seeds 300-305 of bench/bench_pipeline.py's draw
-(preset B; cases another gate rejects left out); ``k_post`` is
-kept at 1 so the reported sigma never falls below the posterior. A local surface-flatness term
-was tried and did not predict the error (correlation -0.06), so it is not in the model. The fit
-is checked on other cases in bench/results/table2.md ("errors within 2.8 sigma"). It is a model
-of *this* twin: recalibrate it on a real cell's ground truth before trusting it there.
+point. ``floor`` and ``visibility`` are fitted by maximum likelihood (a Maxwell law for the 3D
+error) by bench/fit_uncertainty.py on the support points of the digital-twin cases of seeds
+300-305 of bench/bench_pipeline.py's draw (preset B; cases another gate rejects left out); the
+current fit puts visibility at 0 (once the misfit is in, how many scan points see a point no
+longer predicts its error; the unseen-point gate still refuses points the scan missed);
+``k_post`` is kept at 1 so the reported sigma never falls below the posterior. The fit is
+checked on other cases in bench/results/table2.md ("errors within 2.8 sigma"). It is a model of
+*this* twin: recalibrate it on a real cell's ground truth before trusting it there.
 """
 from __future__ import annotations
 
@@ -31,8 +34,8 @@ class UncertaintyConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     posterior_scale: float = Field(1.0, ge=0, description="k_post: multiplies BCPD's posterior std")
-    floor_mm: float = Field(0.05, ge=0, description="error floor of every point")
-    visibility_mm: float = Field(1.78, ge=0, description="term that grows as fewer scan points see the point")
+    floor_mm: float = Field(0.23, ge=0, description="error floor of every point")
+    visibility_mm: float = Field(0.0, ge=0, description="term that grows as fewer scan points see the point")
 
 
 def calibrated_sigma(sigma_post: np.ndarray, n_seen: np.ndarray, cfg: UncertaintyConfig) -> np.ndarray:

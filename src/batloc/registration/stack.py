@@ -59,6 +59,7 @@ class StackConfig(BaseModel):
     prior_mm: float = Field(4.0, gt=0.0, description="sigma_p: prior on the shift (the BCPD estimate's error)")
     info_cap: float = Field(50.0, gt=0.0, description="correspondences are not independent: at most this "
                             "many count per knot in the posterior")
+    misfit_window: int = Field(2, ge=0, description="knots each side pooled for the misfit")
     iterations: int = Field(8, ge=1)
     max_model_points: int = Field(60000, ge=100, description="model points used (random subset above)")
     seed: int = 0
@@ -77,6 +78,10 @@ class StackResult:
     shift_std : ndarray (B,)
     axis : ndarray (3,)            unit stack axis, camera frame
     n_correspondences : int        used in the last loop
+    query_misfit : ndarray (K,)    how far, along the axis, the faces of the query's cross-section
+                                   still scatter about the fitted shift (a weighted RMS, mm): a
+                                   section that does not move as one, so a point of it may not
+                                   follow the shift
     n_iter : int
     seconds : float
     """
@@ -90,6 +95,7 @@ class StackResult:
     n_correspondences: int
     n_iter: int
     seconds: float
+    query_misfit: np.ndarray | None = None
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """Shift camera-frame points (K, 3) by the fitted ``delta(s)`` along the axis."""
@@ -133,6 +139,23 @@ def _normal_equations(k, f, gi, ri, wi, B):
     np.add.at(b, k, wi * w0 * ri)
     np.add.at(b, k + 1, wi * w1 * ri)
     return A, b
+
+
+def _misfit(last, P, a, knots, delta, kp, fp, B, cfg) -> np.ndarray:
+    """Per knot, the weighted mean square of the correspondences' axial misfit after the fit
+    (mm^2), smoothed over +-``misfit_window`` knots; 0 where no correspondence."""
+    if last is None:
+        return np.zeros(B)
+    sel, g, r_full, wi = last
+    e = (r_full - g * np.interp(P[sel] @ a, knots, delta)) / g
+    w = wi * g * g
+    num, den = np.zeros(B), np.zeros(B)
+    for kk, ww in ((kp[sel], 1 - fp[sel]), (kp[sel] + 1, fp[sel])):
+        np.add.at(num, kk, w * ww * e * e)
+        np.add.at(den, kk, w * ww)
+    win = np.ones(2 * cfg.misfit_window + 1)
+    num, den = np.convolve(num, win, "same"), np.convolve(den, win, "same")
+    return np.where(den > 0, num / np.maximum(den, 1e-12), 0.0)
 
 
 def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
@@ -192,6 +215,7 @@ def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
     delta = np.zeros(B)
     A_data = np.zeros((B, B))
     n_corr, it = 0, 0
+    last = None
     for it in range(1, cfg.iterations + 1):
         cur = P + np.interp(P @ a, knots, delta)[:, None] * a
         sel, jsel = _match(tree, cur, Pn, Xn, cfg)
@@ -208,6 +232,7 @@ def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
         wi = np.minimum(1.0, cfg.huber_mm / np.maximum(np.abs(r_now), 1e-12))
         A_data, b = _normal_equations(kp[sel], fp[sel], g, r_full, wi, B)
         new = np.linalg.solve(A_data / cfg.noise_mm ** 2 + R, b / cfg.noise_mm ** 2)
+        last = (sel, g, r_full, wi)
         step = float(np.max(np.abs(new - delta)))
         delta = new
         if step < 0.01:
@@ -222,10 +247,13 @@ def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
     C = np.linalg.inv(A_post / cfg.noise_mm ** 2 + R)
     std = np.sqrt(np.maximum(np.diag(C), 0.0))
     kq, fq = _hat(Qp @ a, s0, h, B)
+    misfit = _misfit(last, P, a, knots, delta, kp, fp, B, cfg)
+    q_misfit = np.sqrt((1 - fq) * misfit[kq] + fq * misfit[kq + 1])
     q_shift = (1 - fq) * delta[kq] + fq * delta[kq + 1]
     q_var = ((1 - fq) ** 2 * C[kq, kq] + fq ** 2 * C[kq + 1, kq + 1]
              + 2 * fq * (1 - fq) * C[kq, kq + 1])
     secs = time.perf_counter() - t0
     log.info("stack refinement: %d knots, %d correspondences, %d loops, |shift| <= %.2f mm, %.2f s",
              B, n_corr, it, float(np.max(np.abs(delta))) if B else 0.0, secs)
-    return StackResult(q_shift, np.sqrt(np.maximum(q_var, 0.0)), knots, delta, std, a, n_corr, it, secs)
+    return StackResult(q_shift, np.sqrt(np.maximum(q_var, 0.0)), knots, delta, std, a, n_corr, it, secs,
+                       q_misfit)
