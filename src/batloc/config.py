@@ -20,6 +20,7 @@ from .gates import GateConfig
 from .reference import ReferenceConfig
 from .registration.coarse import CoarseConfig
 from .registration.fine import FineConfig
+from .registration.lateral import LateralConfig
 from .registration.stack import StackConfig
 from .uncertainty import UncertaintyConfig
 
@@ -38,6 +39,7 @@ class PipelineConfig(BaseModel):
     coarse: CoarseConfig = CoarseConfig()
     fine: FineConfig = FineConfig()
     stack: StackConfig = StackConfig()
+    lateral: LateralConfig = LateralConfig()
     uncertainty: UncertaintyConfig = UncertaintyConfig()
     gates: GateConfig = GateConfig()
 

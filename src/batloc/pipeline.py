@@ -219,6 +219,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
 
     from .registration.coarse import coarse_register
     from .registration.fine import fine_register
+    from .registration.lateral import remove_sideways_sliding
     from .registration.stack import refine_along_stack
 
     cfg = resolve_config(config)
@@ -255,18 +256,30 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         sigma = np.asarray(fine.query_sigma_mm)
         model = np.asarray(fine.source_deformed)
         fine_info = {"fine_iterations": int(getattr(fine, "n_iter", 0))}
-        if cfg.stack.enabled and ref_n is not None and cloud.normals is not None:
-            rng = np.random.default_rng(cfg.stack.seed)
+        stack = None
+        if ref_n is not None and (cfg.stack.enabled or cfg.lateral.enabled):
+            # a model subset before and after the deformation, for the two corrections below
             m = len(ref_cam)
-            sub = np.sort(rng.choice(m, cfg.stack.max_model_points, replace=False)) \
+            sub = np.sort(np.random.default_rng(cfg.stack.seed).choice(m, cfg.stack.max_model_points,
+                                                                       replace=False)) \
                 if m > cfg.stack.max_model_points else np.arange(m)
-            stack = refine_along_stack(fine.deformation.transform(ref_cam[sub]), ref_n[sub], cloud.points,
-                                       cloud.normals, stack_axis, sp_cam, cfg.stack, scan_tree)
+            moved = fine.deformation.transform(ref_cam[sub])
+        if cfg.stack.enabled and ref_n is not None and cloud.normals is not None:
+            stack = refine_along_stack(moved, ref_n[sub], cloud.points, cloud.normals, stack_axis, sp_cam,
+                                       cfg.stack, scan_tree)
             sp_cam = stack.apply(sp_cam)
             model = stack.apply(model)
+            moved = stack.apply(moved)
             sigma = np.sqrt(sigma ** 2 + stack.query_std ** 2 + stack.query_misfit ** 2)
             fine_info.update(stack_max_shift_mm=float(np.max(np.abs(stack.shift))),
                              stack_correspondences=stack.n_correspondences)
+        if cfg.lateral.enabled and ref_n is not None:
+            # normals from the points file where given, else from the nearest reference point
+            nq = (points.normals @ T[:3, :3].T if points.normals is not None
+                  else ref_n[cKDTree(ref_cam).query(sp_rigid)[1]])
+            lat = remove_sideways_sliding(sp_rigid, sp_cam, nq, stack_axis, ref_cam[sub], moved)
+            sp_cam = lat.points
+            fine_info["max_sideways_removed_mm"] = float(lat.removed_mm.max()) if len(lat.removed_mm) else 0.0
     else:
         sp_cam, model = sp_rigid, ref_cam
         fine_info = {}
