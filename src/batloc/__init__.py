@@ -28,6 +28,8 @@ _LAZY = {
     "merge_views": "batloc.acquisition",
     "coarse_register": "batloc.registration.coarse",
     "fine_register": "batloc.registration.fine",
+    "refine_along_stack": "batloc.registration.stack",
+    "remove_sideways_sliding": "batloc.registration.lateral",
     "bcpd": "batloc.registration.bcpd",
     "teaser_register": "batloc.registration.teaser",
     "calibrate_turntable": "batloc.calibration",
