@@ -6,6 +6,8 @@ method sees the same points:
 
 - ``open3d ransac+icp (rigid)``: Open3D RANSAC on FPFH features (8 mm voxel, like ours) then
   point-to-plane ICP; support points moved rigidly.
+- ``kiss-matcher (rigid)``: KISS-Matcher (pip ``kiss-matcher``) with an 8 mm voxel; support
+  points moved rigidly.
 - ``batloc rigid``: our coarse stage only (``--stages rigid``).
 - ``batloc B``: the whole pipeline, preset B.
 - ``pycpd deformable`` / ``probreg cpd nonrigid``: CPD started from our coarse pose, on 2,000
@@ -51,6 +53,20 @@ def _ransac_icp(ref, scan, voxel=8.0):
     return np.asarray(icp.transformation)
 
 
+def _kiss_matcher(ref, scan, voxel=8.0, scale=10.0):
+    """KISS-Matcher (rigid, its own FPFH + graph pruning + GNC). It is tuned for LiDAR maps in
+    metres and refuses voxels below ~2 cm, so the mm clouds go in divided by ``scale`` (a module
+    of ~25 'metres', an 8 mm voxel as 0.8)."""
+    import kiss_matcher as km
+
+    m = km.KISSMatcher(km.KISSMatcherConfig(voxel / scale))
+    sol = m.estimate((ref.points / scale).astype(np.float32), (scan.points / scale).astype(np.float32))
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(sol.rotation)
+    T[:3, 3] = np.asarray(sol.translation, float).ravel() * scale
+    return T
+
+
 def _normalise(X, Y):
     c = X.mean(0)
     s = np.sqrt(((X - c) ** 2).sum(1).mean())
@@ -92,7 +108,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     header = machine_header()
     cache = Path(a.out).parent / ".cache"
-    methods = ["open3d ransac+icp (rigid)", "batloc rigid", "batloc B", "pycpd deformable", "probreg cpd nonrigid"]
+    methods = ["open3d ransac+icp (rigid)", "kiss-matcher (rigid)", "batloc rigid", "batloc B", "pycpd deformable",
+               "probreg cpd nonrigid"]
     res = {m: [] for m in methods}
     notes = {}
     for kind in ("pouch", "prismatic"):
@@ -105,13 +122,20 @@ def main(argv=None):
             t0 = time.perf_counter()
             T = _ransac_icp(ref, scan)
             res[methods[0]].append((np.linalg.norm(apply(T, case.points.xyz) - truth, axis=1), time.perf_counter() - t0))
-            for m, stages in ((methods[1], "rigid"), (methods[2], "full")):
+            try:
+                t0 = time.perf_counter()
+                T = _kiss_matcher(ref, scan)
+                res[methods[1]].append((np.linalg.norm(apply(T, case.points.xyz) - truth, axis=1),
+                                        time.perf_counter() - t0))
+            except (ImportError, RuntimeError) as ex:  # a peer that cannot run is reported, not fatal
+                notes[methods[1]] = f"{type(ex).__name__}: {ex}"
+            for m, stages in ((methods[2], "rigid"), (methods[3], "full")):
                 c = cfg.model_copy(update={"stages": stages})
                 r = localize(ref, case.points, views=case.views, calibration=case.calibration, config=c)
                 e = point_errors(r, Truth(case.truth.ids, {"camera": truth}), "camera").errors_mm
                 res[m].append((e, r.timings_s["coarse_registration"] + r.timings_s["fine_registration"]))
             Tc = r.reference_to_camera
-            for m, name in ((methods[3], "pycpd"), (methods[4], "probreg")):
+            for m, name in ((methods[4], "pycpd"), (methods[5], "probreg")):
                 try:
                     t0 = time.perf_counter()
                     Q = _cpd(name, apply(Tc, ref.points), scan.points, apply(Tc, case.points.xyz),
@@ -132,7 +156,8 @@ def main(argv=None):
     text = ["# Peers on identical inputs (twin, support-point error against truth)\n", header,
             f"- {a.per_kind} pouch + {a.per_kind} prismatic cases, stack change 10-20 mm; same merged scan and "
             "reference for every method; times are registration only (coarse + fine), median over cases\n",
-            "- reproduce: `.venv/bin/pip install pycpd probreg && .venv/bin/python bench/bench_peers.py`\n\n",
+            "- reproduce: `make bench` (installs the peers: `pip install -e .[bench]`) or "
+            "`.venv/bin/python bench/bench_peers.py`\n\n",
             md_table(["method", "median mm", "P95 mm", "max mm", "time s", "note"], rows)]
     Path(a.out).write_text("".join(text))
     print("".join(text[-1:]))
