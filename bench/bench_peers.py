@@ -145,20 +145,26 @@ def main(argv=None):
                     notes[m] = f"{type(ex).__name__}: {ex}"
             print(kind, seed, {m: round(float(np.median(v[-1][0])), 2) for m, v in res.items() if v}, flush=True)
     rows = []
+    t_ours = float(np.median([t for _, t in res["batloc B"]])) if res["batloc B"] else float("nan")
     for m in methods:
         if not res[m]:
-            rows.append([m, "-", "-", "-", "-", notes.get(m, "did not run")])
+            rows.append([m, "-", "-", "-", "-", "-", notes.get(m, "did not run")])
             continue
         med = [float(np.median(e)) for e, _ in res[m]]
         p95 = [float(np.percentile(e, 95)) for e, _ in res[m]]
+        t_m = float(np.median([t for _, t in res[m]]))
         rows.append([m, float(np.median(med)), float(np.median(p95)), float(max(np.max(e) for e, _ in res[m])),
-                     float(np.median([t for _, t in res[m]])), notes.get(m, "")])
+                     t_m, t_m / t_ours, notes.get(m, "")])
+    rows.append(["probreg bcpd", "-", "-", "-", "-", "-", "not run: on the shared reference data (BCPD's own "
+                 "examples) it collapsed (scale -> 0) with every setting tried, so its numbers would say "
+                 "nothing about this task"])
     text = ["# Peers on identical inputs (twin, support-point error against truth)\n", header,
             f"- {a.per_kind} pouch + {a.per_kind} prismatic cases, stack change 10-20 mm; same merged scan and "
             "reference for every method; times are registration only (coarse + fine), median over cases\n",
             "- reproduce: `make bench` (installs the peers: `pip install -e .[bench]`) or "
             "`.venv/bin/python bench/bench_peers.py`\n\n",
-            md_table(["method", "median mm", "P95 mm", "max mm", "time s", "note"], rows)]
+            md_table(["method", "median mm", "P95 mm", "max mm", "time s", "time / batloc B", "note"], rows),
+            "\nTime ratios are medians measured in this one run on the same inputs.\n"]
     Path(a.out).write_text("".join(text))
     print("".join(text[-1:]))
 

@@ -1,9 +1,10 @@
 """Scaling (issue 7): each stage's time and peak memory against input size, with the fitted
 growth exponent (time ~ size^k, least squares in log-log).
 
-- acquisition (preprocessing + merging) against the raw points of 8 views (camera stride 4..1);
+- acquisition (preprocessing + merging) against the raw points of 8 views (camera stride 8..1);
 - coarse stage against the merged scan size (same sweep);
-- fine stage (BCPD++) against the number of registered points (1k..20k).
+- fine stage (BCPD++) against the number of registered points (1k..20k);
+- the along-stack correction against the model points it uses (15k..120k).
 
 Peak memory is the peak of NumPy (Python-heap) allocations during the stage, from tracemalloc in a
 second run of the stage; Open3D's and numba's own C buffers are not in it.
@@ -56,7 +57,7 @@ def main():
     cfg = get_preset("B")
     rows_a, rows_f = [], []
     base = None
-    for stride in (4, 3, 2, 1):
+    for stride in (8, 6, 4, 3, 2, 1):
         case = simulate_case(7, kind="pouch", config=SimConfig(stride=stride, calibration_captures=False))
         raw = sum(len(c) for _, c in case.views)
         o2c = case.calibration.object_to_camera
@@ -75,6 +76,24 @@ def main():
                                                     scan_normals=scan.normals))
         rows_f.append([n, t_f, m_f])
         print(rows_f[-1], flush=True)
+    from scipy.spatial import cKDTree
+
+    from batloc.registration.stack import refine_along_stack
+
+    fine = fine_register(apply(T, ref.points), scan.points, apply(T, case.points.xyz), cfg.fine,
+                         reference_normals=ref.normals @ T[:3, :3].T, scan_normals=scan.normals)
+    axis = T[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    tree = cKDTree(scan.points)
+    rows_s = []
+    for m in (15000, 30000, 60000, 120000):
+        sub = np.random.default_rng(0).choice(len(ref.points), min(m, len(ref.points)), replace=False)
+        moved = fine.deformation.transform(apply(T, ref.points[sub]))
+        scfg = cfg.stack.model_copy(update={"max_model_points": m})
+        _, t_s, m_s = measure(lambda: refine_along_stack(moved, ref.normals[sub] @ T[:3, :3].T, scan.points,
+                                                         scan.normals, axis, fine.query_deformed, scfg, tree))
+        rows_s.append([len(sub), t_s, m_s])
+        print(rows_s[-1], flush=True)
+    ks = exponent([r[0] for r in rows_s], [r[1] for r in rows_s])
     ka = exponent([r[1] for r in rows_a], [r[3] for r in rows_a])
     kc = exponent([r[2] for r in rows_a], [r[5] for r in rows_a])
     kf = exponent([r[0] for r in rows_f], [r[1] for r in rows_f])
@@ -89,10 +108,13 @@ def main():
             "stage works on an 8 mm voxel grid, so it barely grows).\n",
             "\n## Fine stage against the registered points\n",
             md_table(["BCPD++ points", "fine s", "fine MB"], rows_f),
-            f"\nGrowth exponent: fine time ~ n^{kf:.2f} (KD-tree E-step and Nystrom: no M x N matrix).\n"]
+            f"\nGrowth exponent: fine time ~ n^{kf:.2f} (KD-tree E-step and Nystrom: no M x N matrix).\n",
+            "\n## Along-stack correction against the model points it uses (default 60,000)\n",
+            md_table(["model points", "stack s", "stack MB"], rows_s),
+            f"\nGrowth exponent: ~ m^{ks:.2f} (KD-tree matching; the knots' normal equations are tiny).\n"]
     out = Path(__file__).parent / "results" / "scaling.md"
     out.write_text("".join(text))
-    print("".join(text[-4:]))
+    print("".join(text[-7:]))
 
 
 if __name__ == "__main__":
