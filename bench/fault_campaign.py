@@ -40,7 +40,7 @@ def module_types():
             ModuleSpec.prismatic(8), ModuleSpec.prismatic(6, cell_width_mm=140.0)]
 
 
-def draw_case(i: int, rng: np.random.Generator, bad_fraction: float):
+def draw_case(i: int, rng: np.random.Generator, bad_fraction: float, seed_offset: int = 0):
     from batloc.sim import SimConfig
 
     types = module_types()
@@ -54,7 +54,7 @@ def draw_case(i: int, rng: np.random.Generator, bad_fraction: float):
     n_missing = int(rng.choice([0, 0, 0, 1, 2]))
     bad = str(rng.choice(BAD_KINDS)) if rng.random() < bad_fraction else "none"
     return {"index": i, "module_type": mt, "config": cfg, "missing_views": n_missing, "bad": bad,
-            "seed": 1000 + i}
+            "seed": 1000 + i + seed_offset}
 
 
 def run_one(spec: dict, preset: str, cache: Path, rng: np.random.Generator) -> dict:
@@ -126,15 +126,17 @@ def main(argv=None):
     ap.add_argument("--cases", type=int, default=200)
     ap.add_argument("--preset", default="B")
     ap.add_argument("--bad-fraction", type=float, default=0.2)
+    ap.add_argument("--seed", type=int, default=2026, help="draw of the cases (2026: the tuning set; "
+                    "any other: a held-out set)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "fault_campaign.md"))
     a = ap.parse_args(argv)
     header = machine_header()
-    rng = np.random.default_rng(2026)
+    rng = np.random.default_rng(a.seed)
     cache = Path(a.out).parent / ".cache"
     rows = []
     t0 = time.perf_counter()
     for i in range(a.cases):
-        spec = draw_case(i, rng, a.bad_fraction)
+        spec = draw_case(i, rng, a.bad_fraction, 0 if a.seed == 2026 else 100_000 * (a.seed - 2025))
         r = run_one(spec, a.preset, cache, np.random.default_rng(i))
         rows.append(r)
         print(f"{i:4d} {r['bad']:17s} views {r['n_views']} noise {r['noise_mm']:.2f} -> {r['outcome']:14s} "
@@ -164,7 +166,10 @@ def main(argv=None):
     text = ["# Fault campaign\n", header,
             f"- {a.cases} cases, preset {a.preset}, {a.bad_fraction:.0%} with deliberately wrong inputs; "
             f"tolerance {TOL_MM} mm on every support point (robot frame); wall {wall / 60:.1f} min\n",
-            f"- reproduce: `.venv/bin/python bench/fault_campaign.py --cases {a.cases} --preset {a.preset}`\n",
+            f"- draw seed {a.seed}" + (" (the set the corrections were tuned on)" if a.seed == 2026 else
+                                       " (held out: not used for any tuning)") + "\n",
+            f"- reproduce: `.venv/bin/python bench/fault_campaign.py --cases {a.cases} --preset {a.preset} "
+            f"--seed {a.seed}" + (f" --out {a.out}" if a.out != ap.get_default("out") else "") + "`\n",
             "\n## Outcomes\n",
             md_table(["inputs", "cases", "correct", "rejected or refused", "silently wrong"], table),
             f"\nRejection rate on good inputs: {1 - count(good, 'correct') / max(n_good, 1) - count(good, 'silently_wrong') / max(n_good, 1):.1%}\n",

@@ -14,7 +14,7 @@ sigma instead of 95 %; the misfit is what predicts the large errors (correlation
 point. ``floor`` and ``visibility`` are fitted by maximum likelihood (a Maxwell law for the 3D
 error) by bench/fit_uncertainty.py on the support points of the digital-twin cases of seeds
 300-305 of bench/bench_pipeline.py's draw (preset B; cases another gate rejects left out); the
-current fit (floor 0, visibility 0.29 mm) leaves the posterior to carry almost everything once
+current fit (floor 0, visibility 0.18 mm) leaves the posterior to carry almost everything once
 the misfit is in it; ``k_post`` is kept at 1 so the reported sigma never falls below the posterior. The fit is
 checked on other cases in bench/results/table2.md ("errors within 2.8 sigma"). It is a model of
 *this* twin: recalibrate it on a real cell's ground truth before trusting it there.
@@ -34,7 +34,7 @@ class UncertaintyConfig(BaseModel):
 
     posterior_scale: float = Field(1.0, ge=0, description="k_post: multiplies BCPD's posterior std")
     floor_mm: float = Field(0.0, ge=0, description="error floor of every point")
-    visibility_mm: float = Field(0.29, ge=0, description="term that grows as fewer scan points see the point")
+    visibility_mm: float = Field(0.18, ge=0, description="term that grows as fewer scan points see the point")
 
 
 def calibrated_sigma(sigma_post: np.ndarray, n_seen: np.ndarray, cfg: UncertaintyConfig) -> np.ndarray:

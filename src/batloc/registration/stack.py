@@ -21,7 +21,10 @@ with ``J_i = (n_i . a) * hat(s_i)`` (hat: the knots' interpolation weights), ``D
 difference (kinks allowed between cells), and the prior ``sigma_p`` on the BCPD estimate. Faces
 whose normal is across the axis carry no information and drop out by ``(n_i . a)^2``; where a
 whole stretch of the stack has none, ``delta`` is interpolated and its posterior standard
-deviation (the diagonal of the inverse) grows, which the reported uncertainty adds.
+deviation (the diagonal of the inverse) grows, which the reported uncertainty adds. The
+correspondences' scatter about the fitted shift, pooled per knot (``query_misfit``), says where a
+section does not move as one; it is the term of the reported uncertainty that best predicts the
+large errors.
 """
 from __future__ import annotations
 
@@ -39,7 +42,12 @@ log = logging.getLogger(__name__)
 
 
 class StackConfig(BaseModel):
-    """Settings of the along-stack refinement (mm)."""
+    """Settings of the along-stack refinement (mm).
+
+    Knot spacing, curvature and Huber scale were chosen on 30 cached fault-campaign cases (draw
+    seed 2026; median worst point 1.12 mm against 1.75 without the step); the held-out campaign
+    (bench/results/fault_campaign_heldout.md) checks them on cases not used for the choice.
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -60,6 +68,8 @@ class StackConfig(BaseModel):
     info_cap: float = Field(50.0, gt=0.0, description="correspondences are not independent: at most this "
                             "many count per knot in the posterior")
     misfit_window: int = Field(2, ge=0, description="knots each side pooled for the misfit")
+    misfit_leverage: float = Field(0.1, ge=0.0, description="weight of the distance (in the section, over "
+                                   "the data's RMS spread) from the faces that fixed the shift (0: none)")
     iterations: int = Field(8, ge=1)
     max_model_points: int = Field(60000, ge=100, description="model points used (random subset above)")
     seed: int = 0
@@ -141,21 +151,35 @@ def _normal_equations(k, f, gi, ri, wi, B):
     return A, b
 
 
-def _misfit(last, P, a, knots, delta, kp, fp, B, cfg) -> np.ndarray:
-    """Per knot, the weighted mean square of the correspondences' axial misfit after the fit
-    (mm^2), smoothed over +-``misfit_window`` knots; 0 where no correspondence."""
+def _misfit(last, P, a, knots, delta, kp, fp, B, cfg):
+    """Per knot, pooled over +-``misfit_window`` knots: the weighted mean square of the
+    correspondences' axial misfit after the fit (mm^2), and the weighted centre (B, 3) and mean
+    square spread (B,) of their in-section positions. Knots without correspondences take the
+    values of the nearest knots with some (interpolated); all zero without any."""
     if last is None:
-        return np.zeros(B)
+        return np.zeros(B), np.zeros((B, 3)), np.ones(B)
     sel, g, r_full, wi = last
-    e = (r_full - g * np.interp(P[sel] @ a, knots, delta)) / g
+    Ps = P[sel]
+    e = (r_full - g * np.interp(Ps @ a, knots, delta)) / g
     w = wi * g * g
-    num, den = np.zeros(B), np.zeros(B)
-    for kk, ww in ((kp[sel], 1 - fp[sel]), (kp[sel] + 1, fp[sel])):
-        np.add.at(num, kk, w * ww * e * e)
-        np.add.at(den, kk, w * ww)
+    c = Ps - np.outer(Ps @ a, a)                         # in-section position
     win = np.ones(2 * cfg.misfit_window + 1)
-    num, den = np.convolve(num, win, "same"), np.convolve(den, win, "same")
-    return np.where(den > 0, num / np.maximum(den, 1e-12), 0.0)
+    sums = np.zeros((6, B))                              # w, w e^2, w c (3), w |c|^2
+    vals = (np.ones_like(e), e * e, c[:, 0], c[:, 1], c[:, 2], np.einsum("ij,ij->i", c, c))
+    for kk, ww in ((kp[sel], 1 - fp[sel]), (kp[sel] + 1, fp[sel])):
+        for j, v in enumerate(vals):
+            np.add.at(sums[j], kk, w * ww * v)
+    sums = np.array([np.convolve(row, win, "same") for row in sums])
+    den = sums[0]
+    have = den > 0
+    if not have.any():
+        return np.zeros(B), np.zeros((B, 3)), np.ones(B)
+    idx = np.arange(B)
+    fill = lambda v: np.interp(idx, idx[have], v[have])  # noqa: E731
+    ms = fill(sums[1] / np.maximum(den, 1e-300))
+    centre = np.stack([fill(sums[2 + j] / np.maximum(den, 1e-300)) for j in range(3)], axis=1)
+    spread = fill(sums[5] / np.maximum(den, 1e-300)) - np.einsum("ij,ij->i", centre, centre)
+    return ms, centre, np.maximum(spread, 1.0)
 
 
 def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
@@ -247,8 +271,14 @@ def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
     C = np.linalg.inv(A_post / cfg.noise_mm ** 2 + R)
     std = np.sqrt(np.maximum(np.diag(C), 0.0))
     kq, fq = _hat(Qp @ a, s0, h, B)
-    misfit = _misfit(last, P, a, knots, delta, kp, fp, B, cfg)
-    q_misfit = np.sqrt((1 - fq) * misfit[kq] + fq * misfit[kq + 1])
+    ms, centre, spread = _misfit(last, P, a, knots, delta, kp, fp, B, cfg)
+    lerp = lambda v: (1 - fq) * v[kq] + fq * v[kq + 1]  # noqa: E731
+    cq = Qp - np.outer(Qp @ a, a)
+    dc = cq - ((1 - fq)[:, None] * centre[kq] + fq[:, None] * centre[kq + 1])
+    # a point far (in its section) from the faces that fixed the shift extrapolates it: like a
+    # regression's prediction variance, the misfit grows with the distance from the data's centre
+    leverage = 1.0 + cfg.misfit_leverage * np.einsum("ij,ij->i", dc, dc) / lerp(spread)
+    q_misfit = np.sqrt(lerp(ms) * leverage)
     q_shift = (1 - fq) * delta[kq] + fq * delta[kq + 1]
     q_var = ((1 - fq) ** 2 * C[kq, kq] + fq ** 2 * C[kq + 1, kq + 1]
              + 2 * fq * (1 - fq) * C[kq, kq + 1])
