@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/run_all.py [--quick] [--only NAME ...]
 
-The default set takes roughly 20-30 minutes on a quiet 2-core machine; ``--quick`` cuts the
+The default set takes roughly 40 minutes on a quiet 2-core machine; ``--quick`` cuts the
 slowest ones down (fewer seeds and cases) to a few minutes. Run it on a quiet machine: every
 file records the load average, and time ratios are measured within one run.
 """
@@ -30,11 +30,15 @@ BENCHES = {
     "scaling": ([], []),
     "robustness": ([], ["--modules", "2"]),
     "fault_campaign": ([], ["--cases", "30"]),
+    "fault_campaign_heldout": (["--seed", "2028", "--out", str(HERE / "results" / "fault_campaign_heldout.md")],
+                               ["--cases", "30", "--seed", "2028", "--out",
+                                str(HERE / "results" / "fault_campaign_heldout.md")]),
     "fit_uncertainty": ([], ["--seeds", "300-301"]),
     "large_input": ([], ["--points", "2000000"]),
 }
 #: benchmarks whose script is not bench_NAME.py
-SCRIPTS = {"fault_campaign": "fault_campaign.py", "fit_uncertainty": "fit_uncertainty.py"}
+SCRIPTS = {"fault_campaign": "fault_campaign.py", "fault_campaign_heldout": "fault_campaign.py",
+           "fit_uncertainty": "fit_uncertainty.py"}
 
 
 def main(argv=None) -> int:
