@@ -16,6 +16,7 @@ from .errors import InputError
 
 __all__ = [
     "Transform",
+    "kabsch",
     "rot_z",
     "rotation_angle_deg",
     "rotation_error_deg",
@@ -78,6 +79,32 @@ def project_to_so3(M: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(np.asarray(M, dtype=float))
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
     return U @ D @ Vt
+
+
+def kabsch(model: np.ndarray, measured: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares rigid transform mapping ``model`` onto ``measured``.
+
+    Parameters
+    ----------
+    model, measured : ndarray, shape (N, 3), mm
+        Corresponding points, N >= 3 not collinear.
+    weights : ndarray, shape (N,), optional
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        ``T`` with ``measured ≈ T @ model`` (model frame -> measured frame).
+    """
+    P = np.asarray(model, dtype=float)
+    Q = np.asarray(measured, dtype=float)
+    w = np.ones(len(P)) if weights is None else np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    cp, cq = w @ P, w @ Q
+    H = (P - cp).T @ ((Q - cq) * w[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return make_transform(R, cq - R @ cp)
 
 
 def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:

@@ -4,36 +4,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..transforms import make_transform, project_to_so3
+from ..transforms import kabsch, make_transform, project_to_so3  # noqa: F401  (kabsch re-exported)
 
 __all__ = ["kabsch", "axis_angle_matrices", "rotvec_to_matrix", "matrix_to_rotvec", "mean_pose",
            "invert", "perturb"]
-
-
-def kabsch(model: np.ndarray, measured: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """Least-squares rigid transform mapping ``model`` onto ``measured``.
-
-    Parameters
-    ----------
-    model, measured : ndarray, shape (N, 3), mm
-        Corresponding points, N >= 3 not collinear.
-    weights : ndarray, shape (N,), optional
-
-    Returns
-    -------
-    ndarray, shape (4, 4)
-        ``T`` with ``measured ≈ T @ model`` (model frame -> measured frame).
-    """
-    P = np.asarray(model, dtype=float)
-    Q = np.asarray(measured, dtype=float)
-    w = np.ones(len(P)) if weights is None else np.asarray(weights, dtype=float)
-    w = w / w.sum()
-    cp, cq = w @ P, w @ Q
-    H = (P - cp).T @ ((Q - cq) * w[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return make_transform(R, cq - R @ cp)
 
 
 def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:

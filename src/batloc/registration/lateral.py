@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
+from ..transforms import kabsch
+
 __all__ = ["LateralConfig", "LateralResult", "remove_sideways_sliding"]
 
 
@@ -49,17 +51,6 @@ class LateralResult:
     points: np.ndarray
     removed_mm: np.ndarray
     rigid: np.ndarray
-
-
-def _kabsch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Rigid 4x4 ``T`` minimising ``sum |T a_i - b_i|^2``."""
-    ca, cb = A.mean(axis=0), B.mean(axis=0)
-    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, cb - R @ ca
-    return T
 
 
 def remove_sideways_sliding(points_before, points_after, normals, axis, model_before, model_after
@@ -90,7 +81,7 @@ def remove_sideways_sliding(points_before, points_after, normals, axis, model_be
     P1 = np.asarray(points_after, float).reshape(-1, 3)
     n = np.asarray(normals, float).reshape(-1, 3)
     n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    T = _kabsch(np.asarray(model_before, float), np.asarray(model_after, float))
+    T = kabsch(model_before, model_after)
     base = P0 @ T[:3, :3].T + T[:3, 3]
     n = n @ T[:3, :3].T  # the normals turn with the rigid part
     d = P1 - base
