@@ -431,9 +431,8 @@ def read_cloud(path: str | Path, *, check_units: bool = True, max_points: int = 
         pts = np.asarray(pcd.points, dtype=float)
         if len(pts) == 0:
             raise InputError(path, f"no points could be read (empty, truncated or corrupt {ext})")
-        expected = _header_count(path, ext)
-        if expected is not None and expected != len(pts):
-            raise InputError(path, f"truncated or corrupt {ext}: header says {expected} points, "
+        if declared is not None and declared != len(pts):
+            raise InputError(path, f"truncated or corrupt {ext}: header says {declared} points, "
                              f"{len(pts)} could be read")
         normals = np.asarray(pcd.normals, dtype=float) if pcd.has_normals() else None
         colors = np.asarray(pcd.colors, dtype=float) if pcd.has_colors() else None

@@ -256,7 +256,6 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         sigma = np.asarray(fine.query_sigma_mm)
         model = np.asarray(fine.source_deformed)
         fine_info = {"fine_iterations": int(getattr(fine, "n_iter", 0))}
-        stack = None
         if ref_n is not None and (cfg.stack.enabled or cfg.lateral.enabled):
             # a model subset before and after the deformation, for the two corrections below
             m = len(ref_cam)
@@ -264,22 +263,22 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
                                                                        replace=False)) \
                 if m > cfg.stack.max_model_points else np.arange(m)
             moved = fine.deformation.transform(ref_cam[sub])
-        if cfg.stack.enabled and ref_n is not None and cloud.normals is not None:
-            stack = refine_along_stack(moved, ref_n[sub], cloud.points, cloud.normals, stack_axis, sp_cam,
-                                       cfg.stack, scan_tree)
-            sp_cam = stack.apply(sp_cam)
-            model = stack.apply(model)
-            moved = stack.apply(moved)
-            sigma = np.sqrt(sigma ** 2 + stack.query_std ** 2 + stack.query_misfit ** 2)
-            fine_info.update(stack_max_shift_mm=float(np.max(np.abs(stack.shift))),
-                             stack_correspondences=stack.n_correspondences)
-        if cfg.lateral.enabled and ref_n is not None:
-            # normals from the points file where given, else from the nearest reference point
-            nq = (points.normals @ T[:3, :3].T if points.normals is not None
-                  else ref_n[cKDTree(ref_cam).query(sp_rigid)[1]])
-            lat = remove_sideways_sliding(sp_rigid, sp_cam, nq, stack_axis, ref_cam[sub], moved)
-            sp_cam = lat.points
-            fine_info["max_sideways_removed_mm"] = float(lat.removed_mm.max()) if len(lat.removed_mm) else 0.0
+            if cfg.stack.enabled and cloud.normals is not None:
+                stack = refine_along_stack(moved, ref_n[sub], cloud.points, cloud.normals, stack_axis, sp_cam,
+                                           cfg.stack, scan_tree)
+                sp_cam = stack.apply(sp_cam)
+                model = stack.apply(model)
+                moved = stack.apply(moved)
+                sigma = np.sqrt(sigma ** 2 + stack.query_std ** 2 + stack.query_misfit ** 2)
+                fine_info.update(stack_max_shift_mm=float(np.max(np.abs(stack.shift))),
+                                 stack_correspondences=stack.n_correspondences)
+            if cfg.lateral.enabled:
+                # normals from the points file where given, else from the nearest reference point
+                nq = (points.normals @ T[:3, :3].T if points.normals is not None
+                      else ref_n[cKDTree(ref_cam).query(sp_rigid)[1]])
+                lat = remove_sideways_sliding(sp_rigid, sp_cam, nq, stack_axis, ref_cam[sub], moved)
+                sp_cam = lat.points
+                fine_info["max_sideways_removed_mm"] = float(lat.removed_mm.max()) if len(lat.removed_mm) else 0.0
     else:
         sp_cam, model = sp_rigid, ref_cam
         fine_info = {}
@@ -297,8 +296,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         sigma = calibrated_sigma(sigma_post, seen, cfg.uncertainty)
     dvec = sp_cam - sp_rigid
     disp = np.linalg.norm(dvec, axis=1)
-    axis = stack_axis
-    lateral = np.linalg.norm(dvec - np.outer(dvec @ axis, axis), axis=1)
+    lateral = np.linalg.norm(dvec - np.outer(dvec @ stack_axis, stack_axis), axis=1)
     cert = getattr(coarse, "certificate", None)
     gq = GateInputs(
         rigid_valid=bool(coarse.valid),
