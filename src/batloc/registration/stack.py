@@ -279,7 +279,7 @@ def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
     # regression's prediction variance, the misfit grows with the distance from the data's centre
     leverage = 1.0 + cfg.misfit_leverage * np.einsum("ij,ij->i", dc, dc) / lerp(spread)
     q_misfit = np.sqrt(lerp(ms) * leverage)
-    q_shift = (1 - fq) * delta[kq] + fq * delta[kq + 1]
+    q_shift = lerp(delta)
     q_var = ((1 - fq) ** 2 * C[kq, kq] + fq ** 2 * C[kq + 1, kq + 1]
              + 2 * fq * (1 - fq) * C[kq, kq + 1])
     secs = time.perf_counter() - t0
