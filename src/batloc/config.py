@@ -15,6 +15,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .acquisition import PreprocessConfig
+from .contact import ContactConfig
 from .errors import InputError
 from .gates import GateConfig
 from .reference import ReferenceConfig
@@ -40,6 +41,7 @@ class PipelineConfig(BaseModel):
     fine: FineConfig = FineConfig()
     stack: StackConfig = StackConfig()
     lateral: LateralConfig = LateralConfig()
+    contact: ContactConfig = ContactConfig()
     uncertainty: UncertaintyConfig = UncertaintyConfig()
     gates: GateConfig = GateConfig()
 

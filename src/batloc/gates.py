@@ -1,8 +1,15 @@
 """Quality gates: a wrong point sends a milling spindle into a cell, so every result is checked.
 
-Each gate compares one measured quantity with a threshold from :class:`GateConfig` and, when it
-trips, adds one sentence to the reasons. A result with any reason is ``rejected``: it carries
-no camera/object/robot coordinates (``../shared/SPEC.md``).
+Two levels (``../shared/SPEC.md``):
+
+- **Module gates** (wrong module, ambiguous pose, poor fit, implausible deformation, too much
+  unexplained contact): each compares one measured quantity with a threshold from
+  :class:`GateConfig` and, when it trips, adds one sentence to the reasons. A module gate that
+  trips rejects the whole result: no camera/object/robot coordinates.
+- **Point checks**: a point whose 1-sigma exceeds ``max_sigma_mm`` is ``uncertain``; one with
+  fewer than ``min_seen_points`` scan points near it is ``unseen`` (with the reason: hidden by
+  the fixture, or nothing scanned there). The module is then ``partial``; the robot mills only
+  the ``ok`` points.
 """
 from __future__ import annotations
 
@@ -11,7 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["GateConfig", "GateInputs", "GateReport", "evaluate_gates"]
+__all__ = ["GateConfig", "GateInputs", "GateReport", "evaluate_gates", "POINT_STATUSES"]
+
+#: Per-point statuses, best first.
+POINT_STATUSES = ("ok", "uncertain", "unseen")
 
 
 class GateConfig(BaseModel):
@@ -37,6 +47,8 @@ class GateConfig(BaseModel):
     min_seen_points: int = Field(3, description="...at least this many, else it lies where the scan saw nothing")
     max_point_offset_mm: float = Field(5.0, description="support points farther than this from the reference "
                                        "surface are refused as bad input")
+    max_contact_fraction: float = Field(0.35, description="largest fraction of the scan in contact regions "
+                                        "(touching the module, not explained by it) accepted")
 
 
 @dataclass(frozen=True)
@@ -57,15 +69,28 @@ class GateInputs:
     sigma_mm: np.ndarray
     seen_points: np.ndarray
     ids: tuple[str, ...]
+    fixture_hidden: np.ndarray | None = None
+    contact_fraction: float = 0.0
 
 
 @dataclass(frozen=True)
 class GateReport:
-    """``ok`` is True when no gate tripped; ``reasons`` has one sentence per tripped gate."""
+    """``ok`` is True when no module gate tripped; ``reasons`` has one sentence per tripped
+    module gate; ``point_status`` / ``point_reasons`` give each point's verdict (one entry per
+    support point); ``checks`` every gate's value, limit and outcome."""
 
     ok: bool
     reasons: tuple[str, ...]
     checks: dict
+    point_status: tuple[str, ...] = ()
+    point_reasons: tuple[tuple[str, ...], ...] = ()
+
+    @property
+    def status(self) -> str:
+        """``rejected``, ``partial`` (some point not ok) or ``ok``."""
+        if not self.ok:
+            return "rejected"
+        return "ok" if all(s == "ok" for s in self.point_status) else "partial"
 
 
 def _ids(ids, mask, limit=5) -> str:
@@ -115,7 +140,7 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
              f"Only {q.scan_explained:.0%} of the scan lies near the fitted model (< {cfg.min_scan_explained:.0%}): "
              "the scan shows something the reference does not have (another module type, clutter).")
     def per_point_max(name, values, limit, says):
-        """A gate on every support point's value (NaN fails); ``says`` ends 'Support point(s) X ...'."""
+        """A module gate on every support point's value (NaN fails); ``says`` ends 'Support point(s) X ...'."""
         v = np.asarray(values, float)
         bad = ~(v <= limit)
         top = (float(np.nanmax(v)) if not np.isnan(v).all() else float("nan")) if v.size else 0.0
@@ -127,11 +152,31 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
     per_point_max("max_lateral_displacement_mm", q.lateral_displacement_mm, cfg.max_lateral_displacement_mm,
                   f"moved more than {cfg.max_lateral_displacement_mm} mm across the stack axis: the module is "
                   "wider or narrower than the reference (another module type?).")
-    per_point_max("max_sigma_mm", q.sigma_mm, cfg.max_sigma_mm,
-                  f"are uncertain beyond {cfg.max_sigma_mm} mm (1 sigma).")
+    gate("contact_fraction", q.contact_fraction, cfg.max_contact_fraction,
+         q.contact_fraction <= cfg.max_contact_fraction,
+         f"{q.contact_fraction:.0%} of the scan touches the module without being part of it (> "
+         f"{cfg.max_contact_fraction:.0%}): more than a clamp; the scan shows something the reference does not have.")
+
+    # ---- per point: ok / uncertain / unseen
+    sig = np.asarray(q.sigma_mm, float)
     n = np.asarray(q.seen_points)
-    bad = n < cfg.min_seen_points
-    gate("min_seen_points", int(n.min()) if n.size else 0, cfg.min_seen_points, not bad.any(),
-         f"Support point(s) {_ids(q.ids, bad)} lie where the scan saw nothing (< {cfg.min_seen_points} scan "
-         f"points within {cfg.seen_radius_mm} mm).")
-    return GateReport(not reasons, tuple(reasons), checks)
+    hidden = np.zeros(len(n), bool) if q.fixture_hidden is None else np.asarray(q.fixture_hidden, bool)
+    unseen = n < cfg.min_seen_points
+    uncertain = ~(sig <= cfg.max_sigma_mm)
+    status, why = [], []
+    for i in range(len(n)):
+        r: list[str] = []
+        if unseen[i]:
+            r.append(f"hidden by the fixture: {int(n[i])} scan points within {cfg.seen_radius_mm} mm"
+                     if hidden[i] else
+                     f"the scan saw nothing here: {int(n[i])} scan points within {cfg.seen_radius_mm} mm "
+                     f"(< {cfg.min_seen_points})")
+        if uncertain[i]:
+            r.append(f"uncertain: 1-sigma {sig[i]:.2f} mm > {cfg.max_sigma_mm} mm")
+        status.append("unseen" if unseen[i] else ("uncertain" if uncertain[i] else "ok"))
+        why.append(tuple(r))
+    checks["max_sigma_mm"] = {"value": float(np.nanmax(sig)) if sig.size and not np.isnan(sig).all() else 0.0,
+                              "limit": cfg.max_sigma_mm, "ok": bool(not uncertain.any()), "level": "point"}
+    checks["min_seen_points"] = {"value": int(n.min()) if n.size else 0, "limit": cfg.min_seen_points,
+                                 "ok": bool(not unseen.any()), "level": "point"}
+    return GateReport(not reasons, tuple(reasons), checks, tuple(status), tuple(why))

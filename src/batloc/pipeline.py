@@ -22,7 +22,7 @@ import numpy as np
 from .config import PipelineConfig, resolve_config
 from .errors import InputError
 from .gates import GateInputs, evaluate_gates
-from .io import Calibration, Cloud, SupportPoints, ViewSet
+from .io import Calibration, Cloud, SupportPoints
 from .result import LocalizationResult, LocalizedPoints
 from .transforms import apply, make_transform, rot_z
 from .uncertainty import calibrated_sigma
@@ -61,8 +61,7 @@ def acquire(scan: Cloud | None, views, calibration: Calibration | None, config: 
                              "(run `batloc calibrate turntable`)")
         on_stage("preprocessing")
         merger = Merger(o2c, config=config.preprocess)
-        items = views if not isinstance(views, ViewSet) else iter(views)
-        for angle, cloud in items:
+        for angle, cloud in views:
             merger.add_view(cloud, angle)
         on_stage("merging")
         res = merger.finish()
@@ -101,27 +100,38 @@ def warm_up() -> float:
     ref = Cloud(P, N)
     T = make_transform(rot_z(20.0)[:3, :3], [5.0, -3.0, 600.0])
     scan = Cloud(apply(T, P), N @ T[:3, :3].T)
-    coarse_register(ref, scan, up_camera=np.array([0.0, 0.0, 1.0]))
+    coarse_register(ref, scan, up_camera=np.array([0.0, 0.0, 1.0]),
+                    placements=[(np.array([0.0, 0.0, 1.0]), np.ones(len(ref), bool))])
     fine_register(apply(T, P), scan.points, apply(T, P[:5]), FineConfig(n_points=400),
                   reference_normals=N @ T[:3, :3].T, scan_normals=scan.normals)
     return time.perf_counter() - t0
 
 
 def to_frames(ids, reference_xyz, camera_xyz, sigma_mm, calibration: Calibration | None,
-              table_angle_deg: float = 0.0) -> LocalizedPoints:
-    """Step 4: camera-frame support points into the object and robot frames (where calibrated)."""
-    obj = rob = None
+              table_angle_deg: float = 0.0, *, normals_camera: np.ndarray | None = None, status=(), reasons=(),
+              paths=None) -> LocalizedPoints:
+    """Step 4: camera-frame support points (and normals) into the object and robot frames (where calibrated)."""
+    obj = rob = n_obj = n_rob = None
+    T_c2o = T_c2r = None
     if calibration is not None and calibration.object_to_camera is not None:
         o2c = calibration.object_to_camera
-        obj = apply(np.linalg.inv(o2c), camera_xyz)
+        T_c2o = np.linalg.inv(o2c)
         if calibration.camera_to_robot is not None:
-            rob = apply(calibration.camera_to_robot @ o2c @ rot_z(table_angle_deg), obj)
+            T_c2r = calibration.camera_to_robot @ o2c @ rot_z(table_angle_deg) @ T_c2o
     elif calibration is not None and calibration.camera_to_robot is not None:
         if table_angle_deg != 0.0:
             raise InputError(None, "--table-angle needs object_to_camera in the calibration file")
-        rob = apply(calibration.camera_to_robot, camera_xyz)
+        T_c2r = calibration.camera_to_robot
+    if T_c2o is not None:
+        obj = apply(T_c2o, camera_xyz)
+        n_obj = None if normals_camera is None else normals_camera @ T_c2o[:3, :3].T
+    if T_c2r is not None:
+        rob = apply(T_c2r, camera_xyz)
+        n_rob = None if normals_camera is None else normals_camera @ T_c2r[:3, :3].T
     return LocalizedPoints(tuple(ids), np.asarray(reference_xyz, float), np.asarray(camera_xyz, float),
-                           np.asarray(sigma_mm, float), obj, rob)
+                           np.asarray(sigma_mm, float), obj, rob, tuple(status), tuple(reasons),
+                           None if normals_camera is None else np.asarray(normals_camera, float), n_obj, n_rob,
+                           None if paths is None else tuple(paths))
 
 
 def check_points_on_reference(points: SupportPoints, reference, max_offset_mm: float, path=None) -> None:
@@ -150,7 +160,8 @@ def check_points_on_reference(points: SupportPoints, reference, max_offset_mm: f
                          f"surface (limit {max_offset_mm} mm): wrong reference, frame or units?")
 
 
-def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates) -> dict:
+def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates, *, model_expected: np.ndarray | None = None,
+                scan_counted: np.ndarray | None = None) -> dict:
     """How well a fitted model (M, 3) explains a scan, independent of the scan's density.
 
     ``fit_residual_mm``: median point-to-plane distance of model points to their nearest scan
@@ -158,6 +169,9 @@ def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates) -> dict:
     with a scan point within ``near`` (point-to-plane) and not farther than the sampling allows;
     ``scan_explained``: the same, from the scan to the model; ``seen_radius_mm``: the radius the
     unseen-region gate uses (``gates.seen_radius_mm``, widened to 2.5 scan spacings for sparse scans).
+    ``model_expected`` (bool (M,)): the model points a camera can see (not hidden by a fixture),
+    the only ones coverage counts; ``scan_counted`` (bool (N,)): the scan points that should be
+    on the module (not the fixture's, not contact regions), the only ones ``scan_explained`` counts.
     """
     from scipy.spatial import cKDTree
 
@@ -173,27 +187,56 @@ def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates) -> dict:
     else:
         r = d
     lateral_ok = d <= max(near, 2.0 * scan_spacing)
-    coverage = float(np.mean((r <= near) & lateral_ok))
-    q = S[:: max(1, len(S) // 20000)]
-    nq = None if scan.normals is None else scan.normals[:: max(1, len(S) // 20000)]
+    covered = (r <= near) & lateral_ok
+    exp = np.ones(len(model), bool) if model_expected is None else np.asarray(model_expected, bool)
+    coverage = float(np.mean(covered[exp])) if exp.any() else 0.0
+    cnt = np.flatnonzero(np.ones(len(S), bool) if scan_counted is None else np.asarray(scan_counted, bool))
+    qi = cnt[:: max(1, len(cnt) // 20000)]
+    q = S[qi]
+    nq = None if scan.normals is None else scan.normals[qi]
     d2, k = model_tree.query(q, k=1)
     r2 = d2 if nq is None else np.abs(np.einsum("ij,ij->i", q - model[k], nq))
-    explained = float(np.mean((r2 <= near) & (d2 <= max(near, 2.0 * model_spacing))))
-    return {"fit_residual_mm": float(np.median(r)), "coverage": coverage, "scan_explained": explained,
-            "scan_spacing_mm": scan_spacing, "model_spacing_mm": model_spacing,
+    explained = float(np.mean((r2 <= near) & (d2 <= max(near, 2.0 * model_spacing)))) if len(q) else 0.0
+    return {"fit_residual_mm": float(np.median(r[exp] if exp.any() else r)), "coverage": coverage,
+            "scan_explained": explained, "scan_spacing_mm": scan_spacing, "model_spacing_mm": model_spacing,
             "seen_radius_mm": max(gates.seen_radius_mm, 2.5 * scan_spacing)}
 
 
+def _support_normals(points: SupportPoints, ref: Cloud) -> np.ndarray:
+    """Outward unit normals of the support points (reference frame): the points file's where it
+    has them (signed to agree with the reference surface), else the nearest reference point's."""
+    from scipy.spatial import cKDTree
+
+    near = ref.normals[cKDTree(ref.points).query(points.xyz, k=1)[1]]
+    if points.normals is None:
+        return near
+    n = np.asarray(points.normals, float)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return np.where((np.einsum("ij,ij->i", n, near) < 0)[:, None], -n, n)
+
+
+def _placements(model, cfg: PipelineConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The resting orientations to search: the model's, or the configured up direction alone."""
+    given = cfg.reference.placement.reference_up
+    if given is not None and model.source != "given":  # told at localize time, not when the model was built
+        from .placement import unit_vector
+
+        return [(unit_vector(given, "reference_up"), np.ones(len(model), bool))]
+    return [(c.up, model.visible[k]) for k, c in enumerate(model.candidates)]
+
+
 def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = None, views=None,
-             calibration: Calibration | None = None, config: PipelineConfig | str | None = None,
-             table_angle_deg: float = 0.0, on_stage: StageCallback = _noop) -> LocalizationResult:
+             calibration: Calibration | None = None, fixture: tuple[np.ndarray, np.ndarray] | None = None,
+             config: PipelineConfig | str | None = None, table_angle_deg: float = 0.0,
+             on_stage: StageCallback = _noop) -> LocalizationResult:
     """Locate the support points on the scanned module.
 
     Parameters
     ----------
-    reference : Cloud
-        Reference model (from :func:`batloc.reference.build_reference`), reference frame, mm,
-        outward normals.
+    reference : ReferenceModel or Cloud
+        Reference model (from :func:`batloc.reference.build_reference`), reference frame (any
+        axes), mm, outward normals. A plain Cloud is taken as what the cameras see; its resting
+        orientations come from its convex hull.
     points : SupportPoints
         Planned support points, reference frame.
     scan : Cloud, optional
@@ -201,7 +244,11 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     views : ViewSet or iterable of (angle_deg, Cloud), optional
         Turntable captures; exactly one of ``scan``/``views``.
     calibration : Calibration, optional
-        ``object_to_camera`` (needed for views and the object frame) and ``camera_to_robot``.
+        ``object_to_camera`` (needed for views, the fixture and the object frame) and
+        ``camera_to_robot``.
+    fixture : (vertices (V, 3), triangles (F, 3)), optional
+        What holds the module, object frame, mm (turns with the table): its scan points are
+        removed first, the reference points it hides are expected unseen.
     config : PipelineConfig or preset name, optional
         Default: preset ``B``.
     table_angle_deg : float
@@ -212,146 +259,175 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     Returns
     -------
     LocalizationResult
-        ``status`` is ``"rejected"`` when a quality gate trips (see :mod:`batloc.gates`); the
+        ``status`` ``ok`` (every point ok), ``partial`` (some points uncertain or unseen) or
+        ``rejected`` (a module gate tripped, see :mod:`batloc.gates`: no coordinates). The
         function itself does not raise for a rejection.
+
+    Raises
+    ------
+    InputError
+        Inputs that cannot be right: support points off the reference surface, views without a
+        turntable calibration, a fixture without one, a scan with nothing left to register.
     """
     from scipy.spatial import cKDTree
 
+    from .contact import (ContactRegions, contact_sigma, find_contact, fixture_in_camera, hidden_by_mesh,
+                          points_near_mesh, view_centres)
+    from .deformation import fit_deformation
+    from .placement import Placement
+    from .reference import as_reference_model
     from .registration.coarse import coarse_register
-    from .registration.fine import fine_register
-    from .registration.lateral import remove_sideways_sliding
-    from .registration.stack import refine_along_stack
 
     cfg = resolve_config(config)
     if (scan is None) == (views is None):
         raise InputError(None, "give exactly one of a scan or a views folder")
+    model_ref = as_reference_model(reference, cfg.reference)
+    check_points_on_reference(points, model_ref, cfg.gates.max_point_offset_mm)
+    o2c = None if calibration is None else calibration.object_to_camera
+    if fixture is not None and o2c is None:
+        raise InputError(None, "a fixture is given in the object frame: the calibration needs object_to_camera "
+                         "(run `batloc calibrate turntable`)")
     t_start = time.perf_counter()
+    views = None if views is None else list(views)
     cloud, timings, counts = acquire(scan, views, calibration, cfg, on_stage)
+    angles = [float(a) for a, _ in views] if views is not None else list(np.arange(8) * 45.0)
+    fix_cam, n_on_fixture = None, 0
+    if fixture is not None:
+        fix_cam = fixture_in_camera(fixture[0], fixture[1], o2c)
+        on_fix = points_near_mesh(cloud.points, fix_cam, cfg.contact.fixture_margin_mm)
+        n_on_fixture = int(on_fix.sum())
+        cloud = cloud.subset(~on_fix)
     if len(cloud) < 100:
         raise InputError(None, f"only {len(cloud)} scan points survived preprocessing: nothing to register "
                          "(check the crop volume and the calibration)")
 
+    # ---- step 3a: rigid pose under each resting orientation
     on_stage("coarse_registration")
     t0 = time.perf_counter()
-    up = None
-    if calibration is not None and calibration.object_to_camera is not None:
-        up = calibration.object_to_camera[:3, 2].copy()
-    coarse = coarse_register(reference, cloud, config=cfg.coarse, up_camera=up)
+    up = None if o2c is None else o2c[:3, 2].copy()
+    places = _placements(model_ref, cfg)
+    coarse = coarse_register(model_ref, cloud, config=cfg.coarse, up_camera=up, placements=places)
     timings["coarse_registration"] = time.perf_counter() - t0
     T = np.asarray(coarse.reference_to_camera)
-
-    ref_cam = apply(T, reference.points)
+    R = T[:3, :3]
+    ref_k = model_ref.subset(places[coarse.placement][1])
+    placement = Placement(coarse.reference_up, np.asarray(model_ref.stack_axis, float),
+                          "given" if cfg.reference.placement.reference_up is not None else "found",
+                          coarse.placement, model_ref.stack_periodicity)
+    ref_cam = apply(T, ref_k.points)
+    ref_n = ref_k.normals @ R.T
     sp_rigid = apply(T, points.xyz)
+    pn_cam = _support_normals(points, model_ref) @ R.T
+    stack_axis = R @ placement.stack_axis
     scan_tree = cKDTree(cloud.points)
-    stack_axis = T[:3, :3] @ np.asarray(cfg.coarse.reference_up, float)  # camera frame
-    stack_axis /= np.linalg.norm(stack_axis)
+    hidden_model = np.zeros(len(ref_cam), bool)
+    hidden_pts = np.zeros(len(points), bool)
+    if fix_cam is not None:
+        eyes = view_centres(o2c, angles)
+        hidden_model = hidden_by_mesh(ref_cam, ref_n, eyes, fix_cam)
+        hidden_pts = hidden_by_mesh(sp_rigid, pn_cam, eyes, fix_cam)
 
+    # ---- step 3b: non-rigid fit, kept clear of whatever touches the module without being it
     t0 = time.perf_counter()
+    contact = ContactRegions.none(len(cloud))
+    fine_info: dict = {}
     if cfg.stages == "full":
         on_stage("fine_registration")
-        ref_n = None if reference.normals is None else reference.normals @ T[:3, :3].T
-        fine = fine_register(ref_cam, cloud.points, sp_rigid, config=cfg.fine,
-                             reference_normals=ref_n, scan_normals=cloud.normals)
-        sp_cam = np.asarray(fine.query_deformed)
-        sigma = np.asarray(fine.query_sigma_mm)
-        model = np.asarray(fine.source_deformed)
-        fine_info = {"fine_iterations": int(getattr(fine, "n_iter", 0))}
-        if ref_n is not None and (cfg.stack.enabled or cfg.lateral.enabled):
-            # a model subset before and after the deformation, for the two corrections below
-            m = len(ref_cam)
-            sub = np.sort(np.random.default_rng(cfg.stack.seed).choice(m, cfg.stack.max_model_points,
-                                                                       replace=False)) \
-                if m > cfg.stack.max_model_points else np.arange(m)
-            moved = fine.deformation.transform(ref_cam[sub])
-            if cfg.stack.enabled and cloud.normals is not None:
-                stack = refine_along_stack(moved, ref_n[sub], cloud.points, cloud.normals, stack_axis, sp_cam,
-                                           cfg.stack, scan_tree)
-                sp_cam = stack.apply(sp_cam)
-                model = stack.apply(model)
-                moved = stack.apply(moved)
-                sigma = np.sqrt(sigma ** 2 + stack.query_std ** 2 + stack.query_misfit ** 2)
-                fine_info.update(stack_max_shift_mm=float(np.max(np.abs(stack.shift))),
-                                 stack_correspondences=stack.n_correspondences)
-            if cfg.lateral.enabled:
-                # normals from the points file where given, else from the nearest reference point
-                nq = (points.normals @ T[:3, :3].T if points.normals is not None
-                      else ref_n[cKDTree(ref_cam).query(sp_rigid)[1]])
-                lat = remove_sideways_sliding(sp_rigid, sp_cam, nq, stack_axis, ref_cam[sub], moved)
-                sp_cam = lat.points
-                fine_info["max_sideways_removed_mm"] = float(lat.removed_mm.max()) if len(lat.removed_mm) else 0.0
+        fit = fit_deformation(ref_cam, ref_n, cloud, sp_rigid, pn_cam, stack_axis, cfg, scan_tree)
+        contact = find_contact(cloud, fit.deform(ref_cam), cfg.contact, scan_tree)
+        if contact.n_regions:
+            kept = cloud.subset(~contact.removed)
+            fit = fit_deformation(ref_cam, ref_n, kept, sp_rigid, pn_cam, stack_axis, cfg, cKDTree(kept.points))
+        sp_cam, normals, sigma_post, model = fit.points, fit.normals, fit.sigma_posterior_mm, fit.model
+        model_expected = ~hidden_model[fit.fine.source_index]
+        fine_info = dict(fit.info)
     else:
-        sp_cam, model = sp_rigid, ref_cam
-        fine_info = {}
+        sp_cam, normals, model = sp_rigid, pn_cam, ref_cam
+        model_expected = ~hidden_model
+        sigma_post = np.full(len(points), float(coarse.fit_rmse_mm))
     timings["fine_registration"] = time.perf_counter() - t0
 
-    # ---- quality measures
-    fq = fit_quality(model, cloud, scan_tree, cfg.gates)
-    fit_residual, coverage, explained = fq["fit_residual_mm"], fq["coverage"], fq["scan_explained"]
-    seen = np.array([len(ix) for ix in scan_tree.query_ball_point(sp_cam, fq["seen_radius_mm"])])
+    # ---- quality measures, uncertainty, verdicts
+    counted = ~contact.removed
+    fq = fit_quality(model, cloud, scan_tree, cfg.gates, model_expected=model_expected, scan_counted=counted)
+    seen_tree = scan_tree if not contact.removed.any() else cKDTree(cloud.points[counted])
+    seen = np.array([len(ix) for ix in seen_tree.query_ball_point(sp_cam, fq["seen_radius_mm"])], int)
     if cfg.stages == "rigid":  # no deformation model: the rigid fit's RMS is the honest error bar
-        sigma_post = np.full(len(points), float(coarse.fit_rmse_mm))
         sigma = sigma_post
     else:
-        sigma_post = sigma
         sigma = calibrated_sigma(sigma_post, seen, cfg.uncertainty)
+    c_term, c_dist = contact_sigma(sp_cam, contact, cfg.contact)
+    sigma = np.sqrt(sigma ** 2 + c_term ** 2)
     dvec = sp_cam - sp_rigid
     disp = np.linalg.norm(dvec, axis=1)
     lateral = np.linalg.norm(dvec - np.outer(dvec @ stack_axis, stack_axis), axis=1)
-    cert = getattr(coarse, "certificate", None)
+    cert = coarse.certificate
     gq = GateInputs(
-        rigid_valid=bool(coarse.valid),
-        rigid_inliers=int(coarse.n_inliers),
+        rigid_valid=bool(coarse.valid), rigid_inliers=int(coarse.n_inliers),
         rigid_inlier_ratio=float(coarse.inlier_ratio),
-        certified=None if cert is None else bool(getattr(cert, "certified", False)),
-        flip_margin=getattr(coarse, "flip_margin", None),
-        rigid_rmse_mm=float(coarse.fit_rmse_mm),
-        fit_residual_mm=fit_residual,
-        coverage=coverage,
-        scan_explained=explained,
-        displacement_mm=disp,
-        lateral_displacement_mm=lateral,
-        sigma_mm=sigma,
-        seen_points=seen,
-        ids=points.ids,
+        certified=None if cert is None else bool(cert.certified), flip_margin=coarse.flip_margin,
+        rigid_rmse_mm=float(coarse.fit_rmse_mm), fit_residual_mm=fq["fit_residual_mm"], coverage=fq["coverage"],
+        scan_explained=fq["scan_explained"], displacement_mm=disp, lateral_displacement_mm=lateral,
+        sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=hidden_pts,
+        contact_fraction=contact.fraction,
     )
     report = evaluate_gates(gq, cfg.gates)
     timings["total"] = time.perf_counter() - t_start
 
-    localized = to_frames(points.ids, points.xyz, sp_cam, sigma, calibration, table_angle_deg)
+    localized = to_frames(points.ids, points.xyz, sp_cam, sigma, calibration, table_angle_deg,
+                          normals_camera=normals, status=report.point_status, reasons=report.point_reasons,
+                          paths=points.paths)
+    status = report.status
+    reasons = list(report.reasons)
+    if status == "partial":
+        n_bad = sum(s != "ok" for s in report.point_status)
+        reasons.append(f"{n_bad} of {len(points)} support points are not ok (uncertain or unseen): mill only the "
+                       "ok ones; re-scan or check the rest.")
     quality = {
         "rigid_inliers": gq.rigid_inliers,
         "rigid_inlier_ratio": gq.rigid_inlier_ratio,
         "rigid_correspondences": int(coarse.n_correspondences),
-        "max_clique_size": int(getattr(coarse, "max_clique_size", 0)),
+        "max_clique_size": int(coarse.max_clique_size),
         "certified": gq.certified,
         "flip_margin": gq.flip_margin,
+        "placement_candidate": int(coarse.placement),
+        "placement_fitness": list(coarse.placement_fitness),
+        "coarse_chosen": coarse.chosen,
         "rigid_rmse_mm": gq.rigid_rmse_mm,
-        "fit_residual_mm": fit_residual,
-        "coverage": coverage,
-        "scan_explained": explained,
+        "fit_residual_mm": fq["fit_residual_mm"],
+        "coverage": fq["coverage"],
+        "scan_explained": fq["scan_explained"],
         "scan_points": int(len(cloud)),
+        "scan_points_on_fixture": n_on_fixture,
+        "contact_regions": int(contact.n_regions),
+        "contact_fraction": float(contact.fraction),
+        "model_points_hidden_by_fixture": int(hidden_model.sum()),
         "scan_spacing_mm": fq["scan_spacing_mm"],
         "seen_radius_mm": fq["seen_radius_mm"],
         "max_displacement_mm": float(disp.max()) if len(disp) else 0.0,
         "max_lateral_displacement_mm": float(lateral.max()) if len(lateral) else 0.0,
         "max_sigma_mm": float(np.max(sigma)) if len(sigma) else 0.0,
+        "points_ok": int(sum(s == "ok" for s in report.point_status)),
         "per_point": [{"id": pid, "displacement_mm": float(disp[i]), "seen_points": int(seen[i]),
-                       "sigma_posterior_mm": float(sigma_post[i])}
+                       "sigma_posterior_mm": float(sigma_post[i]),
+                       "contact_distance_mm": float(c_dist[i]) if np.isfinite(c_dist[i]) else None,
+                       "hidden_by_fixture": bool(hidden_pts[i])}
                       for i, pid in enumerate(points.ids)],
         "gates": report.checks,
         "acquisition": counts,
         **fine_info,
     }
     return LocalizationResult(
-        status="ok" if report.ok else "rejected",
-        reasons=report.reasons,
+        status=status,
+        reasons=tuple(reasons),
         preset=cfg.name,
-        points=localized,
+        points=localized if status != "rejected" else localized.withheld(),
         reference_to_camera=T,
         quality=quality,
         timings_s=timings,
         parameters=cfg.model_dump(mode="json"),
         table_angle_deg=float(table_angle_deg),
+        placement=placement,
         extras={"scan": cloud, "model_deformed": model, "reference_camera": ref_cam, "coarse": coarse,
-                "gate_inputs": gq},
+                "gate_inputs": gq, "points_estimated": localized, "contact": contact},
     )

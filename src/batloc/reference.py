@@ -10,14 +10,21 @@ triangles' normals oriented outward (toward the viewpoints that see them).
 From a scan (a :class:`~batloc.io.Cloud` in the camera frame): the same preprocessing as
 step 2 (:func:`batloc.acquisition.preprocess_scan`); the cloud stays in its own frame.
 
+The reference frame is arbitrary (CAD comes in its export frame): :func:`build_reference`
+returns a :class:`ReferenceModel`, the union of what the turntable cameras see under each of
+the reference's resting orientations (:func:`batloc.placement.resting_candidates`), with one
+visibility mask per orientation, so the pipeline can search them and then fit only what the
+found placement shows; and the stack axis (:func:`batloc.placement.find_stack_axis`).
+
 References are cached per module type: the key hashes the mesh (or cloud) bytes and the
-configuration; ``cache_dir`` holds one ``.ply`` per key.
+configuration; ``cache_dir`` holds one ``.ply`` and one ``.npz`` (masks, placements) per key.
 """
 from __future__ import annotations
 
 import hashlib
 import logging
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -26,23 +33,24 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .acquisition import PreprocessConfig, preprocess_scan
 from .errors import InputError
-from .io import MIN_EXTENT_MM, Cloud, read_cloud, read_reference_input, write_cloud
+from .io import MIN_EXTENT_MM, Cloud, atomic_path, read_cloud, read_reference_input, write_cloud
+from .placement import PlacementConfig, RestingCandidate, find_stack_axis, resting_candidates
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ReferenceConfig", "build_reference", "sample_mesh", "winding_is_outward", "reference_viewpoints",
+__all__ = ["ReferenceConfig", "ReferenceModel", "build_reference", "as_reference_model", "sample_mesh", "winding_is_outward", "reference_viewpoints",
            "visible_mask",
            "default_cache_dir", "cache_key"]
 
 #: Bump when the algorithm changes so that old cache entries are not reused.
-_CACHE_VERSION = "1"
+_CACHE_VERSION = "2"
 
 
 class ReferenceConfig(BaseModel):
     """How a reference cloud is made (lengths in mm, angles in degrees).
 
-    The viewpoints are in the reference frame, whose +z is the turntable's up axis
-    (docs/conventions.md), aimed at the centre of the mesh's bounding box.
+    The viewpoints are placed around each resting orientation's up direction (the reference
+    frame's axes mean nothing), aimed at the centre of the mesh's bounding box.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -58,12 +66,15 @@ class ReferenceConfig(BaseModel):
     elevation_deg: float = Field(30.0, ge=-90, le=90, description="camera elevation above the horizontal")
     top_view: bool = Field(True, description="add a viewpoint straight above the module")
     visibility: Literal["hpr", "raycast"] = Field(
-        "hpr", description="hpr: hidden point removal (Katz et al. 2007) on the samples; raycast: exact ray "
-        "casting against the mesh")
+        "raycast", description="raycast: exact ray casting against the mesh (4x faster than hpr, which "
+        "matters with one visibility pass per resting orientation); hpr: hidden point removal (Katz et al. "
+        "2007) on the samples (a reference without a mesh always uses it)")
     hpr_radius_factor: float = Field(1000.0, gt=0, description="Katz spherical-flip radius, x the cloud diameter "
                                      "(1000: precision 0.99, recall 0.96 against ray casting on the twin)")
     max_incidence_deg: float = Field(85.0, gt=0, le=90, description="drop points seen only at grazing "
                                      "angles above this (a camera gets no return there)")
+    placement: PlacementConfig = Field(default_factory=PlacementConfig,
+                                       description="resting orientations searched, or the up/stack axes given")
     preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig,
                                          description="filters for a scanned reference (step 2's)")
     scan_is_merged: bool = Field(True, description="a scanned reference is views merged all around "
@@ -71,6 +82,65 @@ class ReferenceConfig(BaseModel):
 
 
 _DEFAULT = ReferenceConfig()
+
+
+@dataclass(frozen=True)
+class ReferenceModel(Cloud):
+    """A module type's reference, ready for any placement (reference frame, mm).
+
+    A :class:`~batloc.io.Cloud` (``points`` (N, 3), outward unit ``normals`` (N, 3)): the union of
+    the samples seen under any resting orientation, plus what the pipeline needs to find and
+    use the placement.
+
+    Attributes
+    ----------
+    candidates : tuple of RestingCandidate
+        Resting orientations (reference up directions), most probable first.
+    visible : ndarray of bool, shape (K, N)
+        ``visible[k]``: the points the turntable cameras see when ``candidates[k].up`` is up.
+    stack_axis : ndarray, shape (3,)
+        The cell stack's direction (found from the geometry, or given).
+    stack_periodicity : float
+        Its repetition score (NaN when given).
+    source : {"found", "given"}
+        Whether the placement (up direction) was given in the configuration.
+    kind : {"mesh", "cloud"}
+    """
+
+    candidates: tuple = ()
+    visible: np.ndarray | None = None
+    stack_axis: np.ndarray | None = None
+    stack_periodicity: float = float("nan")
+    source: str = "found"
+    kind: str = "mesh"
+
+    def candidate_cloud(self, k: int) -> Cloud:
+        """The points seen under resting orientation ``k``."""
+        return self.subset(self.visible[k])
+
+
+def _stack_axis(P: np.ndarray, N: np.ndarray, candidates, config: ReferenceConfig) -> tuple[np.ndarray, float]:
+    given = config.placement.stack_axis
+    if given is not None:
+        from .placement import unit_vector
+
+        return unit_vector(given, "stack_axis"), float("nan")
+    axis, score, _ = find_stack_axis(P, N, np.array([c.up for c in candidates]), spacing_mm=config.spacing_mm)
+    return axis, score
+
+
+def as_reference_model(cloud: Cloud, config: ReferenceConfig = _DEFAULT) -> ReferenceModel:
+    """A plain reference cloud (already what the cameras see) as a :class:`ReferenceModel`:
+    resting orientations from its convex hull, every point visible under each."""
+    if isinstance(cloud, ReferenceModel):
+        return cloud
+    if cloud.normals is None:
+        raise InputError(None, "a reference cloud needs normals (build it with batloc.reference.build_reference)")
+    cands = resting_candidates(cloud.points, config.placement)
+    axis, score = _stack_axis(cloud.points, cloud.normals, cands, config)
+    return ReferenceModel(cloud.points, cloud.normals, cloud.colors, cands,
+                          np.ones((len(cands), len(cloud)), bool), axis, score,
+                          "given" if config.placement.reference_up is not None else "found", "cloud")
 
 
 # --------------------------------------------------------------------------- mesh sampling
@@ -188,7 +258,8 @@ def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, config: ReferenceCo
 
 
 # --------------------------------------------------------------------------- visibility
-def reference_viewpoints(points: np.ndarray, config: ReferenceConfig = _DEFAULT) -> np.ndarray:
+def reference_viewpoints(points: np.ndarray, config: ReferenceConfig = _DEFAULT,
+                         up: np.ndarray | None = None) -> np.ndarray:
     """Camera positions like the real acquisition, in the reference frame.
 
     Parameters
@@ -196,21 +267,30 @@ def reference_viewpoints(points: np.ndarray, config: ReferenceConfig = _DEFAULT)
     points : ndarray, shape (N, 3), mm
         The reference geometry; the viewpoints aim at its bounding-box centre.
     config : ReferenceConfig
+    up : ndarray, shape (3,), optional
+        The reference direction that points up on the table (default +z).
 
     Returns
     -------
     viewpoints : ndarray, shape (n_views + top_view, 3), mm
         ``n_views`` positions at ``distance_mm`` from the centre and ``elevation_deg`` above the
-        horizontal, evenly spaced in azimuth from 0 deg (+x), then the top view (+z) if asked.
+        horizontal (the plane normal to ``up``), evenly spaced in azimuth, then the top view (along
+        ``up``) if asked.
     """
     P = np.asarray(points, dtype=np.float64)
     centre = 0.5 * (P.min(axis=0) + P.max(axis=0))
+    z = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, float) / np.linalg.norm(up)
+    x = np.cross([0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    if up is None:
+        x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
     el = np.deg2rad(config.elevation_deg)
     az = np.deg2rad(np.arange(config.n_views) * 360.0 / max(config.n_views, 1))
-    eyes = [centre + config.distance_mm * np.array([np.cos(el) * np.cos(t), np.cos(el) * np.sin(t), np.sin(el)])
+    eyes = [centre + config.distance_mm * (np.cos(el) * (np.cos(t) * x + np.sin(t) * y) + np.sin(el) * z)
             for t in az]
     if config.top_view:
-        eyes.append(centre + [0.0, 0.0, config.distance_mm])
+        eyes.append(centre + config.distance_mm * z)
     return np.array(eyes).reshape(-1, 3)
 
 
@@ -315,26 +395,84 @@ def cache_key(arrays: tuple[np.ndarray, ...], config: ReferenceConfig, kind: str
 
 
 # --------------------------------------------------------------------------- build
-def _from_mesh(V: np.ndarray, F: np.ndarray, config: ReferenceConfig) -> Cloud:
+def _touching_faces(V: np.ndarray, F: np.ndarray, P: np.ndarray, N: np.ndarray) -> np.ndarray:
+    """Samples on faces that touch another part (a cell's face on its neighbour's): a ray along
+    the outward normal hits a surface within 0.3 mm. No camera sees them; dropping them first
+    saves the visibility passes most of their work (a stack's internal faces are most samples)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(np.asarray(V, np.float32), np.asarray(F, np.uint32))
+    rays = np.hstack([P + 0.05 * N, N]).astype(np.float32)
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return t < 0.3
+
+
+def _from_mesh(V: np.ndarray, F: np.ndarray, config: ReferenceConfig) -> ReferenceModel:
     P, N = sample_mesh(V, F, config)
-    eyes = reference_viewpoints(V, config)
-    if len(eyes) == 0:
-        log.info("reference: no viewpoints configured; keeping all %d samples", len(P))
-        return Cloud(P, N)
+    cands = resting_candidates(V, config.placement)
+    source = "given" if config.placement.reference_up is not None else "found"
     sign = winding_is_outward(V, F)
     if sign:
         N = N * sign
+        keep = ~_touching_faces(V, F, P, N)
+        P, N = P[keep], N[keep]
     else:
         log.info("reference: the mesh is open or inconsistently wound; normals are oriented by the viewpoints")
-    vis, N, _ = visible_mask(P, N, eyes, config, outward=bool(sign), mesh=(V, F))
-    log.info("reference: %d samples at %.2f mm, %d (%.1f %%) visible from %d viewpoints",
-             len(P), config.spacing_mm, int(vis.sum()), 100.0 * vis.mean(), len(eyes))
-    return Cloud(P[vis], N[vis])
+    if config.n_views == 0 and not config.top_view:
+        log.info("reference: no viewpoints configured; keeping all %d samples", len(P))
+        axis, score = _stack_axis(P, N, cands, config)
+        return ReferenceModel(P, N, None, cands, np.ones((len(cands), len(P)), bool), axis, score, source)
+    masks = []
+    vote = np.zeros(len(P))
+    for c in cands:
+        eyes = reference_viewpoints(V, config, up=c.up)
+        vis, Nk, _ = visible_mask(P, N, eyes, config, outward=bool(sign), mesh=(V, F))
+        masks.append(vis)
+        if not sign:  # each orientation votes on the sign of the normals it sees
+            vote += np.where(vis, np.einsum("ij,ij->i", Nk, N), 0.0)
+    if not sign:
+        N = np.where((vote < 0)[:, None], -N, N)
+    masks = np.array(masks)
+    union = masks.any(axis=0)
+    log.info("reference: %d samples at %.2f mm, %d (%.1f %%) visible under %d resting orientations",
+             len(P), config.spacing_mm, int(union.sum()), 100.0 * union.mean(), len(cands))
+    P, N, masks = P[union], N[union], masks[:, union]
+    axis, score = _stack_axis(P, N, cands, config)
+    return ReferenceModel(P, N, None, cands, masks, axis, score, source)
+
+
+def _write_model_cache(path: Path, ref: ReferenceModel) -> None:
+    write_cloud(path, ref)
+    with atomic_path(path.with_suffix(".npz")) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, visible=ref.visible, ups=np.array([c.up for c in ref.candidates]),
+                                probs=np.array([c.probability for c in ref.candidates]),
+                                stack_axis=ref.stack_axis, stack_periodicity=ref.stack_periodicity,
+                                source=ref.source, kind=ref.kind)
+
+
+def _read_model_cache(path: Path) -> ReferenceModel | None:
+    side = path.with_suffix(".npz")
+    if not (path.exists() and side.exists()):
+        return None
+    try:
+        cloud = read_cloud(path)
+        with np.load(side) as z:
+            cands = tuple(RestingCandidate(u, float(p)) for u, p in zip(z["ups"], z["probs"]))
+            ref = ReferenceModel(cloud.points, cloud.normals, None, cands, z["visible"].astype(bool),
+                                 z["stack_axis"], float(z["stack_periodicity"]), str(z["source"]), str(z["kind"]))
+    except (InputError, OSError, KeyError, ValueError) as e:  # a damaged entry: rebuild it
+        log.warning("reference cache entry %s unreadable (%s); rebuilding", path, e)
+        return None
+    if ref.normals is None or ref.visible.shape != (len(cands), len(ref)):
+        return None
+    return ref
 
 
 def build_reference(source, config: ReferenceConfig = _DEFAULT, cache_dir: str | Path | None = None, *,
-                    object_to_camera: np.ndarray | None = None) -> Cloud:
-    """The reference cloud of a module type.
+                    object_to_camera: np.ndarray | None = None) -> ReferenceModel:
+    """The reference model of a module type.
 
     Parameters
     ----------
@@ -351,9 +489,10 @@ def build_reference(source, config: ReferenceConfig = _DEFAULT, cache_dir: str |
 
     Returns
     -------
-    Cloud
-        Points (N, 3) mm with unit OUTWARD normals (N, 3): in the reference frame for a mesh, in
-        the scan's own (camera) frame for a scan.
+    ReferenceModel
+        A Cloud: points (N, 3) mm with unit OUTWARD normals (N, 3), in the reference frame for a
+        mesh, in the scan's own (camera) frame for a scan; with the resting orientations, their
+        visibility masks and the stack axis.
     """
     if isinstance(source, (str, Path)):
         kind, data = read_reference_input(source)
@@ -373,21 +512,20 @@ def build_reference(source, config: ReferenceConfig = _DEFAULT, cache_dir: str |
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"reference-{key[:24]}.ply"
-        if path.exists():
-            try:
-                ref = read_cloud(path)
-            except InputError as e:  # a damaged entry: rebuild it
-                log.warning("reference cache entry %s unreadable (%s); rebuilding", path, e)
-            else:
-                if ref.normals is not None:
-                    log.info("reference cache hit: %s", path)
-                    return ref
+        ref = _read_model_cache(path)
+        if ref is not None:
+            log.info("reference cache hit: %s", path)
+            return ref
     if kind == "mesh":
         ref = _from_mesh(V, F, config)
     else:
         res = preprocess_scan(data, object_to_camera, config.preprocess, merged=config.scan_is_merged)
-        ref = Cloud(res.cloud.points, res.cloud.normals)
+        if object_to_camera is not None and config.placement.reference_up is None:
+            # a scan of a good module on the turntable: its up is the table's axis
+            config = config.model_copy(update={"placement": config.placement.model_copy(
+                update={"reference_up": tuple(np.asarray(object_to_camera, float)[:3, 2])})})
+        ref = as_reference_model(Cloud(res.cloud.points, res.cloud.normals), config)
     if path is not None:
-        write_cloud(path, ref)
+        _write_model_cache(path, ref)
         log.info("reference cached: %s", path)
     return ref

@@ -10,7 +10,7 @@ from .io import write_json_atomic, write_text_atomic
 
 __all__ = ["SCHEMA", "LocalizedPoints", "LocalizationResult", "write_result", "write_result_csv"]
 
-SCHEMA = "batloc.localization/1"
+SCHEMA = "batloc.localization/2"
 TIMING_KEYS = ("preprocessing", "merging", "coarse_registration", "fine_registration", "total")
 
 
@@ -18,15 +18,48 @@ TIMING_KEYS = ("preprocessing", "merging", "coarse_registration", "fine_registra
 class LocalizedPoints:
     """Support points in every frame the calibration gives (mm); rows follow ``ids``.
 
-    ``object`` and ``robot`` are None without the matching calibration.
+    ``object`` and ``robot`` (and their normals) are None without the matching calibration;
+    ``camera``/``object``/``robot`` and their normals are None in a rejected result.
+
+    Attributes
+    ----------
+    ids : tuple of str, length K
+    reference : ndarray, shape (K, 3)
+    camera, object, robot : ndarray, shape (K, 3) or None
+    sigma_mm : ndarray, shape (K,)
+        1-sigma per coordinate, mm.
+    status : tuple of str
+        ``ok``, ``uncertain`` or ``unseen`` per point (a robot mills only ``ok`` points).
+    reasons : tuple of tuple of str
+        Why each point is not ``ok``.
+    normal_camera, normal_object, normal_robot : ndarray, shape (K, 3) or None
+        Outward unit normal of the deformed surface at each point.
+    paths : tuple of str or None
+        Milling path name per point ('' where none), from the points file.
     """
 
     ids: tuple[str, ...]
     reference: np.ndarray
-    camera: np.ndarray
+    camera: np.ndarray | None
     sigma_mm: np.ndarray
     object: np.ndarray | None = None
     robot: np.ndarray | None = None
+    status: tuple[str, ...] = ()
+    reasons: tuple[tuple[str, ...], ...] = ()
+    normal_camera: np.ndarray | None = None
+    normal_object: np.ndarray | None = None
+    normal_robot: np.ndarray | None = None
+    paths: tuple[str, ...] | None = None
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Boolean mask (K,) of the ``ok`` points."""
+        return np.array([s == "ok" for s in self.status], bool)
+
+    def withheld(self) -> "LocalizedPoints":
+        """The same points with every camera/object/robot coordinate and normal removed."""
+        return LocalizedPoints(self.ids, self.reference, None, self.sigma_mm, None, None, self.status, self.reasons,
+                               paths=self.paths)
 
 
 @dataclass(frozen=True)
@@ -35,13 +68,15 @@ class LocalizationResult:
 
     Attributes
     ----------
-    status : {"ok", "rejected"}
+    status : {"ok", "partial", "rejected"}
+        ``partial``: the module is localized but some points are not ``ok``.
     reasons : tuple of str
-        One sentence per tripped quality gate (empty when ok).
+        Module level: one sentence per tripped module gate, or why points are withheld.
     preset : str or None
     points : LocalizedPoints
-        Always computed; :meth:`to_dict` leaves the camera/object/robot coordinates out of a
-        rejected result, as the contract says.
+        A rejected result carries no camera/object/robot coordinates, as the contract says.
+    placement : Placement or None
+        How the module stood (reference up, stack axis, found or given).
     reference_to_camera : ndarray, shape (4, 4)
         The rigid (coarse) registration.
     quality : dict
@@ -62,23 +97,42 @@ class LocalizationResult:
     timings_s: dict
     parameters: dict
     table_angle_deg: float = 0.0
+    placement: object = None
     extras: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def ok(self) -> bool:
+        """Every point is ``ok``."""
         return self.status == "ok"
+
+    @property
+    def localized(self) -> bool:
+        """The module is localized (``ok`` or ``partial``): coordinates are given."""
+        return self.status in ("ok", "partial")
+
+    @property
+    def exit_code(self) -> int:
+        """The contract's exit code: 0 ok, 4 partial, 3 rejected."""
+        return {"ok": 0, "partial": 4}.get(self.status, 3)
 
     def to_dict(self) -> dict:
         pts = []
         P = self.points
         for i, pid in enumerate(P.ids):
-            d = {"id": pid, "reference": P.reference[i].tolist()}
-            if self.ok:
-                d["camera"] = P.camera[i].tolist()
-                if P.object is not None:
-                    d["object"] = P.object[i].tolist()
-                if P.robot is not None:
-                    d["robot"] = P.robot[i].tolist()
+            d = {"id": pid, "status": P.status[i] if P.status else ("ok" if self.ok else "unseen"),
+                 "reasons": list(P.reasons[i]) if P.reasons else []}
+            if P.paths is not None and P.paths[i]:
+                d["path"] = P.paths[i]
+            d["reference"] = P.reference[i].tolist()
+            if self.localized and P.camera is not None:
+                for frame in ("camera", "object", "robot"):
+                    a = getattr(P, frame)
+                    if a is not None:
+                        d[frame] = a[i].tolist()
+                for frame in ("camera", "object", "robot"):
+                    a = getattr(P, f"normal_{frame}")
+                    if a is not None:
+                        d[f"normal_{frame}"] = a[i].tolist()
             d["sigma_mm"] = float(P.sigma_mm[i])
             pts.append(d)
         return {
@@ -86,6 +140,7 @@ class LocalizationResult:
             "status": self.status,
             "reasons": list(self.reasons),
             "preset": self.preset,
+            "placement": None if self.placement is None else self.placement.to_dict(),
             "table_angle_deg": float(self.table_angle_deg),
             "points": pts,
             "reference_to_camera": np.asarray(self.reference_to_camera).tolist(),
@@ -102,14 +157,18 @@ def write_result(path: str | Path, result: LocalizationResult) -> None:
 
 
 def write_result_csv(path: str | Path, result: LocalizationResult) -> None:
-    """Write ``id,robot_x..z,camera_x..z,object_x..z,sigma_mm`` (frames present only; none if rejected)."""
+    """Write ``id,robot_x..z,camera_x..z,object_x..z,normal_robot_x..z,...,sigma_mm,status`` (frames
+    present only; no coordinates if rejected)."""
     P = result.points
     frames = []
-    if result.ok:
-        frames = [(n, a) for n, a in (("robot", P.robot), ("camera", P.camera), ("object", P.object)) if a is not None]
-    header = ["id"] + [f"{n}_{c}" for n, _ in frames for c in "xyz"] + ["sigma_mm"]
+    if result.localized and P.camera is not None:
+        frames = [(n, a) for n, a in (("robot", P.robot), ("camera", P.camera), ("object", P.object),
+                                      ("normal_robot", P.normal_robot), ("normal_camera", P.normal_camera),
+                                      ("normal_object", P.normal_object)) if a is not None]
+    header = ["id"] + [f"{n}_{c}" for n, _ in frames for c in "xyz"] + ["sigma_mm", "status"]
     lines = [",".join(header)]
     for i, pid in enumerate(P.ids):
-        row = [pid] + [f"{v:.4f}" for _, a in frames for v in a[i]] + [f"{P.sigma_mm[i]:.4f}"]
+        st = P.status[i] if P.status else ("ok" if result.ok else "unseen")
+        row = [pid] + [f"{v:.4f}" for _, a in frames for v in a[i]] + [f"{P.sigma_mm[i]:.4f}", st]
         lines.append(",".join(row))
     write_text_atomic(path, "\n".join(lines) + "\n")

@@ -21,6 +21,10 @@ def register(app: typer.Typer) -> None:
         scan: Optional[Path] = typer.Option(None, "--scan", help="One camera-frame cloud at table angle 0."),
         views: Optional[Path] = typer.Option(None, "--views", help="Views folder with views.json."),
         calibration: Optional[Path] = typer.Option(None, "--calibration", help="Calibration JSON."),
+        fixture: Optional[Path] = typer.Option(None, "--fixture", help="Fixture mesh (base block, clamp jaws, posts), "
+                                               "object frame, as it is during the captures."),
+        reference_up: Optional[str] = typer.Option(None, "--reference-up", help="X,Y,Z: the reference direction "
+                                                   "that points up on the table (default: found)."),
         preset: Optional[str] = typer.Option(None, "--preset", help="A (fast), B (compromise, default), C (accurate)."),
         config: Optional[Path] = typer.Option(None, "--config", help="TOML file overriding any parameter."),
         stages: Optional[Stages] = typer.Option(None, "--stages", help="rigid: coarse only; full: coarse + non-rigid."),
@@ -31,10 +35,13 @@ def register(app: typer.Typer) -> None:
         cache: Optional[Path] = typer.Option(None, "--cache", help="Reference cache folder (default ~/.cache/batloc)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or tables."),
     ):
-        """Locate the support points on a scanned module and give them in the robot frame."""
+        """Locate the support points on a scanned module and give them in the robot frame.
+
+        Exit codes: 0 every point ok, 4 partial (some points uncertain or unseen), 3 rejected, 2 bad input."""
         from ._runner import run_localize
 
         code = run_localize(reference=reference, points=points, scan=scan, views=views, calibration=calibration,
                             preset=preset, config=config, stages=None if stages is None else stages.value,
-                            table_angle=table_angle, out=out, csv=csv, report=report, cache=cache, quiet=quiet)
+                            table_angle=table_angle, out=out, csv=csv, report=report, cache=cache, quiet=quiet,
+                            fixture=fixture, reference_up=reference_up)
         raise typer.Exit(code)

@@ -52,8 +52,9 @@ def localize_with_progress(con, ref, sp, **kwargs):
 
 
 def load_inputs(reference: Path, points: Path, scan: Path | None, views: Path | None,
-                calibration: Path | None, cfg, cache: Path | None):
-    """Read and validate every input file; returns (reference Cloud, SupportPoints, scan, views, calibration)."""
+                calibration: Path | None, cfg, cache: Path | None, fixture: Path | None = None):
+    """Read and validate every input file; returns (ReferenceModel, SupportPoints, scan, views, calibration,
+    fixture mesh or None)."""
     from .. import io
     from ..errors import InputError
     from ..pipeline import check_points_on_reference
@@ -68,6 +69,12 @@ def load_inputs(reference: Path, points: Path, scan: Path | None, views: Path | 
     if viewset is not None and (calib is None or calib.object_to_camera is None):
         raise InputError(calibration or views, "merging views needs object_to_camera in a --calibration file "
                          "(run `batloc calibrate turntable`)")
+    fix = None
+    if fixture is not None:
+        if calib is None or calib.object_to_camera is None:
+            raise InputError(calibration or fixture, "--fixture is in the object frame: it needs object_to_camera "
+                             "in a --calibration file (run `batloc calibrate turntable`)")
+        fix = io.read_mesh(fixture)
     kind, data = io.read_reference_input(reference)
     try:
         o2c = None if calib is None else calib.object_to_camera  # crops a scanned reference's background
@@ -79,11 +86,26 @@ def load_inputs(reference: Path, points: Path, scan: Path | None, views: Path | 
         views_loaded = [(a, viewset.load(i)) for i, a in enumerate(viewset.angles_deg)]
     else:
         views_loaded = None
-    return ref, sp, scan_cloud, views_loaded, calib
+    return ref, sp, scan_cloud, views_loaded, calib, fix
+
+
+def parse_vector(text: str | None, what: str):
+    """``"x,y,z"`` as a tuple of 3 floats (None passes through); InputError otherwise."""
+    from ..errors import InputError
+
+    if text is None:
+        return None
+    try:
+        v = tuple(float(x) for x in text.replace(" ", "").split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3 or not all(abs(x) < float("inf") for x in v) or not any(v):
+        raise InputError(None, f"{what} must be three numbers X,Y,Z, not a zero vector (got {text!r})")
+    return v
 
 
 def run_localize(*, reference, points, scan, views, calibration, preset, config, stages, table_angle, out,
-                 csv, report, cache, quiet) -> int:
+                 csv, report, cache, quiet, fixture=None, reference_up=None) -> int:
     from ..config import load_config
     from ..errors import InputError
     from ..result import write_result, write_result_csv
@@ -93,10 +115,15 @@ def run_localize(*, reference, points, scan, views, calibration, preset, config,
     cfg = load_config(config, preset)
     if stages is not None:
         cfg = cfg.model_copy(update={"stages": stages})
+    up = parse_vector(reference_up, "--reference-up")
+    if up is not None:
+        placement = cfg.reference.placement.model_copy(update={"reference_up": up})
+        cfg = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={"placement": placement})})
     con = console(quiet)
-    ref, sp, scan_cloud, views_loaded, calib = load_inputs(reference, points, scan, views, calibration, cfg, cache)
+    ref, sp, scan_cloud, views_loaded, calib, fix = load_inputs(reference, points, scan, views, calibration, cfg,
+                                                                cache, fixture)
     result, t_warm = localize_with_progress(con, ref, sp, scan=scan_cloud, views=views_loaded, calibration=calib,
-                                            config=cfg, table_angle_deg=table_angle)
+                                            fixture=fix, config=cfg, table_angle_deg=table_angle)
     log.info("kernels ready in %.2f s", t_warm)
     write_result(out, result)
     if csv is not None:
@@ -108,11 +135,19 @@ def run_localize(*, reference, points, scan, views, calibration, preset, config,
     if not quiet:
         so = stdout_console()
         so.print(timings_table(result))
-        if result.ok:
-            so.print(f"[green]ok[/green]: {len(sp)} support points -> {out}")
-        else:
-            so.print("[red]rejected[/red]: " + " ".join(result.reasons))
-    return 0 if result.ok else 3
+        so.print(status_line(result, out))
+    return result.exit_code
+
+
+def status_line(result, out) -> str:
+    """One line: the module's status, how many points are ok, and why not."""
+    n = len(result.points.ids)
+    if result.status == "ok":
+        return f"[green]ok[/green]: {n} support points -> {out}"
+    if result.status == "partial":
+        n_ok = int(result.points.ok.sum())
+        return f"[yellow]partial[/yellow]: {n_ok} of {n} support points ok -> {out}; " + " ".join(result.reasons)
+    return "[red]rejected[/red]: " + " ".join(result.reasons)
 
 
 def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> int:
@@ -132,10 +167,12 @@ def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> in
         so.print(f"simulated a {case.module.kind} module (seed {seed}) in {time.perf_counter() - t0:.1f} s "
                  f"-> {case_dir}")
     cfg = get_preset(preset)
-    ref, sp, _, views_loaded, calib = load_inputs(case_dir / "reference.stl", case_dir / "points.csv", None,
-                                                  case_dir / "views", case_dir / "calibration.json", cfg,
-                                                  out / "cache")
-    result, t_warm = localize_with_progress(con, ref, sp, views=views_loaded, calibration=calib, config=cfg)
+    fixture = case_dir / "fixture.stl"
+    ref, sp, _, views_loaded, calib, fix = load_inputs(case_dir / "reference.stl", case_dir / "points.csv", None,
+                                                       case_dir / "views", case_dir / "calibration.json", cfg,
+                                                       out / "cache", fixture if fixture.exists() else None)
+    result, t_warm = localize_with_progress(con, ref, sp, views=views_loaded, calibration=calib, fixture=fix,
+                                            config=cfg)
     if not quiet:
         so.print(f"compiled kernels ready in {t_warm:.1f} s (once per install; not in the timings)")
     write_result(out / "result.json", result)
@@ -154,6 +191,6 @@ def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> in
                 t.add_column(c, justify="right")
             t.add_row(str(len(errs.ids)), f"{errs.median:.2f}", f"{errs.p95:.2f}", f"{errs.max:.2f}")
             so.print(t)
-        so.print(f"status: {result.status}" + ("" if result.ok else " — " + " ".join(result.reasons)))
+        so.print(status_line(result, out / "result.json"))
         so.print(f"result: {out / 'result.json'}  report: {out / 'report' / 'index.html'}")
-    return 0 if result.ok else 3
+    return result.exit_code

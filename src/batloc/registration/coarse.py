@@ -6,17 +6,22 @@
 A battery module is a near-symmetric box: a 180 degree turn about its up axis fits most of
 its surface, and only terminals, busbars and seams tell the ends apart. Therefore:
 
-- with ``restrict_upright`` and ``up_camera`` (the turntable axis in the camera frame) the
-  search is restricted to yaw about the up axis plus a tilt of at most ``max_tilt_deg``
-  (the clamp keeps the module upright, reference +z along the table's up axis);
-- TEASER++ is run ``n_hypotheses`` times, each time without the previous max clique (a stack
-  of identical cells can make a wrong clique the largest); each pose and its symmetric rivals
-  (180 degrees about the reference's up axis through the model centre, and, in a full SO(3)
-  search, about its other two axes) are pre-scored, the best ``max_refined`` refined by ICP
-  and scored by their fitness (fraction of reference points that have a scan point within
+- the reference frame is arbitrary, so the search runs under each **resting orientation**
+  of the reference (``placements``: a reference up direction and the reference points seen
+  when it is up, :class:`batloc.reference.ReferenceModel`). With ``restrict_upright`` and
+  ``up_camera`` (the turntable axis in the camera frame) each search is restricted to yaw
+  about the up axis plus a tilt of at most ``max_tilt_deg``;
+- TEASER++ runs once per resting orientation, on the correspondences of the points that
+  orientation shows; the ``n_top_placements`` best (pre-scored) get ``n_hypotheses - 1``
+  more runs, each without the previous max clique (a stack of identical cells can make a
+  wrong clique the largest). Each pose and its symmetric rivals (180 degrees about the up
+  axis through the model centre, and, in a full SO(3) search, about its other two axes) are
+  pre-scored, the best ``max_refined`` refined by ICP and scored by their fitness (fraction of
+  the reference points their orientation shows that have a scan point within
   ``fit_threshold_factor`` voxels); the best one wins, and
   ``flip_margin = 1 - rival_fitness / fitness`` (rival: the best candidate that ended at a
-  different pose) says how distinct it is (0: ambiguous).
+  different pose, under the same orientation or another) says how distinct it is
+  (0: ambiguous).
 """
 from __future__ import annotations
 
@@ -28,8 +33,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..errors import InputError
 from ..io import Cloud
+from ..placement import unit_vector as _unit
 from .features import FeatureConfig, Features, compute_features, match_features
 from .teaser import Certificate, RotationPrior, TeaserConfig, TeaserResult, teaser_register
 
@@ -52,8 +57,6 @@ class CoarseConfig(BaseModel):
         Solver settings; its ``noise_bound`` and ``rotation_prior`` are replaced by this stage.
     restrict_upright : bool
         With ``up_camera`` given: search yaw about the up axis plus a small tilt only.
-    reference_up : (float, float, float)
-        The reference's up axis (reference frame); +z for batloc.sim modules.
     max_tilt_deg : float
         Tilt allowed in the upright search.
     refine : {"point_to_plane", "point_to_point", "none"}
@@ -65,6 +68,8 @@ class CoarseConfig(BaseModel):
         Score the symmetric rivals and keep the best candidate.
     fit_threshold_factor : float
         Distance (voxels) within which a reference point counts as fitted.
+    n_top_placements : int
+        Resting orientations that get the further hypotheses.
     n_hypotheses : int
         TEASER++ runs: after the first, each run drops the previous max clique, so that a
         wrong clique made by a repeated structure (identical cells) cannot hide the right one.
@@ -82,13 +87,13 @@ class CoarseConfig(BaseModel):
     noise_bound_factor: float = Field(1.0, gt=0.0)
     teaser: TeaserConfig = TeaserConfig(clique="exact", clique_time_limit_s=0.25)
     restrict_upright: bool = True
-    reference_up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     max_tilt_deg: float = Field(10.0, ge=0.0, le=90.0)
     refine: Literal["point_to_plane", "point_to_point", "none"] = "point_to_plane"
     refine_distance_factor: float = Field(2.0, gt=0.0)
     refine_iterations: int = Field(20, ge=1)
     flip_check: bool = True
     fit_threshold_factor: float = Field(0.5, gt=0.0)
+    n_top_placements: int = Field(2, ge=1)
     n_hypotheses: int = Field(3, ge=1)
     max_refined: int = Field(2, ge=1)
     rival_min_angle_deg: float = Field(5.0, gt=0.0)
@@ -123,8 +128,15 @@ class CoarseResult:
     rival_fitness : float
         Fitness of the best rival (NaN when none was scored).
     chosen : str
-        Which candidate won: ``"teaser"`` (first hypothesis), ``"teaser_2"``, ...,
-        possibly with a flip suffix (e.g. ``"teaser+flip_up"``).
+        Which candidate won: ``"p0:teaser"`` (resting orientation 0, first hypothesis),
+        ``"p0:teaser_2"``, ..., possibly with a flip suffix (e.g. ``"p2:teaser+flip_up"``).
+    placement : int
+        Index of the resting orientation that won.
+    reference_up : ndarray, shape (3,)
+        The reference direction registered onto ``up_camera`` (unit; the winning orientation's
+        up, tilt included); without ``up_camera``, that orientation's nominal up.
+    placement_fitness : tuple of float
+        Best pre-score under each resting orientation (diagnostics).
     teaser : TeaserResult
         The TEASER++ result of the chosen hypothesis (its inliers index the correspondences
         given to that run).
@@ -145,15 +157,10 @@ class CoarseResult:
     rival_fitness: float
     chosen: str
     teaser: TeaserResult
+    placement: int = 0
+    reference_up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    placement_fitness: tuple = ()
     timings: dict = field(default_factory=dict)
-
-
-def _unit(v, what: str) -> np.ndarray:
-    a = np.asarray(v, dtype=float).reshape(-1)
-    n = float(np.linalg.norm(a)) if a.size == 3 else 0.0
-    if a.size != 3 or not np.isfinite(n) or n < 1e-9:
-        raise InputError(None, f"{what} must be a non-zero 3-vector, got {v!r}")
-    return a / n
 
 
 def _flip(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -236,21 +243,32 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
     return T
 
 
+def _score_on(tree, ref_pts: np.ndarray, mask: np.ndarray, T: np.ndarray, thr: float) -> tuple[float, float]:
+    return _score(tree, ref_pts[mask], T, thr)
+
+
 def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None = None,
                     up_camera: np.ndarray | None = None, *,
+                    placements: list[tuple[np.ndarray, np.ndarray]] | None = None,
                     reference_features: Features | None = None) -> CoarseResult:
-    """Rigid pose of the reference in the scan: FPFH + TEASER++ (+ flip check and ICP).
+    """Rigid pose of the reference in the scan: FPFH + TEASER++ (+ resting orientations, flip
+    check and ICP).
 
     Parameters
     ----------
     reference : Cloud
-        Reference cloud (reference frame, mm): a hidden-point-removed CAD sampling or a scan.
+        Reference cloud (reference frame, mm): a CAD sampling or a scan.
     scan : Cloud
         Merged scan (camera frame at table angle 0, mm).
     config : CoarseConfig, optional
     up_camera : ndarray, shape (3,), optional
         The turntable's up axis in the camera frame (``object_to_camera[:3, 2]``); with
-        ``config.restrict_upright`` it restricts the search to upright poses.
+        ``config.restrict_upright`` it restricts each search to upright poses.
+    placements : list of (up (3,), visible (N,) bool), optional
+        The resting orientations to search: the reference direction that points up and which
+        of ``reference``'s points are seen so (:class:`batloc.reference.ReferenceModel`).
+        Default: a :class:`~batloc.reference.ReferenceModel`'s own, else its convex hull's with
+        every point visible.
     reference_features : Features, optional
         Precomputed :func:`~batloc.registration.features.compute_features` of ``reference``
         with ``config.features`` (saves their time when one reference meets many scans).
@@ -264,91 +282,135 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     cfg = config if config is not None else CoarseConfig()
     fcfg = cfg.features
     voxel = fcfg.voxel_mm
+    if placements is None:
+        from ..reference import as_reference_model
+
+        model = as_reference_model(reference)
+        placements = [(c.up, model.visible[k]) for k, c in enumerate(model.candidates)]
     t0 = time.perf_counter()
     f_ref = reference_features if reference_features is not None else compute_features(reference, fcfg)
     f_scan = compute_features(scan, fcfg)
     t1 = time.perf_counter()
     corr = match_features(f_ref, f_scan, fcfg)
     t2 = time.perf_counter()
-
-    prior = None
-    up_ref = _unit(cfg.reference_up, "reference_up")
-    if cfg.restrict_upright and up_camera is not None:
-        prior = RotationPrior(axis_src=tuple(up_ref), axis_dst=tuple(_unit(up_camera, "up_camera")),
-                              max_angle_deg=cfg.max_tilt_deg)
-    tcfg = cfg.teaser.model_copy(update={"noise_bound": cfg.noise_bound_factor * voxel,
-                                         "rotation_prior": prior})
+    # which feature points each orientation shows (features are on a voxel grid of the reference)
+    nearest = cKDTree(np.asarray(reference.points)).query(f_ref.points, k=1)[1]
+    vis_f = [np.asarray(m, bool)[nearest] for _, m in placements]
+    ups = [_unit(u, "reference up") for u, _ in placements]
+    upright = cfg.restrict_upright and up_camera is not None
+    up_cam = _unit(up_camera, "up_camera") if up_camera is not None else None
     src_all = f_ref.points[corr.src_idx]
     dst_all = f_scan.points[corr.dst_idx]
-    tres = teaser_register(src_all, dst_all, tcfg)
-    hypotheses = [("teaser", tres)]
-    # further hypotheses: TEASER++ again without the previous cliques (a repeated structure,
-    # e.g. a stack of identical cells, can make a wrong clique the largest)
-    left = np.ones(len(corr), dtype=bool)
-    prev = tres
-    for h in range(1, cfg.n_hypotheses):
-        if not prev.valid:
+
+    tree = cKDTree(f_scan.points)
+    thr = cfg.fit_threshold_factor * voxel
+    pre_thr = cfg.refine_distance_factor * voxel
+    centre = f_ref.points.mean(axis=0)
+
+    def tcfg_for(up_ref):
+        prior = None
+        if upright:
+            prior = RotationPrior(axis_src=tuple(up_ref), axis_dst=tuple(up_cam), max_angle_deg=cfg.max_tilt_deg)
+        return cfg.teaser.model_copy(update={"noise_bound": cfg.noise_bound_factor * voxel, "rotation_prior": prior})
+
+    def flips(up_ref):
+        axes = [("flip_up", up_ref)]
+        if not upright:
+            e = np.eye(3)
+            others = e[np.argsort(np.abs(e @ up_ref))[:2]]
+            others = [o - (o @ up_ref) * up_ref for o in others]
+            axes += [(f"flip_{k}", o / np.linalg.norm(o)) for k, o in zip("ab", others)]
+        return axes
+
+    hyps: dict[str, TeaserResult] = {}
+    candidates: list[tuple[str, int, np.ndarray]] = []  # (name, placement, T)
+
+    def add(k: int, name: str, hres: TeaserResult):
+        hyps[f"p{k}:{name}"] = hres
+        if not hres.valid:
+            return
+        candidates.append((f"p{k}:{name}", k, hres.transform))
+        if cfg.flip_check:
+            candidates.extend((f"p{k}:{name}+{fn}", k, hres.transform @ _flip(ax, centre)) for fn, ax in flips(ups[k]))
+
+    first: list[tuple[TeaserResult, np.ndarray]] = []
+    for k in range(len(placements)):
+        idx = np.flatnonzero(vis_f[k][corr.src_idx])
+        tres_k = teaser_register(src_all[idx], dst_all[idx], tcfg_for(ups[k])) if len(idx) >= 3 else None
+        if tres_k is None:
+            continue
+        first.append((tres_k, idx))
+        add(k, "teaser", tres_k)
+        if not upright:  # one unconstrained search sees every orientation
             break
-        idx = np.flatnonzero(left)
-        left[idx[prev.max_clique]] = False
-        idx = np.flatnonzero(left)
-        if len(idx) < 3:
-            break
-        prev = teaser_register(src_all[idx], dst_all[idx], tcfg)
-        if prev.valid:
-            hypotheses.append((f"teaser_{h + 1}", prev))
+    if not first:
+        tres0 = teaser_register(src_all, dst_all, tcfg_for(ups[0]))
+        first.append((tres0, np.arange(len(corr))))
+        add(0, "teaser", tres0)
+    tres = max((f[0] for f in first), key=lambda r: (r.valid, r.max_clique_size))
+
+    def pre_score(c):
+        return _score_on(tree, f_ref.points, vis_f[c[1]], c[2], pre_thr)[0]
+
+    pre_by_k = np.zeros(len(placements))
+    for c in candidates:
+        pre_by_k[c[1]] = max(pre_by_k[c[1]], pre_score(c))
+    # further hypotheses for the best orientations: TEASER++ again without the previous cliques
+    # (a repeated structure, e.g. a stack of identical cells, can make a wrong clique the largest)
+    for k in [int(k) for k in np.argsort(-pre_by_k)[: cfg.n_top_placements]]:
+        run = next(((r, ix) for r, ix in first if hyps.get(f"p{k}:teaser") is r), None)
+        if run is None:
+            continue
+        prev, idx = run
+        left = np.ones(len(idx), dtype=bool)
+        for h in range(1, cfg.n_hypotheses):
+            if not prev.valid:
+                break
+            sel = np.flatnonzero(left)
+            left[sel[prev.max_clique]] = False
+            sel = np.flatnonzero(left)
+            if len(sel) < 3:
+                break
+            prev = teaser_register(src_all[idx[sel]], dst_all[idx[sel]], tcfg_for(ups[k]))
+            add(k, f"teaser_{h + 1}", prev)
     t3 = time.perf_counter()
 
     src_pcd = _to_o3d(f_ref.points, f_ref.normals)
     dst_pcd = _to_o3d(f_scan.points, f_scan.normals)
-    tree = cKDTree(f_scan.points)
-    thr = cfg.fit_threshold_factor * voxel
-    centre = f_ref.points.mean(axis=0)
-    axes = [("flip_up", up_ref)]
-    if prior is None:
-        e = np.eye(3)
-        others = e[np.argsort(np.abs(e @ up_ref))[:2]]
-        others = [o - (o @ up_ref) * up_ref for o in others]
-        axes += [(f"flip_{k}", o / np.linalg.norm(o)) for k, o in zip("ab", others)]
-    candidates = []
-    for name, hres in hypotheses:
-        if not hres.valid:
-            continue
-        candidates.append((name, hres.transform))
-        if cfg.flip_check:
-            candidates += [(f"{name}+{fname}", hres.transform @ _flip(ax, centre)) for fname, ax in axes]
     if not candidates:
-        candidates = [("teaser", tres.transform)]
+        candidates = [("p0:teaser", 0, tres.transform)]
     # cheap pre-score (loose threshold) of every candidate, ICP on the best few
-    pre = [(_score(tree, f_ref.points, T, cfg.refine_distance_factor * voxel)[0], k)
-           for k, (_, T) in enumerate(candidates)]
-    pre.sort(key=lambda x: (-x[0], x[1]))
+    pre = sorted(((pre_score(c), i) for i, c in enumerate(candidates)), key=lambda x: (-x[0], x[1]))
     # refine the best candidate and the best ones at poses distinct from those kept (so the
     # flip rival is always refined and scored, not a near-copy of the best)
     keep = [pre[0][1]]
-    for _, k in pre[1:]:
+    for _, i in pre[1:]:
         if len(keep) >= cfg.max_refined:
             break
-        if all(_distinct(candidates[k][1], candidates[j][1], cfg, voxel) for j in keep):
-            keep.append(k)
+        if all(_distinct(candidates[i][2], candidates[j][2], cfg, voxel) for j in keep):
+            keep.append(i)
     scored = []
-    for k in keep:
-        name, T = candidates[k]
-        Tr = _refine(src_pcd, dst_pcd, T, cfg, voxel) if tres.valid else T
-        fit, rmse = _score(tree, f_ref.points, Tr, thr)
-        scored.append((fit, -k, name, Tr, rmse))
+    for i in keep:
+        name, k, T = candidates[i]
+        sub = _to_o3d(f_ref.points[vis_f[k]], f_ref.normals[vis_f[k]])
+        Tr = _refine(sub, dst_pcd, T, cfg, voxel) if tres.valid else T
+        fit, rmse = _score_on(tree, f_ref.points, vis_f[k], Tr, thr)
+        scored.append((fit, -i, name, k, Tr, rmse))
     scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
-    fit, _, chosen, T_best, rmse = scored[0]
+    fit, _, chosen, k_best, T_best, rmse = scored[0]
     # the best rival is the best-fitting candidate that ended at a different pose
-    rival = next((f2 for f2, _, _, T2, _ in scored[1:] if _distinct(T_best, T2, cfg, voxel)), float("nan"))
+    rival = next((f2 for f2, _, _, _, T2, _ in scored[1:] if _distinct(T_best, T2, cfg, voxel)), float("nan"))
     margin = 1.0 if not np.isfinite(rival) else (0.0 if fit <= 0 else max(0.0, 1.0 - rival / fit))
-    if chosen != "teaser":
+    if chosen != "p0:teaser":
         log.info("coarse: candidate %s fits best (%.3f)", chosen, fit)
     t4 = time.perf_counter()
     timings = {"features": t1 - t0, "matching": t2 - t1, "teaser": t3 - t2, "refine": t4 - t3,
                "total": t4 - t0}
     n_c = len(corr)
-    hres = dict(hypotheses).get(chosen.split("+")[0], tres)
+    hres = hyps.get(chosen.split("+")[0], tres)
+    up_ref = T_best[:3, :3].T @ up_cam if up_cam is not None else ups[k_best]
+    del src_pcd
     return CoarseResult(T_best, bool(tres.valid), n_c, len(hres.inliers),
                         len(hres.inliers) / n_c if n_c else 0.0, hres.max_clique_size,
-                        hres.certificate, fit, rmse, margin, rival, chosen, hres, timings)
+                        hres.certificate, fit, rmse, margin, rival, chosen, hres, int(k_best),
+                        up_ref / np.linalg.norm(up_ref), tuple(float(v) for v in pre_by_k), timings)
