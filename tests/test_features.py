@@ -6,8 +6,7 @@ import pytest
 
 from batloc.errors import InputError
 from batloc.io import Cloud
-from batloc.registration.features import (FeatureConfig, compute_features, match_features,
-                                          voxel_downsample)
+from batloc.registration.features import FeatureConfig, compute_features, match_features
 
 from _module_fixture import module_mesh, sample
 from _teaser_synth import random_rotation
@@ -23,7 +22,10 @@ def test_downsample_and_shapes(module_points):
     f = compute_features(Cloud(module_points), cfg)
     assert f.descriptors.shape == (len(f), 33) and f.points.shape == (len(f), 3)
     np.testing.assert_allclose(np.linalg.norm(f.normals, axis=1), 1.0, atol=1e-6)
-    assert len(f) == len(voxel_downsample(module_points, 8.0))
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(module_points))
+    assert len(f) == len(pcd.voxel_down_sample(8.0).points)  # one point per occupied 8 mm voxel
     assert 500 < len(f) < 10000
     # outward normals: on the +x face they point to +x
     face = f.points[:, 0] > 149.0

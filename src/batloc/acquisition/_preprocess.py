@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from ..io import Cloud
+from ..types import Cloud
 from ..transforms import check_rigid
 from ._config import PreprocessConfig
 from ._fast import cylinder_coords

@@ -4,7 +4,7 @@ Board frame (used by every calibration here): origin at the inner corner next to
 black outer corner square, x along the ``cols`` inner corners, y along the ``rows``, both in
 the printed face; z = x × y points *into* the board (away from a camera that sees the printed
 face), as OpenCV's camera calibration puts it. Corner k = i * cols + j lies at
-``(j * square_mm, i * square_mm, 0)`` (``batloc.io.Board.object_points``).
+``(j * square_mm, i * square_mm, 0)`` (``batloc.types.Board.object_points``).
 
 The image corners come from OpenCV (``findChessboardCorners`` + ``cornerSubPix``); their
 order is made canonical (not mirrored; origin at the black corner square) so that a board
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io import Board
+from ..types import Board
 from ._config import BoardConfig
 from ._se3 import kabsch
 
@@ -318,7 +318,7 @@ def detect_board(xyz: np.ndarray, rgb: np.ndarray, board: Board, *, config: Boar
     ----------
     xyz : ndarray, shape (H, W, 3), mm, camera frame, NaN where no return
     rgb : ndarray, shape (H, W, 3), uint8
-    board : batloc.io.Board
+    board : batloc.types.Board
     config : BoardConfig, optional
     path : str or Path, optional
         The capture's file, named in errors.

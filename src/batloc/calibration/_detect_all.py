@@ -7,7 +7,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from ..errors import InputError
-from ..io import CaptureSet
+from ..types import CaptureSet
 from ._board import BoardDetection, detect_board
 from ._config import BoardConfig
 

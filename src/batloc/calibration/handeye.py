@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, RejectedError
-from ..io import Board, CaptureSet
+from ..types import Board, CaptureSet
 from ..transforms import make_transform, project_to_so3
 from ._board import BoardDetection, board_symmetries, reorient
 from ._config import HandEyeConfig
@@ -278,7 +278,7 @@ def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board
     detections : list of BoardDetection, length K
     flange_to_robot : sequence of ndarray (4, 4), length K
         Flange frame -> robot base frame at each capture (mm).
-    board : batloc.io.Board
+    board : batloc.types.Board
     method : {"all", "tsai", "park", "horaud", "andreff", "daniilidis"}
         Closed-form seed; ``"all"`` runs every method and seeds from the lowest residual.
     refine : bool
@@ -365,7 +365,7 @@ def calibrate_hand_eye(captures: CaptureSet, method: str = "all", *, refine: boo
 
     Parameters
     ----------
-    captures : batloc.io.CaptureSet
+    captures : batloc.types.CaptureSet
         From :func:`batloc.io.read_captures`; must give ``flange_to_robot``.
     method : {"all", "tsai", "park", "horaud", "andreff", "daniilidis"}
     refine : bool

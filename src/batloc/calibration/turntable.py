@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, RejectedError
-from ..io import Board, CaptureSet
+from ..types import Board, CaptureSet
 from ..transforms import make_transform
 from ._board import BoardDetection, board_symmetries, reorient
 from ._config import TurntableConfig
@@ -264,7 +264,7 @@ def fit_turntable(detections: list[BoardDetection], angles_deg, board: Board, *,
     detections : list of BoardDetection, length K >= 3
     angles_deg : sequence of float, length K
         Table angles (right-hand about the upward axis).
-    board : batloc.io.Board
+    board : batloc.types.Board
     config : TurntableConfig, optional
     folder : str or Path, optional
         Named in errors.
@@ -318,7 +318,7 @@ def calibrate_turntable(captures: CaptureSet, *, config: TurntableConfig | None 
 
     Parameters
     ----------
-    captures : batloc.io.CaptureSet
+    captures : batloc.types.CaptureSet
         From :func:`batloc.io.read_captures`; must give ``angles_deg``.
     config : TurntableConfig, optional
 

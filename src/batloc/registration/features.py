@@ -18,12 +18,11 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import InputError
-from ..io import Cloud
+from ..types import Cloud
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FeatureConfig", "Features", "Correspondences", "compute_features",
-           "match_features", "voxel_downsample"]
+__all__ = ["FeatureConfig", "Features", "Correspondences", "compute_features", "match_features"]
 
 
 class FeatureConfig(BaseModel):
@@ -113,24 +112,6 @@ def _points_of(cloud) -> np.ndarray:
     if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
         raise InputError(None, f"a cloud must be a non-empty (N, 3) array, got shape {p.shape}")
     return p
-
-
-def voxel_downsample(points: np.ndarray, voxel_mm: float) -> np.ndarray:
-    """Voxel-grid downsampling (centroid per occupied voxel).
-
-    Parameters
-    ----------
-    points : ndarray, shape (N, 3), mm
-    voxel_mm : float
-
-    Returns
-    -------
-    ndarray, shape (M, 3), mm
-    """
-    import open3d as o3d
-
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(_points_of(points)))
-    return np.asarray(pcd.voxel_down_sample(float(voxel_mm)).points)
 
 
 def compute_features(cloud: Cloud | np.ndarray, config: FeatureConfig | None = None) -> Features:
