@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_path
+from .transforms import apply
 
 __all__ = ["shaded_face_colors", "draw_mesh", "render_mesh", "render_case"]
 
@@ -98,8 +99,6 @@ def render_case(case, path: str | Path, *, max_points: int = 60_000, dpi: int = 
     """
     from matplotlib import cm, colors
 
-    from .sim._linalg import rotate, transform_points
-
     V, F = case.reference_mesh
     Vd, _ = case.deformed_mesh
     kinds = np.asarray(case.part_kinds)[case.reference_part_ids]
@@ -132,7 +131,7 @@ def render_case(case, path: str | Path, *, max_points: int = 60_000, dpi: int = 
     ax.set_title("deformed module (truth), support points", fontsize=9)
 
     ax = fig.add_subplot(223, projection="3d")
-    S = transform_points(np.linalg.inv(case.reference_to_camera), case.scan.points)
+    S = apply(np.linalg.inv(case.reference_to_camera), case.scan.points)
     if len(S) > max_points:
         S = S[np.random.default_rng(0).choice(len(S), max_points, replace=False)]
     ax.scatter(*S.T, s=0.3, c=S[:, 2], cmap="turbo", depthshade=False, linewidths=0)
@@ -143,7 +142,7 @@ def render_case(case, path: str | Path, *, max_points: int = 60_000, dpi: int = 
     a, cloud = case.views[0]
     rows, cols = case.camera.shape(case.config.stride)
     K = case.camera.K(case.config.stride)
-    uv = rotate(cloud.points, K)[:, :2] / cloud.points[:, 2:3]
+    uv = apply(K, cloud.points, rotate_only=True)[:, :2] / cloud.points[:, 2:3]
     img = np.full((rows, cols), np.nan)
     c, r = np.clip(np.round(uv).astype(int), 0, [cols - 1, rows - 1]).T
     img[r, c] = cloud.points[:, 2]

@@ -48,11 +48,39 @@ def rot_z(angle_deg: float) -> np.ndarray:
     return T
 
 
-def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 transform to points of shape (N, 3); returns (N, 3)."""
-    T = np.asarray(T, dtype=float)
-    P = np.asarray(points, dtype=float)
-    return P @ T[:3, :3].T + T[:3, 3]
+def apply(T: np.ndarray, points: np.ndarray, *, rotate_only: bool = False) -> np.ndarray:
+    """``p' = R p + t`` for every point: the one point-transform helper of the package.
+
+    Parameters
+    ----------
+    T : ndarray, shape (4, 4) (or (3, 3) with ``rotate_only``)
+        ``T_a_to_b``: maps coordinates in frame a to frame b (mm).
+    points : ndarray, shape (..., 3)
+        Coordinates in frame a, mm (directions such as normals with ``rotate_only``).
+    rotate_only : bool
+        Apply only the upper-left 3x3 block (directions, or a camera matrix to project with).
+
+    Returns
+    -------
+    ndarray, shape (..., 3), float64
+        Coordinates in frame b.
+
+    Notes
+    -----
+    ``np.einsum`` rather than ``P @ R.T``: the latter is a skinny BLAS product whose threads
+    contend with other kernels on a busy machine (measured 80 ms instead of 0.5 ms for 200k
+    points right after the neighbour kernel); einsum runs single-threaded in numpy's own loop.
+
+    Examples
+    --------
+    >>> apply(make_transform(t=[0.0, 0.0, 5.0]), np.array([[1.0, 2.0, 3.0]]))
+    array([[1., 2., 8.]])
+    """
+    T = np.asarray(T, dtype=np.float64)
+    out = np.einsum("...j,ij->...i", np.asarray(points, dtype=np.float64), T[:3, :3])
+    if not rotate_only:
+        out += T[:3, 3]
+    return out
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:

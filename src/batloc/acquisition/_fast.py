@@ -1,8 +1,6 @@
-"""Rigid transforms of many points without BLAS, and the one-time warm-up of the compiled kernels.
+"""The crop cylinder test on many points, and the one-time warm-up of the compiled kernels.
 
-``P @ R.T`` on (N, 3) points is a skinny BLAS product whose threads contend with the neighbour
-kernel's on a 2-core machine (measured: 80 ms instead of 0.5 ms for 200k points right after
-the kernel); ``np.einsum`` runs its own single-threaded loop (a few ms) and needs no thread pool.
+Points are moved with :func:`batloc.transforms.apply`, which avoids BLAS (see its notes).
 """
 from __future__ import annotations
 
@@ -10,16 +8,9 @@ import functools
 
 import numpy as np
 
-__all__ = ["transform_points", "cylinder_coords", "warm_up"]
+from ..transforms import apply
 
-
-def transform_points(T: np.ndarray, points: np.ndarray, *, rotate_only: bool = False) -> np.ndarray:
-    """``T`` (4, 4) applied to ``points`` (N, 3) -> (N, 3); ``rotate_only`` for directions (normals)."""
-    T = np.asarray(T, dtype=np.float64)
-    out = np.einsum("ij,kj->ik", np.asarray(points, dtype=np.float64), T[:3, :3])
-    if not rotate_only:
-        out += T[:3, 3]
-    return out
+__all__ = ["cylinder_coords", "warm_up"]
 
 
 def cylinder_coords(T_camera_to_object: np.ndarray, points: np.ndarray, radius: float, z_lo: float,
@@ -32,7 +23,7 @@ def cylinder_coords(T_camera_to_object: np.ndarray, points: np.ndarray, radius: 
     Q : ndarray, shape (N, 3)
     inside : ndarray of bool, shape (N,)
     """
-    Q = transform_points(T_camera_to_object, points)
+    Q = apply(T_camera_to_object, points)
     z = Q[:, 2]
     with np.errstate(invalid="ignore"):
         inside = (Q[:, 0] * Q[:, 0] + Q[:, 1] * Q[:, 1] < float(radius) ** 2) & (z > z_lo) & (z < z_hi)

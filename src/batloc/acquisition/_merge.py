@@ -9,11 +9,11 @@ from typing import Iterable
 import numpy as np
 
 from ..errors import InputError
-from ..io import Cloud, ViewSet
-from ..transforms import check_rigid, rot_z
+from ..types import Cloud, ViewSet
+from ..transforms import apply, check_rigid, rot_z
 from ._cluster import module_mask
 from ._config import PreprocessConfig
-from ._fast import transform_points, warm_up
+from ._fast import warm_up
 from ._preprocess import ViewResult, preprocess_view
 from ._voxel import voxel_downsample
 
@@ -119,8 +119,8 @@ class Merger:
         t0 = time.perf_counter()
         # p_cam0 = T_oc @ Rz(-angle) @ T_co @ p_cam
         T = self._T_oc @ rot_z(-float(angle_deg)) @ self._T_co
-        self._pts.append(transform_points(T, v.cloud.points))
-        self._nrm.append(transform_points(T, v.cloud.normals, rotate_only=True))
+        self._pts.append(apply(T, v.cloud.points))
+        self._nrm.append(apply(T, v.cloud.normals, rotate_only=True))
         self._t_transform += time.perf_counter() - t0
         self._views.append(v)
         return v
@@ -160,15 +160,9 @@ def _finish(pts, nrm, views: list[ViewResult], cfg: PreprocessConfig, t_transfor
     return MergeResult(Cloud(P, N), len(views), n, timings, 0.0, n_clusters)
 
 
-def _iter_views(views) -> Iterable[tuple[float, Cloud]]:
-    if isinstance(views, ViewSet):
-        return iter(views)
-    return ((float(a), c) for a, c in views)
-
-
 def merge_views(views: ViewSet | Iterable[tuple[float, Cloud]], object_to_camera: np.ndarray,
                 config: PreprocessConfig = _DEFAULT) -> MergeResult:
-    """Preprocess and merge turntable views (a :class:`~batloc.io.ViewSet` or ``(angle_deg, Cloud)`` pairs).
+    """Preprocess and merge turntable views (a :class:`~batloc.types.ViewSet` or ``(angle_deg, Cloud)`` pairs).
 
     Parameters
     ----------
@@ -182,8 +176,8 @@ def merge_views(views: ViewSet | Iterable[tuple[float, Cloud]], object_to_camera
     MergeResult
     """
     m = Merger(object_to_camera, config)
-    for a, c in _iter_views(views):
-        m.add_view(c, a)
+    for a, c in views:  # a ViewSet iterates as (angle_deg, Cloud), loading one capture at a time
+        m.add_view(c, float(a))
     return m.finish()
 
 
@@ -258,8 +252,8 @@ def preprocess_scan(cloud: Cloud, object_to_camera: np.ndarray | None = None,
         log.info("scan looks like %s", "several merged views" if merged else "one capture")
     if merged:
         if T is not None:  # away from the axis point at the cloud's median height
-            q = transform_points(np.linalg.inv(T), P)
-            away = transform_points(T, q - [0.0, 0.0, float(np.median(q[:, 2]))], rotate_only=True)
+            q = apply(np.linalg.inv(T), P)
+            away = apply(T, q - [0.0, 0.0, float(np.median(q[:, 2]))], rotate_only=True)
         else:
             away = P - P.mean(axis=0)
         N = np.where((np.einsum("ij,ij->i", N, away) < 0)[:, None], -N, N)
