@@ -21,12 +21,32 @@ centring matrix.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["certify_rotation", "tls_cost", "rotation_to_quaternion"]
+__all__ = ["Certificate", "certify_rotation", "tls_cost", "rotation_to_quaternion"]
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """Optimality certificate of the TLS rotation estimate.
+
+    Attributes
+    ----------
+    certified : bool
+        True when ``suboptimality <= certify_tolerance``: the estimate is (near) globally optimal.
+    suboptimality : float
+        Relative bound ``(f(R_est) - f*) / f(R_est)`` from the best dual certificate found.
+    iterations : int
+        Douglas-Rachford iterations run.
+    """
+
+    certified: bool
+    suboptimality: float
+    iterations: int
 
 
 def _r_hom(q: np.ndarray) -> np.ndarray:
@@ -187,8 +207,6 @@ def certify_rotation(a: np.ndarray, b: np.ndarray, R: np.ndarray, beta: float, c
 
 def _certify(a, b, R, beta, cbar2, max_iterations, tolerance, theta):
     from scipy.linalg import eigh
-
-    from .teaser import Certificate
 
     a = np.asarray(a, float)
     b = np.asarray(b, float)

@@ -28,6 +28,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..errors import InputError
+from ._certify import Certificate, certify_rotation
 from ._gnc import gnc_tls_rotation, rotation_between
 from ._maxclique import max_clique
 from ._tims import consistency_graph, graph_from_pairs, pair_scales
@@ -112,25 +113,6 @@ class TeaserConfig(BaseModel):
     certify_tolerance: float = Field(1e-3, ge=0.0)
     certify_max_tims: int = Field(300, ge=1)
     rotation_prior: RotationPrior | None = None
-
-
-@dataclass(frozen=True)
-class Certificate:
-    """Optimality certificate of the TLS rotation estimate.
-
-    Attributes
-    ----------
-    certified : bool
-        True when ``suboptimality <= certify_tolerance``: the estimate is (near) globally optimal.
-    suboptimality : float
-        Relative bound ``(f(R_est) - f*) / f(R_est)`` from the best dual certificate found.
-    iterations : int
-        Douglas-Rachford iterations run.
-    """
-
-    certified: bool
-    suboptimality: float
-    iterations: int
 
 
 _EMPTY = np.zeros(0, dtype=np.int64)
@@ -322,8 +304,6 @@ def teaser_register(src: np.ndarray, dst: np.ndarray, config: TeaserConfig | Non
                     len(A), cfg.certify_max_tims)
         cert = Certificate(False, float("inf"), 0)
     elif cfg.certify:
-        from ._certify import certify_rotation
-
         cert = certify_rotation(A, B, R, thr / np.sqrt(cfg.cbar2), cfg.cbar2,
                                 max_iterations=cfg.certify_max_iterations,
                                 tolerance=cfg.certify_tolerance)
