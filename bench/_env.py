@@ -4,7 +4,7 @@ from __future__ import annotations
 import os
 import platform
 import subprocess
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 
 def cpu_model() -> str:
@@ -39,7 +39,7 @@ def machine_header() -> str:
     import batloc
 
     la = os.getloadavg()
-    return (f"- date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, batloc {batloc.__version__} ({git_rev()})\n"
+    return (f"- date: {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, batloc {batloc.__version__} ({git_rev()})\n"
             f"- machine: {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}\n"
             f"- versions: numpy {numpy.__version__}, scipy {scipy.__version__}, open3d {o3d}\n"
             f"- load average at start: {la[0]:.2f} / {la[1]:.2f} / {la[2]:.2f} (other jobs share the cores when > 0)\n")

@@ -16,14 +16,20 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _env import machine_header, md_table  # noqa: E402
-
 from batloc.acquisition import Merger, PreprocessConfig  # noqa: E402
 from batloc.io import Cloud  # noqa: E402
-from batloc.reference import (ReferenceConfig, build_reference, reference_viewpoints, sample_mesh,  # noqa: E402
-                              visible_mask, winding_is_outward)
+from batloc.reference import (  # noqa: E402
+    ReferenceConfig,
+    build_reference,
+    reference_viewpoints,
+    sample_mesh,
+    visible_mask,
+    winding_is_outward,
+)
 from batloc.sim import SimConfig, simulate_case  # noqa: E402
 from batloc.transforms import apply, rot_z  # noqa: E402
+
+from _env import machine_header, md_table  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "acquisition.md"
 COLD: dict = {}  # the first Merger of the process pays the one-time load of the compiled kernels and Open3D

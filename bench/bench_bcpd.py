@@ -22,9 +22,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _env import machine_header, md_table  # noqa: E402
-
 from batloc.registration.bcpd import BCPDConfig, bcpd  # noqa: E402
+
+from _env import machine_header, md_table  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("BATLOC_SHARED_DATA", REPO.parent / "shared" / "data")) / "bcpd_reference"

@@ -21,13 +21,20 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _env import machine_header, md_table  # noqa: E402
-
-from batloc.calibration import (HAND_EYE_METHODS, BoardConfig, HandEyeConfig, TurntableConfig,  # noqa: E402
-                                detect_board, fit_hand_eye, fit_turntable)
+from batloc.calibration import (  # noqa: E402
+    HAND_EYE_METHODS,
+    BoardConfig,
+    HandEyeConfig,
+    TurntableConfig,
+    detect_board,
+    fit_hand_eye,
+    fit_turntable,
+)
 from batloc.calibration._se3 import rotvec_to_matrix  # noqa: E402
 from batloc.errors import InputError  # noqa: E402
 from batloc.transforms import make_transform, rotation_error_deg, translation_error  # noqa: E402
+
+from _env import machine_header, md_table  # noqa: E402
 
 
 def axis_err(a, O2C) -> float:

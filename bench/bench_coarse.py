@@ -20,14 +20,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _env import machine_header, md_table  # noqa: E402
-
 from batloc.io import write_text_atomic  # noqa: E402
 from batloc.reference import build_reference  # noqa: E402
 from batloc.registration.coarse import CoarseConfig, coarse_register  # noqa: E402
 from batloc.registration.features import compute_features, match_features  # noqa: E402
 from batloc.sim import SimConfig, simulate_case  # noqa: E402
 from batloc.transforms import rotation_error_deg, translation_error  # noqa: E402
+
+from _env import machine_header, md_table  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "teaser_coarse.md"
 
@@ -102,7 +102,6 @@ def main():
                             r.teaser.timings["total"], er, et])
         case_d, ref_d, T_d, up_d, _ = _case(seed, args.stride, deformed=True)
         rd = coarse_register(ref_d, case_d.scan, cfg, up_camera=up_d)
-        d = case_d.deformation
         rows_def.append([seed, rotation_error_deg(rd.reference_to_camera, T_d),
                          translation_error(rd.reference_to_camera, T_d), rd.flip_margin, rd.fit_rmse_mm,
                          float(np.abs(case_d.points_deformed - case_d.points.xyz).max())])

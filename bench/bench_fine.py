@@ -37,11 +37,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _env import machine_header, md_table  # noqa: E402
-
 from batloc.registration.bcpd import BCPDConfig  # noqa: E402
 from batloc.registration.fine import FineConfig, fine_register  # noqa: E402
 from batloc.transforms import apply, make_transform  # noqa: E402
+
+from _env import machine_header, md_table  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("BATLOC_BENCH_CACHE", Path(tempfile.gettempdir()) / "batloc-bench-cache"))

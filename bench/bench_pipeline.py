@@ -108,8 +108,8 @@ def main(argv=None):
             f"within +-15 % swelling toward a {a.stack_change:.0f} mm stack change (actual {min(r['stack_change_mm'] for r in rows):.1f} to "
             f"{max(r['stack_change_mm'] for r in rows):.1f} mm), 8 views of "
             f"~{np.mean([r['raw_points_per_view'] for r in rows]) / 1000:.0f}k raw points each\n",
-            f"- errors: support points against truth in the robot frame, all points of each module; times are "
-            f"compute only (no file reading; the reference is made once per module type), medians over cases\n",
+            "- errors: support points against truth in the robot frame, all points of each module; times are "
+            "compute only (no file reading; the reference is made once per module type), medians over cases\n",
             f"- reproduce: `.venv/bin/python bench/bench_pipeline.py --per-kind {a.per_kind}` ({wall / 60:.1f} min)\n",
             "\n## Summary (medians over cases)\n",
             md_table(["preset", "ok", "preprocessing s", "merging s", "coarse s", "fine s", "total s",

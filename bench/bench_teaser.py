@@ -31,12 +31,12 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))
-from _env import machine_header, md_table  # noqa: E402
-from _teaser_synth import ball, mesh_surface_points, random_rotation  # noqa: E402
-
 from batloc.io import write_text_atomic  # noqa: E402
 from batloc.registration.teaser import TeaserConfig, teaser_register  # noqa: E402
 from batloc.transforms import rotation_error_deg  # noqa: E402
+
+from _env import machine_header, md_table  # noqa: E402
+from _teaser_synth import ball, mesh_surface_points, random_rotation  # noqa: E402
 
 OUT = HERE / "results" / "teaser_sweep.md"
 NS = (100, 500, 1000, 2000, 5000)

@@ -73,7 +73,7 @@ def run_one(spec: dict, preset: str, cache: Path, rng: np.random.Generator) -> d
     ref_type = spec["module_type"]
     if spec["bad"] == "wrong_module":
         ref_type = (ref_type + 1 + int(rng.integers(len(types) - 1))) % len(types)
-        from batloc.sim import simulate_case as _sim, SimConfig
+        from batloc.sim import SimConfig, simulate_case as _sim
 
         other = _sim(0, module=types[ref_type], config=SimConfig(calibration_captures=False, stride=8))
         ref_mesh, pts = other.reference_mesh, other.points

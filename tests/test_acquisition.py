@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from batloc.acquisition import (Merger, PreprocessConfig, looks_merged, merge_views, preprocess_scan,
-                                preprocess_view, voxel_downsample)
+from batloc.acquisition import (
+    Merger,
+    PreprocessConfig,
+    looks_merged,
+    merge_views,
+    preprocess_scan,
+    preprocess_view,
+    voxel_downsample,
+)
 from batloc.acquisition._neighbours import knn_stats
 from batloc.errors import InputError
 from batloc.io import Calibration, Cloud, read_cloud, write_calibration, write_cloud, write_views

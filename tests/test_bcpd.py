@@ -41,6 +41,7 @@ def test_fish2d_dense_matches_reference(shared_data):
     assert res.sigma_normalized == pytest.approx(0.00255, rel=0.02)
 
 
+@pytest.mark.slow
 def test_monkey2000_dense_gauss_matches_reference(shared_data):
     d = shared_data / "bcpd_reference" / "probreg_monkey2000"
     X = _load(d, "monkey2000-target.txt")

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _calib_synth import K_DEFAULT, look_at, render_capture
 
 from batloc.calibration import BoardConfig, detect_board
 from batloc.calibration._board import board_symmetries, fit_pinhole
@@ -11,6 +10,8 @@ from batloc.calibration._se3 import kabsch
 from batloc.errors import InputError
 from batloc.io import Board
 from batloc.transforms import make_transform, rotation_error_deg, translation_error
+
+from _calib_synth import K_DEFAULT, look_at, render_capture
 
 BOARD = Board((9, 6), 20.0, 3.0)
 

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _calib_synth import handeye_scene, write_folder
 
 from batloc.calibration import HAND_EYE_METHODS, HandEyeConfig, calibrate_hand_eye, detect_board, fit_hand_eye
 from batloc.calibration._board import board_symmetries, reorient
@@ -16,6 +15,8 @@ from batloc.cli import main
 from batloc.errors import InputError, RejectedError
 from batloc.io import Board, read_calibration, read_captures
 from batloc.transforms import make_transform, rot_z, rotation_error_deg, translation_error
+
+from _calib_synth import handeye_scene, write_folder
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _calib_synth import turntable_scene, write_folder
 
 from batloc.calibration import TurntableConfig, calibrate_turntable, detect_board, fit_turntable
 from batloc.calibration._board import board_symmetries, reorient
@@ -15,6 +14,8 @@ from batloc.cli import main
 from batloc.errors import InputError, RejectedError
 from batloc.io import Board, read_calibration, read_captures
 from batloc.transforms import rotation_error_deg, translation_error
+
+from _calib_synth import turntable_scene, write_folder
 
 
 @pytest.fixture(scope="module")

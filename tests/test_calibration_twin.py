@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _calib_synth import write_folder
 
 from batloc.calibration import calibrate_hand_eye, calibrate_turntable
 from batloc.cli import main
 from batloc.io import read_calibration, read_captures, write_captures
 from batloc.transforms import apply, rotation_error_deg, translation_error
+
+from _calib_synth import write_folder
 
 
 @pytest.fixture(scope="module")

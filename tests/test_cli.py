@@ -114,6 +114,7 @@ def test_bad_inputs_exit_2(case_dir, tmp_path, capsys, what):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".r.")]
 
 
+@pytest.mark.slow
 def test_localize_scan_writes_contract_json(case_dir, tmp_path, capsys):
     out, csv = tmp_path / "r.json", tmp_path / "r.csv"
     code, _, err = _run(capsys, *_loc_args(case_dir, out), "--csv", csv, "--table-angle", "90")

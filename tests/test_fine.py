@@ -21,7 +21,6 @@ def _box_surface(rng, n, size=(60.0, 40.0, 100.0)):
         p[m, a] = sgn * size[a] / 2
         p[m, b] = u[m] * size[b]
         p[m, c] = v[m] * size[c]
-    side = face < 4
     groove = np.abs(((p[:, 2] + sz / 2) % 10.0) - 5.0) < 1.0
     for f, a in ((0, 0), (1, 0), (2, 1), (3, 1)):
         m = (face == f) & groove

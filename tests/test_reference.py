@@ -8,8 +8,14 @@ from scipy.spatial import cKDTree
 from batloc import reference as refmod
 from batloc.errors import InputError
 from batloc.io import read_cloud, write_mesh
-from batloc.reference import (ReferenceConfig, build_reference, reference_viewpoints, sample_mesh, visible_mask,
-                              winding_is_outward)
+from batloc.reference import (
+    ReferenceConfig,
+    build_reference,
+    reference_viewpoints,
+    sample_mesh,
+    visible_mask,
+    winding_is_outward,
+)
 from batloc.transforms import apply, rot_z
 
 

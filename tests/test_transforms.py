@@ -4,8 +4,15 @@ from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
 from batloc.errors import InputError
-from batloc.transforms import (Transform, check_rigid, is_rigid, project_to_so3, rot_z,
-                               rotation_error_deg, translation_error)
+from batloc.transforms import (
+    Transform,
+    check_rigid,
+    is_rigid,
+    project_to_so3,
+    rot_z,
+    rotation_error_deg,
+    translation_error,
+)
 
 quats = st.lists(st.floats(-1, 1, allow_nan=False), min_size=4, max_size=4).filter(
     lambda q: np.linalg.norm(q) > 1e-3)

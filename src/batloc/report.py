@@ -56,7 +56,8 @@ def _figure(result: LocalizationResult, err):
     ex = result.extras
     to_disp, frame = _display(result)
     fig = go.Figure()
-    for name, P, color, size in (("scan", ex.get("scan").points if ex.get("scan") is not None else None, "#9aa5b1", 1.2),
+    scan = ex.get("scan").points if ex.get("scan") is not None else None
+    for name, P, color, size in (("scan", scan, "#9aa5b1", 1.2),
                                  ("reference (rigid)", ex.get("reference_camera"), "#f4a261", 1.2),
                                  ("deformed model", ex.get("model_deformed"), "#2a9d8f", 2.0)):
         S = to_disp(_sub(P))

@@ -191,11 +191,11 @@ class Transform:
         object.__setattr__(self, "matrix", M)
 
     @classmethod
-    def identity(cls, frame: str = "a") -> "Transform":
+    def identity(cls, frame: str = "a") -> Transform:
         return cls(np.eye(4), frame, frame)
 
     @classmethod
-    def from_rt(cls, R, t, source="a", target="b") -> "Transform":
+    def from_rt(cls, R, t, source="a", target="b") -> Transform:
         return cls(make_transform(R, t), source, target)
 
     @property
@@ -210,11 +210,11 @@ class Transform:
     def t(self) -> np.ndarray:
         return self.matrix[:3, 3]
 
-    def inverse(self) -> "Transform":
+    def inverse(self) -> Transform:
         R, t = self.R, self.t
         return Transform(make_transform(R.T, -R.T @ t), self.target, self.source)
 
-    def __matmul__(self, other: "Transform") -> "Transform":
+    def __matmul__(self, other: Transform) -> Transform:
         if not isinstance(other, Transform):
             return NotImplemented
         if other.target != self.source:
@@ -232,7 +232,7 @@ class Transform:
         """Rotate direction vectors (N, 3) (normals) from ``source`` to ``target``."""
         return np.asarray(vectors, dtype=float) @ self.R.T
 
-    def error_to(self, other: "Transform") -> tuple[float, float]:
+    def error_to(self, other: Transform) -> tuple[float, float]:
         """(rotation error in degrees, translation error in mm) against ``other``."""
         return rotation_error_deg(self.R, other.R), translation_error(self.matrix, other.matrix)
 

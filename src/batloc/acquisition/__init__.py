@@ -7,7 +7,7 @@ camera frame at table angle 0 (``p_cam0 = object_to_camera @ Rz(-angle) @ inv(ob
 @ p_cam``), density homogenised by a voxel grid, DBSCAN keeps the module.
 """
 from ._config import PreprocessConfig
-from ._merge import MergeResult, Merger, looks_merged, merge_views, preprocess_scan
+from ._merge import Merger, MergeResult, looks_merged, merge_views, preprocess_scan
 from ._preprocess import ViewResult, crop_mask, preprocess_view
 from ._voxel import voxel_downsample
 

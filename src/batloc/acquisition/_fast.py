@@ -30,7 +30,7 @@ def cylinder_coords(T_camera_to_object: np.ndarray, points: np.ndarray, radius: 
     return Q, inside
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def warm_up() -> None:
     """Load the compiled neighbour kernel (numba's on-disk cache; compiled on the very first run)
     and Open3D once per process (~1-2 s the first time, free afterwards), so that the first view

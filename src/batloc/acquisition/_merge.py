@@ -3,14 +3,14 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable
 
 import numpy as np
 
 from ..errors import InputError
-from ..types import Cloud, ViewSet
 from ..transforms import apply, check_rigid, rot_z
+from ..types import Cloud, ViewSet
 from ._cluster import module_mask
 from ._config import PreprocessConfig
 from ._fast import warm_up

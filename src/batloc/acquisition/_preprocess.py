@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from ..types import Cloud
 from ..transforms import check_rigid
+from ..types import Cloud
 from ._config import PreprocessConfig
 from ._fast import cylinder_coords
 from ._neighbours import estimate_spacing, knn_stats

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, RejectedError
-from ..types import Board, CaptureSet
 from ..transforms import make_transform, project_to_so3
+from ..types import Board, CaptureSet
 from ._board import BoardDetection, board_symmetries, reorient
 from ._config import HandEyeConfig
 from ._detect_all import detect_all
@@ -259,7 +259,7 @@ def _refine_poses(X0, Y0, B, poses, qc, p_cam, rounds: int = 3):
         s_t = max(float(np.sqrt(np.mean(tq**2))), 1e-5)
         Xs, Ys = X, Y
 
-        def residuals(p):
+        def residuals(p, Xs=Xs, Ys=Ys, s_r=s_r, s_t=s_t):  # this round's values, bound explicitly
             rv, tq = _pose_residuals(perturb(Xs, p[:6]), perturb(Ys, p[6:]), B, poses, qc)
             return np.concatenate([(rv / s_r).ravel(), (tq / s_t).ravel()])
 

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, RejectedError
-from ..types import Board, CaptureSet
 from ..transforms import make_transform
+from ..types import Board, CaptureSet
 from ._board import BoardDetection, board_symmetries, reorient
 from ._config import TurntableConfig
 from ._detect_all import detect_all

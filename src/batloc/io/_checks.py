@@ -92,7 +92,7 @@ def _ply_problem(path: Path) -> str | None:
         need = sum(e[1] for e in elements)
         return None if n_lines >= need else f"truncated: header declares {need} rows, file has {n_lines}"
     need = 0
-    for name, count, rowsize in elements:
+    for _name, count, rowsize in elements:
         if rowsize is None:  # variable-length rows (faces): at least one count byte each
             need += count
             continue

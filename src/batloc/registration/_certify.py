@@ -230,7 +230,7 @@ def _certify(a, b, R, beta, cbar2, max_iterations, tolerance, theta):
     W = proj_aff(C)
     best = np.inf
     it = 0
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007 (the count is reported)
         P = _proj_psd(W)
         A = proj_aff(2 * P - W)
         W = W + (A - P)

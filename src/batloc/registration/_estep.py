@@ -176,7 +176,6 @@ def estep_nystrom(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarra
     (use the KD-tree variant there).
     """
     N, D = X.shape
-    M = len(Yh)
     pool = np.vstack([X, Yh])
     J = min(int(n_samples), len(pool))
     Z = pool[rng.choice(len(pool), size=J, replace=False)]

@@ -120,7 +120,7 @@ def _hat(s: np.ndarray, s0: float, h: float, B: int) -> tuple[np.ndarray, np.nda
     return k, u - k
 
 
-def _match(tree: cKDTree, cur: np.ndarray, Pn: np.ndarray, Xn: np.ndarray, cfg: "StackConfig"):
+def _match(tree: cKDTree, cur: np.ndarray, Pn: np.ndarray, Xn: np.ndarray, cfg: StackConfig):
     """For each model point the nearest of its ``neighbours`` scan points within
     ``max_distance_mm`` whose normal agrees; returns (model rows, scan rows)."""
     if len(cur) == 0:
@@ -240,7 +240,7 @@ def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
     A_data = np.zeros((B, B))
     n_corr, it = 0, 0
     last = None
-    for it in range(1, cfg.iterations + 1):
+    for it in range(1, cfg.iterations + 1):  # noqa: B007 (the count is reported)
         cur = P + np.interp(P @ a, knots, delta)[:, None] * a
         sel, jsel = _match(tree, cur, Pn, Xn, cfg)
         n = Xn[jsel]
