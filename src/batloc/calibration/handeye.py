@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, RejectedError
-from ..io import Board, CaptureSet
 from ..transforms import make_transform, project_to_so3
+from ..types import Board, CaptureSet
 from ._board import BoardDetection, board_symmetries, reorient
 from ._config import HandEyeConfig
 from ._detect_all import detect_all
@@ -259,7 +259,7 @@ def _refine_poses(X0, Y0, B, poses, qc, p_cam, rounds: int = 3):
         s_t = max(float(np.sqrt(np.mean(tq**2))), 1e-5)
         Xs, Ys = X, Y
 
-        def residuals(p):
+        def residuals(p, Xs=Xs, Ys=Ys, s_r=s_r, s_t=s_t):  # this round's values, bound explicitly
             rv, tq = _pose_residuals(perturb(Xs, p[:6]), perturb(Ys, p[6:]), B, poses, qc)
             return np.concatenate([(rv / s_r).ravel(), (tq / s_t).ravel()])
 
@@ -278,7 +278,7 @@ def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board
     detections : list of BoardDetection, length K
     flange_to_robot : sequence of ndarray (4, 4), length K
         Flange frame -> robot base frame at each capture (mm).
-    board : batloc.io.Board
+    board : batloc.types.Board
     method : {"all", "tsai", "park", "horaud", "andreff", "daniilidis"}
         Closed-form seed; ``"all"`` runs every method and seeds from the lowest residual.
     refine : bool
@@ -365,7 +365,7 @@ def calibrate_hand_eye(captures: CaptureSet, method: str = "all", *, refine: boo
 
     Parameters
     ----------
-    captures : batloc.io.CaptureSet
+    captures : batloc.types.CaptureSet
         From :func:`batloc.io.read_captures`; must give ``flange_to_robot``.
     method : {"all", "tsai", "park", "horaud", "andreff", "daniilidis"}
     refine : bool
