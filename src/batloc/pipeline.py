@@ -22,7 +22,7 @@ import numpy as np
 from .config import PipelineConfig, resolve_config
 from .errors import InputError
 from .gates import GateInputs, evaluate_gates
-from .io import Calibration, Cloud, SupportPoints
+from .types import Calibration, Cloud, SupportPoints
 from .result import LocalizationResult, LocalizedPoints
 from .transforms import apply, make_transform, rot_z
 from .uncertainty import calibrated_sigma

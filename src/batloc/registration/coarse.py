@@ -33,7 +33,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..io import Cloud
+from ..types import Cloud
 from ..placement import unit_vector as _unit
 from .features import FeatureConfig, Features, compute_features, match_features
 from .teaser import Certificate, RotationPrior, TeaserConfig, TeaserResult, teaser_register
