@@ -22,7 +22,7 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[test]"
-.venv/bin/python -c "import open3d, cv2, igraph; import batloc" 
+.venv/bin/python -m pip install -q -e ".[test,cad]"  # cad: the STEP/IGES tests
+.venv/bin/python -c "import open3d, cv2, igraph, OCP; import batloc"
 touch .venv/.installed
 echo "setup: ready (.venv)"
