@@ -35,6 +35,7 @@ BENCHES = {
                                 str(HERE / "results" / "fault_campaign_heldout.md")]),
     "fit_uncertainty": ([], ["--seeds", "300-301"]),
     "large_input": ([], ["--points", "2000000"]),
+    "cad": ([], []),
 }
 #: benchmarks whose script is not bench_NAME.py
 SCRIPTS = {"fault_campaign": "fault_campaign.py", "fault_campaign_heldout": "fault_campaign.py",

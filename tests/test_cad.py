@@ -14,81 +14,7 @@ from batloc import cad
 from batloc.errors import InputError
 from batloc.reference import ReferenceConfig, build_reference, winding_is_outward
 
-
-# --------------------------------------------------------------------------- parts made with OCP
-def _quiet():
-    from OCP.Message import Message, Message_Gravity
-
-    for p in Message.DefaultMessenger_s().Printers():
-        p.SetTraceLevel(Message_Gravity.Message_Fail)
-
-
-def _filleted_box(a=40.0, b=30.0, c=20.0, r=3.0):
-    from OCP.BRepFilletAPI import BRepFilletAPI_MakeFillet
-    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
-    from OCP.TopAbs import TopAbs_EDGE
-    from OCP.TopExp import TopExp_Explorer
-    from OCP.TopoDS import TopoDS
-
-    box = BRepPrimAPI_MakeBox(a, b, c).Shape()
-    fillet = BRepFilletAPI_MakeFillet(box)
-    ex = TopExp_Explorer(box, TopAbs_EDGE)
-    while ex.More():
-        fillet.Add(r, cad._static(TopoDS, "Edge")(ex.Current()))
-        ex.Next()
-    return fillet.Shape()
-
-
-def _cylinder(r=10.0, h=25.0):
-    from OCP.BRepPrimAPI import BRepPrimAPI_MakeCylinder
-
-    return BRepPrimAPI_MakeCylinder(r, h).Shape()
-
-
-def _moved(shape, dx, dy, dz):
-    from OCP.gp import gp_Trsf, gp_Vec
-    from OCP.TopLoc import TopLoc_Location
-
-    t = gp_Trsf()
-    t.SetTranslation(gp_Vec(dx, dy, dz))
-    return shape.Moved(TopLoc_Location(t))
-
-
-def _compound(*shapes):
-    from OCP.TopoDS import TopoDS_Builder, TopoDS_Compound
-
-    b, c = TopoDS_Builder(), TopoDS_Compound()
-    b.MakeCompound(c)
-    for s in shapes:
-        b.Add(c, s)
-    return c
-
-
-def _write_step(shape, path, unit="MM"):
-    from OCP.Interface import Interface_Static
-    from OCP.STEPControl import STEPControl_AsIs, STEPControl_Controller, STEPControl_Writer
-
-    _quiet()
-    STEPControl_Controller.Init_s()  # registers the settings; a writer reads them when it is made
-    Interface_Static.SetCVal_s("write.step.unit", unit)
-    try:
-        w = STEPControl_Writer()
-        w.Transfer(shape, STEPControl_AsIs)
-        assert w.Write(str(path)).name == "IFSelect_RetDone"
-    finally:
-        Interface_Static.SetCVal_s("write.step.unit", "MM")
-    return path
-
-
-def _write_iges(shape, path, unit="MM", brep_mode=1):
-    from OCP.IGESControl import IGESControl_Writer
-
-    _quiet()
-    w = IGESControl_Writer(unit, brep_mode)  # brep_mode 0: trimmed surfaces without a shell
-    w.AddShape(shape)
-    w.ComputeModel()
-    assert w.Write(str(path))
-    return path
+import _cad_parts as parts
 
 
 def _exact_volume_area(shape):
@@ -127,11 +53,11 @@ def _assert_closed_outward(V, F, shape, tol):
 
 
 # --------------------------------------------------------------------------- accuracy, closure, outwardness
-@pytest.mark.parametrize("make", [_filleted_box, _cylinder], ids=["filleted_box", "cylinder"])
+@pytest.mark.parametrize("make", [parts.filleted_box, parts.cylinder], ids=["filleted_box", "cylinder"])
 @pytest.mark.parametrize("tol", [cad.DEFAULT_CHORDAL_TOLERANCE_MM, 0.2])
 def test_step_within_tolerance_watertight_outward(tmp_path, make, tol):
     shape = make()
-    path = _write_step(shape, tmp_path / "part.step")
+    path = parts.write_step(shape, tmp_path / "part.step")
     V, F = cad.read_cad(path, chordal_tolerance_mm=tol)
     _assert_closed_outward(V, F, shape, tol)
     dev = cad.surface_deviation(cad.read_shape(path), tol)
@@ -145,16 +71,19 @@ def test_step_within_tolerance_watertight_outward(tmp_path, make, tol):
 
 
 def test_finer_tolerance_means_more_triangles_and_less_error():
-    shape = _cylinder(r=100.0, h=50.0)  # big radius: the chordal tolerance, not the angle, decides
+    shape = parts.cylinder(r=100.0, h=50.0)  # big radius: the chordal tolerance, not the angle, decides
     coarse, fine = cad.surface_deviation(shape, 0.2), cad.surface_deviation(shape, 0.01)
     assert fine["n_triangles"] > 2 * coarse["n_triangles"]
     assert fine["centroids"].max() < 0.01 < coarse["centroids"].max() <= 0.2
+    side = cad.surface_deviation(shape, 0.2, curved_only=True)  # the planar caps left out
+    assert 0 < side["n_triangles"] < coarse["n_triangles"]
+    assert side["centroids"].min() > 0.01  # every centroid of the curved side sags off the surface
 
 
 @pytest.mark.parametrize("brep_mode", [0, 1], ids=["trimmed_surfaces", "brep"])
 def test_iges_reads_watertight_outward(tmp_path, brep_mode):
-    shape = _filleted_box()
-    path = _write_iges(shape, tmp_path / "part.igs", brep_mode=brep_mode)
+    shape = parts.filleted_box()
+    path = parts.write_iges(shape, tmp_path / "part.igs", brep_mode=brep_mode)
     V, F = cad.read_cad(path)
     _assert_closed_outward(V, F, shape, cad.DEFAULT_CHORDAL_TOLERANCE_MM)
 
@@ -174,8 +103,8 @@ def test_reversed_faces_flip_the_winding():
 
 # --------------------------------------------------------------------------- units
 def test_step_in_metres_comes_out_in_mm(tmp_path):
-    shape = _filleted_box()
-    path = _write_step(shape, tmp_path / "metres.stp", unit="M")
+    shape = parts.filleted_box()
+    path = parts.write_step(shape, tmp_path / "metres.stp", unit="M")
     text = path.read_text()
     assert ".METRE." in text and "4.E-02" in text  # the file really holds metres
     V, F = cad.read_cad(path)
@@ -185,7 +114,7 @@ def test_step_in_metres_comes_out_in_mm(tmp_path):
 
 
 def test_iges_in_metres_comes_out_in_mm(tmp_path):
-    path = _write_iges(_cylinder(), tmp_path / "metres.IGES", unit="M")
+    path = parts.write_iges(parts.cylinder(), tmp_path / "metres.IGES", unit="M")
     assert "1HM," in path.read_text()[:2000]
     V, _ = cad.read_cad(path)
     ext = np.ptp(V, axis=0)  # the vertices lie on the circle; the extent in x, y may miss it by a chord's sag
@@ -197,7 +126,7 @@ def test_iges_in_metres_comes_out_in_mm(tmp_path):
 def test_read_leaves_the_unit_setting_as_it_was(tmp_path):
     from OCP.Interface import Interface_Static
 
-    path = _write_step(_cylinder(), tmp_path / "c.step")
+    path = parts.write_step(parts.cylinder(), tmp_path / "c.step")
     Interface_Static.SetCVal_s("xstep.cascade.unit", "M")
     try:
         V, _ = cad.read_cad(path)
@@ -209,9 +138,9 @@ def test_read_leaves_the_unit_setting_as_it_was(tmp_path):
 
 # --------------------------------------------------------------------------- assemblies
 def test_assembly_parts_merge_at_their_placements(tmp_path):
-    box, cyl = _filleted_box(), _cylinder()
-    asm = _compound(box, _moved(cyl, 100.0, 0.0, 0.0), _moved(cyl, 0.0, 100.0, 0.0))
-    V, F = cad.read_cad(_write_step(asm, tmp_path / "asm.step"))
+    box, cyl = parts.filleted_box(), parts.cylinder()
+    asm = parts.compound(box, parts.moved(cyl, 100.0, 0.0, 0.0), parts.moved(cyl, 0.0, 100.0, 0.0))
+    V, F = cad.read_cad(parts.write_step(asm, tmp_path / "asm.step"))
     vb, ab = _exact_volume_area(box)
     vc, ac = _exact_volume_area(cyl)
     tol = cad.DEFAULT_CHORDAL_TOLERANCE_MM
@@ -225,7 +154,7 @@ def test_assembly_parts_merge_at_their_placements(tmp_path):
 
 
 def test_read_is_deterministic(tmp_path):
-    path = _write_step(_filleted_box(), tmp_path / "p.step")
+    path = parts.write_step(parts.filleted_box(), tmp_path / "p.step")
     V1, F1 = cad.read_cad(path)
     V2, F2 = cad.read_cad(path)
     np.testing.assert_array_equal(V1, V2)
@@ -235,7 +164,7 @@ def test_read_is_deterministic(tmp_path):
 # --------------------------------------------------------------------------- into a reference cloud
 def test_reference_cloud_from_step_lies_on_the_part_with_outward_normals(tmp_path):
     r, h = 10.0, 25.0
-    V, F = cad.read_cad(_write_step(_cylinder(r, h), tmp_path / "cyl.step"))
+    V, F = cad.read_cad(parts.write_step(parts.cylinder(r, h), tmp_path / "cyl.step"))
     ref = build_reference((V, F), ReferenceConfig(spacing_mm=1.0), cache_dir=None)
     P, N = ref.points, ref.normals
     assert len(P) > 300
@@ -291,7 +220,7 @@ def test_bad_paths(tmp_path, name, content, problem):
 @pytest.mark.parametrize("kwargs", [{"chordal_tolerance_mm": 0.0}, {"chordal_tolerance_mm": float("nan")},
                                     {"angular_tolerance_deg": 0.0}, {"angular_tolerance_deg": 200.0}])
 def test_bad_tolerances_name_the_file(tmp_path, kwargs):
-    path = _write_step(_cylinder(), tmp_path / "c.step")
+    path = parts.write_step(parts.cylinder(), tmp_path / "c.step")
     with pytest.raises(InputError) as e:
         cad.read_cad(path, **kwargs)
     assert e.value.path == path and "tolerance" in str(e.value)
@@ -313,13 +242,29 @@ def test_loose_faces_with_gaps_are_sewn_watertight_and_outward(tmp_path, reverse
     from OCP.TopAbs import TopAbs_FACE
     from OCP.TopExp import TopExp_Explorer
 
-    shape = _filleted_box()
+    shape = parts.filleted_box()
     faces, ex = [], TopExp_Explorer(shape, TopAbs_FACE)
     while ex.More():  # every face with its own copy of its edges, as an IGES of trimmed surfaces has them
         f = BRepBuilderAPI_Copy(ex.Current()).Shape()
         faces.append(f.Reversed() if reverse else f)
         ex.Next()
-    faces[0] = _moved(faces[0], 0.0, 0.0, 0.002)  # a 2 um gap, as between independently trimmed surfaces
-    path = _write_iges(_compound(*faces), tmp_path / "surfaces.iges", brep_mode=0)
+    faces[0] = parts.moved(faces[0], 0.0, 0.0, 0.002)  # a 2 um gap, as between independently trimmed surfaces
+    path = parts.write_iges(parts.compound(*faces), tmp_path / "surfaces.iges", brep_mode=0)
     V, F = cad.read_cad(path)
     _assert_closed_outward(V, F, shape, cad.DEFAULT_CHORDAL_TOLERANCE_MM)
+
+
+def test_reading_prints_nothing_and_restores_occt_printers(tmp_path, capfd):
+    from OCP.Message import Message
+
+    path = parts.write_step(parts.filleted_box(), tmp_path / "p.step")
+    bad = tmp_path / "bad.step"
+    bad.write_text("ISO-10303-21;\nHEADER;\nthis is broken\n")
+    n_printers = Message.DefaultMessenger_s().Printers().Size()
+    capfd.readouterr()
+    cad.read_cad(path)
+    with pytest.raises(InputError):
+        cad.read_cad(bad)
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""  # OCCT writes to the C++ streams: checked at the file-descriptor level
+    assert Message.DefaultMessenger_s().Printers().Size() == n_printers

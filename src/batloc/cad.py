@@ -12,6 +12,8 @@ that names the extra to install.
   largest angle between the normals at a triangle's corners). The defaults
   (:data:`DEFAULT_CHORDAL_TOLERANCE_MM`, :data:`DEFAULT_ANGULAR_TOLERANCE_DEG`) are measured
   against the exact surface in ``docs/cad.md`` (:func:`surface_deviation` does the measuring).
+- **Quiet.** OCCT's message printers are detached while it reads and meshes (library code
+  never prints) and put back afterwards.
 - **Orientation.** Each face's triangles are wound by the face's orientation in its solid
   (``TopAbs_REVERSED`` faces, and mirroring placements, flip the winding), so the normals of a
   solid point outward. Faces that come without a shell (IGES trimmed surfaces, loose STEP faces)
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -71,11 +74,18 @@ def _static(cls, name: str):
     return getattr(cls, name + "_s", None) or getattr(cls, name)
 
 
-def _quiet(m) -> None:
-    """Keep OCCT's readers and mesher from printing to stdout (library code never prints)."""
-    Message = m["Message"]
-    for printer in _static(Message.Message, "DefaultMessenger")().Printers():
-        printer.SetTraceLevel(Message.Message_Gravity.Message_Fail)
+@contextmanager
+def _quiet(m):
+    """Detach OCCT's message printers for the block (library code never prints), then put them back."""
+    messenger = _static(m["Message"].Message, "DefaultMessenger")()
+    printers = list(messenger.Printers())
+    for p in printers:
+        messenger.RemovePrinter(p)
+    try:
+        yield
+    finally:
+        for p in printers:
+            messenger.AddPrinter(p)
 
 
 def _check_cad_path(path: str | Path) -> Path:
@@ -157,7 +167,11 @@ def read_shape(path: str | Path):
     """
     path = _check_cad_path(path)
     m = _ocp(path)
-    _quiet(m)
+    with _quiet(m):
+        return _read_shape(m, path)
+
+
+def _read_shape(m, path: Path):
     is_step = path.suffix.lower() in _STEP
     fmt = "STEP" if is_step else "IGES"
     reader = m["STEPControl"].STEPControl_Reader() if is_step else m["IGESControl"].IGESControl_Reader()
@@ -260,10 +274,11 @@ def tessellate(shape, chordal_tolerance_mm: float = DEFAULT_CHORDAL_TOLERANCE_MM
         When the tolerances are not positive, or no face could be triangulated.
     """
     m = _ocp(None)
-    _quiet(m)
-    _mesh(m, shape, chordal_tolerance_mm, angular_tolerance_deg)
+    with _quiet(m):
+        _mesh(m, shape, chordal_tolerance_mm, angular_tolerance_deg)
+        faces = list(_face_meshes(m, shape))
     Vs, Fs, base = [], [], 0
-    for _, nodes, tris in _face_meshes(m, shape):
+    for _, nodes, tris in faces:
         if nodes is None:
             continue
         Vs.append(nodes)
@@ -312,7 +327,8 @@ def read_cad(path: str | Path, chordal_tolerance_mm: float = DEFAULT_CHORDAL_TOL
 
 
 def surface_deviation(shape, chordal_tolerance_mm: float = DEFAULT_CHORDAL_TOLERANCE_MM,
-                      angular_tolerance_deg: float = DEFAULT_ANGULAR_TOLERANCE_DEG) -> dict:
+                      angular_tolerance_deg: float = DEFAULT_ANGULAR_TOLERANCE_DEG, *,
+                      curved_only: bool = False) -> dict:
     """Measure a tessellation against the exact surface it approximates.
 
     Tessellates ``shape`` as :func:`tessellate` does and projects, face by face, each triangle's
@@ -325,26 +341,33 @@ def surface_deviation(shape, chordal_tolerance_mm: float = DEFAULT_CHORDAL_TOLER
         Lengths in mm.
     chordal_tolerance_mm, angular_tolerance_deg : float
         As for :func:`tessellate`.
+    curved_only : bool
+        Measure only the faces that are not planes (a plane's triangles lie on it: their zeros
+        would dilute the percentiles).
 
     Returns
     -------
     dict
         ``vertices``, ``centroids``, ``edge_midpoints``: ndarray (k,) of distances, mm;
-        ``n_triangles`` (int); ``seconds`` (float): the time the tessellation took (meshing and
-        extraction, not the measuring).
+        ``n_triangles`` (int, of the measured faces); ``seconds`` (float): the time the
+        tessellation took (meshing and extraction, not the measuring).
     """
     m = _ocp(None)
-    _quiet(m)
     t0 = time.perf_counter()
-    _mesh(m, shape, chordal_tolerance_mm, angular_tolerance_deg)
-    faces = list(_face_meshes(m, shape))
+    with _quiet(m):
+        _mesh(m, shape, chordal_tolerance_mm, angular_tolerance_deg)
+        faces = list(_face_meshes(m, shape))
     seconds = time.perf_counter() - t0
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.GeomAbs import GeomAbs_SurfaceType
+
     surface = _static(m["BRep"].BRep_Tool, "Surface")
     gp_Pnt = m["gp"].gp_Pnt
     out = {"vertices": [], "centroids": [], "edge_midpoints": []}
     n_tri = 0
     for face, nodes, tris in faces:
-        if nodes is None:
+        if nodes is None or (curved_only and BRepAdaptor_Surface(face).GetType()
+                             == GeomAbs_SurfaceType.GeomAbs_Plane):
             continue
         n_tri += len(tris)
         surf = surface(face)  # with the face's placement applied
