@@ -145,7 +145,11 @@ def check_points_on_reference(points: SupportPoints, reference, max_offset_mm: f
     if isinstance(reference, Cloud):
         from scipy.spatial import cKDTree
 
-        d, _ = cKDTree(reference.points).query(points.xyz, k=1)
+        tree = cKDTree(reference.points)
+        d, _ = tree.query(points.xyz, k=1)
+        # a sampled surface has holes up to about two spacings (thin plates, hidden faces)
+        sub = reference.points[:: max(1, len(reference.points) // 2000)]
+        max_offset_mm = max_offset_mm + 2.0 * float(np.median(tree.query(sub, k=2)[0][:, 1]))
     else:
         import open3d as o3d
 

@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from .errors import InputError
 
 __all__ = ["PlacementConfig", "RestingCandidate", "Placement", "resting_candidates", "find_stack_axis",
-           "unit_vector"]
+           "unit_vector", "mesh_surface_elements"]
 
 
 class PlacementConfig(BaseModel):
@@ -143,34 +143,33 @@ def _principal_axes(P: np.ndarray) -> np.ndarray:
 
 
 def _periodicity(t: np.ndarray, w: np.ndarray, bin_mm: float, min_lag_mm: float, smooth_mm: float) -> float:
-    """Highest normalised autocorrelation of the weighted profile of ``t`` at a lag that repeats
-    at least three times inside the profile (the end 5 % on each side left out)."""
-    lo, hi = np.percentile(t, [0.5, 99.5])
+    """Highest normalised autocorrelation of the weighted profile of ``t`` at a lag past its first
+    zero crossing that repeats at least three times inside the profile (the end 4 % on each
+    side, where the end faces are, left out)."""
+    lo, hi = np.percentile(t, [0.2, 99.8])
     L = hi - lo
-    if L < 6 * min_lag_mm:
+    if L < 4 * min_lag_mm:
         return 0.0
-    keep = (t > lo + 0.05 * L) & (t < hi - 0.05 * L)
-    nb = int(np.ceil(0.9 * L / bin_mm))
-    s = np.bincount(np.clip(((t[keep] - lo - 0.05 * L) / bin_mm).astype(int), 0, nb - 1), weights=w[keep],
-                    minlength=nb)
-    # smooth over the sample spacing: a voxel-thinned sampling is itself periodic at its spacing
+    a, b = lo + 0.04 * L, hi - 0.04 * L
+    keep = (t > a) & (t < b)
+    nb = max(8, int(np.ceil((b - a) / bin_mm)))
+    s = np.bincount(np.clip(((t[keep] - a) / bin_mm).astype(int), 0, nb - 1), weights=w[keep], minlength=nb)
+    # smooth over the sampling (a voxel-thinned sampling is itself periodic at its spacing)
     g = max(1.0, smooth_mm / bin_mm)
     xs = np.arange(-int(3 * g), int(3 * g) + 1)
     s = np.convolve(s, np.exp(-0.5 * (xs / g) ** 2), mode="same")
-    # remove the slow trend (a profile's overall shape is not repetition): subtract a moving mean
-    k = max(3, int(round(4 * min_lag_mm / bin_mm)) | 1)
-    trend = np.convolve(s, np.ones(k) / k, mode="same")
-    x = s - trend
-    x = x[k:-k] if len(x) > 3 * k else x
-    if len(x) < 8 or not np.any(x):
-        return 0.0
-    f = np.fft.rfft(x, 2 * len(x))
-    ac = np.fft.irfft(f * np.conj(f))[: len(x)]
-    ac = ac / ac[0]
-    # unbiased: each lag's sum has fewer terms
+    # remove the slow trend (a profile's overall shape is not repetition)
+    k = max(3, int(round(3 * min_lag_mm / bin_mm)) | 1)
+    if len(s) > 2 * k:
+        pad = np.pad(s, k // 2, mode="edge")
+        s = s - np.convolve(pad, np.ones(k) / k, mode="valid")[: len(s)]
+    x = s - s.mean()
     n = len(x)
-    lags = np.arange(n)
-    ac = ac * n / np.maximum(n - lags, 1)
+    if n < 8 or not np.any(x):
+        return 0.0
+    f = np.fft.rfft(x, 2 * n)
+    ac = np.fft.irfft(f * np.conj(f))[:n]
+    ac = ac / ac[0] * n / np.maximum(n - np.arange(n), 1)  # unbiased: each lag's sum has fewer terms
     # a repetition is a peak after the profile has decorrelated (past the first zero crossing):
     # a smooth profile stays correlated at short lags without repeating anything
     hi_lag = int(n // 3)
@@ -181,9 +180,21 @@ def _periodicity(t: np.ndarray, w: np.ndarray, bin_mm: float, min_lag_mm: float,
     return float(np.max(ac[lo_lag:hi_lag]))
 
 
+def mesh_surface_elements(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangle centroids (F, 3), unit normals (F, 3) and areas (F,) of a mesh: the exact surface
+    elements :func:`find_stack_axis` can take instead of samples."""
+    V = np.asarray(vertices, float)
+    F = np.asarray(triangles, np.int64)
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    cr = np.cross(b - a, c - a)
+    area2 = np.linalg.norm(cr, axis=1)
+    ok = area2 > 1e-12
+    return (a + b + c)[ok] / 3.0, cr[ok] / area2[ok, None], 0.5 * area2[ok]
+
+
 def find_stack_axis(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndarray | None = None, *,
-                    bin_mm: float = 0.5, min_lag_mm: float = 4.0, spacing_mm: float = 1.0
-                    ) -> tuple[np.ndarray, float, dict]:
+                    weights: np.ndarray | None = None, bin_mm: float = 0.5, min_lag_mm: float = 4.0,
+                    spacing_mm: float = 1.0) -> tuple[np.ndarray, float, dict]:
     """The direction along which the module's cross-sections repeat.
 
     Parameters
@@ -193,6 +204,9 @@ def find_stack_axis(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndar
     extra_axes : ndarray, shape (K, 3), optional
         More candidate directions (e.g. the resting candidates' up vectors) besides the three
         principal axes of the samples.
+    weights : ndarray, shape (N,), optional
+        Surface area each point stands for (mesh triangles: :func:`mesh_surface_elements`);
+        default equal (uniform samples).
     bin_mm : float
         Profile resolution.
     min_lag_mm : float
@@ -212,9 +226,10 @@ def find_stack_axis(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndar
     """
     P = np.asarray(points, float)
     N = np.asarray(normals, float)
+    W = np.ones(len(P)) if weights is None else np.asarray(weights, float)
     if len(P) > 300_000:
         sel = np.random.default_rng(1).choice(len(P), 300_000, replace=False)
-        P, N = P[sel], N[sel]
+        P, N, W = P[sel], N[sel], W[sel]
     axes = list(_principal_axes(P))
     if extra_axes is not None:
         for a in np.asarray(extra_axes, float).reshape(-1, 3):
@@ -224,8 +239,7 @@ def find_stack_axis(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndar
     best, best_s, scores = axes[0], -np.inf, {}
     for a in axes:
         c = np.abs(N @ a)
-        w = c * c
-        s = _periodicity(P @ a, w, bin_mm, max(min_lag_mm, 3 * spacing_mm), spacing_mm)
+        s = _periodicity(P @ a, W * c * c, bin_mm, max(min_lag_mm, 3 * spacing_mm), spacing_mm)
         scores[tuple(np.round(a, 3))] = s
         if s > best_s:
             best, best_s = a, s
@@ -234,9 +248,9 @@ def find_stack_axis(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndar
     # principal axes of the mass or hull faces, which terminals and straps tilt by degrees)
     for _ in range(2):
         m = np.abs(N @ best) > np.cos(np.radians(10.0))
-        if m.sum() < 50:
+        if m.sum() < 6:
             break
-        w, v = np.linalg.eigh(N[m].T @ N[m])
+        w, v = np.linalg.eigh((N[m] * W[m, None]).T @ N[m])
         best = v[:, -1] * np.sign(v[:, -1] @ best)
     t = (P - P.mean(axis=0)) @ best
     if abs(t.max()) < abs(t.min()):

@@ -119,13 +119,23 @@ class ReferenceModel(Cloud):
         return self.subset(self.visible[k])
 
 
-def _stack_axis(P: np.ndarray, N: np.ndarray, candidates, config: ReferenceConfig) -> tuple[np.ndarray, float]:
+def _stack_axis(P: np.ndarray, N: np.ndarray, candidates, config: ReferenceConfig,
+                mesh: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, float]:
+    """The configured stack axis, or the one found: on the mesh's exact triangles where there is a
+    mesh (independent of the sampling), else on the samples."""
     given = config.placement.stack_axis
     if given is not None:
         from .placement import unit_vector
 
         return unit_vector(given, "stack_axis"), float("nan")
-    axis, score, _ = find_stack_axis(P, N, np.array([c.up for c in candidates]), spacing_mm=config.spacing_mm)
+    ups = np.array([c.up for c in candidates])
+    if mesh is not None:
+        from .placement import mesh_surface_elements
+
+        C, Nt, A = mesh_surface_elements(*mesh)
+        axis, score, _ = find_stack_axis(C, Nt, ups, weights=A, spacing_mm=0.5)
+    else:
+        axis, score, _ = find_stack_axis(P, N, ups, spacing_mm=config.spacing_mm)
     return axis, score
 
 
@@ -193,8 +203,8 @@ def winding_is_outward(vertices: np.ndarray, triangles: np.ndarray) -> int:
     return 1 if vol > 0 else (-1 if vol < 0 else 0)
 
 
-def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, config: ReferenceConfig = _DEFAULT
-                ) -> tuple[np.ndarray, np.ndarray]:
+def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, config: ReferenceConfig = _DEFAULT, *,
+                drop_touching: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Uniform samples of a triangle mesh with their triangles' (unoriented) unit normals.
 
     Parameters
@@ -203,6 +213,11 @@ def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, config: ReferenceCo
     triangles : ndarray, shape (F, 3), int
     config : ReferenceConfig
         ``spacing_mm``, ``sampling``, ``oversample``, ``seed``.
+    drop_touching : {0, 1, -1}
+        With the winding's sign (+1 outward, -1 inward; :func:`winding_is_outward`): drop the
+        samples on faces that touch another part before thinning (voxel sampling only), so a
+        hidden face (a terminal under its busbar) cannot take a voxel's one sample from the
+        visible face next to it.
 
     Returns
     -------
@@ -239,14 +254,23 @@ def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, config: ReferenceCo
     flip = u + v > 1.0
     u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
     P = a[tri] + u[:, None] * (b - a)[tri] + v[:, None] * (c - a)[tri]
-    # one sample per voxel: the one nearest the voxel centre
+    if drop_touching:
+        keep = ~_touching_faces(V, F, P, drop_touching * tri_n[tri])
+        P, tri = P[keep], tri[keep]
+        n = len(P)
+    # one sample per voxel and facing (the normal's dominant signed axis: the two faces of a
+    # plate thinner than a voxel, a busbar's front and back, each keep theirs): the one nearest
+    # the voxel centre
     ijk = np.floor(P / s)
     d2 = np.sum((P - (ijk + 0.5) * s) ** 2, axis=1)
     ijk = ijk.astype(np.int64)
     ijk -= ijk.min(axis=0)
     dims = ijk.max(axis=0) + 1
-    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    if float(np.prod(dims.astype(np.float64))) < 2.0 ** 42:  # by voxel, then distance to its centre
+    tn = tri_n[tri]
+    dom = np.argmax(np.abs(tn), axis=1)
+    facing = 2 * dom + (tn[np.arange(n), dom] > 0)
+    keys = ((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]) * 6 + facing
+    if 6.0 * float(np.prod(dims.astype(np.float64))) < 2.0 ** 42:  # by voxel, then distance to its centre
         q = np.minimum((d2 * ((1 << 20) / (0.75 * s * s))).astype(np.int64), (1 << 20) - 1)
         order = np.argsort(keys * (1 << 20) + q)  # one int64 sort: 5x faster than lexsort
     else:
@@ -357,7 +381,7 @@ def visible_mask(points: np.ndarray, normals: np.ndarray, viewpoints: np.ndarray
             u = -ray[cand] / dist[cand, None]
             rays = np.hstack([np.broadcast_to(eye, u.shape), u]).astype(np.float32)
             t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-            idx = cand[np.abs(t - dist[cand]) < 0.05 + 1e-5 * dist[cand]]
+            idx = cand[np.abs(t - dist[cand]) < 0.2 + 1e-4 * dist[cand]]  # float32 rays: ~0.05 mm at 700 mm
         else:
             pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[cand]))
             _, sub = pcd.hidden_point_removal(eye, radius)
@@ -396,32 +420,29 @@ def cache_key(arrays: tuple[np.ndarray, ...], config: ReferenceConfig, kind: str
 
 # --------------------------------------------------------------------------- build
 def _touching_faces(V: np.ndarray, F: np.ndarray, P: np.ndarray, N: np.ndarray) -> np.ndarray:
-    """Samples on faces that touch another part (a cell's face on its neighbour's): a ray along
-    the outward normal hits a surface within 0.3 mm. No camera sees them; dropping them first
-    saves the visibility passes most of their work (a stack's internal faces are most samples)."""
+    """Samples on faces that touch or lie inside another part (a cell's face on its neighbour's,
+    a terminal's front under its busbar): just outside them (0.05 mm along the outward normal)
+    is inside the solid. No camera sees them."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(np.asarray(V, np.float32), np.asarray(F, np.uint32))
-    rays = np.hstack([P + 0.05 * N, N]).astype(np.float32)
-    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    return t < 0.3
+    q = o3d.core.Tensor((P + 0.05 * N).astype(np.float32))
+    return scene.compute_occupancy(q, nsamples=3).numpy() > 0.5
 
 
 def _from_mesh(V: np.ndarray, F: np.ndarray, config: ReferenceConfig) -> ReferenceModel:
-    P, N = sample_mesh(V, F, config)
+    sign = winding_is_outward(V, F)
+    P, N = sample_mesh(V, F, config, drop_touching=sign)
     cands = resting_candidates(V, config.placement)
     source = "given" if config.placement.reference_up is not None else "found"
-    sign = winding_is_outward(V, F)
     if sign:
         N = N * sign
-        keep = ~_touching_faces(V, F, P, N)
-        P, N = P[keep], N[keep]
     else:
         log.info("reference: the mesh is open or inconsistently wound; normals are oriented by the viewpoints")
     if config.n_views == 0 and not config.top_view:
         log.info("reference: no viewpoints configured; keeping all %d samples", len(P))
-        axis, score = _stack_axis(P, N, cands, config)
+        axis, score = _stack_axis(P, N, cands, config, (V, F))
         return ReferenceModel(P, N, None, cands, np.ones((len(cands), len(P)), bool), axis, score, source)
     masks = []
     vote = np.zeros(len(P))
@@ -438,7 +459,7 @@ def _from_mesh(V: np.ndarray, F: np.ndarray, config: ReferenceConfig) -> Referen
     log.info("reference: %d samples at %.2f mm, %d (%.1f %%) visible under %d resting orientations",
              len(P), config.spacing_mm, int(union.sum()), 100.0 * union.mean(), len(cands))
     P, N, masks = P[union], N[union], masks[:, union]
-    axis, score = _stack_axis(P, N, cands, config)
+    axis, score = _stack_axis(P, N, cands, config, (V, F))
     return ReferenceModel(P, N, None, cands, masks, axis, score, source)
 
 

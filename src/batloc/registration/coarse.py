@@ -283,10 +283,12 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     fcfg = cfg.features
     voxel = fcfg.voxel_mm
     if placements is None:
-        from ..reference import as_reference_model
+        if getattr(reference, "visible", None) is not None:  # a ReferenceModel
+            placements = [(c.up, reference.visible[k]) for k, c in enumerate(reference.candidates)]
+        else:
+            from ..placement import resting_candidates
 
-        model = as_reference_model(reference)
-        placements = [(c.up, model.visible[k]) for k, c in enumerate(model.candidates)]
+            placements = [(c.up, np.ones(len(reference), bool)) for c in resting_candidates(reference.points)]
     t0 = time.perf_counter()
     f_ref = reference_features if reference_features is not None else compute_features(reference, fcfg)
     f_scan = compute_features(scan, fcfg)
