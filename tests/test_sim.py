@@ -160,7 +160,7 @@ def test_module_drawn_from_the_seed_and_explicit_specs():
     c = simulate_case(0, spec, SimConfig(stride=16, calibration_captures=False, n_views=2))
     assert c.module == spec and c.module.height_mm == pytest.approx(6 * 26 + 5 * 1.5 + 30)
     with pytest.raises(ValueError):
-        ModuleSpec(kind="cylindrical")
+        ModuleSpec(kind="round")
 
 
 def test_small_case_matches_simulate_case_for_a_seed():

@@ -13,7 +13,7 @@ from batloc.sim import SimConfig, simulate_case, write_case
 from batloc.transforms import apply
 
 LAYOUT = {"reference.stl", "points.csv", "views", "scan.ply", "calibration.json", "calibration_captures",
-          "truth.csv", "case.json"}
+          "truth.csv", "case.json", "fixture.stl"}  # the default cell holds the module with posts
 
 
 @pytest.fixture(scope="module")
@@ -59,10 +59,11 @@ def test_truth_csv_and_case_json(written):
     case, out = written
     with open(out / "truth.csv", newline="") as f:
         rows = list(csv.reader(f))
-    assert rows[0] == ["id", "robot_x", "robot_y", "robot_z", "camera_x", "camera_y", "camera_z",
-                       "object_x", "object_y", "object_z"]
+    assert rows[0][:10] == ["id", "robot_x", "robot_y", "robot_z", "camera_x", "camera_y", "camera_z",
+                            "object_x", "object_y", "object_z"]
+    assert rows[0][10:] == [f"normal_{fr}_{c}" for fr in ("robot", "camera", "object") for c in "xyz"]
     assert [r[0] for r in rows[1:]] == list(case.points.ids)
-    T = np.array([[float(v) for v in r[1:]] for r in rows[1:]])
+    T = np.array([[float(v) for v in r[1:10]] for r in rows[1:]])
     cal = io.read_calibration(out / "calibration.json")
     # the three frames agree through the written calibration (robot at table angle 0)
     np.testing.assert_allclose(apply(cal.object_to_camera, T[:, 6:9]), T[:, 3:6], atol=1e-4)
@@ -86,7 +87,7 @@ def test_cli_simulate(tmp_path, capsys):
 
 
 def test_cli_simulate_bad_input(tmp_path, capsys):
-    assert main(["simulate", str(tmp_path / "c"), "--kind", "cylindrical"]) == 2
+    assert main(["simulate", str(tmp_path / "c"), "--kind", "round"]) == 2
     assert "pouch" in capsys.readouterr().err
     assert main(["simulate", str(tmp_path / "c"), "--stride", "0"]) == 2
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 __all__ = ["ModuleSpec", "SimConfig"]
 
@@ -20,18 +20,33 @@ _PRISMATIC = dict(
     terminal_length_mm=6.0, terminal_thickness_mm=16.0, busbar_width_mm=28.0,
 )
 
+#: Overrides for a cylindrical-cell module: 8 rows ("cells" of the stack) of 8 21700 cells
+#: (21 mm x 70 mm, axes along y) in a plastic holder, 23 mm row and column pitch, nickel strips.
+_CYLINDRICAL = dict(
+    kind="cylindrical", n_cells=8, cell_thickness_mm=23.0, cell_width_mm=8 * 23.0, cell_height_mm=70.0,
+    cell_gap_mm=0.0, cell_chamfer_mm=0.0, end_plate_thickness_mm=10.0, end_plate_margin_mm=4.0,
+    strap_count=0, housing=False, busbar_width_mm=8.0, busbar_thickness_mm=0.5,
+    cells_per_row=8, cell_diameter_mm=21.0, tolerance_scale=0.2,
+)
+
 
 class ModuleSpec(BaseModel):
-    """A parametric battery module (stack of cells standing vertical on the turntable).
+    """A parametric battery module (a stack of cells between two end plates).
 
-    Reference frame (docs/conventions.md): origin at the centre of the module's bottom face, +z
-    along the cell stack, +x along the cell width, terminals/busbars on the +y side.
+    Canonical frame of the twin's CAD (docs/conventions.md; the exported CAD may be in another,
+    see ``SimConfig.export_frame``): origin at the centre of the module's bottom face, +z along
+    the cell stack, +x along the cell width, terminals/busbars on the +y side.
     Defaults are a 12-cell pouch module (300 x 100 mm footprint, 10 mm cells).
+
+    ``kind="cylindrical"``: ``n_cells`` rows of ``cells_per_row`` round cells (axis along y,
+    positive caps on +y) in a plastic holder; ``cell_thickness_mm`` is the row pitch along the
+    stack, ``cell_width_mm / cells_per_row`` the column pitch, ``cell_height_mm`` the cell length,
+    ``busbar_width_mm`` / ``busbar_thickness_mm`` the nickel strips' width and thickness.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    kind: Literal["pouch", "prismatic"] = "pouch"
+    kind: Literal["pouch", "prismatic", "cylindrical"] = "pouch"
     n_cells: int = Field(12, ge=2, le=40)
     cell_thickness_mm: float = Field(10.0, gt=0)   # along z (the stack)
     cell_width_mm: float = Field(300.0, gt=0)      # along x
@@ -52,6 +67,23 @@ class ModuleSpec(BaseModel):
     busbar_width_mm: float = 30.0
     busbar_thickness_mm: float = 2.0
     mesh_step_mm: float = Field(10.0, gt=0)        # tessellation step of the CAD mesh
+    # cylindrical cells in a holder (kind="cylindrical" only)
+    cells_per_row: int = Field(8, ge=1, le=30)     # cells along x in each row
+    cell_diameter_mm: float = Field(21.0, gt=0)    # 21700 cells
+    holder_thickness_mm: float = Field(8.0, gt=0)  # the holder's top and bottom plates (along y)
+    cell_protrusion_mm: float = Field(1.0, ge=0)   # cell ends stand this far out of the holder
+    tolerance_scale: float = Field(1.0, ge=0, le=1)  # stack tolerance = SimConfig's x this (rigid rows: 0.2)
+
+    @model_validator(mode="after")
+    def _cells_fit(self) -> "ModuleSpec":
+        if self.kind == "cylindrical":
+            pitch_x = self.cell_width_mm / self.cells_per_row
+            if min(pitch_x, self.cell_thickness_mm) <= self.cell_diameter_mm:
+                raise ValueError(f"cylindrical cells of {self.cell_diameter_mm} mm do not fit a row pitch of "
+                                 f"{self.cell_thickness_mm} mm / column pitch of {pitch_x:.2f} mm")
+            if self.cell_height_mm <= 2 * (self.holder_thickness_mm + self.cell_protrusion_mm):
+                raise ValueError("cylindrical cells shorter than the holder's two plates")
+        return self
 
     @classmethod
     def pouch(cls, n_cells: int = 12, **kw) -> "ModuleSpec":
@@ -64,9 +96,17 @@ class ModuleSpec(BaseModel):
         return cls(**{**_PRISMATIC, "n_cells": n_cells, **kw})
 
     @classmethod
+    def cylindrical(cls, n_cells: int = 8, cells_per_row: int = 8, pitch_mm: float = 23.0, **kw) -> "ModuleSpec":
+        """A cylindrical-cell module: ``n_cells`` rows (the stack) of ``cells_per_row`` 21700 cells
+        at ``pitch_mm`` row and column pitch in a plastic holder, nickel strips on the +y caps."""
+        return cls(**{**_CYLINDRICAL, "n_cells": n_cells, "cells_per_row": cells_per_row,
+                      "cell_thickness_mm": pitch_mm, "cell_width_mm": cells_per_row * pitch_mm, **kw})
+
+    @classmethod
     def draw(cls, rng: np.random.Generator, kind: str | None = None,
              n_cells: int | None = None) -> "ModuleSpec":
-        """A module drawn from ``rng``: kind (if not given), cell count and small size variations."""
+        """A module drawn from ``rng``: kind (if not given: pouch or prismatic), cell count and small
+        size variations (cylindrical: rows, cells per row and pitch)."""
         k = kind or ("pouch" if rng.random() < 0.5 else "prismatic")
         j = lambda: float(rng.uniform(0.95, 1.05))  # noqa: E731 - +-5 % size variation
         if k == "pouch":
@@ -77,7 +117,10 @@ class ModuleSpec(BaseModel):
             n = int(n_cells or rng.integers(6, 13))
             return cls.prismatic(n, cell_thickness_mm=round(26.0 * j(), 2),
                                  cell_width_mm=round(148.0 * j(), 1), cell_height_mm=round(91.0 * j(), 1))
-        raise ValueError(f"unknown module kind {kind!r}; use 'pouch' or 'prismatic'")
+        if k == "cylindrical":
+            n = int(n_cells or rng.integers(6, 11))
+            return cls.cylindrical(n, int(rng.integers(6, 11)), round(float(rng.uniform(22.5, 24.0)), 2))
+        raise ValueError(f"unknown module kind {kind!r}; use 'pouch', 'prismatic' or 'cylindrical'")
 
     @property
     def stack_bottom_mm(self) -> float:
@@ -125,10 +168,21 @@ class SimConfig(BaseModel):
     offset_mm: tuple[float, float] = (3.0, 20.0)     # module centre distance from the axis
     table_radius_mm: float = 700.0                   # large enough for ~185k returns a view
     table_thickness_mm: float = 20.0
-    clamp: bool = True
+    clamp: bool = True                               # False: no fixture at all, whatever ``fixture`` says
     clamp_post_radius_mm: float = 10.0
     clamp_clearance_mm: float = 15.0
     clamp_post_y_fraction: float = 0.3               # posts at y = +-fraction * cell height (in front of the straps)
+    # the cell's variant (issue 12): CAD export frame, how the module lies, what holds it
+    export_frame: Literal["canonical", "random"] = "canonical"  # random: CAD in a random rigid frame
+    export_offset_mm: float = Field(500.0, ge=0)     # random export frame: origin up to this far away
+    orientation: Literal["vertical", "horizontal"] = "vertical"  # horizontal: lies on its -y side face
+    fixture: Literal["posts", "none", "base_block", "jaws", "pallet_jaws"] = "posts"
+    block_margin_mm: tuple[float, float] = (10.0, 30.0)   # base block beyond the module, each side
+    block_height_mm: tuple[float, float] = (15.0, 40.0)
+    jaw_thickness_mm: tuple[float, float] = (15.0, 25.0)  # along the gripping direction
+    jaw_width_fraction: tuple[float, float] = (0.4, 0.8)  # of the gripped end plate's width
+    jaw_height_fraction: tuple[float, float] = (0.4, 0.9)  # of the gripped end plate's vertical extent
+    cell_axial_mm: float = Field(0.3, ge=0)          # cylindrical cells sit +- this deep in the holder
     # calibration scenes
     calibration_captures: bool = True
     calib_stride: int = Field(3, ge=1)

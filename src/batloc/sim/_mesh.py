@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MeshBuilder", "Part", "chamfered_box", "cylinder"]
+__all__ = ["MeshBuilder", "Part", "box", "chamfered_box", "cylinder", "cylinder_y"]
 
 
 @dataclass(frozen=True)
@@ -27,9 +27,10 @@ def _levels(a: float, b: float, step: float, breaks=()) -> np.ndarray:
     return lv
 
 
-def _loop(x0, x1, y0, y1, nx: int, ny: int) -> np.ndarray:
-    """Counter-clockwise (seen from +z) perimeter of a rectangle, ``2*(nx+ny)`` points (x, y)."""
-    xs = np.linspace(x0, x1, nx + 1)
+def _loop(x0, x1, y0, y1, nx: int, ny: int, xs=None) -> np.ndarray:
+    """Counter-clockwise (seen from +z) perimeter of a rectangle, ``2*(nx+ny)`` points (x, y)
+    (``xs``: the x levels, ``nx + 1`` of them; default evenly spaced)."""
+    xs = np.linspace(x0, x1, nx + 1) if xs is None else xs
     ys = np.linspace(y0, y1, ny + 1)
     return np.concatenate([
         np.c_[xs[:-1], np.full(nx, y0)],
@@ -39,8 +40,8 @@ def _loop(x0, x1, y0, y1, nx: int, ny: int) -> np.ndarray:
     ])
 
 
-def _grid(x0, x1, y0, y1, z, nx, ny, up: bool):
-    xs = np.linspace(x0, x1, nx + 1)
+def _grid(x0, x1, y0, y1, z, nx, ny, up: bool, xs=None):
+    xs = np.linspace(x0, x1, nx + 1) if xs is None else xs
     ys = np.linspace(y0, y1, ny + 1)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     V = np.c_[X.ravel(), Y.ravel(), np.full(X.size, z)]
@@ -53,7 +54,7 @@ def _grid(x0, x1, y0, y1, z, nx, ny, up: bool):
     return V, F
 
 
-def chamfered_box(lo, hi, chamfer: float = 0.0, step: float = 10.0, z_breaks=()):
+def chamfered_box(lo, hi, chamfer: float = 0.0, step: float = 10.0, z_breaks=(), x_breaks=()):
     """Axis-aligned box with its horizontal edges (top and bottom rims) chamfered.
 
     Parameters
@@ -66,6 +67,8 @@ def chamfered_box(lo, hi, chamfer: float = 0.0, step: float = 10.0, z_breaks=())
         Maximum edge length of the tessellation (mm).
     z_breaks : sequence of float
         Extra z levels to put vertex rings at (e.g. where a deformation is not smooth).
+    x_breaks : sequence of float
+        Extra x levels to put vertices at (plain boxes only: ignored when ``chamfer > 0``).
 
     Returns
     -------
@@ -76,10 +79,14 @@ def chamfered_box(lo, hi, chamfer: float = 0.0, step: float = 10.0, z_breaks=())
     c = float(min(chamfer, 0.45 * min(x1 - x0, y1 - y0, z1 - z0)))
     nx = max(1, int(np.ceil((x1 - x0) / step - 1e-9)))
     ny = max(1, int(np.ceil((y1 - y0) / step - 1e-9)))
+    xs = None
+    if len(x_breaks) and c == 0:
+        xs = _levels(x0, x1, step, x_breaks)
+        nx = len(xs) - 1
     rings = [(z0, c)] if c > 0 else []
     rings += [(z, 0.0) for z in _levels(z0 + c, z1 - c, step, z_breaks)]
     rings += [(z1, c)] if c > 0 else []
-    loops = [np.c_[_loop(x0 + d, x1 - d, y0 + d, y1 - d, nx, ny), np.full(2 * (nx + ny), z)] for z, d in rings]
+    loops = [np.c_[_loop(x0 + d, x1 - d, y0 + d, y1 - d, nx, ny, xs), np.full(2 * (nx + ny), z)] for z, d in rings]
     n = 2 * (nx + ny)
     Vs, Fs, off = [], [], 0
     for k, L in enumerate(loops):
@@ -91,7 +98,7 @@ def chamfered_box(lo, hi, chamfer: float = 0.0, step: float = 10.0, z_breaks=())
             Fs += [np.c_[lo_i, lo_j, up_j], np.c_[lo_i, up_j, up_i]]
         off += n
     for z, up in ((z0, False), (z1, True)):
-        Vg, Fg = _grid(x0 + c, x1 - c, y0 + c, y1 - c, z, nx, ny, up)
+        Vg, Fg = _grid(x0 + c, x1 - c, y0 + c, y1 - c, z, nx, ny, up, xs)
         Vs.append(Vg)
         Fs.append(Fg + off)
         off += len(Vg)
@@ -113,6 +120,17 @@ def cylinder(cx: float, cy: float, r: float, z0: float, z1: float, n: int = 32, 
     top = (len(zs) - 1) * n
     F += [np.c_[np.full(n, cb), (i + 1) % n, i], np.c_[np.full(n, ct), top + i, top + (i + 1) % n]]
     return V, np.concatenate(F).astype(np.int64)
+
+
+def cylinder_y(cx: float, cz: float, r: float, y0: float, y1: float, n: int = 24, step: float = 50.0):
+    """Closed cylinder with its axis along y through ``(cx, ., cz)``, outward-facing triangles."""
+    V, F = cylinder(cx, cz, r, y0, y1, n, step)
+    return V[:, [0, 2, 1]], F[:, ::-1].copy()  # swapping two axes mirrors: flip the winding
+
+
+def box(lo, hi) -> tuple[np.ndarray, np.ndarray]:
+    """A plain axis-aligned box (8 vertices, 12 outward-facing triangles)."""
+    return chamfered_box(lo, hi, 0.0, step=1e9)
 
 
 class MeshBuilder:

@@ -1,8 +1,9 @@
-"""Parametric battery-module CAD: a vertical stack of pouch or prismatic cells between end plates,
-held by straps (pouch) or side housing plates (prismatic), with terminals/tabs and series busbars
-on the +y side, and the support points a disassembly planner would choose on it.
+"""Parametric battery-module CAD: a stack of pouch or prismatic cells between end plates, held by
+straps (pouch) or side housing plates (prismatic), with terminals/tabs and series busbars on the
++y side, and the support points a disassembly planner would choose on it (cylindrical cells in a
+holder: :mod:`._cylindrical`).
 
-Frame: the module's reference frame (docs/conventions.md), mm.
+Frame: the twin's canonical CAD frame (docs/conventions.md), mm.
 """
 from __future__ import annotations
 
@@ -32,6 +33,13 @@ class ModuleGeometry:
     point_ids, point_paths : tuple of str, length N
     point_xyz, point_normals : ndarray, shape (N, 3)
     point_part : ndarray, shape (N,), the part each support point sits on
+    part_anchor : ndarray, shape (n_parts, 3), or None
+        Rigid parts (cylindrical cells and their strips): the point whose deformation moves the
+        whole part; NaN rows for parts that follow the deformation map point by point.
+    part_row, part_col : ndarray, shape (n_parts,) int, or None
+        The holder row / column whose cell's axial seating moves the part along y (-1: none;
+        ``part_col == -1`` with a row: interpolated along x between that row's cells).
+    column_x : ndarray, shape (cells_per_row,), or None, x of the cell columns
     """
 
     spec: ModuleSpec
@@ -46,6 +54,10 @@ class ModuleGeometry:
     point_normals: np.ndarray
     point_paths: tuple[str, ...]
     point_part: np.ndarray
+    part_anchor: np.ndarray | None = None
+    part_row: np.ndarray | None = None
+    part_col: np.ndarray | None = None
+    column_x: np.ndarray | None = None
 
     @property
     def part_kinds(self) -> np.ndarray:
@@ -53,7 +65,7 @@ class ModuleGeometry:
         return np.array([p.kind for p in self.parts])
 
 
-class _Points:
+class Points:
     def __init__(self) -> None:
         self.rows: list[tuple[str, tuple, tuple, str, int]] = []
 
@@ -72,6 +84,10 @@ def build_module(spec: ModuleSpec) -> ModuleGeometry:
     -------
     ModuleGeometry
     """
+    if spec.kind == "cylindrical":
+        from ._cylindrical import build_cylindrical
+
+        return build_cylindrical(spec)
     s = spec
     W2, H2, t, Tp, m = s.cell_width_mm / 2, s.cell_height_mm / 2, s.cell_thickness_mm, \
         s.end_plate_thickness_mm, s.end_plate_margin_mm
@@ -82,7 +98,7 @@ def build_module(spec: ModuleSpec) -> ModuleGeometry:
     zt = float(cell_z[-1, 1])
     zm = cell_z.mean(axis=1)
     breaks = tuple(cell_z.ravel())
-    mb, pts = MeshBuilder(), _Points()
+    mb, pts = MeshBuilder(), Points()
 
     mb.add("end_plate_bottom", "end_plate_bottom",
            chamfered_box((-W2 - m, -H2 - m, 0.0), (W2 + m, H2 + m, zb), 1.0, step))
@@ -150,7 +166,12 @@ def build_module(spec: ModuleSpec) -> ModuleGeometry:
         for j, x in enumerate(np.arange(-W2 + 10.0, W2 - 9.99, 10.0)):
             pts.add(f"mill_top_{j:02d}", (x, -H2 / 2, zt + Tp), (0, 0, 1), "mill_top_plate", top)
 
+    return finish(s, mb, pts, cell_z)
+
+
+def finish(spec: ModuleSpec, mb: MeshBuilder, pts: Points, cell_z: np.ndarray, **rigid) -> ModuleGeometry:
+    """The :class:`ModuleGeometry` of the parts in ``mb`` and the points in ``pts``."""
     V, F, tri_part, vert_part = mb.build()
     ids, xyz, nrm, paths, ppart = zip(*pts.rows)
-    return ModuleGeometry(s, V, F, tri_part, vert_part, tuple(mb.parts), cell_z, tuple(ids),
-                          np.array(xyz), np.array(nrm), tuple(paths), np.array(ppart, np.int32))
+    return ModuleGeometry(spec, V, F, tri_part, vert_part, tuple(mb.parts), cell_z, tuple(ids),
+                          np.array(xyz), np.array(nrm), tuple(paths), np.array(ppart, np.int32), **rigid)
