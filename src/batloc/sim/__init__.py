@@ -14,8 +14,19 @@ Model (all mm, degrees; frames as in docs/conventions.md):
   everything above it along +z (the top end plate rigidly by the total change); the stack's side
   faces bulge outward by 0.8-2 mm at mid-stack (``sin`` along the stack, parabolic across the
   face); straps and housing plates stretch with the stack. The map is continuous across parts.
+  Cylindrical (``kind="cylindrical"``): rows of 21700 cells (axes along y) in a plastic holder,
+  nickel strips across each row's caps (weld spots, ``cut_strip_*`` paths); the rows are the
+  stack (pitch tolerance x ``tolerance_scale`` 0.2), cells rigid, each seated +-0.3 mm along y.
 - **Cell**: the module stands on the turntable at a random yaw and 3-20 mm off the axis; table
   top disc (z = 0 in the object frame) and four clamp posts are in every capture.
+- **Variants** (issue 12; ``SimConfig`` fields, defaults = the cell above): ``export_frame``
+  ``"random"`` writes the CAD in a random rigid frame (``SimCase.canonical_to_reference``; the
+  truth is unchanged); ``orientation="horizontal"`` lays the module on its -y side face (stack
+  horizontal, terminals up); ``fixture`` ``"none"``, ``"base_block"`` (a pallet under the
+  module), ``"jaws"`` (two jaws in contact with the bottom end plate; horizontal: one on each end
+  plate's outer face), ``"pallet_jaws"`` (both) instead of the clear ``"posts"``. Fixtures turn
+  with the table (``SimCase.fixture_mesh``, object frame). :func:`draw_variant` draws one,
+  :data:`VARIANTS` names a benchmark set.
 - **Camera** (:class:`CameraModel`): Zivid-Two-like pinhole, 1944 x 1200 px, f = 1745 px,
   ~700 mm from the module centre at 25-35 deg elevation (farther for very tall modules), a random
   mounting tilt of up to 2 deg; the object frame's +x is the horizontal projection of the
@@ -40,7 +51,9 @@ from ._calib_scenes import CalibrationScene
 from ._camera import CameraModel
 from ._config import ModuleSpec, SimConfig
 from ._deform import Deformation
+from ._variants import VARIANTS, Variant, draw_variant, split_variant, variant_by_name
 from .case import SimCase, Truth, simulate_case, small_case, write_case
 
 __all__ = ["ModuleSpec", "SimConfig", "SimCase", "Truth", "Deformation", "CameraModel", "CalibrationScene",
-           "simulate_case", "small_case", "write_case"]
+           "simulate_case", "small_case", "write_case", "Variant", "VARIANTS", "draw_variant", "split_variant",
+           "variant_by_name"]
