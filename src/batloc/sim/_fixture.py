@@ -19,11 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._config import SimConfig
+from ._config import ModuleSpec, SimConfig
+from ._linalg import transform_points
 from ._mesh import MeshBuilder, box
-from ._scene import Stand
+from ._scene import Stand, clamp_mesh
 
-__all__ = ["FixtureDraw", "draw_fixture", "fixture_parts", "has_block"]
+__all__ = ["FixtureDraw", "draw_fixture", "fixture_parts", "has_block", "build_fixture"]
 
 
 @dataclass(frozen=True)
@@ -94,3 +95,31 @@ def fixture_parts(config: SimConfig, draw: FixtureDraw, stand: Stand, V_stand: n
             z1 = z0 + draw.jaw_height_fraction * (hi[2] - lo[2])
             mb.add(f"jaw_{k}", "jaw", box((xc - dx, y0, z0), (xc + dx, y1, z1)))
     return mb
+
+
+def build_fixture(spec: ModuleSpec, config: SimConfig, draw: FixtureDraw, stand: Stand, stand_to_object: np.ndarray,
+                  V_stand: np.ndarray, vertex_kinds: np.ndarray):
+    """The fixture of ``config`` in the object frame.
+
+    Parameters
+    ----------
+    spec, config, draw, stand : the module, the settings, the drawn sizes, how the module stands
+    stand_to_object : ndarray, shape (4, 4), the placement on the table
+    V_stand : ndarray, shape (n, 3), the deformed module's vertices, stand frame
+    vertex_kinds : ndarray, shape (n,), the part kind of every vertex
+
+    Returns
+    -------
+    mesh : (V (k, 3), F (l, 3)) or None (no fixture)
+    part_ids : ndarray, shape (l,) int, or None, index into ``names``
+    names : tuple of str (``posts``; ``base_block``, ``jaw_0``, ``jaw_1``)
+    """
+    if not config.clamp or config.fixture == "none":
+        return None, None, ()
+    if config.fixture == "posts":
+        mesh = clamp_mesh(spec, config, stand_to_object, stand)
+        return mesh, np.zeros(len(mesh[1]), np.int32), ("posts",)
+    mb = fixture_parts(config, draw, stand, V_stand, V_stand[vertex_kinds == "end_plate_bottom"],
+                       V_stand[vertex_kinds == "end_plate_top"])
+    V, F, ids, _ = mb.build()
+    return (transform_points(stand_to_object, V), F), ids, tuple(p.name for p in mb.parts)

@@ -72,8 +72,8 @@ class Cell:
 
     Attributes
     ----------
-    reference_to_object : the module's placement on the table (canonical CAD frame to object:
-        stand, then yaw about z and offset from the axis)
+    canonical_to_object : the module's placement on the table (the canonical CAD frame to the
+        object frame: its stand, then yaw about z and offset from the axis)
     stand_to_object : the placement alone (yaw about z, offset from the axis)
     object_to_camera : the fixed camera seeing the table at angle 0
     camera_to_robot : the camera in the robot base frame
@@ -82,7 +82,7 @@ class Cell:
     working_distance_mm : camera centre to the module's centre
     """
 
-    reference_to_object: np.ndarray
+    canonical_to_object: np.ndarray
     stand_to_object: np.ndarray
     object_to_camera: np.ndarray
     camera_to_robot: np.ndarray
@@ -112,7 +112,7 @@ def draw_cell(spec: ModuleSpec, config: SimConfig, rng: np.random.Generator, sta
     phi = rng.uniform(0, 2 * np.pi)
     off = r * np.array([np.cos(phi), np.sin(phi)])
     stand_to_object = make_transform(rot_z(yaw)[:3, :3], [off[0], off[1], 0.0])
-    reference_to_object = stand_to_object if stand.is_identity else stand_to_object @ stand.canonical_to_stand
+    canonical_to_object = stand_to_object if stand.is_identity else stand_to_object @ stand.canonical_to_stand
 
     el = float(rng.uniform(*config.elevation_deg))
     target = np.array([0.0, 0.0, stand.base_mm + 0.5 * stand.height_mm])
@@ -136,7 +136,7 @@ def draw_cell(spec: ModuleSpec, config: SimConfig, rng: np.random.Generator, sta
     object_to_robot = make_transform(rot_z(base_yaw)[:3, :3],
                                      [rng.uniform(600, 900), rng.uniform(-300, 300), rng.uniform(-150, -50)])
     camera_to_robot = object_to_robot @ camera_to_object
-    return Cell(reference_to_object, stand_to_object, object_to_camera, camera_to_robot, yaw, off, el, dist)
+    return Cell(canonical_to_object, stand_to_object, object_to_camera, camera_to_robot, yaw, off, el, dist)
 
 
 def table_mesh(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -18,10 +18,10 @@ from ._calib_scenes import CalibrationScene, handeye_scene, turntable_scene
 from ._camera import CameraModel, cast, capture, make_scene
 from ._config import ModuleSpec, SimConfig
 from ._deform import Deformation, draw_deformation
-from ._fixture import draw_fixture, fixture_parts, has_block
+from ._fixture import build_fixture, draw_fixture, has_block
 from ._linalg import rotate
 from ._modules import build_module
-from ._scene import clamp_mesh, draw_cell, make_stand, table_mesh
+from ._scene import draw_cell, make_stand, table_mesh
 
 __all__ = ["SimCase", "Truth", "simulate_case", "small_case", "write_case", "TRUTH_HEADER",
            "SCAN_SUPPORT_RADIUS_MM"]
@@ -271,20 +271,11 @@ def simulate_case(seed: int = 0, module: ModuleSpec | None = None, config: SimCo
     V_stand = transform_points(stand.canonical_to_stand, V_def)
     lo, hi = V_stand.min(axis=0), V_stand.max(axis=0)
     cell = draw_cell(spec, cfg, rng(_CELL), stand, float(np.hypot(*(hi - lo)[:2])))
-    m2o, o2c = cell.reference_to_object, cell.object_to_camera  # canonical frame -> object
+    m2o, o2c = cell.canonical_to_object, cell.object_to_camera
     c2o = np.linalg.inv(o2c)
     camera = CameraModel.from_config(cfg)
-    fixture, fixture_ids, fixture_names = None, None, ()
-    if cfg.clamp and cfg.fixture == "posts":
-        fixture = clamp_mesh(spec, cfg, cell.stand_to_object, stand)
-        fixture_ids, fixture_names = np.zeros(len(fixture[1]), np.int32), ("posts",)
-    elif cfg.clamp and cfg.fixture != "none":
-        part = kinds[geo.vertex_part]
-        mb = fixture_parts(cfg, fdraw, stand, V_stand, V_stand[part == "end_plate_bottom"],
-                           V_stand[part == "end_plate_top"])
-        Vf, Ff, fixture_ids, _ = mb.build()
-        fixture = (transform_points(cell.stand_to_object, Vf), Ff)
-        fixture_names = tuple(p.name for p in mb.parts)
+    fixture, fixture_ids, fixture_names = build_fixture(spec, cfg, fdraw, stand, cell.stand_to_object, V_stand,
+                                                        kinds[geo.vertex_part])
     E = random_rigid(rng(_EXPORT), cfg.export_offset_mm) if cfg.export_frame == "random" else np.eye(4)
     r2o = m2o if cfg.export_frame == "canonical" else m2o @ np.linalg.inv(E)
     tm["model"] = time.perf_counter() - t0
