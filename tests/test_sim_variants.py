@@ -11,8 +11,16 @@ import pytest
 
 from batloc import io
 from batloc.cli import main
-from batloc.sim import (VARIANTS, ModuleSpec, SimConfig, draw_variant, simulate_case, small_case, split_variant,
-                        variant_by_name)
+from batloc.sim import (
+    VARIANTS,
+    ModuleSpec,
+    SimConfig,
+    draw_variant,
+    simulate_case,
+    small_case,
+    split_variant,
+    variant_by_name,
+)
 from batloc.sim._camera import make_scene
 from batloc.sim._variants import EXPORT_FRAMES, FIXTURES, KINDS, ORIENTATIONS
 from batloc.transforms import apply, is_rigid, rot_z

@@ -14,7 +14,7 @@ import numpy as np
 
 from ._config import ModuleSpec
 from ._mesh import MeshBuilder, chamfered_box, cylinder_y
-from ._modules import ModuleGeometry, Points, finish
+from ._geometry import ModuleGeometry, Points, finish
 
 __all__ = ["build_cylindrical"]
 

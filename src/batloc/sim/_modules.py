@@ -7,70 +7,14 @@ Frame: the twin's canonical CAD frame (docs/conventions.md), mm.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from ._config import ModuleSpec
-from ._mesh import MeshBuilder, Part, chamfered_box
+from ._cylindrical import build_cylindrical
+from ._geometry import ModuleGeometry, Points, finish
+from ._mesh import MeshBuilder, chamfered_box
 
 __all__ = ["ModuleGeometry", "build_module"]
-
-
-@dataclass(frozen=True)
-class ModuleGeometry:
-    """The undeformed CAD model and its support points (reference frame, mm).
-
-    Attributes
-    ----------
-    spec : ModuleSpec
-    vertices : ndarray, shape (n, 3)
-    triangles : ndarray, shape (m, 3)
-    triangle_part : ndarray, shape (m,), index into ``parts``
-    vertex_part : ndarray, shape (n,)
-    parts : tuple of Part
-    cell_z : ndarray, shape (n_cells, 2), bottom and top z of each cell
-    point_ids, point_paths : tuple of str, length N
-    point_xyz, point_normals : ndarray, shape (N, 3)
-    point_part : ndarray, shape (N,), the part each support point sits on
-    part_anchor : ndarray, shape (n_parts, 3), or None
-        Rigid parts (cylindrical cells and their strips): the point whose deformation moves the
-        whole part; NaN rows for parts that follow the deformation map point by point.
-    part_row, part_col : ndarray, shape (n_parts,) int, or None
-        The holder row / column whose cell's axial seating moves the part along y (-1: none;
-        ``part_col == -1`` with a row: interpolated along x between that row's cells).
-    column_x : ndarray, shape (cells_per_row,), or None, x of the cell columns
-    """
-
-    spec: ModuleSpec
-    vertices: np.ndarray
-    triangles: np.ndarray
-    triangle_part: np.ndarray
-    vertex_part: np.ndarray
-    parts: tuple[Part, ...]
-    cell_z: np.ndarray
-    point_ids: tuple[str, ...]
-    point_xyz: np.ndarray
-    point_normals: np.ndarray
-    point_paths: tuple[str, ...]
-    point_part: np.ndarray
-    part_anchor: np.ndarray | None = None
-    part_row: np.ndarray | None = None
-    part_col: np.ndarray | None = None
-    column_x: np.ndarray | None = None
-
-    @property
-    def part_kinds(self) -> np.ndarray:
-        """Kind of every part, shape (n_parts,), str."""
-        return np.array([p.kind for p in self.parts])
-
-
-class Points:
-    def __init__(self) -> None:
-        self.rows: list[tuple[str, tuple, tuple, str, int]] = []
-
-    def add(self, pid: str, xyz, normal, path: str, part: int) -> None:
-        self.rows.append((pid, tuple(map(float, xyz)), tuple(map(float, normal)), path, part))
 
 
 def build_module(spec: ModuleSpec) -> ModuleGeometry:
@@ -85,8 +29,6 @@ def build_module(spec: ModuleSpec) -> ModuleGeometry:
     ModuleGeometry
     """
     if spec.kind == "cylindrical":
-        from ._cylindrical import build_cylindrical
-
         return build_cylindrical(spec)
     s = spec
     W2, H2, t, Tp, m = s.cell_width_mm / 2, s.cell_height_mm / 2, s.cell_thickness_mm, \
@@ -167,11 +109,3 @@ def build_module(spec: ModuleSpec) -> ModuleGeometry:
             pts.add(f"mill_top_{j:02d}", (x, -H2 / 2, zt + Tp), (0, 0, 1), "mill_top_plate", top)
 
     return finish(s, mb, pts, cell_z)
-
-
-def finish(spec: ModuleSpec, mb: MeshBuilder, pts: Points, cell_z: np.ndarray, **rigid) -> ModuleGeometry:
-    """The :class:`ModuleGeometry` of the parts in ``mb`` and the points in ``pts``."""
-    V, F, tri_part, vert_part = mb.build()
-    ids, xyz, nrm, paths, ppart = zip(*pts.rows)
-    return ModuleGeometry(spec, V, F, tri_part, vert_part, tuple(mb.parts), cell_z, tuple(ids),
-                          np.array(xyz), np.array(nrm), tuple(paths), np.array(ppart, np.int32), **rigid)
