@@ -1,64 +1,20 @@
-"""Parametric battery-module CAD: a vertical stack of pouch or prismatic cells between end plates,
-held by straps (pouch) or side housing plates (prismatic), with terminals/tabs and series busbars
-on the +y side, and the support points a disassembly planner would choose on it.
+"""Parametric battery-module CAD: a stack of pouch or prismatic cells between end plates, held by
+straps (pouch) or side housing plates (prismatic), with terminals/tabs and series busbars on the
++y side, and the support points a disassembly planner would choose on it (cylindrical cells in a
+holder: :mod:`._cylindrical`).
 
-Frame: the module's reference frame (docs/conventions.md), mm.
+Frame: the twin's canonical CAD frame (docs/conventions.md), mm.
 """
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 
 from ._config import ModuleSpec
-from ._mesh import MeshBuilder, Part, chamfered_box
+from ._cylindrical import build_cylindrical
+from ._geometry import ModuleGeometry, Points, finish
+from ._mesh import MeshBuilder, chamfered_box
 
 __all__ = ["ModuleGeometry", "build_module"]
-
-
-@dataclass(frozen=True)
-class ModuleGeometry:
-    """The undeformed CAD model and its support points (reference frame, mm).
-
-    Attributes
-    ----------
-    spec : ModuleSpec
-    vertices : ndarray, shape (n, 3)
-    triangles : ndarray, shape (m, 3)
-    triangle_part : ndarray, shape (m,), index into ``parts``
-    vertex_part : ndarray, shape (n,)
-    parts : tuple of Part
-    cell_z : ndarray, shape (n_cells, 2), bottom and top z of each cell
-    point_ids, point_paths : tuple of str, length N
-    point_xyz, point_normals : ndarray, shape (N, 3)
-    point_part : ndarray, shape (N,), the part each support point sits on
-    """
-
-    spec: ModuleSpec
-    vertices: np.ndarray
-    triangles: np.ndarray
-    triangle_part: np.ndarray
-    vertex_part: np.ndarray
-    parts: tuple[Part, ...]
-    cell_z: np.ndarray
-    point_ids: tuple[str, ...]
-    point_xyz: np.ndarray
-    point_normals: np.ndarray
-    point_paths: tuple[str, ...]
-    point_part: np.ndarray
-
-    @property
-    def part_kinds(self) -> np.ndarray:
-        """Kind of every part, shape (n_parts,), str."""
-        return np.array([p.kind for p in self.parts])
-
-
-class _Points:
-    def __init__(self) -> None:
-        self.rows: list[tuple[str, tuple, tuple, str, int]] = []
-
-    def add(self, pid: str, xyz, normal, path: str, part: int) -> None:
-        self.rows.append((pid, tuple(map(float, xyz)), tuple(map(float, normal)), path, part))
 
 
 def build_module(spec: ModuleSpec) -> ModuleGeometry:
@@ -72,6 +28,8 @@ def build_module(spec: ModuleSpec) -> ModuleGeometry:
     -------
     ModuleGeometry
     """
+    if spec.kind == "cylindrical":
+        return build_cylindrical(spec)
     s = spec
     W2, H2, t, Tp, m = s.cell_width_mm / 2, s.cell_height_mm / 2, s.cell_thickness_mm, \
         s.end_plate_thickness_mm, s.end_plate_margin_mm
@@ -82,7 +40,7 @@ def build_module(spec: ModuleSpec) -> ModuleGeometry:
     zt = float(cell_z[-1, 1])
     zm = cell_z.mean(axis=1)
     breaks = tuple(cell_z.ravel())
-    mb, pts = MeshBuilder(), _Points()
+    mb, pts = MeshBuilder(), Points()
 
     mb.add("end_plate_bottom", "end_plate_bottom",
            chamfered_box((-W2 - m, -H2 - m, 0.0), (W2 + m, H2 + m, zb), 1.0, step))
@@ -150,7 +108,4 @@ def build_module(spec: ModuleSpec) -> ModuleGeometry:
         for j, x in enumerate(np.arange(-W2 + 10.0, W2 - 9.99, 10.0)):
             pts.add(f"mill_top_{j:02d}", (x, -H2 / 2, zt + Tp), (0, 0, 1), "mill_top_plate", top)
 
-    V, F, tri_part, vert_part = mb.build()
-    ids, xyz, nrm, paths, ppart = zip(*pts.rows)
-    return ModuleGeometry(s, V, F, tri_part, vert_part, tuple(mb.parts), cell_z, tuple(ids),
-                          np.array(xyz), np.array(nrm), tuple(paths), np.array(ppart, np.int32))
+    return finish(s, mb, pts, cell_z)
