@@ -119,17 +119,20 @@ def test_localize_scan_writes_contract_json(case_dir, tmp_path, capsys):
     out, csv = tmp_path / "r.json", tmp_path / "r.csv"
     code, _, err = _run(capsys, *_loc_args(case_dir, out), "--csv", csv, "--table-angle", "90")
     d = json.loads(out.read_text())
-    assert code == (0 if d["status"] == "ok" else 3), err
-    assert d["schema"] == "batloc.localization/1"
+    assert code == {"ok": 0, "partial": 4, "rejected": 3}[d["status"]], err
+    assert d["schema"] == "batloc.localization/2"
+    assert d["placement"]["source"] == "found" and len(d["placement"]["reference_up"]) == 3
     assert set(d["timings_s"]) >= {"preprocessing", "merging", "coarse_registration", "fine_registration", "total"}
     assert np.asarray(d["reference_to_camera"]).shape == (4, 4)
     assert d["parameters"]["reference"]["spacing_mm"] == 3.0  # the effective configuration
     ids = [l.split(",")[0] for l in (case_dir / "points.csv").read_text().splitlines()[1:]]
     assert [p["id"] for p in d["points"]] == ids
     for p in d["points"]:
-        assert p["sigma_mm"] >= 0
-        if d["status"] == "ok":
-            assert {"camera", "object", "robot"} <= set(p)
+        assert p["sigma_mm"] >= 0 and p["status"] in ("ok", "uncertain", "unseen")
+        assert (p["status"] == "ok") == (not p["reasons"])
+        if d["status"] in ("ok", "partial"):
+            assert {"camera", "object", "robot", "normal_camera", "normal_object", "normal_robot"} <= set(p)
+            assert abs(np.linalg.norm(p["normal_robot"]) - 1.0) < 1e-6
         else:
             assert not {"camera", "object", "robot"} & set(p)
     assert csv.read_text().splitlines()[0].startswith("id,")

@@ -67,7 +67,14 @@ def test_twin_module_undeformed(seed, kind):
     ref = build_reference(case.reference_mesh, ReferenceConfig(spacing_mm=3.0), cache_dir=None)
     o2c = case.calibration.object_to_camera
     T = o2c @ case.reference_to_object
-    r = coarse_register(ref, case.scan, CoarseConfig(), up_camera=o2c[:3, 2])
+    # searched over every resting orientation: right, or flagged ambiguous (this prismatic module is
+    # nearly symmetric upside down: only 2 mm busbar steps tell, below the coarse voxel)
+    found = coarse_register(ref, case.scan, CoarseConfig(), up_camera=o2c[:3, 2])
+    assert rotation_error_deg(found.reference_to_camera, T) < 1.0 or found.flip_margin < 0.05
+    # with the resting orientation known (the reference's +z up), the pose is exact
+    k = int(np.argmax([c.up @ [0.0, 0.0, 1.0] for c in ref.candidates]))
+    up_only = [(ref.candidates[k].up, ref.visible[k])]
+    r = coarse_register(ref, case.scan, CoarseConfig(), up_camera=o2c[:3, 2], placements=up_only)
     assert rotation_error_deg(r.reference_to_camera, T) < 1.0
     assert translation_error(r.reference_to_camera, T) < 1.0
     assert r.fitness > 0.6 and r.flip_margin > 0.05
@@ -75,5 +82,6 @@ def test_twin_module_undeformed(seed, kind):
     from batloc.registration.features import compute_features
 
     f_ref = compute_features(ref, CoarseConfig().features)
-    r2 = coarse_register(ref, case.scan, CoarseConfig(), up_camera=o2c[:3, 2], reference_features=f_ref)
+    r2 = coarse_register(ref, case.scan, CoarseConfig(), up_camera=o2c[:3, 2], reference_features=f_ref,
+                         placements=up_only)
     np.testing.assert_allclose(r2.reference_to_camera, r.reference_to_camera, atol=1e-9)

@@ -89,20 +89,22 @@ def test_wrong_turntable_calibration_rejected(pouch, pouch_ref):
     assert res.status == "rejected", res.quality["gates"]
 
 
-def test_unseen_support_point_rejected(pouch, pouch_ref):
+def test_unseen_support_point_is_flagged_not_the_module(pouch, pouch_ref):
     # a point on the module's bottom face: the module stands on the table there
     P = pouch.points
     pts = SupportPoints(P.ids + ("under",), np.vstack([P.xyz, [[0.0, 0.0, 0.0]]]))
     res = localize(pouch_ref, pts, views=pouch.views, calibration=pouch.calibration)
-    assert res.status == "rejected"
+    assert res.status == "partial" and res.exit_code == 4
     assert "min_seen_points" in _tripped(res)
+    i = res.points.ids.index("under")
+    assert res.points.status[i] == "unseen" and "saw nothing" in res.points.reasons[i][0]
+    assert res.points.robot is not None  # the module is localized: the other points are given
     under = [p for p in res.quality["per_point"] if p["id"] == "under"][0]
     assert under["seen_points"] < GateConfig().min_seen_points
 
 
 @pytest.mark.parametrize("field,value,gate", [
     ("max_displacement_mm", 1.0, "max_displacement_mm"),  # the stack grew: points moved more than 1 mm
-    ("max_sigma_mm", 1e-3, "max_sigma_mm"),
     ("min_rigid_inliers", 10**6, "rigid_inliers"),
     ("max_fit_residual_mm", 1e-3, "fit_residual_mm"),
     ("min_coverage", 0.9999, "coverage"),
@@ -113,6 +115,13 @@ def test_each_threshold_is_live(good, field, value, gate):
     assert base.ok
     rep = evaluate_gates(q, GateConfig(**{field: value}))
     assert not rep.ok and not rep.checks[gate]["ok"] and len(rep.reasons) >= 1
+
+
+def test_uncertain_points_make_a_partial_result(good):
+    q = good.extras["gate_inputs"]
+    rep = evaluate_gates(q, GateConfig(max_sigma_mm=1e-3))
+    assert rep.ok and rep.status == "partial"  # the module is localized; its points are not certain enough
+    assert set(rep.point_status) == {"uncertain"} and all("1-sigma" in r[0] for r in rep.point_reasons)
 
 
 def test_nan_sigma_is_not_accepted(good):

@@ -92,7 +92,11 @@ def test_sampling_density_and_on_surface(sampling):
 def test_box_reference_hides_bottom_and_faces_out():
     V, F = BOX
     ref = build_reference((V, F), ReferenceConfig(spacing_mm=2.0))
-    assert np.all(ref.points[:, 2] > 1e-6)  # the bottom face stands on the table: never seen
+    k = int(np.argmax([c.up @ [0.0, 0.0, 1.0] for c in ref.candidates]))
+    assert ref.candidates[k].up @ [0.0, 0.0, 1.0] > 0.999  # standing on its bottom face is a resting pose
+    stand = ref.candidate_cloud(k)
+    assert np.all(stand.points[:, 2] > 1e-6)  # standing so, the bottom face is on the table: never seen
+    assert np.any(ref.points[:, 2] < 1e-6)  # but lying on another face, it is
     centre = np.array([0.0, 0.0, 75.0])
     assert np.all(np.einsum("ij,ij->i", ref.normals, ref.points - centre) > 0)
     # every side and the top are there

@@ -93,7 +93,7 @@ class CoarseConfig(BaseModel):
     refine_iterations: int = Field(20, ge=1)
     flip_check: bool = True
     fit_threshold_factor: float = Field(0.5, gt=0.0)
-    n_top_placements: int = Field(2, ge=1)
+    n_top_placements: int = Field(3, ge=1)
     n_hypotheses: int = Field(3, ge=1)
     max_refined: int = Field(2, ge=1)
     rival_min_angle_deg: float = Field(5.0, gt=0.0)
@@ -351,12 +351,14 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         add(0, "teaser", tres0)
     tres = max((f[0] for f in first), key=lambda r: (r.valid, r.max_clique_size))
 
-    def pre_score(c):
-        return _score_on(tree, f_ref.points, vis_f[c[1]], c[2], pre_thr)[0]
+    def pre_score(c, thr_=pre_thr):
+        return _score_on(tree, f_ref.points, vis_f[c[1]], c[2], thr_)[0]
 
+    # orientations ranked by their best candidate's fit at the tight threshold (at the loose one a
+    # box fits upside down as well as upright)
     pre_by_k = np.zeros(len(placements))
     for c in candidates:
-        pre_by_k[c[1]] = max(pre_by_k[c[1]], pre_score(c))
+        pre_by_k[c[1]] = max(pre_by_k[c[1]], pre_score(c, thr))
     # further hypotheses for the best orientations: TEASER++ again without the previous cliques
     # (a repeated structure, e.g. a stack of identical cells, can make a wrong clique the largest)
     for k in [int(k) for k in np.argsort(-pre_by_k)[: cfg.n_top_placements]]:
