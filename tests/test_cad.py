@@ -268,3 +268,20 @@ def test_reading_prints_nothing_and_restores_occt_printers(tmp_path, capfd):
     out, err = capfd.readouterr()
     assert out == "" and err == ""  # OCCT writes to the C++ streams: checked at the file-descriptor level
     assert Message.DefaultMessenger_s().Printers().Size() == n_printers
+
+
+def test_cli_reference_reads_step(tmp_path):
+    """`batloc reference part.step` goes through the io hook: a cloud on the part, exit 0; a garbage
+    .step file is one line and exit 2."""
+    from batloc.cli import main
+    from batloc.io import read_cloud
+
+    path = parts.write_step(parts.filleted_box(), tmp_path / "part.step")
+    out = tmp_path / "ref.ply"
+    assert main(["reference", str(path), "--out", str(out)]) == 0
+    P = read_cloud(out).points
+    assert len(P) > 100 and np.all(P.min(axis=0) >= -0.1) and np.all(P.max(axis=0) <= np.array([40.0, 30.0, 20.0]) + 0.1)
+    bad = tmp_path / "bad.step"
+    bad.write_text("ISO-10303-21;\nthis is not a step file\n")
+    assert main(["reference", str(bad), "--out", str(tmp_path / "b.ply")]) == 2
+    assert not (tmp_path / "b.ply").exists()

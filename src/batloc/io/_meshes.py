@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..cad import CAD_SUFFIXES, read_cad
 from ..errors import InputError
 from ._atomic import atomic_path
 from ._checks import _check_ext, _check_units, _looks_like, _ply_problem, _require_file
@@ -17,13 +18,16 @@ MESH_EXTS = (".stl", ".obj", ".ply")
 
 
 def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a triangle mesh (``.stl``, ``.obj``, ``.ply`` with faces).
+    """Read a triangle mesh (``.stl``, ``.obj``, ``.ply`` with faces; STEP/IGES through the optional
+    extra ``batloc[cad]``, tessellated by :func:`batloc.cad.read_cad`).
 
     Returns
     -------
     vertices : ndarray, shape (V, 3), mm
     triangles : ndarray, shape (F, 3), int
     """
+    if Path(path).suffix.lower() in CAD_SUFFIXES:
+        return read_cad(path)
     path = _require_file(Path(path), "mesh")
     _check_ext(path, MESH_EXTS, "mesh")
     ext = path.suffix.lower()
@@ -75,7 +79,7 @@ def read_reference_input(path: str | Path) -> tuple[str, object]:
     or a PCD/XYZ, is a scanned reference)."""
     path = Path(path)
     ext = path.suffix.lower()
-    if ext in (".stl", ".obj"):
+    if ext in (".stl", ".obj") + CAD_SUFFIXES:
         return "mesh", read_mesh(path)
     if ext == ".ply":
         _require_file(path, "reference")
@@ -88,4 +92,4 @@ def read_reference_input(path: str | Path) -> tuple[str, object]:
         return ("mesh", read_mesh(path)) if has_faces else ("cloud", read_cloud(path))
     if ext in (".pcd", ".xyz"):
         return "cloud", read_cloud(path)
-    raise InputError(path, f"unsupported reference format {path.suffix!r}; use .stl, .obj, .ply, .pcd or .xyz")
+    raise InputError(path, f"unsupported reference format {path.suffix!r}; use .stl, .obj, .ply, .pcd, .xyz, or .step/.stp/.iges/.igs with batloc[cad]")
