@@ -79,6 +79,17 @@ class CoarseConfig(BaseModel):
     rival_min_angle_deg, rival_min_shift_factor : float
         A candidate counts as a rival of the chosen pose only when it ended more than this
         angle or this many voxels away from it (several hypotheses may converge to one pose).
+    asymmetry_check : bool
+        Decide between the best pose and each distinct rival on the full-resolution reference
+        points where the two poses differ (:func:`asymmetry_scores`): a battery module is nearly
+        symmetric (upside down, end for end), and only small features (busbars, terminal blocks,
+        a few mm deep) tell; at the coarse voxel the fitness cannot see them.
+    asymmetry_mm : float
+        A reference point belongs to the difference between two poses when, under one, it lies
+        farther than this from the other's surface.
+    asymmetry_fit_mm, asymmetry_radius_mm : float
+        Such a point is explained by the scan when a scan point lies within ``asymmetry_radius_mm``
+        and within ``asymmetry_fit_mm`` of it along the scan normal.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -95,7 +106,11 @@ class CoarseConfig(BaseModel):
     fit_threshold_factor: float = Field(0.5, gt=0.0)
     n_top_placements: int = Field(3, ge=1)
     n_hypotheses: int = Field(3, ge=1)
-    max_refined: int = Field(2, ge=1)
+    max_refined: int = Field(3, ge=1)
+    asymmetry_check: bool = True
+    asymmetry_mm: float = Field(1.5, gt=0.0)
+    asymmetry_fit_mm: float = Field(0.7, gt=0.0)
+    asymmetry_radius_mm: float = Field(3.0, gt=0.0)
     rival_min_angle_deg: float = Field(5.0, gt=0.0)
     rival_min_shift_factor: float = Field(2.0, gt=0.0)
 
@@ -123,8 +138,9 @@ class CoarseResult:
     fit_rmse_mm : float
         RMS distance of those fitted points.
     flip_margin : float
-        ``1 - rival_fitness / fitness`` in [0, 1] (1 when no rival was scored): how much
-        better the chosen pose fits than its best symmetric rival. Near 0: ambiguous.
+        In [0, 1] (1 when no rival was scored): how much better the chosen pose fits than its
+        best symmetric rival. With the asymmetry check, ``asymmetry_margin``; without,
+        ``1 - rival_fitness / fitness``. Near 0: ambiguous.
     rival_fitness : float
         Fitness of the best rival (NaN when none was scored).
     chosen : str
@@ -137,6 +153,10 @@ class CoarseResult:
         up, tilt included); without ``up_camera``, that orientation's nominal up.
     placement_fitness : tuple of float
         Best pre-score under each resting orientation (diagnostics).
+    asymmetry_margin : float
+        How much better the chosen pose explains the scan than its closest rival on the points
+        where the two differ (difference of explained fractions, 1 when no rival; NaN when the
+        check is off). Near 0: the module is symmetric under that rival to the scan's eye.
     teaser : TeaserResult
         The TEASER++ result of the chosen hypothesis (its inliers index the correspondences
         given to that run).
@@ -160,6 +180,7 @@ class CoarseResult:
     placement: int = 0
     reference_up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     placement_fitness: tuple = ()
+    asymmetry_margin: float = float("nan")
     timings: dict = field(default_factory=dict)
 
 
@@ -245,6 +266,84 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
 
 def _score_on(tree, ref_pts: np.ndarray, mask: np.ndarray, T: np.ndarray, thr: float) -> tuple[float, float]:
     return _score(tree, ref_pts[mask], T, thr)
+
+
+def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float = 8.0) -> np.ndarray:
+    """Refine ``S`` (4x4, reference to reference) so that ``S P`` lies on ``P`` (point to point)."""
+    from scipy.spatial import cKDTree
+
+    from ..transforms import kabsch
+
+    tree = cKDTree(P)
+    S = np.asarray(S, float).copy()
+    for _ in range(iterations):
+        Q = P @ S[:3, :3].T + S[:3, 3]
+        d, j = tree.query(Q, k=1, distance_upper_bound=max_d)
+        ok = np.isfinite(d)
+        if ok.sum() < 10:
+            break
+        D = kabsch(Q[ok], P[j[ok]])
+        S = D @ S
+        if np.linalg.norm(D[:3, 3]) < 1e-4:
+            break
+    return S
+
+
+def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, T_a: np.ndarray, T_b: np.ndarray,
+                     scan_pts: np.ndarray, scan_normals: np.ndarray | None, scan_tree, cfg: CoarseConfig
+                     ) -> tuple[float, float, int]:
+    """How well each of two poses explains the scan where the two poses differ.
+
+    ``S = T_a^-1 T_b`` maps the reference onto itself up to the module's asymmetric features (a
+    near-symmetry: upside down, end for end); refined by ICP of the reference onto itself, it
+    separates the reference points that ``S`` does not map onto the surface (the features that
+    tell the two poses apart) from the rigid offset between the poses (which a deformed scan
+    gives both). Each pose is then scored on its own such points.
+
+    Parameters
+    ----------
+    ref : ndarray, shape (M, 3)
+        Full-resolution reference points (reference frame).
+    vis_a, vis_b : ndarray of bool, shape (M,)
+        Those seen under each pose's resting orientation.
+    T_a, T_b : ndarray, shape (4, 4)
+        The two poses (reference to camera).
+    scan_pts, scan_normals : ndarray, shape (N, 3)
+        The scan (camera frame) and its normals (or None: plain distance).
+    scan_tree : cKDTree over ``scan_pts``
+    cfg : CoarseConfig
+
+    Returns
+    -------
+    score_a, score_b : float
+        Fraction of each pose's telling points explained by the scan (NaN with fewer than 20).
+    n_diff : int
+        Telling points of both poses together.
+    """
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(ref)
+    S = _self_icp(ref[:: max(1, len(ref) // 20000)], np.linalg.inv(T_a) @ T_b)
+    d_b, _ = tree.query(ref @ S[:3, :3].T + S[:3, 3], k=1)           # q whose image S q is off the surface
+    d_a, _ = cKDTree(ref @ S[:3, :3].T + S[:3, 3]).query(ref, k=1)  # p that no S q covers
+    Da = ref[(d_a > cfg.asymmetry_mm) & vis_a]
+    Db = ref[(d_b > cfg.asymmetry_mm) & vis_b]
+
+    def explained(P, T):
+        if len(P) < 20:
+            return float("nan")
+        P = P @ T[:3, :3].T + T[:3, 3]
+        d, j = scan_tree.query(P, k=1, distance_upper_bound=cfg.asymmetry_radius_mm)
+        ok = np.isfinite(d)
+        good = np.zeros(len(P), bool)
+        if scan_normals is not None:
+            jj = j[ok]
+            good[ok] = np.abs(np.einsum("ij,ij->i", P[ok] - scan_pts[jj], scan_normals[jj])) < cfg.asymmetry_fit_mm
+        else:
+            good[ok] = d[ok] < cfg.asymmetry_fit_mm
+        return float(good.mean())
+
+    return explained(Da, T_a), explained(Db, T_b), int(len(Da) + len(Db))
 
 
 def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None = None,
@@ -401,10 +500,39 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         fit, rmse = _score_on(tree, f_ref.points, vis_f[k], Tr, thr)
         scored.append((fit, -i, name, k, Tr, rmse))
     scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
+    asym_margin = float("nan")
+    if cfg.asymmetry_check and tres.valid and len(scored) > 1:
+        # near-symmetric rivals are told apart where they differ, at full resolution
+        S = np.asarray(scan.points, float)
+        Sn = None if scan.normals is None else np.asarray(scan.normals, float)
+        s_tree = cKDTree(S)
+        R_pts = np.asarray(reference.points, float)
+        masks = [np.asarray(m, bool) for _, m in placements]
+        sub = max(1, len(R_pts) // 60000)
+        best = scored[0]
+        asym_margin = 1.0
+        for other in scored[1:]:
+            if not _distinct(best[4], other[4], cfg, voxel):
+                continue
+            sa, sb, _ = asymmetry_scores(R_pts[::sub], masks[best[3]][::sub], masks[other[3]][::sub],
+                                         best[4], other[4], S, Sn, s_tree, cfg)
+            Dp = np.linalg.inv(best[4]) @ other[4]
+            log.info("coarse: asymmetry %s (%.3f) vs %s (%.3f): %.1f deg, %.1f mm apart", best[2], sa, other[2], sb,
+                     np.degrees(np.arccos(np.clip((np.trace(Dp[:3, :3]) - 1) / 2, -1, 1))), np.linalg.norm(Dp[:3, 3]))
+            if not (np.isfinite(sa) and np.isfinite(sb)):
+                continue
+            if sb > sa:  # the rival explains what differs better: it wins
+                log.info("coarse: %s beats %s where they differ (%.3f > %.3f)", other[2], best[2], sb, sa)
+                best, sa, sb = other, sb, sa
+                asym_margin = 1.0
+            asym_margin = min(asym_margin, sa - sb)
+        scored = [best] + [c for c in scored if c is not best]
     fit, _, chosen, k_best, T_best, rmse = scored[0]
     # the best rival is the best-fitting candidate that ended at a different pose
     rival = next((f2 for f2, _, _, _, T2, _ in scored[1:] if _distinct(T_best, T2, cfg, voxel)), float("nan"))
     margin = 1.0 if not np.isfinite(rival) else (0.0 if fit <= 0 else max(0.0, 1.0 - rival / fit))
+    if np.isfinite(asym_margin):  # the full-resolution check decided: its margin is the one that counts
+        margin = float(max(0.0, asym_margin))
     if chosen != "p0:teaser":
         log.info("coarse: candidate %s fits best (%.3f)", chosen, fit)
     t4 = time.perf_counter()
@@ -417,4 +545,4 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     return CoarseResult(T_best, bool(tres.valid), n_c, len(hres.inliers),
                         len(hres.inliers) / n_c if n_c else 0.0, hres.max_clique_size,
                         hres.certificate, fit, rmse, margin, rival, chosen, hres, int(k_best),
-                        up_ref / np.linalg.norm(up_ref), tuple(float(v) for v in pre_by_k), timings)
+                        up_ref / np.linalg.norm(up_ref), tuple(float(v) for v in pre_by_k), asym_margin, timings)
