@@ -3,7 +3,8 @@ horizontal, fixtures in contact, three module families — each with and without
 
 For every variant of :data:`batloc.sim.VARIANTS` and every seed, the pipeline runs as
 ``batloc localize`` does (reference built from the CAD as exported, no orientation hint, preset
-B), once with the fixture mesh given and once without. Per variant: modules not rejected, points
+B), with the fixture mesh given, without it, and with the fixture and the up direction given
+(``--reference-up``, the exported CAD's true up). Per variant: modules not rejected, points
 ``ok``, errors of the ``ok`` points against truth (robot frame), the worst ``ok`` point, and how
 many ``ok`` points are beyond 2 mm (the number that must be zero).
 
@@ -25,6 +26,12 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _env import machine_header, md_table  # noqa: E402
 
 TOLERANCE_MM = 2.0
+
+
+def true_up(case) -> tuple:
+    """The exported CAD's direction that points up on the table (what --reference-up would say)."""
+    R = np.asarray(case.reference_to_object)[:3, :3]
+    return tuple(float(x) for x in R.T @ np.array([0.0, 0.0, 1.0]))
 
 
 def run_one(case, ref, cfg, with_fixture: bool) -> dict:
@@ -77,13 +84,17 @@ def main(argv=None) -> int:
             case = simulate_case(seed, None, SimConfig(calibration_captures=False, **over), kind=kind)
             V, F = case.reference_mesh
             ref = build_reference((V, F), cfg.reference, cache_dir=cache)
-            for with_fixture in (True, False):
-                r = run_one(case, ref, cfg, with_fixture)
-                r.update(variant=v.name, seed=seed, fixture_given=with_fixture,
+            hinted = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={
+                "placement": cfg.reference.placement.model_copy(update={"reference_up": true_up(case)})})})
+            ref_h = build_reference((V, F), hinted.reference, cache_dir=cache)
+            for with_fixture, hint in ((True, False), (False, False), (True, True)):
+                r = run_one(case, ref_h if hint else ref, hinted if hint else cfg, with_fixture)
+                r.update(variant=v.name, seed=seed, fixture_given=with_fixture, hint=hint,
                          stack_change_mm=float(case.deformation.stack_length_change_mm))
                 rows.append(r)
                 eo = np.array(r["errors_ok_mm"])
-                print(f"{v.name:45s} seed {seed} fixture {'given' if with_fixture else 'no   '}: {r['status']:8s} "
+                print(f"{v.name:45s} seed {seed} fixture {'given' if with_fixture else 'no   '} "
+                      f"{'up given' if hint else 'found   '}: {r['status']:8s} "
                       f"ok {r['n_ok']:3d}/{r['n_points']:3d}  ok max {eo.max() if len(eo) else float('nan'):5.2f} mm "
                       f"{r['wall_s']:.1f} s  {r['coarse']} {'; '.join(r['reasons'])[:100]}", flush=True)
     out = Path(args.out)
@@ -96,8 +107,8 @@ def summarize(rows) -> list[list]:
     table = []
     names = list(dict.fromkeys(r["variant"] for r in rows))
     for name in names:
-        for given in (True, False):
-            rs = [r for r in rows if r["variant"] == name and r["fixture_given"] == given]
+        for given, hint in ((True, False), (False, False), (True, True)):
+            rs = [r for r in rows if r["variant"] == name and r["fixture_given"] == given and r["hint"] == hint]
             if not rs:
                 continue
             e = np.concatenate([r["errors_ok_mm"] for r in rs]) if any(r["errors_ok_mm"] for r in rs) else np.zeros(0)
@@ -105,7 +116,7 @@ def summarize(rows) -> list[list]:
             n_ok = sum(r["n_ok"] for r in rs)
             nrm = [x for r in rs if r["normal_err_ok_deg"] for x in r["normal_err_ok_deg"]]
             table.append([
-                name, "given" if given else "no",
+                name, "given" if given else "no", "given" if hint else "found",
                 f"{sum(r['status'] != 'rejected' for r in rs)}/{len(rs)}",
                 f"{n_ok}/{n_pts} ({100.0 * n_ok / max(n_pts, 1):.0f} %)",
                 f"{np.median(e):.2f}" if len(e) else "-", f"{np.percentile(e, 95):.2f}" if len(e) else "-",
@@ -117,13 +128,14 @@ def summarize(rows) -> list[list]:
 
 
 def report(rows, args) -> str:
-    head = ["variant", "--fixture", "not rejected", "points ok", "ok median mm", "ok P95 mm", "ok max mm",
+    head = ["variant", "--fixture", "up", "not rejected", "points ok", "ok median mm", "ok P95 mm", "ok max mm",
             f"ok > {TOLERANCE_MM:g} mm", "normal err median / P95 deg", "median s"]
     e = np.concatenate([r["errors_ok_mm"] for r in rows if r["errors_ok_mm"]] or [np.zeros(0)])
     lines = [
         "# The real cell's variants (issue 12)\n", machine_header(),
         f"Preset {args.preset}, seeds {args.first_seed}..{args.first_seed + args.seeds - 1} per variant, no "
-        "orientation hint, no config file; each case run with its fixture mesh given (`--fixture`) and without. "
+        "config file; each case run with its fixture mesh given (`--fixture`) and without, with the placement found "
+        "(no hint), and once more with the fixture and the up direction given (`--reference-up`). "
         "CAD exported in a random frame unless the variant says canonical. Errors: robot frame, against the "
         "twin's truth, over the points the result calls `ok` (a rejected module has none).\n",
         md_table(head, summarize(rows)),
@@ -134,7 +146,8 @@ def report(rows, args) -> str:
     ]
     for r in rows:
         if r["status"] == "rejected":
-            lines.append(f"- {r['variant']} seed {r['seed']} fixture {'given' if r['fixture_given'] else 'no'}: "
+            lines.append(f"- {r['variant']} seed {r['seed']} fixture {'given' if r['fixture_given'] else 'no'}, "
+                         f"up {'given' if r['hint'] else 'found'}: "
                          + " ".join(r["reasons"]))
     return "\n".join(lines) + "\n"
 

@@ -122,8 +122,9 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
              "The rigid rotation was not certified optimal.")
     if q.flip_margin is not None:
         gate("flip_margin", q.flip_margin, cfg.min_flip_margin, q.flip_margin >= cfg.min_flip_margin,
-             f"The rigid pose is ambiguous: its flipped rival fits almost as well (margin {q.flip_margin:.3f} "
-             f"< {cfg.min_flip_margin}).")
+             f"The rigid pose is ambiguous: the module turned 180 degrees (its rival pose) fits almost as well (margin "
+             f"{q.flip_margin:.3f} < {cfg.min_flip_margin}); if you know which way it stands, give --reference-up X,Y,Z "
+             "(the reference direction that points up).")
     gate("rigid_rmse_mm", q.rigid_rmse_mm, cfg.max_rigid_rmse_mm, q.rigid_rmse_mm <= cfg.max_rigid_rmse_mm,
          f"The rigid pose does not fit the scan (RMS {q.rigid_rmse_mm:.2f} mm > {cfg.max_rigid_rmse_mm} mm).")
     if q.fit_residual_mm is not None:

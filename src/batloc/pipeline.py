@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -219,6 +220,63 @@ def _support_normals(points: SupportPoints, ref: Cloud) -> np.ndarray:
     return np.where((np.einsum("ij,ij->i", n, near) < 0)[:, None], -n, n)
 
 
+@dataclass(frozen=True)
+class _Posed:
+    """The reference and the support points under one rigid pose (camera frame)."""
+
+    k: int
+    T: np.ndarray
+    ref_points: np.ndarray
+    ref_cam: np.ndarray
+    ref_n: np.ndarray
+    sp_rigid: np.ndarray
+    pn_cam: np.ndarray
+    stack_axis: np.ndarray
+
+    @classmethod
+    def make(cls, model, places, k: int, T: np.ndarray, points: SupportPoints) -> "_Posed":
+        T = np.asarray(T, float)
+        R = T[:3, :3]
+        ref_k = model.subset(places[k][1])
+        return cls(k, T, ref_k.points, apply(T, ref_k.points), ref_k.normals @ R.T, apply(T, points.xyz),
+                   _support_normals(points, model) @ R.T, R @ np.asarray(model.stack_axis, float))
+
+    def reference_up(self, o2c) -> np.ndarray:
+        """The reference direction registered onto the table's up axis (or the candidate's)."""
+        if o2c is None:
+            return np.asarray(self.T[:3, :3].T @ np.array([0.0, -1.0, 0.0]))
+        u = self.T[:3, :3].T @ np.asarray(o2c, float)[:3, 2]
+        return u / np.linalg.norm(u)
+
+
+def _decide_on_deformed(pose, fit, coarse, model, places, points, cloud, scan_tree, cfg):
+    """Fit the deformation under the coarse stage's closest rival too, and keep the pose whose
+    deformed model explains the scan better where the two differ. Returns (pose, fit, margin).
+
+    The comparison uses BCPD++'s smooth field only: it follows the stack's swelling (so the
+    telling features of the right pose line up) but cannot make the millimetre steps a wrong
+    pose needs (the along-stack step could: it shifts each cross-section on its own)."""
+    from .deformation import fit_deformation
+    from .registration.coarse import asymmetry_scores
+
+    k2 = coarse.rival_placement if coarse.rival_placement >= 0 else pose.k
+    rival = _Posed.make(model, places, k2, coarse.rival_transform, points)
+    fit2 = fit_deformation(rival.ref_cam, rival.ref_n, cloud, rival.sp_rigid, rival.pn_cam, rival.stack_axis, cfg,
+                           scan_tree)
+    sub = max(1, len(model) // 60000)
+    sa, sb, _ = asymmetry_scores(
+        np.asarray(model.points)[::sub], places[pose.k][1][::sub], places[k2][1][::sub],
+        np.linalg.inv(pose.T) @ rival.T, lambda P: fit.fine.deformation.transform(apply(pose.T, P)),
+        lambda P: fit2.fine.deformation.transform(apply(rival.T, P)), cloud.points, cloud.normals, scan_tree,
+        cfg.coarse)
+    log.info("deformed check: chosen %.3f, rival %.3f", sa, sb)
+    if not (np.isfinite(sa) and np.isfinite(sb)):
+        return pose, fit, float(coarse.flip_margin)
+    if sb > sa:  # the deformed check disagrees with the rigid one: nothing can be trusted
+        return rival, fit2, 0.0
+    return pose, fit, float(min(sa - sb, coarse.flip_margin))
+
+
 def _placements(model, cfg: PipelineConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     """The resting orientations to search: the model's, or the configured up direction alone."""
     given = cfg.reference.placement.reference_up
@@ -312,41 +370,47 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     places = _placements(model_ref, cfg)
     coarse = coarse_register(model_ref, cloud, config=cfg.coarse, up_camera=up, placements=places)
     timings["coarse_registration"] = time.perf_counter() - t0
-    T = np.asarray(coarse.reference_to_camera)
-    R = T[:3, :3]
-    ref_k = model_ref.subset(places[coarse.placement][1])
-    placement = Placement(coarse.reference_up, np.asarray(model_ref.stack_axis, float),
-                          "given" if cfg.reference.placement.reference_up is not None else "found",
-                          coarse.placement, model_ref.stack_periodicity)
-    ref_cam = apply(T, ref_k.points)
-    ref_n = ref_k.normals @ R.T
-    sp_rigid = apply(T, points.xyz)
-    pn_cam = _support_normals(points, model_ref) @ R.T
-    stack_axis = R @ placement.stack_axis
+    pose = _Posed.make(model_ref, places, coarse.placement, coarse.reference_to_camera, points)
     scan_tree = cKDTree(cloud.points)
-    hidden_model = np.zeros(len(ref_cam), bool)
-    hidden_pts = np.zeros(len(points), bool)
-    if fix_cam is not None:
-        eyes = view_centres(o2c, angles)
-        hidden_model = hidden_by_mesh(ref_cam, ref_n, eyes, fix_cam)
-        hidden_pts = hidden_by_mesh(sp_rigid, pn_cam, eyes, fix_cam)
 
     # ---- step 3b: non-rigid fit, kept clear of whatever touches the module without being it
     t0 = time.perf_counter()
     contact = ContactRegions.none(len(cloud))
     fine_info: dict = {}
+    flip_margin = float(coarse.flip_margin)
     if cfg.stages == "full":
         on_stage("fine_registration")
-        fit = fit_deformation(ref_cam, ref_n, cloud, sp_rigid, pn_cam, stack_axis, cfg, scan_tree)
-        contact = find_contact(cloud, fit.deform(ref_cam), cfg.contact, scan_tree)
+        fit = fit_deformation(pose.ref_cam, pose.ref_n, cloud, pose.sp_rigid, pose.pn_cam, pose.stack_axis, cfg,
+                              scan_tree)
+        if coarse.rival_transform is not None and coarse.rival_placement != coarse.placement \
+                and flip_margin < cfg.coarse.deformed_check_below:
+            # near-symmetric: decide on the deformed models, where the telling features line up
+            pose, fit, flip_margin = _decide_on_deformed(pose, fit, coarse, model_ref, places, points, cloud,
+                                                         scan_tree, cfg)
+            fine_info["decided_on_deformed"] = True
+        contact = find_contact(cloud, fit.deform(pose.ref_cam), cfg.contact, scan_tree)
         if contact.n_regions:
             kept = cloud.subset(~contact.removed)
-            fit = fit_deformation(ref_cam, ref_n, kept, sp_rigid, pn_cam, stack_axis, cfg, cKDTree(kept.points))
+            fit = fit_deformation(pose.ref_cam, pose.ref_n, kept, pose.sp_rigid, pose.pn_cam, pose.stack_axis, cfg,
+                                  cKDTree(kept.points))
+    T = pose.T
+    stack_axis = pose.stack_axis
+    sp_rigid = pose.sp_rigid
+    placement = Placement(pose.reference_up(o2c), np.asarray(model_ref.stack_axis, float),
+                          "given" if cfg.reference.placement.reference_up is not None else "found",
+                          pose.k, model_ref.stack_periodicity)
+    hidden_model = np.zeros(len(pose.ref_cam), bool)
+    hidden_pts = np.zeros(len(points), bool)
+    if fix_cam is not None:
+        eyes = view_centres(o2c, angles)
+        hidden_model = hidden_by_mesh(pose.ref_cam, pose.ref_n, eyes, fix_cam)
+        hidden_pts = hidden_by_mesh(sp_rigid, pose.pn_cam, eyes, fix_cam)
+    if cfg.stages == "full":
         sp_cam, normals, sigma_post, model = fit.points, fit.normals, fit.sigma_posterior_mm, fit.model
         model_expected = ~hidden_model[fit.fine.source_index]
-        fine_info = dict(fit.info)
+        fine_info.update(fit.info)
     else:
-        sp_cam, normals, model = sp_rigid, pn_cam, ref_cam
+        sp_cam, normals, model = sp_rigid, pose.pn_cam, pose.ref_cam
         model_expected = ~hidden_model
         sigma_post = np.full(len(points), float(coarse.fit_rmse_mm))
     timings["fine_registration"] = time.perf_counter() - t0
@@ -369,7 +433,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     gq = GateInputs(
         rigid_valid=bool(coarse.valid), rigid_inliers=int(coarse.n_inliers),
         rigid_inlier_ratio=float(coarse.inlier_ratio),
-        certified=None if cert is None else bool(cert.certified), flip_margin=coarse.flip_margin,
+        certified=None if cert is None else bool(cert.certified), flip_margin=flip_margin,
         rigid_rmse_mm=float(coarse.fit_rmse_mm), fit_residual_mm=fq["fit_residual_mm"], coverage=fq["coverage"],
         scan_explained=fq["scan_explained"], displacement_mm=disp, lateral_displacement_mm=lateral,
         sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=hidden_pts,
@@ -394,7 +458,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         "max_clique_size": int(coarse.max_clique_size),
         "certified": gq.certified,
         "flip_margin": gq.flip_margin,
-        "placement_candidate": int(coarse.placement),
+        "placement_candidate": int(pose.k),
         "placement_fitness": list(coarse.placement_fitness),
         "coarse_chosen": coarse.chosen,
         "rigid_rmse_mm": gq.rigid_rmse_mm,
@@ -406,6 +470,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         "contact_regions": int(contact.n_regions),
         "contact_fraction": float(contact.fraction),
         "model_points_hidden_by_fixture": int(hidden_model.sum()),
+        "rigid_flip_margin": float(coarse.flip_margin),
         "scan_spacing_mm": fq["scan_spacing_mm"],
         "seen_radius_mm": fq["seen_radius_mm"],
         "max_displacement_mm": float(disp.max()) if len(disp) else 0.0,
@@ -432,6 +497,6 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         parameters=cfg.model_dump(mode="json"),
         table_angle_deg=float(table_angle_deg),
         placement=placement,
-        extras={"scan": cloud, "model_deformed": model, "reference_camera": ref_cam, "coarse": coarse,
+        extras={"scan": cloud, "model_deformed": model, "reference_camera": pose.ref_cam, "coarse": coarse,
                 "gate_inputs": gq, "points_estimated": localized, "contact": contact},
     )

@@ -214,10 +214,10 @@ def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, config: ReferenceCo
     config : ReferenceConfig
         ``spacing_mm``, ``sampling``, ``oversample``, ``seed``.
     drop_touching : {0, 1, -1}
-        With the winding's sign (+1 outward, -1 inward; :func:`winding_is_outward`): drop the
-        samples on faces that touch another part before thinning (voxel sampling only), so a
-        hidden face (a terminal under its busbar) cannot take a voxel's one sample from the
-        visible face next to it.
+        With the winding's sign (+1 outward, -1 inward; :func:`winding_is_outward`; 0: off):
+        drop the samples on faces that lie on or inside another part before thinning (voxel
+        sampling only), so a hidden face (a terminal under its busbar) cannot take a voxel's one
+        sample from the visible face next to it.
 
     Returns
     -------
@@ -420,15 +420,23 @@ def cache_key(arrays: tuple[np.ndarray, ...], config: ReferenceConfig, kind: str
 
 # --------------------------------------------------------------------------- build
 def _touching_faces(V: np.ndarray, F: np.ndarray, P: np.ndarray, N: np.ndarray) -> np.ndarray:
-    """Samples on faces that touch or lie inside another part (a cell's face on its neighbour's,
-    a terminal's front under its busbar): just outside them (0.05 mm along the outward normal)
-    is inside the solid. No camera sees them."""
+    """Samples on faces that lie on or inside another part (a cell's face on its neighbour's, a
+    terminal's front under its busbar); ``N`` are outward normals. Just outside such a face is
+    inside the other part, so a ray from there along the normal first meets a surface from behind
+    (the other part's far side, its normal along the ray). No camera sees these faces. (Ray-parity
+    inside tests fail on meshes of touching parts; the first hit's side does not.)"""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(np.asarray(V, np.float32), np.asarray(F, np.uint32))
-    q = o3d.core.Tensor((P + 0.05 * N).astype(np.float32))
-    return scene.compute_occupancy(q, nsamples=3).numpy() > 0.5
+    out = np.zeros(len(P), bool)
+    for a in range(0, len(P), 1_000_000):
+        p, n = P[a:a + 1_000_000], N[a:a + 1_000_000]
+        hit = scene.cast_rays(o3d.core.Tensor(np.hstack([p + 0.02 * n, n]).astype(np.float32)))
+        t = hit["t_hit"].numpy()
+        back = np.einsum("ij,ij->i", hit["primitive_normals"].numpy(), n) > 0.0
+        out[a:a + 1_000_000] = np.isfinite(t) & back
+    return out
 
 
 def _from_mesh(V: np.ndarray, F: np.ndarray, config: ReferenceConfig) -> ReferenceModel:

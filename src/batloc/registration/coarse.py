@@ -84,6 +84,10 @@ class CoarseConfig(BaseModel):
         points where the two poses differ (:func:`asymmetry_scores`): a battery module is nearly
         symmetric (upside down, end for end), and only small features (busbars, terminal blocks,
         a few mm deep) tell; at the coarse voxel the fitness cannot see them.
+    deformed_check_below : float
+        When the chosen pose's margin is below this, the pipeline fits the deformation under both
+        it and its rival and checks again on the deformed models (a swollen stack misplaces the
+        telling features of both rigid poses by millimetres).
     asymmetry_mm : float
         A reference point belongs to the difference between two poses when, under one, it lies
         farther than this from the other's surface.
@@ -108,6 +112,7 @@ class CoarseConfig(BaseModel):
     n_hypotheses: int = Field(3, ge=1)
     max_refined: int = Field(3, ge=1)
     asymmetry_check: bool = True
+    deformed_check_below: float = Field(0.15, ge=0.0, le=1.0)
     asymmetry_mm: float = Field(1.5, gt=0.0)
     asymmetry_fit_mm: float = Field(0.7, gt=0.0)
     asymmetry_radius_mm: float = Field(3.0, gt=0.0)
@@ -157,6 +162,11 @@ class CoarseResult:
         How much better the chosen pose explains the scan than its closest rival on the points
         where the two differ (difference of explained fractions, 1 when no rival; NaN when the
         check is off). Near 0: the module is symmetric under that rival to the scan's eye.
+    rival_transform : ndarray, shape (4, 4) or None
+        That closest distinct rival pose (None when there was none), for a finer check after the
+        non-rigid fit.
+    rival_placement : int
+        Its resting orientation (-1 when none).
     teaser : TeaserResult
         The TEASER++ result of the chosen hypothesis (its inliers index the correspondences
         given to that run).
@@ -181,6 +191,8 @@ class CoarseResult:
     reference_up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     placement_fitness: tuple = ()
     asymmetry_margin: float = float("nan")
+    rival_transform: np.ndarray | None = None
+    rival_placement: int = -1
     timings: dict = field(default_factory=dict)
 
 
@@ -289,7 +301,7 @@ def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float =
     return S
 
 
-def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, T_a: np.ndarray, T_b: np.ndarray,
+def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: np.ndarray, pose_a, pose_b,
                      scan_pts: np.ndarray, scan_normals: np.ndarray | None, scan_tree, cfg: CoarseConfig
                      ) -> tuple[float, float, int]:
     """How well each of two poses explains the scan where the two poses differ.
@@ -306,8 +318,11 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, T_a:
         Full-resolution reference points (reference frame).
     vis_a, vis_b : ndarray of bool, shape (M,)
         Those seen under each pose's resting orientation.
-    T_a, T_b : ndarray, shape (4, 4)
-        The two poses (reference to camera).
+    S : ndarray, shape (4, 4)
+        ``inv(T_a) @ T_b`` of the two rigid poses (reference to reference).
+    pose_a, pose_b : callable
+        (K, 3) reference points -> (K, 3) camera points: the rigid poses, or the rigid poses
+        followed by each one's fitted deformation.
     scan_pts, scan_normals : ndarray, shape (N, 3)
         The scan (camera frame) and its normals (or None: plain distance).
     scan_tree : cKDTree over ``scan_pts``
@@ -323,16 +338,16 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, T_a:
     from scipy.spatial import cKDTree
 
     tree = cKDTree(ref)
-    S = _self_icp(ref[:: max(1, len(ref) // 20000)], np.linalg.inv(T_a) @ T_b)
+    S = _self_icp(ref[:: max(1, len(ref) // 20000)], S)
     d_b, _ = tree.query(ref @ S[:3, :3].T + S[:3, 3], k=1)           # q whose image S q is off the surface
     d_a, _ = cKDTree(ref @ S[:3, :3].T + S[:3, 3]).query(ref, k=1)  # p that no S q covers
     Da = ref[(d_a > cfg.asymmetry_mm) & vis_a]
     Db = ref[(d_b > cfg.asymmetry_mm) & vis_b]
 
-    def explained(P, T):
+    def explained(P, pose):
         if len(P) < 20:
             return float("nan")
-        P = P @ T[:3, :3].T + T[:3, 3]
+        P = np.asarray(pose(P), float)
         d, j = scan_tree.query(P, k=1, distance_upper_bound=cfg.asymmetry_radius_mm)
         ok = np.isfinite(d)
         good = np.zeros(len(P), bool)
@@ -343,7 +358,13 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, T_a:
             good[ok] = d[ok] < cfg.asymmetry_fit_mm
         return float(good.mean())
 
-    return explained(Da, T_a), explained(Db, T_b), int(len(Da) + len(Db))
+    return explained(Da, pose_a), explained(Db, pose_b), int(len(Da) + len(Db))
+
+
+def rigid_pose(T: np.ndarray):
+    """``P -> T P`` as a callable (K, 3) -> (K, 3)."""
+    T = np.asarray(T, float)
+    return lambda P: np.asarray(P, float) @ T[:3, :3].T + T[:3, 3]
 
 
 def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None = None,
@@ -500,39 +521,49 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         fit, rmse = _score_on(tree, f_ref.points, vis_f[k], Tr, thr)
         scored.append((fit, -i, name, k, Tr, rmse))
     scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
+    # 1. within one resting orientation, the best fit wins (as tuned on Table 2: the flip about
+    #    the up axis changes where terminals and busbars are by a module's width, which the
+    #    fitness sees); its margin against the best distinct rival there is ``1 - rival / fit``
+    # 2. across orientations (upside down, end for end) the fitness is blind (identical end
+    #    plates, features of a few mm): the full-resolution check on the points where the two
+    #    poses differ decides, and its margin (difference of explained fractions) counts
+    fit_best = scored[0]
     asym_margin = float("nan")
-    if cfg.asymmetry_check and tres.valid and len(scored) > 1:
-        # near-symmetric rivals are told apart where they differ, at full resolution
+    rival_pose, rival_k = None, -1
+    others = [c for c in scored[1:] if c[3] != fit_best[3] and _distinct(fit_best[4], c[4], cfg, voxel)]
+    best = fit_best
+    if cfg.asymmetry_check and tres.valid and others:
         S = np.asarray(scan.points, float)
         Sn = None if scan.normals is None else np.asarray(scan.normals, float)
         s_tree = cKDTree(S)
         R_pts = np.asarray(reference.points, float)
         masks = [np.asarray(m, bool) for _, m in placements]
         sub = max(1, len(R_pts) // 60000)
-        best = scored[0]
-        asym_margin = 1.0
-        for other in scored[1:]:
-            if not _distinct(best[4], other[4], cfg, voxel):
-                continue
+        asym_margin, closest = 1.0, None
+        for other in others:
             sa, sb, _ = asymmetry_scores(R_pts[::sub], masks[best[3]][::sub], masks[other[3]][::sub],
-                                         best[4], other[4], S, Sn, s_tree, cfg)
-            Dp = np.linalg.inv(best[4]) @ other[4]
-            log.info("coarse: asymmetry %s (%.3f) vs %s (%.3f): %.1f deg, %.1f mm apart", best[2], sa, other[2], sb,
-                     np.degrees(np.arccos(np.clip((np.trace(Dp[:3, :3]) - 1) / 2, -1, 1))), np.linalg.norm(Dp[:3, 3]))
+                                         np.linalg.inv(best[4]) @ other[4], rigid_pose(best[4]), rigid_pose(other[4]),
+                                         S, Sn, s_tree, cfg)
+            log.info("coarse: %s (%.3f) vs %s (%.3f) where they differ", best[2], sa, other[2], sb)
             if not (np.isfinite(sa) and np.isfinite(sb)):
                 continue
+            loser = other
             if sb > sa:  # the rival explains what differs better: it wins
-                log.info("coarse: %s beats %s where they differ (%.3f > %.3f)", other[2], best[2], sb, sa)
-                best, sa, sb = other, sb, sa
+                best, loser, sa, sb = other, best, sb, sa
                 asym_margin = 1.0
-            asym_margin = min(asym_margin, sa - sb)
-        scored = [best] + [c for c in scored if c is not best]
-    fit, _, chosen, k_best, T_best, rmse = scored[0]
-    # the best rival is the best-fitting candidate that ended at a different pose
-    rival = next((f2 for f2, _, _, _, T2, _ in scored[1:] if _distinct(T_best, T2, cfg, voxel)), float("nan"))
+            if sa - sb < asym_margin:
+                asym_margin, closest = sa - sb, loser
+        if closest is not None:
+            rival_pose, rival_k = closest[4], int(closest[3])
+    fit, _, chosen, k_best, T_best, rmse = best
+    same = [c for c in scored if c is not best and c[3] == k_best and _distinct(T_best, c[4], cfg, voxel)]
+    rival = max((c[0] for c in same), default=float("nan"))
     margin = 1.0 if not np.isfinite(rival) else (0.0 if fit <= 0 else max(0.0, 1.0 - rival / fit))
-    if np.isfinite(asym_margin):  # the full-resolution check decided: its margin is the one that counts
-        margin = float(max(0.0, asym_margin))
+    if np.isfinite(asym_margin):
+        margin = float(min(margin, max(0.0, asym_margin)))
+    if rival_pose is None and same:
+        c = max(same, key=lambda c: c[0])
+        rival_pose, rival_k = c[4], int(c[3])
     if chosen != "p0:teaser":
         log.info("coarse: candidate %s fits best (%.3f)", chosen, fit)
     t4 = time.perf_counter()
@@ -545,4 +576,5 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     return CoarseResult(T_best, bool(tres.valid), n_c, len(hres.inliers),
                         len(hres.inliers) / n_c if n_c else 0.0, hres.max_clique_size,
                         hres.certificate, fit, rmse, margin, rival, chosen, hres, int(k_best),
-                        up_ref / np.linalg.norm(up_ref), tuple(float(v) for v in pre_by_k), asym_margin, timings)
+                        up_ref / np.linalg.norm(up_ref), tuple(float(v) for v in pre_by_k), asym_margin,
+                        rival_pose, rival_k, timings)
