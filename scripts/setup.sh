@@ -22,7 +22,18 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[test]"
+.venv/bin/python -m pip install -q -e ".[test,serve]"
 .venv/bin/python -c "import open3d, cv2, igraph; import batloc" 
+# the operator page's browser test: Debian's chromium (Playwright's own browser download does not
+# work offline); where it cannot be installed setup says so and the browser test fails naming it
+if [ "$(uname -s)" = "Linux" ] && [ ! -x /usr/bin/chromium ]; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+    echo "setup: installing chromium (the operator page's browser test)"
+    (apt-get install -y -q chromium >/dev/null 2>&1) || (apt-get update -q >/dev/null && apt-get install -y -q chromium >/dev/null) \
+      || echo "setup: chromium could not be installed; tests/test_service.py's browser test will fail" >&2
+  else
+    echo "setup: the browser test needs chromium at /usr/bin/chromium (sudo apt-get install -y chromium)" >&2
+  fi
+fi
 touch .venv/.installed
 echo "setup: ready (.venv)"

@@ -22,7 +22,7 @@ app = typer.Typer(
 )
 
 #: Command modules; each defines ``register(app)``.
-_COMMAND_MODULES = ("demo", "simulate", "reference", "merge", "calibrate", "localize", "bcpd")
+_COMMAND_MODULES = ("demo", "simulate", "reference", "merge", "calibrate", "localize", "bcpd", "serve", "acquire")
 
 
 def _version(value: bool):

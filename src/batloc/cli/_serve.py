@@ -1,0 +1,73 @@
+"""``batloc serve``: the cell service (HTTP on --port, OPC UA on --opcua-port), until interrupted."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+LOOPBACK = ("127.0.0.1", "::1", "localhost")
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("serve")
+    def serve_cmd(
+        host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on (default: this host only)."),
+        port: int = typer.Option(8470, "--port", min=0, max=65535, help="HTTP port."),
+        opcua_port: int = typer.Option(4840, "--opcua-port", min=0, max=65535,
+                                       help="OPC UA port (0: no OPC UA server)."),
+        token_file: Optional[Path] = typer.Option(None, "--token-file", help="File holding the bearer token every "
+                                                  "HTTP request must carry; OPC UA then needs user 'batloc' with "
+                                                  "the token as password."),
+        state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Where prepared module types and "
+                                                 "their references are kept (default ~/.cache/batloc/service)."),
+        preset: str = typer.Option("B", "--preset", help="Default preset of jobs that name none."),
+        job_ttl: float = typer.Option(600.0, "--job-ttl", min=1.0, help="Seconds an open job waits for its "
+                                      "next view or finish before it expires."),
+    ):
+        """Serve localization jobs to a cell: kernels compiled and module types prepared once, views taken as
+        the table turns, the result as soon as the last view is in (docs/service.md)."""
+        import logging
+
+        from ..errors import InputError
+        from ..service import Service, ServiceLimits
+        from ..service.run import serve
+        from ._common import stdout_console
+
+        token = None
+        if token_file is not None:
+            try:
+                token = token_file.read_text().strip()
+            except OSError as e:
+                raise InputError(token_file, f"cannot read the token file: {e.strerror}") from None
+            if len(token) < 16:
+                raise InputError(token_file, "the token must have at least 16 characters")
+        try:
+            import fastapi  # noqa: F401
+            import uvicorn  # noqa: F401
+            if opcua_port:
+                import asyncua  # noqa: F401
+        except ModuleNotFoundError as e:
+            raise InputError(None, f"`batloc serve` needs the [serve] extra ({e.name} is missing): "
+                             "pip install 'batloc[serve]'") from None
+        log = logging.getLogger("batloc.serve")
+        if host not in LOOPBACK and token is None:
+            log.warning("listening on %s without --token-file: anyone on the network may use this service", host)
+        so = stdout_console()
+        state = state_dir or Path.home() / ".cache" / "batloc" / "service"
+        svc = Service(state, ServiceLimits(job_ttl_s=job_ttl), default_preset=preset)
+        so.print("compiling / loading kernels ...")
+        t = svc.warm_up()
+        so.print(f"kernels ready in {t:.1f} s")
+        loaded = svc.modules.load_saved()
+        if loaded:
+            so.print(f"module types prepared again from {state}: {', '.join(loaded)}")
+
+        def ready(ep):
+            so.print(f"serving on {ep.http_url}" + (f" and {ep.opcua_url}" if ep.opcua_url else "")
+                     + (" (bearer token required)" if token else ""))
+
+        try:
+            serve(svc, host, port, opcua_port or None, token, ("batloc", token) if token else None, on_ready=ready)
+        except OSError as e:
+            raise InputError(None, f"cannot listen on {host}:{port}: {e.strerror or e}") from None
