@@ -177,7 +177,7 @@ class _SlowFake:
     def __init__(self, delay_s=0.0, fail=False):
         self.delay_s, self.fail = delay_s, fail
 
-    def __call__(self, ref, points, views, calib, cfg, angle):
+    def __call__(self, ref, points, views, calib, cfg, angle, merger=None):
         time.sleep(self.delay_s)
         if self.fail:
             raise RuntimeError("simulated crash in the worker")
@@ -310,3 +310,31 @@ def test_operator_page_in_headless_browser(served, finished_job, tmp_path):
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     green = (g > 150) & (r < 120) & (b < 120)   # ok support points
     assert green.sum() > 50, f"only {green.sum()} green pixels: the support points are not drawn"
+
+
+def test_streaming_hook_gets_views_merged_as_they_arrived(served, case_files, monkeypatch):
+    """Where batloc.localize takes ``merged=`` (see docs/service.md), the service preprocesses each
+    view on arrival and hands over the merge; it equals merging all views at the end."""
+    import batloc.pipeline as pipeline
+    from batloc.acquisition import merge_views
+
+    seen = {}
+
+    def localize(reference, points, *, merged=None, views=None, calibration=None, config=None, table_angle_deg=0.0):
+        seen["merged"] = merged
+        seen["views"] = views
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(pipeline, "localize", localize)
+    c = served["client"]
+    jid = _job(c, case_files["calibration"])
+    for a, data in case_files["views"][:3]:
+        assert c.put(f"/v1/jobs/{jid}/views/{a:g}", content=data).status_code == 202
+    assert served["svc"].job(jid).merger.n_views == 3
+    assert c.post(f"/v1/jobs/{jid}/finish").status_code == 500
+    m = seen["merged"]
+    assert m is not None and seen["views"] is None and m.n_views == 3
+    want = merge_views([(a, io.read_cloud(case_files["dir"] / f"view_{i:02d}.ply"))
+                        for i, (a, _) in enumerate(case_files["views"][:3])],
+                       np.asarray(case_files["calibration"]["object_to_camera"]))
+    np.testing.assert_allclose(m.cloud.points, want.cloud.points, atol=1e-9)

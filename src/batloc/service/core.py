@@ -292,6 +292,8 @@ class Job:
     timings: dict = field(default_factory=dict)
     future: Future | None = None
     t_finish: float | None = None
+    merger: object | None = None     # batloc.acquisition.Merger, fed as views arrive (streaming)
+    lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def summary(self) -> dict:
         """What GET /v1/jobs lists: no coordinates."""
@@ -494,8 +496,11 @@ class Service:
                 raise Conflict(f"job {job_id} already has a view at table angle {angle:g} deg")
             if len(j.views) >= self.limits.max_views_per_job:
                 raise Conflict(f"job {job_id} already has {len(j.views)} views, the most allowed")
+        what = f"view at table angle {angle:g} deg"
         t0 = time.perf_counter()
-        cloud = _read_upload(data, ext, io.read_cloud, f"view at table angle {angle:g} deg", self.modules.tmp_dir)
+        cloud = _read_upload(data, ext, io.read_cloud, what, self.modules.tmp_dir)
+        if streaming_available():  # preprocess now, while the table turns to the next angle
+            self._stream(j, cloud, angle, what)
         dt = time.perf_counter() - t0
         with self._lock:
             if j.state != "open":
@@ -506,6 +511,18 @@ class Service:
             j.view_seconds[key] = dt
             j.expires_at = self._clock() + self.limits.job_ttl_s
         return {"id": j.id, "angle_deg": key, "points": int(len(cloud)), "views": len(j.views)}
+
+    def _stream(self, j: Job, cloud, angle: float, what: str) -> None:
+        """Feed the job's :class:`~batloc.acquisition.Merger` (one view at a time per job)."""
+        from ..acquisition import Merger
+
+        with j.lock:
+            if j.merger is None:
+                j.merger = Merger(j.calibration.object_to_camera, config=j.config.preprocess)
+            try:
+                j.merger.add_view(cloud, angle)   # unchanged when the view is refused
+            except InputError as e:
+                raise Unprocessable(f"{what}: {_sentence(e)}") from None
 
     def finish(self, job_id: str) -> Future:
         """Queue the job for the worker; the future resolves to the job when it is done or failed."""
@@ -546,7 +563,9 @@ class Service:
             ref = self.modules.reference(j.module, j.config)
             m = self.modules.get(j.module)
             views = [(a, j.views[a]) for a in j.views]  # arrival order
-            res = self._localize(ref, m.points, views, j.calibration, j.config, j.table_angle_deg)
+            with j.lock:  # a view still being preprocessed lands first
+                res = self._localize(ref, m.points, views, j.calibration, j.config, j.table_angle_deg,
+                                     merger=j.merger)
             d = res.to_dict()
             scene = self._scene(res, d)
         except ServiceError as e:
@@ -567,6 +586,7 @@ class Service:
                                 "finish_to_result": float(t_end - j.t_finish) if j.t_finish else 0.0}
         j.timings["angles"] = sorted(j.views)
         j.views = {}   # the captures are no longer needed
+        j.merger = None
 
     def _end(self, j: Job, t_start: float | None = None, *, result: dict | None = None, scene: dict | None = None,
              error: str | None = None, kind: str | None = None):
@@ -616,6 +636,7 @@ class Service:
                     j.state = "failed"
                     j.timings["angles"] = sorted(j.views)
                     j.views = {}
+                    j.merger = None
                     n += 1
             self._trim()
         return n
