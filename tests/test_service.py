@@ -177,7 +177,7 @@ class _SlowFake:
     def __init__(self, delay_s=0.0, fail=False):
         self.delay_s, self.fail = delay_s, fail
 
-    def __call__(self, ref, points, views, calib, cfg, angle, merger=None):
+    def __call__(self, ref, points, views, calib, cfg, angle, merger=None, fixture=None):
         time.sleep(self.delay_s)
         if self.fail:
             raise RuntimeError("simulated crash in the worker")
@@ -338,3 +338,17 @@ def test_streaming_hook_gets_views_merged_as_they_arrived(served, case_files, mo
                         for i, (a, _) in enumerate(case_files["views"][:3])],
                        np.asarray(case_files["calibration"]["object_to_camera"]))
     np.testing.assert_allclose(m.cloud.points, want.cloud.points, atol=1e-9)
+
+
+def test_upload_limit_and_unexpected_error(tmp_path, monkeypatch):
+    svc = Service(tmp_path, ServiceLimits(max_module_bytes=4096))
+    with ServiceThread(svc) as st, httpx.Client(base_url=st.endpoints.http_url, timeout=10) as c:
+        r = c.put("/v1/modules/big", files={"reference": ("r.stl", b"x" * 8192), "points": ("p.csv", b"id,x,y,z\n")})
+        assert r.status_code == 413 and "allowed" in r.json()["error"]
+        r = c.put("/v1/modules/nopoints", files={"reference": ("r.stl", b"x" * 100)})
+        assert r.status_code == 400 and "points" in r.json()["error"]
+        monkeypatch.setattr(svc, "status", lambda: 1 / 0)  # a bug behind a route
+        r = c.get("/v1/status")
+        assert r.status_code == 500 and r.json()["error"].startswith("internal error") and "Traceback" not in r.text
+        assert c.get("/v1/modules").status_code == 200
+        assert c.get("/no/such/route").json()["error"]

@@ -322,7 +322,7 @@ _MERGED_HOOK = "merged"
 
 
 def run_localization(reference, points, views: list, calibration, config, table_angle_deg: float,
-                     merger=None):
+                     merger=None, fixture=None):
     """The part of a job that runs after its last view: merge (or finish the streaming merge),
     register, check. One function, so the streaming hook can be swapped in here alone.
 
@@ -338,6 +338,9 @@ def run_localization(reference, points, views: list, calibration, config, table_
     merger : batloc.acquisition.Merger or None
         Views already preprocessed as they arrived; used only when :func:`batloc.localize`
         takes a merged result (``merged=``), else the views are processed here.
+    fixture : (vertices (V, 3), triangles (F, 3)) or None
+        The module type's fixture mesh (object frame, mm), passed where :func:`batloc.localize`
+        takes ``fixture=``.
 
     Returns
     -------
@@ -345,11 +348,13 @@ def run_localization(reference, points, views: list, calibration, config, table_
     """
     from ..pipeline import localize
 
-    if merger is not None and _MERGED_HOOK in inspect.signature(localize).parameters:
-        return localize(reference, points, merged=merger.finish(), calibration=calibration, config=config,
-                        table_angle_deg=table_angle_deg)
-    return localize(reference, points, views=views, calibration=calibration, config=config,
-                    table_angle_deg=table_angle_deg)
+    takes = inspect.signature(localize).parameters
+    kw = {"calibration": calibration, "config": config, "table_angle_deg": table_angle_deg}
+    if fixture is not None and "fixture" in takes:
+        kw["fixture"] = fixture
+    if merger is not None and _MERGED_HOOK in takes:
+        return localize(reference, points, merged=merger.finish(), **kw)
+    return localize(reference, points, views=views, **kw)
 
 
 def streaming_available() -> bool:
@@ -565,7 +570,7 @@ class Service:
             views = [(a, j.views[a]) for a in j.views]  # arrival order
             with j.lock:  # a view still being preprocessed lands first
                 res = self._localize(ref, m.points, views, j.calibration, j.config, j.table_angle_deg,
-                                     merger=j.merger)
+                                     merger=j.merger, fixture=m.fixture)
             d = res.to_dict()
             scene = self._scene(res, d)
         except ServiceError as e:
