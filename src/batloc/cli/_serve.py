@@ -70,4 +70,5 @@ def register(app: typer.Typer) -> None:
         try:
             serve(svc, host, port, opcua_port or None, token, ("batloc", token) if token else None, on_ready=ready)
         except OSError as e:
-            raise InputError(None, f"cannot listen on {host}:{port}: {e.strerror or e}") from None
+            raise InputError(None, f"cannot listen on {host} (HTTP port {port}, OPC UA port {opcua_port}): "
+                             f"{e.strerror or e}") from None

@@ -293,6 +293,7 @@ class Job:
     future: Future | None = None
     t_finish: float | None = None
     merger: object | None = None     # batloc.acquisition.Merger, fed as views arrive (streaming)
+    pending: set = field(default_factory=set)   # angles whose upload is being read
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def summary(self) -> dict:
@@ -469,7 +470,8 @@ class Service:
         with self._lock:
             return list(reversed(self._jobs.values()))
 
-    def _open_job(self, job_id: str) -> Job:
+    def open_job(self, job_id: str) -> Job:
+        """The job, which must be open (taking views): else 404, 409 or 410."""
         j = self.job(job_id)
         if j.state != "open":
             if j.error_kind == "expired":
@@ -481,7 +483,7 @@ class Service:
         """Read and check one capture (camera frame at ``angle_deg``) and keep it in the job."""
         from .. import io
 
-        j = self._open_job(job_id)
+        j = self.open_job(job_id)
         try:
             angle = float(angle_deg)
         except (TypeError, ValueError):
@@ -497,21 +499,24 @@ class Service:
             raise TooLarge(f"the view has {len(data)} bytes, more than the {self.limits.max_view_bytes} allowed")
         key = round(angle % 360.0, 6)
         with self._lock:
-            if key in j.views:
+            if key in j.views or key in j.pending:
                 raise Conflict(f"job {job_id} already has a view at table angle {angle:g} deg")
-            if len(j.views) >= self.limits.max_views_per_job:
+            if len(j.views) + len(j.pending) >= self.limits.max_views_per_job:
                 raise Conflict(f"job {job_id} already has {len(j.views)} views, the most allowed")
-        what = f"view at table angle {angle:g} deg"
-        t0 = time.perf_counter()
-        cloud = _read_upload(data, ext, io.read_cloud, what, self.modules.tmp_dir)
-        if streaming_available():  # preprocess now, while the table turns to the next angle
-            self._stream(j, cloud, angle, what)
-        dt = time.perf_counter() - t0
+            j.pending.add(key)  # a second upload at this angle is refused while this one is read
+        try:
+            what = f"view at table angle {angle:g} deg"
+            t0 = time.perf_counter()
+            cloud = _read_upload(data, ext, io.read_cloud, what, self.modules.tmp_dir)
+            if streaming_available():  # preprocess now, while the table turns to the next angle
+                self._stream(j, cloud, angle, what)
+            dt = time.perf_counter() - t0
+        finally:
+            with self._lock:
+                j.pending.discard(key)
         with self._lock:
             if j.state != "open":
                 raise Conflict(f"job {job_id} is {j.state}; views go to an open job")
-            if key in j.views:
-                raise Conflict(f"job {job_id} already has a view at table angle {angle:g} deg")
             j.views[key] = cloud
             j.view_seconds[key] = dt
             j.expires_at = self._clock() + self.limits.job_ttl_s
@@ -532,7 +537,7 @@ class Service:
     def finish(self, job_id: str) -> Future:
         """Queue the job for the worker; the future resolves to the job when it is done or failed."""
         with self._lock:
-            j = self._open_job(job_id)
+            j = self.open_job(job_id)
             if not j.views:
                 raise Conflict(f"job {job_id} has no views yet; PUT at least one before finishing")
             if len(self._queue) >= self.limits.max_queued:

@@ -150,7 +150,7 @@ def create_app(service: Service, token: str | None = None):
 
     @app.put("/v1/jobs/{job_id}/views/{angle}", status_code=202)
     async def add_view(job_id: str, angle: str, request: Request, format: str = "ply"):
-        service._open_job(job_id)  # 404/409/410 before the body is read
+        service.open_job(job_id)  # 404/409/410 before the body is read
         data = await _read_body(request, service.limits.max_view_bytes)
         return await asyncio.to_thread(service.add_view, job_id, angle, data, f"view.{format.lower()}")
 

@@ -115,12 +115,21 @@ class ServiceThread:
         self._box: dict = {}
         self._started = threading.Event()
         opcua_port = _free_port(host) if opcua else None
-        self._thread = threading.Thread(target=lambda: asyncio.run(_run(service, self._sock, token, opcua_port, host,
-                                                                         self._started, self._box, opcua_user)),
-                                        name="batloc-service", daemon=True)
+
+        def target():
+            try:
+                asyncio.run(_run(service, self._sock, token, opcua_port, host, self._started, self._box, opcua_user))
+            except BaseException as e:  # noqa: BLE001 - handed to the starting thread
+                self._box["error"] = e
+                self._started.set()
+
+        self._thread = threading.Thread(target=target, name="batloc-service", daemon=True)
         self._thread.start()
         if not self._started.wait(start_timeout_s):
             raise RuntimeError(f"the service did not start within {start_timeout_s} s")
+        if "error" in self._box:
+            self._sock.close()
+            raise RuntimeError(f"the service failed to start: {self._box['error']}") from self._box["error"]
         self.endpoints = Endpoints(f"http://{host}:{self._sock.getsockname()[1]}", self._box.get("opcua_url"))
 
     def stop(self, timeout_s: float = 10.0) -> None:
