@@ -6,7 +6,7 @@ bench/results/service.md.
 
 Phase 1 (``--latency-jobs``, preset B, the twin at stride 8): per job the views are PUT one by
 one, then finish; the latency is finish -> result (what a cell waits after its last view).
-Phase 2 (``--jobs``, preset A, a coarser twin so it stays short): the same, back to back, RSS
+Phase 2 (``--jobs``, preset A so it stays short, the same twin): the same, back to back, RSS
 sampled every 20 jobs. Both phases run in this process (the service in a background thread),
 so RSS is the service's own.
 """
@@ -60,7 +60,9 @@ def run_job(client, module: str, case: dict, preset: str) -> dict:
     lat = time.perf_counter() - t0
     d = r.json()
     return {"latency_s": lat, "http": r.status_code, "status": d.get("status", d.get("error")),
-            "total_s": d.get("timings_s", {}).get("total", float("nan"))}
+            "total_s": d.get("timings_s", {}).get("total", float("nan")),
+            "pre_s": d.get("timings_s", {}).get("preprocessing", float("nan")),
+            "fine_s": d.get("timings_s", {}).get("fine_registration", float("nan"))}
 
 
 def main(argv=None) -> int:
@@ -83,13 +85,12 @@ def main(argv=None) -> int:
     st = ServiceThread(svc)
     t_start = time.perf_counter() - t0
     client = httpx.Client(base_url=st.endpoints.http_url, timeout=120)
-    cases = {"B": case_bytes(0, 8, _mk(tmp / "b")), "A": case_bytes(1, 12, _mk(tmp / "a"))}
-    for name, c in cases.items():
-        t = time.perf_counter()
-        client.put(f"/v1/modules/twin{name}", files={"reference": ("reference.ply", c["reference"]),
-                                                      "points": ("points.csv", c["points"])}).raise_for_status()
-        cases[name]["prepare_s"] = time.perf_counter() - t
-    lat = [run_job(client, "twinB", cases["B"], "B") for _ in range(args.latency_jobs)]
+    case = case_bytes(0, 8, tmp)
+    t = time.perf_counter()
+    client.put("/v1/modules/twin", files={"reference": ("reference.ply", case["reference"]),
+                                          "points": ("points.csv", case["points"])}).raise_for_status()
+    t_prepare = time.perf_counter() - t
+    lat = [run_job(client, "twin", case, "B") for _ in range(args.latency_jobs)]
     rss1 = rss_mb()
     samples = [(0, rss1)]
     load = []
@@ -97,7 +98,7 @@ def main(argv=None) -> int:
     for i in range(args.jobs):
         if time.perf_counter() - t_load > args.max_seconds:
             break
-        load.append(run_job(client, "twinA", cases["A"], "A"))
+        load.append(run_job(client, "twin", case, "A"))
         if (i + 1) % 20 == 0:
             samples.append((i + 1, rss_mb()))
     wall = time.perf_counter() - t_load
@@ -108,22 +109,28 @@ def main(argv=None) -> int:
 
     L = np.array([r["latency_s"] for r in lat])
     T = np.array([r["total_s"] for r in lat])
+    P = np.array([r["pre_s"] for r in lat])
+    F = np.array([r["fine_s"] for r in lat])
     LL = np.array([r["latency_s"] for r in load])
     lines = ["# The cell service under load", "", machine_header(), "",
              "`.venv/bin/python bench/bench_service.py " + " ".join(argv or sys.argv[1:]) + "`", "",
              "## Start-up", "",
              f"- kernels compiled / loaded once at start: {warm:.2f} s (not in any job's latency); service "
              f"listening {t_start:.2f} s after start",
-             f"- module types prepared (reference built once): twin B {cases['B']['prepare_s']:.2f} s, "
-             f"twin A {cases['A']['prepare_s']:.2f} s", "",
+             f"- module type prepared (reference built once, 8-view twin pouch module, stride 8): {t_prepare:.2f} s",
+             "",
              f"## Latency, last view -> result ({len(lat)} jobs, preset B, twin stride 8, 8 views)", "",
              md_table(["", "first job", "median", "P95", "max"],
                       [["finish -> result (s)", f"{L[0]:.2f}", f"{np.median(L):.2f}", f"{np.percentile(L, 95):.2f}",
                         f"{L.max():.2f}"],
                        ["of which pipeline compute (s)", f"{T[0]:.2f}", f"{np.median(T):.2f}",
-                        f"{np.percentile(T, 95):.2f}", f"{T.max():.2f}"]]),
+                        f"{np.percentile(T, 95):.2f}", f"{T.max():.2f}"],
+                       ["of which per-view preprocessing (streams with the merged= hook)", f"{P[0]:.2f}",
+                        f"{np.median(P):.2f}", f"{np.percentile(P, 95):.2f}", f"{P.max():.2f}"],
+                       ["of which fine registration (BCPD++)", f"{F[0]:.2f}", f"{np.median(F):.2f}",
+                        f"{np.percentile(F, 95):.2f}", f"{F.max():.2f}"]]),
              "", f"Statuses: {_counts(r['status'] for r in lat)}.", "",
-             f"## {len(load)} jobs back to back (preset A, twin stride 12)", "",
+             f"## {len(load)} jobs back to back (preset A, the same twin)", "",
              f"- wall {wall:.1f} s ({wall / max(1, len(load)):.2f} s a job, views upload included); "
              f"finish -> result median {np.median(LL):.2f} s" if len(load) else "- no jobs ran",
              f"- statuses: {_counts(r['status'] for r in load)}; service still answering: {alive}",
@@ -133,11 +140,6 @@ def main(argv=None) -> int:
     OUT.write_text("\n".join(lines))
     print("\n".join(lines))
     return 0
-
-
-def _mk(p: Path) -> Path:
-    p.mkdir(parents=True, exist_ok=True)
-    return p
 
 
 def _counts(it) -> str:

@@ -87,7 +87,7 @@ def finished_job(served, case_files):
     return {"id": jid, "response": r, "latency_s": time.perf_counter() - t0}
 
 
-def test_http_job_end_to_end_equals_localize(finished_job, case_files):
+def test_http_job_end_to_end_equals_localize(finished_job, case_files, served):
     from batloc.pipeline import localize
     from batloc.reference import build_reference
 
@@ -102,7 +102,8 @@ def test_http_job_end_to_end_equals_localize(finished_job, case_files):
     assert np.median(err) < 1.0, f"median robot-frame error {np.median(err):.2f} mm"
     # the same data through the library, views read back from the very bytes that were sent
     views = [(a, io.read_cloud(case_files["dir"] / f"view_{i:02d}.ply")) for i, (a, _) in enumerate(case.views)]
-    ref = build_reference(io.read_mesh(case_files["dir"] / "reference.ply"))
+    ref = build_reference(io.read_mesh(case_files["dir"] / "reference.ply"),  # the service's cache: same key
+                          cache_dir=served["svc"].modules.cache_dir)
     (case_files["dir"] / "calibration.json").write_text(json.dumps(case_files["calibration"]))
     direct = localize(ref, io.read_points(case_files["dir"] / "points.csv"), views=views,
                       calibration=io.read_calibration(case_files["dir"] / "calibration.json"), config="B").to_dict()

@@ -365,6 +365,12 @@ def streaming_available() -> bool:
     return _MERGED_HOOK in inspect.signature(localize).parameters
 
 
+def scene_json(scene: dict) -> dict:
+    """A job's scene (see :meth:`Service._scene`) as JSON-ready lists, coordinates to 0.01 mm."""
+    return {**scene, "scan": np.round(scene["scan"].astype(np.float64), 2).tolist(),
+            "model": np.round(scene["model"].astype(np.float64), 2).tolist()}
+
+
 def _subsample(P: np.ndarray, n: int) -> np.ndarray:
     P = np.asarray(P, float)
     return P[:: max(1, int(np.ceil(len(P) / n)))] if len(P) else P
@@ -628,9 +634,10 @@ class Service:
                 pts.append({"id": p["id"], "xyz": np.round(np.asarray(p["camera"], float), 3).tolist(),
                             "status": p.get("status") or ("ok" if d.get("status") == "ok" else "uncertain"),
                             "sigma_mm": p.get("sigma_mm")})
-        return {"status": d.get("status"),
-                "scan": _subsample(scan.points, n).round(2).tolist() if scan is not None else [],
-                "model": _subsample(model, n).round(2).tolist() if model is not None else [],
+        empty = np.zeros((0, 3), np.float32)
+        return {"status": d.get("status"),   # clouds kept compact (float32); JSON only when asked for
+                "scan": _subsample(scan.points, n).astype(np.float32) if scan is not None else empty,
+                "model": _subsample(model, n).astype(np.float32) if model is not None else empty,
                 "points": pts}
 
     # ---- expiry and history

@@ -25,7 +25,7 @@ from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from .core import BadRequest, Conflict, Service, ServiceError, TooLarge, token_matches
+from .core import BadRequest, Conflict, scene_json, Service, ServiceError, TooLarge, token_matches
 
 log = logging.getLogger(__name__)
 
@@ -178,7 +178,7 @@ def create_app(service: Service, token: str | None = None):
         j = service.job(job_id)
         if j.scene is None:
             raise Conflict(f"job {job_id} has no scene to show ({j.state})")
-        return JSONResponse(j.scene)
+        return JSONResponse(scene_json(j.scene))
 
     @app.get("/v1/status")
     async def status():
