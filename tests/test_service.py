@@ -353,3 +353,22 @@ def test_upload_limit_and_unexpected_error(tmp_path, monkeypatch):
         assert r.status_code == 500 and r.json()["error"].startswith("internal error") and "Traceback" not in r.text
         assert c.get("/v1/modules").status_code == 200
         assert c.get("/no/such/route").json()["error"]
+
+
+def test_restart_finds_module_types_again(served, case_files):
+    """A service started on the same state folder prepares its module types from the saved uploads,
+    its references from the disk cache (not rebuilt)."""
+    state = served["svc"].modules.state_dir
+    cached = {p: p.stat().st_mtime_ns for p in (state / "cache").glob("*.ply")}
+    assert cached
+    again = Service(state)
+    try:
+        assert "twin" in again.modules.load_saved()
+        # a cache hit writes nothing: the same entries, untouched
+        assert {p: p.stat().st_mtime_ns for p in (state / "cache").glob("*.ply")} == cached
+        ref0 = served["svc"].modules.reference("twin", served["svc"].default_config)
+        ref1 = again.modules.reference("twin", again.default_config)
+        np.testing.assert_array_equal(ref0.points, ref1.points)
+        assert again.modules.get("twin").summary()["support_points"] == len(case_files["case"].points)
+    finally:
+        again.close()
