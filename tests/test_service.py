@@ -254,7 +254,7 @@ def test_opcua_whole_job(served, case_files):
             for a, data in case_files["views"]:
                 n = await obj.call_method(f"{idx}:AddView", jid, ua.Variant(float(a), ua.VariantType.Double), data)
                 assert n > 1000
-            with pytest.raises(ua.UaStatusCodeError):  # the same angle again
+            with pytest.raises(ua.uaerrors.BadInvalidState):  # the same angle again
                 await obj.call_method(f"{idx}:AddView", jid, ua.Variant(0.0, ua.VariantType.Double),
                                       case_files["views"][0][1])
             assert "already has a view" in await (await obj.get_child(f"{idx}:LastError")).read_value()
@@ -262,7 +262,7 @@ def test_opcua_whole_job(served, case_files):
             ids = await (await obj.get_child(f"{idx}:LastPointIds")).read_value()
             robot = await (await obj.get_child(f"{idx}:LastPointsRobot")).read_value()
             last = await (await obj.get_child(f"{idx}:LastJobId")).read_value()
-            with pytest.raises(ua.UaStatusCodeError):
+            with pytest.raises(ua.uaerrors.BadNotFound):
                 await obj.call_method(f"{idx}:StartJob", "missing", json.dumps(case_files["calibration"]), "",
                                       ua.Variant(0.0, ua.VariantType.Double))
             return jid, status, json.loads(result), ids, robot, last
@@ -372,3 +372,48 @@ def test_restart_finds_module_types_again(served, case_files):
         assert again.modules.get("twin").summary()["support_points"] == len(case_files["case"].points)
     finally:
         again.close()
+
+
+def test_opcua_user_and_certificate(tmp_path):
+    """Exposed: only the user with the password, over a signed and encrypted channel."""
+    from asyncua import Client, ua
+    from asyncua.crypto.cert_gen import setup_self_signed_certificate
+    from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    from batloc.service.opcua import NAMESPACE
+
+    async def certs():
+        for who, use in (("server", ExtendedKeyUsageOID.SERVER_AUTH), ("client", ExtendedKeyUsageOID.CLIENT_AUTH)):
+            await setup_self_signed_certificate(tmp_path / f"{who}.pem", tmp_path / f"{who}.der",
+                                                f"urn:batloc:test:{who}", "127.0.0.1", [use], {"commonName": who})
+
+    asyncio.run(certs())
+    svc = Service(tmp_path / "state")
+    with ServiceThread(svc, opcua=True, opcua_user=("batloc", "a-long-test-token"),
+                       opcua_cert=(str(tmp_path / "server.der"), str(tmp_path / "server.pem"))) as st:
+        url = st.endpoints.opcua_url
+
+        async def plain():
+            async with Client(url, timeout=10) as cl:  # anonymous and unencrypted: refused
+                await cl.nodes.objects.get_children()
+
+        async def secure(password):
+            cl = Client(url, timeout=10, watchdog_intervall=10.0)
+            cl.application_uri = "urn:batloc:test:client"
+            await cl.set_security(SecurityPolicyBasic256Sha256, str(tmp_path / "client.der"),
+                                  str(tmp_path / "client.pem"), server_certificate=str(tmp_path / "server.der"))
+            cl.set_user("batloc")
+            cl.set_password(password)
+            async with cl:
+                idx = await cl.get_namespace_index(NAMESPACE)
+                obj = await cl.nodes.objects.get_child(f"{idx}:batloc")
+                with pytest.raises(ua.uaerrors.BadNotFound):
+                    await obj.call_method(f"{idx}:StartJob", "nope", "{}", "", ua.Variant(0.0, ua.VariantType.Double))
+                return True
+
+        with pytest.raises(Exception):
+            asyncio.run(asyncio.wait_for(plain(), 30))
+        with pytest.raises(Exception):
+            asyncio.run(asyncio.wait_for(secure("wrong"), 30))
+        assert asyncio.run(asyncio.wait_for(secure("a-long-test-token"), 30))

@@ -19,6 +19,10 @@ def register(app: typer.Typer) -> None:
         token_file: Optional[Path] = typer.Option(None, "--token-file", help="File holding the bearer token every "
                                                   "HTTP request must carry; OPC UA then needs user 'batloc' with "
                                                   "the token as password."),
+        opcua_cert: Optional[Path] = typer.Option(None, "--opcua-cert", help="OPC UA server certificate (PEM or "
+                                                  "DER): the endpoint then takes only signed and encrypted "
+                                                  "connections (Basic256Sha256). Needs --opcua-key."),
+        opcua_key: Optional[Path] = typer.Option(None, "--opcua-key", help="The OPC UA certificate's private key."),
         state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Where prepared module types and "
                                                  "their references are kept (default ~/.cache/batloc/service)."),
         preset: str = typer.Option("B", "--preset", help="Default preset of jobs that name none."),
@@ -50,6 +54,12 @@ def register(app: typer.Typer) -> None:
         except ModuleNotFoundError as e:
             raise InputError(None, f"`batloc serve` needs the [serve] extra ({e.name} is missing): "
                              "pip install 'batloc[serve]'") from None
+        if (opcua_cert is None) != (opcua_key is None):
+            raise InputError(opcua_cert or opcua_key, "give both --opcua-cert and --opcua-key")
+        for f in (opcua_cert, opcua_key):
+            if f is not None and not f.is_file():
+                raise InputError(f, "no such file")
+        cert = (str(opcua_cert), str(opcua_key)) if opcua_cert is not None else None
         log = logging.getLogger("batloc.serve")
         if host not in LOOPBACK and token is None:
             log.warning("listening on %s without --token-file: anyone on the network may use this service", host)
@@ -68,7 +78,8 @@ def register(app: typer.Typer) -> None:
                      + (" (bearer token required)" if token else ""))
 
         try:
-            serve(svc, host, port, opcua_port or None, token, ("batloc", token) if token else None, on_ready=ready)
+            serve(svc, host, port, opcua_port or None, token, ("batloc", token) if token else None, cert,
+                  on_ready=ready)
         except OSError as e:
             raise InputError(None, f"cannot listen on {host} (HTTP port {port}, OPC UA port {opcua_port}): "
                              f"{e.strerror or e}") from None

@@ -28,10 +28,11 @@ for an unknown module or job, ``BadInvalidState`` for a duplicate angle or a job
 open, ``BadResourceUnavailable`` when the queue is full, ``BadInternalError`` when a job's worker
 crashed) and puts the sentence in ``LastError``.
 
-Security: anonymous on 127.0.0.1 by default. With ``user=(name, password)`` only that user may
-connect (``batloc serve --token-file F``: user ``batloc``, the token as password); when the
-service is exposed beyond the host, put the endpoint behind OPC UA's certificate-based
-``Basic256Sha256`` policy as well (asyncua ``Server.set_security_policy``; not configured here).
+Security: anonymous and unencrypted on 127.0.0.1 by default. With ``user=(name, password)`` only
+that user may connect (``batloc serve --token-file F``: user ``batloc``, the token as password).
+With ``certificate=(cert, key)`` (``--opcua-cert``/``--opcua-key``: the server's certificate, PEM
+or DER, and its private key) the endpoint offers only ``Basic256Sha256`` with ``SignAndEncrypt``,
+so the password and the data travel encrypted: use both when the service is exposed.
 """
 from __future__ import annotations
 
@@ -62,16 +63,28 @@ def _status_code(e: ServiceError):
     return ua.StatusCodes.BadInvalidArgument
 
 
-class _QuietRefusals(logging.Filter):
-    """asyncua logs every method that answers a Bad status as an error, with a traceback and the
-    call's arguments (a whole capture); a refusal is normal operation here (its sentence goes to
-    ``LastError``), so those records are dropped before they are formatted."""
+class _Refusal(Exception):
+    """A refused call: answered with the Bad status ``code`` (asyncua turns any exception raised
+    by a method into BadUnexpectedError, so a refusal is returned as a StatusCode instead)."""
 
-    def filter(self, record: logging.LogRecord) -> bool:
-        from asyncua.ua import UaStatusCodeError
+    def __init__(self, code):
+        super().__init__(code)
+        self.code = code
 
-        exc = record.exc_info[1] if record.exc_info else None
-        return not isinstance(exc, UaStatusCodeError)
+
+def _refusals(fn):
+    """Method wrapper (inside ``uamethod``): a :class:`_Refusal` becomes its status code."""
+    import functools
+
+    from asyncua import ua
+
+    @functools.wraps(fn)
+    async def wrapper(*args):
+        try:
+            return await fn(*args)
+        except _Refusal as r:
+            return ua.StatusCode(r.code)
+    return wrapper
 
 
 class _OneUser:
@@ -88,8 +101,12 @@ class _OneUser:
         return None
 
 
-async def start_opcua(service: Service, host: str, port: int, *, user: tuple[str, str] | None = None):
+async def start_opcua(service: Service, host: str, port: int, *, user: tuple[str, str] | None = None,
+                      certificate: tuple[str, str] | None = None):
     """Start the OPC UA server on ``opc.tcp://host:port/batloc/`` (running on the current loop).
+
+    ``user``: (name, password) required of clients; ``certificate``: (certificate file, private
+    key file) of the server, which then accepts only signed and encrypted connections.
 
     Returns the started ``asyncua.Server``; ``await server.stop()`` ends it. Its attribute
     ``endpoint_url`` says where it listens.
@@ -97,15 +114,17 @@ async def start_opcua(service: Service, host: str, port: int, *, user: tuple[str
     from asyncua import Server, ua
     from asyncua.common.methods import uamethod
 
-    flt = logging.getLogger("asyncua.server.address_space")
-    if not any(isinstance(f, _QuietRefusals) for f in flt.filters):
-        flt.addFilter(_QuietRefusals())
     server = Server(user_manager=_OneUser(*user) if user else None)
     await server.init()
     url = f"opc.tcp://{host}:{port}/batloc/"
     server.set_endpoint(url)
     server.set_server_name("batloc cell service")
-    server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+    if certificate is not None:
+        await server.load_certificate(str(certificate[0]))
+        await server.load_private_key(str(certificate[1]))
+        server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt])
+    else:
+        server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
     server.set_identity_tokens([ua.UserNameIdentityToken] if user else [ua.AnonymousIdentityToken])
     idx = await server.register_namespace(NAMESPACE)
     obj = await server.nodes.objects.add_object(idx, "batloc")
@@ -124,12 +143,13 @@ async def start_opcua(service: Service, host: str, port: int, *, user: tuple[str
             return await asyncio.to_thread(fn, *args)
         except ServiceError as e:
             await set_error(e.message)
-            raise ua.UaStatusCodeError(_status_code(e)) from None
+            raise _Refusal(_status_code(e)) from None
 
     def _bytes(b) -> bytes:
         return bytes(b) if b else b""
 
     @uamethod
+    @_refusals
     async def prepare_module(parent, name, reference, reference_format, points, fixture):
         fmt = (reference_format or "stl").lower().lstrip(".")
         summary = await call(service.modules.prepare, name, _bytes(reference), f"reference.{fmt}", _bytes(points),
@@ -137,28 +157,31 @@ async def start_opcua(service: Service, host: str, port: int, *, user: tuple[str
         return json.dumps(summary)
 
     @uamethod
+    @_refusals
     async def start_job(parent, module, calibration, preset, table_angle_deg):
         try:
             calib = json.loads(calibration) if calibration else None
         except json.JSONDecodeError:
             await set_error("calibration must be the calibration JSON object as a string")
-            raise ua.UaStatusCodeError(ua.StatusCodes.BadInvalidArgument) from None
+            raise _Refusal(ua.StatusCodes.BadInvalidArgument) from None
         job = await call(service.start_job, module, calib, preset or None, float(table_angle_deg or 0.0))
         return job.id
 
     @uamethod
+    @_refusals
     async def add_view(parent, job_id, angle_deg, capture):
         r = await call(service.add_view, job_id, float(angle_deg), _bytes(capture), "view.ply")
         return ua.Variant(int(r["points"]), ua.VariantType.Int32)
 
     @uamethod
+    @_refusals
     async def finish(parent, job_id):
         fut = await call(service.finish, job_id)
         job = await asyncio.shield(asyncio.wrap_future(fut))
         await publish(job)
         if job.state != "done":
-            raise ua.UaStatusCodeError(ua.StatusCodes.BadInternalError if job.error_kind == "internal"
-                                       else ua.StatusCodes.BadInvalidArgument)
+            raise _Refusal(ua.StatusCodes.BadInternalError if job.error_kind == "internal"
+                           else ua.StatusCodes.BadInvalidArgument)
         return [job.result.get("status", ""), json.dumps(job.result)]
 
     async def publish(job):

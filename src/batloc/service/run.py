@@ -44,7 +44,8 @@ def _free_port(host: str) -> int:
 
 
 async def _run(service: Service, sock: socket.socket, token: str | None, opcua_port: int | None, host: str,
-               started: threading.Event | None, box: dict, opcua_user: tuple[str, str] | None):
+               started: threading.Event | None, box: dict, opcua_user: tuple[str, str] | None,
+               opcua_cert: tuple[str, str] | None = None):
     import uvicorn
 
     from .http import create_app
@@ -56,7 +57,7 @@ async def _run(service: Service, sock: socket.socket, token: str | None, opcua_p
     if opcua_port is not None:
         from .opcua import start_opcua
 
-        ua = await start_opcua(service, host, opcua_port, user=opcua_user)
+        ua = await start_opcua(service, host, opcua_port, user=opcua_user, certificate=opcua_cert)
         box["opcua_url"] = ua.endpoint_url
     box["loop"] = asyncio.get_running_loop()
 
@@ -82,7 +83,7 @@ async def _run(service: Service, sock: socket.socket, token: str | None, opcua_p
 
 def serve(service: Service, host: str = "127.0.0.1", port: int = 8470, opcua_port: int | None = 4840,
           token: str | None = None, opcua_user: tuple[str, str] | None = None,
-          on_ready=None) -> None:
+          opcua_cert: tuple[str, str] | None = None, on_ready=None) -> None:
     """Serve until interrupted (``batloc serve``). ``on_ready(Endpoints)`` is called once listening."""
     sock = _bind(host, port)
     box: dict = {}
@@ -95,7 +96,7 @@ def serve(service: Service, host: str = "127.0.0.1", port: int = 8470, opcua_por
 
     threading.Thread(target=ready, daemon=True).start()
     try:
-        asyncio.run(_run(service, sock, token, opcua_port, host, started, box, opcua_user))
+        asyncio.run(_run(service, sock, token, opcua_port, host, started, box, opcua_user, opcua_cert))
     finally:
         sock.close()
         service.close()
@@ -109,7 +110,8 @@ class ServiceThread:
     """
 
     def __init__(self, service: Service, *, host: str = "127.0.0.1", token: str | None = None,
-                 opcua: bool = False, opcua_user: tuple[str, str] | None = None, start_timeout_s: float = 30.0):
+                 opcua: bool = False, opcua_user: tuple[str, str] | None = None,
+                 opcua_cert: tuple[str, str] | None = None, start_timeout_s: float = 30.0):
         self.service = service
         self._sock = _bind(host, 0)
         self._box: dict = {}
@@ -118,7 +120,8 @@ class ServiceThread:
 
         def target():
             try:
-                asyncio.run(_run(service, self._sock, token, opcua_port, host, self._started, self._box, opcua_user))
+                asyncio.run(_run(service, self._sock, token, opcua_port, host, self._started, self._box, opcua_user,
+                                 opcua_cert))
             except BaseException as e:  # noqa: BLE001 - handed to the starting thread
                 self._box["error"] = e
                 self._started.set()
