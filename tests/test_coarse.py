@@ -16,7 +16,9 @@ from _module_fixture import scene
 def test_upright_module_is_registered(yaw):
     rng = np.random.default_rng(int(yaw))
     ref, scan, T, up = scene(rng, yaw_deg=yaw, n_ref=40000, n_scan=60000)
-    r = coarse_register(Cloud(ref), Cloud(scan), CoarseConfig(), up_camera=up)
+    # the resting orientation known (reference +z up): the search is yaw + tilt under it
+    r = coarse_register(Cloud(ref), Cloud(scan), CoarseConfig(), up_camera=up,
+                        placements=[(np.array([0.0, 0.0, 1.0]), np.ones(len(ref), bool))])
     assert r.valid
     assert rotation_error_deg(r.reference_to_camera, T) < 1.0
     assert translation_error(r.reference_to_camera, T) < 1.0

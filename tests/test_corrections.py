@@ -3,21 +3,22 @@ a prismatic module whose housing hides the cells, where BCPD alone leaves points
 import numpy as np
 import pytest
 
-from batloc.config import get_preset
 from batloc.evaluate import Truth, point_errors
 from batloc.pipeline import localize
-from batloc.reference import ReferenceConfig, build_reference
+from batloc.reference import build_reference
 from batloc.sim import small_case
+
+from _upright import upright
 
 
 @pytest.fixture(scope="module")
 def prismatic():
     case = small_case(seed=11, kind="prismatic", stride=6)
-    return case, build_reference(case.reference_mesh, ReferenceConfig(spacing_mm=3.0))
+    return case, build_reference(case.reference_mesh, upright(spacing_mm=3.0).reference)
 
 
 def _errors(case, ref, on: bool):
-    base = get_preset("B")
+    base = upright(spacing_mm=3.0)
     cfg = base.model_copy(update={"stack": base.stack.model_copy(update={"enabled": on}),
                                   "lateral": base.lateral.model_copy(update={"enabled": on})})
     res = localize(ref, case.points, views=case.views, calibration=case.calibration, config=cfg)

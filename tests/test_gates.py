@@ -7,7 +7,11 @@ import pytest
 from batloc.gates import GateConfig, evaluate_gates
 from batloc.io import Cloud, SupportPoints
 from batloc.pipeline import localize
-from batloc.reference import ReferenceConfig, build_reference
+from batloc.reference import build_reference
+
+from _upright import upright
+
+CFG = upright(spacing_mm=3.0)
 
 
 @pytest.fixture(scope="module")
@@ -19,12 +23,12 @@ def pouch():
 
 @pytest.fixture(scope="module")
 def pouch_ref(pouch):
-    return build_reference(pouch.reference_mesh, ReferenceConfig(spacing_mm=3.0))
+    return build_reference(pouch.reference_mesh, CFG.reference)
 
 
 @pytest.fixture(scope="module")
 def good(pouch, pouch_ref):
-    return localize(pouch_ref, pouch.points, views=pouch.views, calibration=pouch.calibration)
+    return localize(pouch_ref, pouch.points, views=pouch.views, calibration=pouch.calibration, config=CFG)
 
 
 def _tripped(res):
@@ -40,9 +44,9 @@ def test_wrong_module_type_rejected(pouch):
     from batloc.sim import small_case
 
     other = small_case(seed=6, kind="prismatic", stride=4)
-    ref = build_reference(other.reference_mesh, ReferenceConfig(spacing_mm=3.0))
+    ref = build_reference(other.reference_mesh, CFG.reference)
     pts = SupportPoints(other.points.ids, other.points.xyz)
-    res = localize(ref, pts, views=pouch.views, calibration=pouch.calibration)
+    res = localize(ref, pts, views=pouch.views, calibration=pouch.calibration, config=CFG)
     assert res.status == "rejected"
     assert _tripped(res) & {"rigid_inliers", "fit_residual_mm", "coverage", "scan_explained", "rigid_rmse_mm",
                             "flip_margin"}
@@ -51,7 +55,7 @@ def test_wrong_module_type_rejected(pouch):
 
 def test_partial_scan_rejected(pouch, pouch_ref):
     views = [v for v in pouch.views if v[0] in (0.0, 45.0)]  # one side only
-    res = localize(pouch_ref, pouch.points, views=views, calibration=pouch.calibration)
+    res = localize(pouch_ref, pouch.points, views=views, calibration=pouch.calibration, config=CFG)
     assert res.status == "rejected"
     assert _tripped(res) & {"coverage", "min_seen_points"}
 
@@ -61,7 +65,7 @@ def test_turntable_only_scan_refused(pouch, pouch_ref):
 
     views = [(a, c.subset(~m)) for (a, c), m in zip(pouch.views, pouch.view_is_module)]
     try:
-        res = localize(pouch_ref, pouch.points, views=views, calibration=pouch.calibration)
+        res = localize(pouch_ref, pouch.points, views=views, calibration=pouch.calibration, config=CFG)
     except InputError as e:  # nothing left after segmentation: refused as bad input
         assert "scan points" in str(e)
     else:
@@ -72,7 +76,7 @@ def test_heavy_noise_rejected(pouch, pouch_ref):
     rng = np.random.default_rng(0)
     P = pouch.scan.points
     noisy = Cloud(P + rng.normal(0, 2.5, P.shape))
-    res = localize(pouch_ref, pouch.points, scan=noisy, calibration=pouch.calibration)
+    res = localize(pouch_ref, pouch.points, scan=noisy, calibration=pouch.calibration, config=CFG)
     assert res.status == "rejected"
     assert _tripped(res) & {"fit_residual_mm", "scan_explained", "coverage", "rigid_inliers", "rigid_rmse_mm"}
 
@@ -85,7 +89,7 @@ def test_wrong_turntable_calibration_rejected(pouch, pouch_ref):
 
     d = make_transform(Rotation.from_rotvec(np.deg2rad([3.0, 0.0, 0.0])).as_matrix(), [0.0, 8.0, 0.0])
     calib = Calibration(pouch.calibration.camera_to_robot, pouch.calibration.object_to_camera @ d)
-    res = localize(pouch_ref, pouch.points, views=pouch.views, calibration=calib)
+    res = localize(pouch_ref, pouch.points, views=pouch.views, calibration=calib, config=CFG)
     assert res.status == "rejected", res.quality["gates"]
 
 
@@ -93,7 +97,7 @@ def test_unseen_support_point_is_flagged_not_the_module(pouch, pouch_ref):
     # a point on the module's bottom face: the module stands on the table there
     P = pouch.points
     pts = SupportPoints(P.ids + ("under",), np.vstack([P.xyz, [[0.0, 0.0, 0.0]]]))
-    res = localize(pouch_ref, pts, views=pouch.views, calibration=pouch.calibration)
+    res = localize(pouch_ref, pts, views=pouch.views, calibration=pouch.calibration, config=CFG)
     assert res.status == "partial" and res.exit_code == 4
     assert "min_seen_points" in _tripped(res)
     i = res.points.ids.index("under")
@@ -138,7 +142,7 @@ def test_narrower_module_of_the_same_kind_rejected(pouch):
 
     spec = pouch.module.model_copy(update={"cell_width_mm": pouch.module.cell_width_mm * 0.92})
     other = simulate_case(0, module=spec, config=SimConfig(stride=16, calibration_captures=False))
-    ref = build_reference(other.reference_mesh, ReferenceConfig(spacing_mm=3.0))
-    res = localize(ref, other.points, views=pouch.views, calibration=pouch.calibration)
+    ref = build_reference(other.reference_mesh, CFG.reference)
+    res = localize(ref, other.points, views=pouch.views, calibration=pouch.calibration, config=CFG)
     assert res.status == "rejected"
     assert "max_lateral_displacement_mm" in _tripped(res), res.quality["gates"]

@@ -57,8 +57,10 @@ def served(tmp_path_factory, case_files):
     svc.warm_up()
     st = ServiceThread(svc, opcua=True)
     client = httpx.Client(base_url=st.endpoints.http_url, timeout=TIMEOUT)
+    # the twin's module is nearly symmetric upside down: the cell says how it stands (tests/_upright.py)
     r = client.put("/v1/modules/twin", files={"reference": ("reference.ply", case_files["reference"]),
-                                              "points": ("points.csv", case_files["points"])})
+                                              "points": ("points.csv", case_files["points"])},
+                   data={"reference_up": "0,0,1"})
     assert r.status_code == 201, r.text
     assert r.json()["support_points"] == len(case_files["case"].points)
     yield {"svc": svc, "st": st, "client": client, "clock": clock}
@@ -102,11 +104,14 @@ def test_http_job_end_to_end_equals_localize(finished_job, case_files, served):
     assert np.median(err) < 1.0, f"median robot-frame error {np.median(err):.2f} mm"
     # the same data through the library, views read back from the very bytes that were sent
     views = [(a, io.read_cloud(case_files["dir"] / f"view_{i:02d}.ply")) for i, (a, _) in enumerate(case.views)]
+    from _upright import upright
+
+    cfg = upright("B")
     ref = build_reference(io.read_mesh(case_files["dir"] / "reference.ply"),  # the service's cache: same key
-                          cache_dir=served["svc"].modules.cache_dir)
+                          cfg.reference, cache_dir=served["svc"].modules.cache_dir)
     (case_files["dir"] / "calibration.json").write_text(json.dumps(case_files["calibration"]))
     direct = localize(ref, io.read_points(case_files["dir"] / "points.csv"), views=views,
-                      calibration=io.read_calibration(case_files["dir"] / "calibration.json"), config="B").to_dict()
+                      calibration=io.read_calibration(case_files["dir"] / "calibration.json"), config=cfg).to_dict()
     want = np.array([p["robot"] for p in direct["points"]])
     assert np.abs(got - want).max() < 1e-6
 
@@ -247,7 +252,7 @@ def test_opcua_whole_job(served, case_files):
             idx = await cl.get_namespace_index(NAMESPACE)
             obj = await cl.nodes.objects.get_child(f"{idx}:batloc")
             summary = json.loads(await obj.call_method(f"{idx}:PrepareModule", "twin-ua", case_files["reference"],
-                                                       "ply", case_files["points"], b""))
+                                                       "ply", case_files["points"], b"", "0,0,1"))
             assert summary["support_points"] == len(case_files["case"].points)
             jid = await obj.call_method(f"{idx}:StartJob", "twin-ua", json.dumps(case_files["calibration"]), "B",
                                         ua.Variant(0.0, ua.VariantType.Double))

@@ -41,8 +41,10 @@ def _noop(_: str) -> None:
 
 
 def acquire(scan: Cloud | None, views, calibration: Calibration | None, config: PipelineConfig,
-            on_stage: StageCallback = _noop):
-    """Step 2: preprocess and merge ``views`` (or filter a single ``scan``) into one camera-frame cloud.
+            on_stage: StageCallback = _noop, merged=None):
+    """Step 2: preprocess and merge ``views`` (or filter a single ``scan``) into one camera-frame cloud;
+    or pass through ``merged``, a :class:`~batloc.acquisition.Merger`'s result that a service fed view
+    by view as the table turned.
 
     Returns
     -------
@@ -56,7 +58,9 @@ def acquire(scan: Cloud | None, views, calibration: Calibration | None, config: 
     from .acquisition import Merger, preprocess_scan
 
     o2c = None if calibration is None else calibration.object_to_camera
-    if views is not None:
+    if merged is not None:
+        res = merged
+    elif views is not None:
         if o2c is None:
             raise InputError(None, "merging views needs object_to_camera in the calibration file "
                              "(run `batloc calibrate turntable`)")
@@ -146,10 +150,11 @@ def check_points_on_reference(points: SupportPoints, reference, max_offset_mm: f
     if isinstance(reference, Cloud):
         from scipy.spatial import cKDTree
 
-        tree = cKDTree(reference.points)
+        surface = getattr(reference, "surface", None)  # a ReferenceModel keeps its hidden faces for this
+        tree = cKDTree(reference.points if surface is None else np.vstack([reference.points, surface]))
         d, _ = tree.query(points.xyz, k=1)
         # a sampled surface has holes up to about two spacings (thin plates, hidden faces)
-        sub = reference.points[:: max(1, len(reference.points) // 2000)]
+        sub = tree.data[:: max(1, len(tree.data) // 2000)]
         max_offset_mm = max_offset_mm + 2.0 * float(np.median(tree.query(sub, k=2)[0][:, 1]))
     else:
         import open3d as o3d
@@ -250,8 +255,9 @@ class _Posed:
 
 
 def _decide_on_deformed(pose, fit, coarse, model, places, points, cloud, scan_tree, cfg):
-    """Fit the deformation under the coarse stage's closest rival too, and keep the pose whose
-    deformed model explains the scan better where the two differ. Returns (pose, fit, margin).
+    """Fit the deformation under the coarse stage's closest rival (in another resting orientation)
+    too, and check again where the two differ, on the deformed models: the chosen pose must
+    explain those points better, else the result is ambiguous. Returns (pose, fit, margin).
 
     The comparison uses BCPD++'s smooth field only: it follows the stack's swelling (so the
     telling features of the right pose line up) but cannot make the millimetre steps a wrong
@@ -272,8 +278,8 @@ def _decide_on_deformed(pose, fit, coarse, model, places, points, cloud, scan_tr
     log.info("deformed check: chosen %.3f, rival %.3f", sa, sb)
     if not (np.isfinite(sa) and np.isfinite(sb)):
         return pose, fit, float(coarse.flip_margin)
-    if sb > sa:  # the deformed check disagrees with the rigid one: nothing can be trusted
-        return rival, fit2, 0.0
+    if sb >= sa:  # the rival explains the telling points as well or better: ambiguous
+        return pose, fit, 0.0
     return pose, fit, float(min(sa - sb, coarse.flip_margin))
 
 
@@ -288,9 +294,9 @@ def _placements(model, cfg: PipelineConfig) -> list[tuple[np.ndarray, np.ndarray
 
 
 def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = None, views=None,
-             calibration: Calibration | None = None, fixture: tuple[np.ndarray, np.ndarray] | None = None,
-             config: PipelineConfig | str | None = None, table_angle_deg: float = 0.0,
-             on_stage: StageCallback = _noop) -> LocalizationResult:
+             merged=None, calibration: Calibration | None = None,
+             fixture: tuple[np.ndarray, np.ndarray] | None = None, config: PipelineConfig | str | None = None,
+             table_angle_deg: float = 0.0, on_stage: StageCallback = _noop) -> LocalizationResult:
     """Locate the support points on the scanned module.
 
     Parameters
@@ -304,7 +310,11 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     scan : Cloud, optional
         One camera-frame cloud at table angle 0 (a capture, or already merged).
     views : ViewSet or iterable of (angle_deg, Cloud), optional
-        Turntable captures; exactly one of ``scan``/``views``.
+        Turntable captures.
+    merged : MergeResult, optional
+        Views already preprocessed and merged as they arrived (:meth:`Merger.finish`); exactly one
+        of ``scan``/``views``/``merged``. Its ``view_angles_deg`` (if any) place the cameras for
+        the fixture's occlusion.
     calibration : Calibration, optional
         ``object_to_camera`` (needed for views, the fixture and the object frame) and
         ``camera_to_robot``.
@@ -341,8 +351,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     from .registration.coarse import coarse_register
 
     cfg = resolve_config(config)
-    if (scan is None) == (views is None):
-        raise InputError(None, "give exactly one of a scan or a views folder")
+    if sum(x is not None for x in (scan, views, merged)) != 1:
+        raise InputError(None, "give exactly one of a scan, a views folder or merged views")
     model_ref = as_reference_model(reference, cfg.reference)
     check_points_on_reference(points, model_ref, cfg.gates.max_point_offset_mm)
     o2c = None if calibration is None else calibration.object_to_camera
@@ -351,8 +361,11 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
                          "(run `batloc calibrate turntable`)")
     t_start = time.perf_counter()
     views = None if views is None else list(views)
-    cloud, timings, counts = acquire(scan, views, calibration, cfg, on_stage)
-    angles = [float(a) for a, _ in views] if views is not None else list(np.arange(8) * 45.0)
+    cloud, timings, counts = acquire(scan, views, calibration, cfg, on_stage, merged=merged)
+    if views is not None:
+        angles = [float(a) for a, _ in views]
+    else:  # a merged scan: the turntable's usual 8 views, 45 degrees apart
+        angles = list(getattr(merged, "view_angles_deg", None) or np.arange(8) * 45.0)
     fix_cam, n_on_fixture = None, 0
     if fixture is not None:
         fix_cam = fixture_in_camera(fixture[0], fixture[1], o2c)

@@ -43,7 +43,7 @@ __all__ = ["ReferenceConfig", "ReferenceModel", "build_reference", "as_reference
            "default_cache_dir", "cache_key"]
 
 #: Bump when the algorithm changes so that old cache entries are not reused.
-_CACHE_VERSION = "2"
+_CACHE_VERSION = "3"
 
 
 class ReferenceConfig(BaseModel):
@@ -105,6 +105,9 @@ class ReferenceModel(Cloud):
     source : {"found", "given"}
         Whether the placement (up direction) was given in the configuration.
     kind : {"mesh", "cloud"}
+    surface : ndarray, shape (S, 3) or None
+        Samples of the whole surface, hidden faces included (at most 60,000; a mesh's), for
+        checking that support points lie on the module (:func:`batloc.pipeline.check_points_on_reference`).
     """
 
     candidates: tuple = ()
@@ -113,6 +116,7 @@ class ReferenceModel(Cloud):
     stack_periodicity: float = float("nan")
     source: str = "found"
     kind: str = "mesh"
+    surface: np.ndarray | None = None
 
     def candidate_cloud(self, k: int) -> Cloud:
         """The points seen under resting orientation ``k``."""
@@ -451,7 +455,8 @@ def _from_mesh(V: np.ndarray, F: np.ndarray, config: ReferenceConfig) -> Referen
     if config.n_views == 0 and not config.top_view:
         log.info("reference: no viewpoints configured; keeping all %d samples", len(P))
         axis, score = _stack_axis(P, N, cands, config, (V, F))
-        return ReferenceModel(P, N, None, cands, np.ones((len(cands), len(P)), bool), axis, score, source)
+        return ReferenceModel(P, N, None, cands, np.ones((len(cands), len(P)), bool), axis, score, source, "mesh",
+                              P[:: max(1, len(P) // 60000)])
     masks = []
     vote = np.zeros(len(P))
     for c in cands:
@@ -466,9 +471,10 @@ def _from_mesh(V: np.ndarray, F: np.ndarray, config: ReferenceConfig) -> Referen
     union = masks.any(axis=0)
     log.info("reference: %d samples at %.2f mm, %d (%.1f %%) visible under %d resting orientations",
              len(P), config.spacing_mm, int(union.sum()), 100.0 * union.mean(), len(cands))
+    surface = P[:: max(1, len(P) // 60000)]
     P, N, masks = P[union], N[union], masks[:, union]
     axis, score = _stack_axis(P, N, cands, config, (V, F))
-    return ReferenceModel(P, N, None, cands, masks, axis, score, source)
+    return ReferenceModel(P, N, None, cands, masks, axis, score, source, "mesh", surface)
 
 
 def _write_model_cache(path: Path, ref: ReferenceModel) -> None:
@@ -476,6 +482,7 @@ def _write_model_cache(path: Path, ref: ReferenceModel) -> None:
     with atomic_path(path.with_suffix(".npz")) as tmp:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, visible=ref.visible, ups=np.array([c.up for c in ref.candidates]),
+                                surface=np.zeros((0, 3)) if ref.surface is None else ref.surface,
                                 probs=np.array([c.probability for c in ref.candidates]),
                                 stack_axis=ref.stack_axis, stack_periodicity=ref.stack_periodicity,
                                 source=ref.source, kind=ref.kind)
@@ -490,7 +497,8 @@ def _read_model_cache(path: Path) -> ReferenceModel | None:
         with np.load(side) as z:
             cands = tuple(RestingCandidate(u, float(p)) for u, p in zip(z["ups"], z["probs"]))
             ref = ReferenceModel(cloud.points, cloud.normals, None, cands, z["visible"].astype(bool),
-                                 z["stack_axis"], float(z["stack_periodicity"]), str(z["source"]), str(z["kind"]))
+                                 z["stack_axis"], float(z["stack_periodicity"]), str(z["source"]), str(z["kind"]),
+                                 z["surface"] if len(z["surface"]) else None)
     except (InputError, OSError, KeyError, ValueError) as e:  # a damaged entry: rebuild it
         log.warning("reference cache entry %s unreadable (%s); rebuilding", path, e)
         return None

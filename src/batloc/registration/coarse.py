@@ -80,10 +80,11 @@ class CoarseConfig(BaseModel):
         A candidate counts as a rival of the chosen pose only when it ended more than this
         angle or this many voxels away from it (several hypotheses may converge to one pose).
     asymmetry_check : bool
-        Decide between the best pose and each distinct rival on the full-resolution reference
-        points where the two poses differ (:func:`asymmetry_scores`): a battery module is nearly
-        symmetric (upside down, end for end), and only small features (busbars, terminal blocks,
-        a few mm deep) tell; at the coarse voxel the fitness cannot see them.
+        Check the best pose against each distinct rival in another resting orientation on the
+        full-resolution reference points where the two poses differ (:func:`asymmetry_scores`):
+        a battery module is nearly symmetric (upside down, end for end), and only small features
+        (busbars, terminal blocks, a few mm deep) tell; at the coarse voxel the fitness cannot
+        see them. A rival that is not clearly worse there makes the pose ambiguous.
     deformed_check_below : float
         When the chosen pose's margin is below this, the pipeline fits the deformation under both
         it and its rival and checks again on the deformed models (a swollen stack misplaces the
@@ -159,9 +160,9 @@ class CoarseResult:
     placement_fitness : tuple of float
         Best pre-score under each resting orientation (diagnostics).
     asymmetry_margin : float
-        How much better the chosen pose explains the scan than its closest rival on the points
-        where the two differ (difference of explained fractions, 1 when no rival; NaN when the
-        check is off). Near 0: the module is symmetric under that rival to the scan's eye.
+        How much better the chosen pose explains the scan than its closest rival in another
+        resting orientation, on the points where the two differ (difference of explained
+        fractions, 0 when the rival explains them as well or better; NaN when not checked).
     rival_transform : ndarray, shape (4, 4) or None
         That closest distinct rival pose (None when there was none), for a finer check after the
         non-rigid fit.
@@ -521,49 +522,36 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         fit, rmse = _score_on(tree, f_ref.points, vis_f[k], Tr, thr)
         scored.append((fit, -i, name, k, Tr, rmse))
     scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
-    # 1. within one resting orientation, the best fit wins (as tuned on Table 2: the flip about
-    #    the up axis changes where terminals and busbars are by a module's width, which the
-    #    fitness sees); its margin against the best distinct rival there is ``1 - rival / fit``
-    # 2. across orientations (upside down, end for end) the fitness is blind (identical end
-    #    plates, features of a few mm): the full-resolution check on the points where the two
-    #    poses differ decides, and its margin (difference of explained fractions) counts
-    fit_best = scored[0]
+    # The best fit wins; its margin is ``1 - rival / fit`` against the best distinct rival (as
+    # tuned on Table 2: a flip about the up axis moves terminals and busbars by a module's width,
+    # which the fitness sees). Across resting orientations (upside down, end for end) the
+    # fitness can be fooled (identical end plates, telling features of a few mm), so a rival
+    # there must also lose the full-resolution check on the points where the two poses differ:
+    # if it does not, the pose is ambiguous (margin 0); if it does, the smaller margin counts.
+    fit, _, chosen, k_best, T_best, rmse = scored[0]
+    rivals = [c for c in scored[1:] if _distinct(T_best, c[4], cfg, voxel)]
+    rival = max((c[0] for c in rivals), default=float("nan"))
+    margin = 1.0 if not np.isfinite(rival) else (0.0 if fit <= 0 else max(0.0, 1.0 - rival / fit))
     asym_margin = float("nan")
-    rival_pose, rival_k = None, -1
-    others = [c for c in scored[1:] if c[3] != fit_best[3] and _distinct(fit_best[4], c[4], cfg, voxel)]
-    best = fit_best
-    if cfg.asymmetry_check and tres.valid and others:
+    rival_pose, rival_k = (rivals[0][4], int(rivals[0][3])) if rivals else (None, -1)
+    across = [c for c in rivals if c[3] != k_best]
+    if cfg.asymmetry_check and tres.valid and across:
         S = np.asarray(scan.points, float)
         Sn = None if scan.normals is None else np.asarray(scan.normals, float)
         s_tree = cKDTree(S)
         R_pts = np.asarray(reference.points, float)
         masks = [np.asarray(m, bool) for _, m in placements]
         sub = max(1, len(R_pts) // 60000)
-        asym_margin, closest = 1.0, None
-        for other in others:
-            sa, sb, _ = asymmetry_scores(R_pts[::sub], masks[best[3]][::sub], masks[other[3]][::sub],
-                                         np.linalg.inv(best[4]) @ other[4], rigid_pose(best[4]), rigid_pose(other[4]),
+        asym_margin = 1.0
+        for other in across:
+            sa, sb, _ = asymmetry_scores(R_pts[::sub], masks[k_best][::sub], masks[other[3]][::sub],
+                                         np.linalg.inv(T_best) @ other[4], rigid_pose(T_best), rigid_pose(other[4]),
                                          S, Sn, s_tree, cfg)
-            log.info("coarse: %s (%.3f) vs %s (%.3f) where they differ", best[2], sa, other[2], sb)
-            if not (np.isfinite(sa) and np.isfinite(sb)):
-                continue
-            loser = other
-            if sb > sa:  # the rival explains what differs better: it wins
-                best, loser, sa, sb = other, best, sb, sa
-                asym_margin = 1.0
-            if sa - sb < asym_margin:
-                asym_margin, closest = sa - sb, loser
-        if closest is not None:
-            rival_pose, rival_k = closest[4], int(closest[3])
-    fit, _, chosen, k_best, T_best, rmse = best
-    same = [c for c in scored if c is not best and c[3] == k_best and _distinct(T_best, c[4], cfg, voxel)]
-    rival = max((c[0] for c in same), default=float("nan"))
-    margin = 1.0 if not np.isfinite(rival) else (0.0 if fit <= 0 else max(0.0, 1.0 - rival / fit))
-    if np.isfinite(asym_margin):
-        margin = float(min(margin, max(0.0, asym_margin)))
-    if rival_pose is None and same:
-        c = max(same, key=lambda c: c[0])
-        rival_pose, rival_k = c[4], int(c[3])
+            log.info("coarse: %s (%.3f) vs %s (%.3f) where they differ", chosen, sa, other[2], sb)
+            d = (sa - sb) if np.isfinite(sa) and np.isfinite(sb) else 0.0
+            if d < asym_margin:
+                asym_margin, rival_pose, rival_k = max(0.0, d), other[4], int(other[3])
+        margin = float(min(margin, asym_margin))
     if chosen != "p0:teaser":
         log.info("coarse: candidate %s fits best (%.3f)", chosen, fit)
     t4 = time.perf_counter()

@@ -122,7 +122,15 @@ class ModuleType:
     fixture: tuple | None
     reference_file: str
     created: float
+    reference_up: tuple | None = None   # how this type stands in the cell, when the cell knows it
     _refs: dict = field(default_factory=dict, repr=False)
+
+    def config(self, cfg):
+        """``cfg`` with this type's known up direction (``--reference-up``) where it has one."""
+        if self.reference_up is None:
+            return cfg
+        pl = cfg.reference.placement.model_copy(update={"reference_up": tuple(self.reference_up)})
+        return cfg.model_copy(update={"reference": cfg.reference.model_copy(update={"placement": pl})})
 
     def summary(self, cfg=None) -> dict:
         ref = self._refs.get(_ref_key(cfg)) if cfg is not None else next(iter(self._refs.values()), None)
@@ -130,7 +138,8 @@ class ModuleType:
                                                    "points": None if ref is None else int(len(ref))},
                 "support_points": int(len(self.points)),
                 "paths": sorted({p for p in (self.points.paths or ()) if p}),
-                "fixture": self.fixture is not None, "created": self.created}
+                "fixture": self.fixture is not None, "created": self.created,
+                "reference_up": None if self.reference_up is None else list(self.reference_up)}
 
 
 def _ref_key(cfg) -> str:
@@ -172,8 +181,12 @@ class ModuleStore:
 
     # ---- preparing
     def prepare(self, name: str, reference: bytes, reference_filename: str, points: bytes,
-                fixture: bytes | None = None, fixture_filename: str | None = None) -> dict:
-        """Read, check and build a module type (replacing one of the same name). Returns its summary."""
+                fixture: bytes | None = None, fixture_filename: str | None = None,
+                reference_up: str | None = None) -> dict:
+        """Read, check and build a module type (replacing one of the same name). Returns its summary.
+
+        ``reference_up`` (``"x,y,z"``): the reference direction that points up in this cell, as
+        ``batloc localize --reference-up`` takes it; without it the placement is searched."""
         from .. import io
         from ..pipeline import check_points_on_reference
 
@@ -199,8 +212,16 @@ class ModuleStore:
             check_points_on_reference(sp, data, self._cfg.gates.max_point_offset_mm)
         except InputError as e:
             raise Unprocessable(f"points: {_sentence(e)}") from None
-        m = ModuleType(name, kind, data, sp, fx, f"reference{ext}", time.time())
-        self._build(m, self._cfg)
+        up = None
+        if reference_up not in (None, ""):
+            from ..cli._runner import parse_vector
+
+            try:
+                up = parse_vector(str(reference_up), "reference_up")
+            except InputError as e:
+                raise BadRequest(_sentence(e)) from None
+        m = ModuleType(name, kind, data, sp, fx, f"reference{ext}", time.time(), up)
+        self._build(m, m.config(self._cfg))
         # keep the uploads (a restarted service prepares its types again from them, hitting the cache)
         folder = self.state_dir / "modules" / name
         tmp = self.state_dir / "modules" / f".{name}.{uuid.uuid4().hex[:8]}"
@@ -210,14 +231,15 @@ class ModuleStore:
         if fx is not None:
             (tmp / f"fixture{fext}").write_bytes(fixture)
         (tmp / "module.json").write_text(json.dumps({"name": name, "reference_file": m.reference_file,
-                                                     "created": m.created}))
+                                                     "created": m.created,
+                                                     "reference_up": None if up is None else list(up)}))
         with self._lock:
             if folder.exists():
                 shutil.rmtree(folder)
             tmp.rename(folder)
             self._modules[name] = m
         log.info("module type %s prepared (%d support points)", name, len(sp))
-        return m.summary(self._cfg)
+        return m.summary(m.config(self._cfg))
 
     def _build(self, m: ModuleType, cfg):
         from ..reference import build_reference
@@ -243,7 +265,8 @@ class ModuleStore:
                 fixture = next(iter(folder.glob("fixture.*")), None)
                 self.prepare(d["name"], (folder / d["reference_file"]).read_bytes(), d["reference_file"],
                              (folder / "points.csv").read_bytes(),
-                             fixture.read_bytes() if fixture else None, fixture.name if fixture else None)
+                             fixture.read_bytes() if fixture else None, fixture.name if fixture else None,
+                             ",".join(str(x) for x in d["reference_up"]) if d.get("reference_up") else None)
                 names.append(d["name"])
             except (ServiceError, OSError, KeyError, ValueError) as e:
                 log.warning("saved module type in %s not loaded: %s", folder, e)
@@ -259,7 +282,8 @@ class ModuleStore:
 
     def reference(self, name: str, cfg):
         """The module type's reference cloud for ``cfg`` (built once per reference configuration)."""
-        return self._build(self.get(name), cfg)
+        m = self.get(name)
+        return self._build(m, m.config(cfg))
 
     def names(self) -> list[str]:
         with self._lock:
@@ -433,9 +457,9 @@ class Service:
         from ..config import get_preset
 
         self.expire()
-        self.modules.get(module)
+        mt = self.modules.get(module)
         try:
-            cfg = get_preset(preset) if preset else self.default_config
+            cfg = mt.config(get_preset(preset) if preset else self.default_config)
         except InputError as e:
             raise BadRequest(_sentence(e)) from None
         if not isinstance(calibration, dict):

@@ -2,7 +2,8 @@
 
 Routes (``../shared/SPEC.md``, "The cell service"; docs/service.md has the full table):
 
-- ``PUT /v1/modules/{name}`` multipart ``reference``, ``points``, optional ``fixture`` -> 201 summary
+- ``PUT /v1/modules/{name}`` multipart ``reference``, ``points``, optional ``fixture`` and text field
+  ``reference_up`` ("x,y,z", as ``--reference-up``) -> 201 summary
 - ``POST /v1/jobs`` ``{"module", "calibration", "preset", "table_angle_deg"}`` -> 201 ``{"id"}``
 - ``PUT /v1/jobs/{id}/views/{angle_deg}`` body: one capture (binary PLY) -> 202
 - ``POST /v1/jobs/{id}/finish`` -> 200 the result JSON (any status)
@@ -114,11 +115,14 @@ def create_app(service: Service, token: str | None = None):
                     raise BadRequest(f"'{key}' must be a file part, not a text field")
                 continue
             parts[key] = (await f.read(), f.filename or "")
+        up = form.get("reference_up")
+        if up is not None and not isinstance(up, str):
+            raise BadRequest("'reference_up' must be a text field \"x,y,z\"")
         await form.close()
         ref, ref_name = parts["reference"]
         pts, _ = parts["points"]
         fx, fx_name = parts.get("fixture", (None, None))
-        summary = await asyncio.to_thread(service.modules.prepare, name, ref, ref_name, pts, fx, fx_name)
+        summary = await asyncio.to_thread(service.modules.prepare, name, ref, ref_name, pts, fx, fx_name, up)
         return summary
 
     @app.get("/v1/modules")

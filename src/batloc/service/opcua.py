@@ -9,7 +9,8 @@ method                    inputs                                                
 ========================  ===================================================================  ==================
 ``PrepareModule``         name (String), reference (ByteString), reference_format (String,     summary (String,
                           ``stl``/``obj``/``ply``/``pcd``/``xyz``), points (ByteString, the    JSON)
-                          CSV), fixture (ByteString, empty for none)
+                          CSV), fixture (ByteString, empty for none), reference_up
+                          (String ``x,y,z`` as ``--reference-up``, empty: found)
 ``StartJob``              module (String), calibration (String, the calibration JSON),         job_id (String)
                           preset (String, empty for B), table_angle_deg (Double)
 ``AddView``               job_id (String), angle_deg (Double), capture (ByteString, PLY)       points (Int32)
@@ -150,10 +151,10 @@ async def start_opcua(service: Service, host: str, port: int, *, user: tuple[str
 
     @uamethod
     @_refusals
-    async def prepare_module(parent, name, reference, reference_format, points, fixture):
+    async def prepare_module(parent, name, reference, reference_format, points, fixture, reference_up):
         fmt = (reference_format or "stl").lower().lstrip(".")
         summary = await call(service.modules.prepare, name, _bytes(reference), f"reference.{fmt}", _bytes(points),
-                             _bytes(fixture) or None, "fixture.stl")
+                             _bytes(fixture) or None, "fixture.stl", reference_up or None)
         return json.dumps(summary)
 
     @uamethod
@@ -199,7 +200,7 @@ async def start_opcua(service: Service, host: str, port: int, *, user: tuple[str
         await nodes["LastSigmaMm"].write_value([float(p.get("sigma_mm") or 0.0) for p in pts], ua.VariantType.Double)
 
     S, B, D = ua.VariantType.String, ua.VariantType.ByteString, ua.VariantType.Double
-    await obj.add_method(idx, "PrepareModule", prepare_module, [S, B, S, B, B], [S])
+    await obj.add_method(idx, "PrepareModule", prepare_module, [S, B, S, B, B, S], [S])
     await obj.add_method(idx, "StartJob", start_job, [S, S, S, D], [S])
     await obj.add_method(idx, "AddView", add_view, [S, D, B], [ua.VariantType.Int32])
     await obj.add_method(idx, "Finish", finish, [S], [S, S])

@@ -1,0 +1,21 @@
+"""The twin's modules stand on their bottom face, reference +z up: what a cell that knows how it
+loads its modules gives as ``--reference-up 0,0,1``. The twin's pouch and prismatic modules are
+nearly symmetric upside down (identical end plates; only busbar and terminal-block steps of a few
+mm tell), so without it the placement search refuses them as ambiguous (tests/test_placement.py)."""
+from __future__ import annotations
+
+from batloc.config import PipelineConfig, get_preset
+from batloc.reference import ReferenceConfig
+
+
+def upright(preset: str = "B", spacing_mm: float | None = None, up=(0.0, 0.0, 1.0)) -> PipelineConfig:
+    cfg = get_preset(preset)
+    ref = cfg.reference.model_copy(update={"placement": cfg.reference.placement.model_copy(
+        update={"reference_up": tuple(up)})})
+    if spacing_mm is not None:
+        ref = ref.model_copy(update={"spacing_mm": spacing_mm})
+    return cfg.model_copy(update={"reference": ref})
+
+
+def upright_reference(spacing_mm: float = 3.0) -> ReferenceConfig:
+    return upright(spacing_mm=spacing_mm).reference
