@@ -401,7 +401,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
             pose, fit, flip_margin = _decide_on_deformed(pose, fit, coarse, model_ref, places, points, cloud,
                                                          scan_tree, cfg)
             fine_info["decided_on_deformed"] = True
-        contact = find_contact(cloud, fit.deform(pose.ref_cam), cfg.contact, scan_tree)
+        dense = pose.ref_cam[:: max(1, len(pose.ref_cam) // 40000)]  # ~1.5 mm apart: enough to tell 3 mm
+        contact = find_contact(cloud, fit.deform(dense), cfg.contact, scan_tree)
         if contact.n_regions:
             kept = cloud.subset(~contact.removed)
             fit = fit_deformation(pose.ref_cam, pose.ref_n, kept, pose.sp_rigid, pose.pn_cam, pose.stack_axis, cfg,

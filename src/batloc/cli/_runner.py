@@ -151,6 +151,8 @@ def status_line(result, out) -> str:
 
 
 def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> int:
+    import numpy as np
+
     from ..config import get_preset
     from ..evaluate import point_errors, read_truth
     from ..result import write_result
@@ -167,6 +169,14 @@ def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> in
         so.print(f"simulated a {case.module.kind} module (seed {seed}) in {time.perf_counter() - t0:.1f} s "
                  f"-> {case_dir}")
     cfg = get_preset(preset)
+    # the twin's modules are nearly symmetric upside down (identical end plates): like a cell that
+    # knows how it loads its modules, the demo says which reference direction points up
+    up = np.asarray(case.reference_to_object)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    placement = cfg.reference.placement.model_copy(update={"reference_up": tuple(float(x) for x in up)})
+    cfg = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={"placement": placement})})
+    if not quiet:
+        so.print(f"reference up given as {', '.join(f'{x:.3f}' for x in up)} (how the cell loads this module type; "
+                 "`batloc localize --reference-up`)")
     fixture = case_dir / "fixture.stl"
     ref, sp, _, views_loaded, calib, fix = load_inputs(case_dir / "reference.stl", case_dir / "points.csv", None,
                                                        case_dir / "views", case_dir / "calibration.json", cfg,
