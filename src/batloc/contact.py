@@ -34,6 +34,9 @@ class ContactConfig(BaseModel):
 
     fixture_margin_mm: float = Field(2.0, gt=0, description="scan points this close to the given fixture are "
                                      "the fixture's")
+    hidden_contact_mm: float = Field(4.0, gt=0, description="reference points this close to the given fixture "
+                                     "(after the rigid pose, which a swollen stack leaves a few mm off at its ends) "
+                                     "are in contact with it: expected unseen")
     detect: bool = Field(True, description="look for scan regions touching the model that it does not explain")
     unexplained_mm: float = Field(3.0, gt=0, description="a scan point farther than this from the fitted model is "
                                   "unexplained")

@@ -417,8 +417,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     hidden_pts = np.zeros(len(points), bool)
     if fix_cam is not None:
         eyes = view_centres(o2c, angles)
-        hidden_model = hidden_by_mesh(pose.ref_cam, pose.ref_n, eyes, fix_cam)
-        hidden_pts = hidden_by_mesh(sp_rigid, pose.pn_cam, eyes, fix_cam)
+        hidden_model = hidden_by_mesh(pose.ref_cam, pose.ref_n, eyes, fix_cam, cfg.contact.hidden_contact_mm)
+        hidden_pts = hidden_by_mesh(sp_rigid, pose.pn_cam, eyes, fix_cam, cfg.contact.hidden_contact_mm)
     if cfg.stages == "full":
         sp_cam, normals, sigma_post, model = fit.points, fit.normals, fit.sigma_posterior_mm, fit.model
         model_expected = ~hidden_model[fit.fine.source_index]

@@ -1,0 +1,156 @@
+"""The real cell: CAD in any frame, resting orientations, the stack axis, fixtures and contact,
+a verdict per point (issue 12). Twin cases in a random CAD export frame; errors in mm."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from batloc.pipeline import localize
+from batloc.placement import find_stack_axis, mesh_surface_elements, resting_candidates
+from batloc.reference import build_reference
+from batloc.sim import small_case
+
+from _upright import upright
+
+
+def _box(lo, hi):
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    V = np.array([[x, y, z] for z in (lo[2], hi[2]) for y in (lo[1], hi[1]) for x in (lo[0], hi[0])])
+    F = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
+                  [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]])
+    return V, F
+
+
+def _true_up(case):
+    return np.asarray(case.reference_to_object)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+
+
+def test_resting_candidates_of_a_turned_box_are_its_face_normals():
+    R = Rotation.from_euler("xyz", [30, -50, 110], degrees=True).as_matrix()
+    V, _ = _box([-60, -40, 0], [60, 40, 150])
+    cands = resting_candidates(V @ R.T + [200.0, -50.0, 30.0])
+    ups = np.array([c.up for c in cands])
+    assert len(cands) == 6
+    for axis in np.eye(3):
+        for sign in (1, -1):  # every face can be the one it stands on
+            assert np.max(ups @ (sign * R @ axis)) > 0.9999
+    probs = [c.probability for c in cands]
+    assert probs == sorted(probs, reverse=True)
+    # standing on a small end (z) is less likely than lying on a large face (y)
+    p_end = max(c.probability for c in cands if abs(c.up @ (R @ [0, 0, 1])) > 0.99)
+    p_side = max(c.probability for c in cands if abs(c.up @ (R @ [0, 1, 0])) > 0.99)
+    assert p_end < p_side
+
+
+@pytest.mark.parametrize("kind,n_cells", [("pouch", 5), ("prismatic", 4), ("pouch", 13), ("cylindrical", 6)])
+def test_stack_axis_found_in_any_frame(kind, n_cells):
+    from batloc.sim import ModuleSpec
+    from batloc.sim._modules import build_module
+
+    spec = {"pouch": ModuleSpec.pouch, "prismatic": ModuleSpec.prismatic,
+            "cylindrical": ModuleSpec.cylindrical}[kind](n_cells)
+    g = build_module(spec)
+    R = Rotation.random(random_state=n_cells).as_matrix()
+    V = g.vertices @ R.T + [120.0, -300.0, 45.0]
+    C, N, A = mesh_surface_elements(V, g.triangles)
+    axis, score, scores = find_stack_axis(C, N, np.array([c.up for c in resting_candidates(V)]), weights=A,
+                                          spacing_mm=0.5)
+    truth = R @ [0.0, 0.0, 1.0]  # the twin builds every family with its stack (rows) along its z
+    if kind == "cylindrical":
+        # cells in a holder repeat along both lattice directions: the axis is one of the two (a cell
+        # whose swelling runs along the other gives it: placement.stack_axis)
+        lattice = [R @ [0.0, 0.0, 1.0], R @ [1.0, 0.0, 0.0]]
+        assert max(abs(axis @ a) for a in lattice) > np.cos(np.radians(1.0))
+        return
+    assert np.degrees(np.arccos(min(1.0, abs(axis @ truth)))) < 1.0
+    assert score > sorted(scores.values())[-2] + 0.03  # and clearly: the runner-up repeats less
+
+
+@pytest.fixture(scope="module")
+def jaws_case():
+    """A pouch module gripped at its bottom end plate by two jaws (in contact), CAD in a random frame."""
+    return small_case(7, kind="pouch", stride=4, fixture="jaws", export_frame="random")
+
+
+@pytest.fixture(scope="module")
+def jaws_ref(jaws_case):
+    return build_reference(jaws_case.reference_mesh, upright(spacing_mm=2.0, up=_true_up(jaws_case)).reference)
+
+
+def test_random_export_frame_with_up_given(jaws_case, jaws_ref):
+    case = jaws_case
+    cfg = upright(spacing_mm=2.0, up=_true_up(case))
+    res = localize(jaws_ref, case.points, views=case.views, calibration=case.calibration, fixture=case.fixture_mesh,
+                   config=cfg)
+    assert res.status in ("ok", "partial"), res.reasons
+    assert res.placement.source == "given"
+    # the stack axis was found from the CAD alone, in its export frame
+    stack_true = np.linalg.inv(case.canonical_to_reference)[:3, :3].T @ [0.0, 0.0, 1.0]
+    assert abs(res.placement.stack_axis @ stack_true) > 0.9998
+    T_true = case.reference_to_camera
+    D = np.linalg.inv(T_true) @ res.reference_to_camera
+    assert np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))) < 1.0
+    ok = res.points.ok
+    err = np.linalg.norm(res.points.robot - case.truth.robot, axis=1)
+    assert ok.mean() > 0.8 and err[ok].max() < 2.0 and np.median(err[ok]) < 0.8
+    # normals of the deformed surface, against the twin's
+    cosang = np.einsum("ij,ij->i", res.points.normal_robot, case.truth.normal_robot)
+    assert np.median(np.degrees(np.arccos(np.clip(cosang[ok], -1, 1)))) < 3.0
+
+
+def test_fixture_points_are_removed_and_hidden_points_unseen(jaws_case, jaws_ref):
+    case = jaws_case
+    cfg = upright(spacing_mm=2.0, up=_true_up(case))
+    res = localize(jaws_ref, case.points, views=case.views, calibration=case.calibration, fixture=case.fixture_mesh,
+                   config=cfg)
+    q = res.quality
+    assert q["scan_points_on_fixture"] > 100          # the jaws were in the scan; they are gone
+    assert q["model_points_hidden_by_fixture"] > 20  # and the end plate they grip is expected unseen
+    hidden = np.array([p["hidden_by_fixture"] for p in q["per_point"]])
+    unseen = np.array([s == "unseen" for s in res.points.status])
+    # a point the jaws hide from every view is never called ok
+    assert not np.any(hidden & res.points.ok)
+    for i in np.flatnonzero(hidden & unseen):
+        assert "fixture" in res.points.reasons[i][0]
+
+
+def test_contact_without_fixture_never_gives_a_wrong_ok_point(jaws_case, jaws_ref):
+    case = jaws_case
+    cfg = upright(spacing_mm=2.0, up=_true_up(case))
+    res = localize(jaws_ref, case.points, views=case.views, calibration=case.calibration, config=cfg)
+    assert res.status != "rejected", res.reasons
+    assert res.quality["contact_regions"] >= 1  # the jaws, found as scan regions touching the module
+    err = np.linalg.norm(res.points.robot - case.truth.robot, axis=1)
+    assert err[res.points.ok].max() < 2.0
+
+
+def test_without_the_up_direction_a_symmetric_module_is_right_or_refused(jaws_case):
+    """The twin's pouch module is nearly symmetric upside down: the search over resting
+    orientations either finds the right pose or refuses the module as ambiguous, never a wrong
+    pose with coordinates."""
+    case = jaws_case
+    cfg = upright(spacing_mm=2.0).model_copy(update={"reference": upright(spacing_mm=2.0).reference.model_copy(
+        update={"placement": upright().reference.placement.model_copy(update={"reference_up": None})})})
+    ref = build_reference(case.reference_mesh, cfg.reference)
+    res = localize(ref, case.points, views=case.views, calibration=case.calibration, fixture=case.fixture_mesh,
+                   config=cfg)
+    assert res.placement.source == "found"
+    if res.status == "rejected":
+        assert res.points.robot is None and any("--reference-up" in r for r in res.reasons)
+    else:
+        err = np.linalg.norm(res.points.robot - case.truth.robot, axis=1)
+        assert err[res.points.ok].max() < 2.0
+
+
+def test_rejected_result_hands_out_no_coordinates(jaws_case, jaws_ref):
+    case = jaws_case
+    other = small_case(8, kind="prismatic", stride=4)
+    res = localize(jaws_ref, case.points, views=other.views, calibration=other.calibration,
+                   config=upright(spacing_mm=2.0, up=_true_up(case)))
+    assert res.status == "rejected" and res.exit_code == 3
+    P = res.points
+    assert P.camera is None and P.object is None and P.robot is None and P.normal_robot is None
+    d = res.to_dict()
+    assert d["schema"] == "batloc.localization/2"
+    assert all(not {"camera", "object", "robot", "normal_robot"} & set(p) for p in d["points"])
