@@ -67,7 +67,8 @@ def _bad(tmp_path, name, text):
 
 @pytest.mark.parametrize("what", ["dup_ids", "missing_col", "empty_scan", "text_scan", "nonrigid_calib",
                                   "points_off", "preset_and_config", "bad_toml", "unknown_key",
-                                  "missing_view", "views_no_o2c", "huge_scan"])
+                                  "missing_view", "views_no_o2c", "huge_scan", "up_zero", "up_text",
+                                  "fixture_no_o2c", "fixture_garbage"])
 def test_bad_inputs_exit_2(case_dir, tmp_path, capsys, what):
     out = tmp_path / "r.json"
     over = {}
@@ -102,6 +103,16 @@ def test_bad_inputs_exit_2(case_dir, tmp_path, capsys, what):
         over["--scan"] = _bad(tmp_path, "s.ply", "ply\nformat binary_little_endian 1.0\n"
                               "element vertex 60000000\nproperty float x\nproperty float y\n"
                               "property float z\nend_header\n")
+    elif what == "up_zero":
+        over["--reference-up"] = "0,0,0"
+    elif what == "up_text":
+        over["--reference-up"] = "up"
+    elif what == "fixture_no_o2c":
+        over.update({"--fixture": case_dir / "fixture.stl",
+                     "--calibration": _bad(tmp_path, "c.json", json.dumps({"units": "mm",
+                                                                         "camera_to_robot": np.eye(4).tolist()}))})
+    elif what == "fixture_garbage":
+        over["--fixture"] = _bad(tmp_path, "f.stl", "solid nothing here\n")
     elif what == "views_no_o2c":
         over.update({"--scan": None, "--views": case_dir / "views",
                      "--calibration": _bad(tmp_path, "c.json", json.dumps({"units": "mm",
@@ -136,3 +147,29 @@ def test_localize_scan_writes_contract_json(case_dir, tmp_path, capsys):
         else:
             assert not {"camera", "object", "robot"} & set(p)
     assert csv.read_text().splitlines()[0].startswith("id,")
+
+
+def test_localize_with_up_and_fixture_exit_codes(case_dir, tmp_path, capsys):
+    """``--reference-up`` and ``--fixture`` as an integrator gives them; the exit code follows the
+    status (0 ok, 4 partial) and the JSON says the placement was given."""
+    out, csv = tmp_path / "r.json", tmp_path / "r.csv"
+    code, _, err = _run(capsys, *_loc_args(case_dir, out, **{"--scan": None, "--views": case_dir / "views"}),
+                        "--reference-up", "0,0,1", "--fixture", case_dir / "fixture.stl", "--csv", csv)
+    d = json.loads(out.read_text())
+    assert d["status"] in ("ok", "partial"), d["reasons"]
+    assert code == {"ok": 0, "partial": 4}[d["status"]], err
+    assert d["placement"]["source"] == "given" and d["placement"]["reference_up"][2] > 0.99
+    head = csv.read_text().splitlines()[0].split(",")
+    assert head[-2:] == ["sigma_mm", "status"] and "normal_robot_x" in head
+    # one point the table hides (the module's bottom face centre): partial, exit 4, that point unseen
+    lines = (case_dir / "points.csv").read_text().splitlines()
+    assert lines[0] == "id,x,y,z,nx,ny,nz,path"
+    pts = "\n".join(lines + ["under_the_module,0,0,0,0,0,-1,"]) + "\n"
+    (tmp_path / "p.csv").write_text(pts)
+    code, _, err = _run(capsys, *_loc_args(case_dir, out, **{"--scan": None, "--views": case_dir / "views",
+                                                             "--points": tmp_path / "p.csv"}),
+                        "--reference-up", "0,0,1")
+    d = json.loads(out.read_text())
+    assert code == 4 and d["status"] == "partial", err
+    under = [p for p in d["points"] if p["id"] == "under_the_module"][0]
+    assert under["status"] == "unseen" and under["reasons"] and "robot" in under
