@@ -62,8 +62,10 @@ def run_case(seed: int, kind: str, presets, target_mm: float, cache: Path):
             "placement": cfg.reference.placement.model_copy(update={"reference_up": up})})})
         ref = build_reference(case.reference_mesh, cfg.reference, cache_dir=cache)
         res = localize(ref, case.points, views=case.views, calibration=case.calibration, config=cfg)
-        e = point_errors(res, truth, "robot").errors_mm
+        e = point_errors(res, truth, "robot", estimated=True).errors_mm  # all points, to diagnose refusals too
+        okm = res.points.ok if res.status != "rejected" else np.zeros(len(e), bool)
         rows.append({
+            "n_ok": int(okm.sum()), "ok_max_mm": float(e[okm].max()) if okm.any() else float("nan"),
             "seed": seed, "kind": kind, "preset": p, "status": res.status, "reasons": list(res.reasons),
             "stack_change_mm": float(case.params["stack_length_change_mm"]),
             "raw_points_per_view": float(np.mean([len(c) for _, c in case.views])),
@@ -101,7 +103,8 @@ def main(argv=None):
     for p in presets:
         rs = [r for r in rows if r["preset"] == p]
         med = lambda k: float(np.median([r["timings"][k] for r in rs]))  # noqa: E731
-        summary.append([p, f"{sum(r['status'] == 'ok' for r in rs)}/{len(rs)}"] + [med(k) for k in STAGES] + [
+        summary.append([p, f"{sum(r['status'] == 'ok' for r in rs)}/{sum(r['status'] != 'rejected' for r in rs)}/"
+                           f"{len(rs)}"] + [med(k) for k in STAGES] + [
             float(np.median([r["median_mm"] for r in rs])), float(np.median([r["p95_mm"] for r in rs])),
             float(np.max([r["max_mm"] for r in rs])),
             float(np.mean([r["sigma_coverage_2s"] for r in rs])), PAPER[p][0], PAPER[p][1]])
@@ -117,10 +120,13 @@ def main(argv=None):
             "compute only (no file reading; the reference is made once per module type), medians over cases\n",
             f"- reproduce: `.venv/bin/python bench/bench_pipeline.py --per-kind {a.per_kind}` ({wall / 60:.1f} min)\n",
             "\n## Summary (medians over cases)\n",
-            md_table(["preset", "ok", "preprocessing s", "merging s", "coarse s", "fine s", "total s",
+            md_table(["preset", "ok / not rejected / cases", "preprocessing s", "merging s", "coarse s", "fine s", "total s",
                       "median mm", "P95 mm", "max mm (worst case)", "errors within 2.8 sigma",
                       "paper total s (8 cores)", "paper error mm"],
                      summary),
+            f"\n`ok` points beyond 2 mm: {sum(int(np.sum(np.array([r['ok_max_mm']]) > 2.0)) for r in rows)} cases "
+            "have one. The up direction is given (`--reference-up`, as a cell that knows how it loads the "
+            "module): the twin's modules are nearly symmetric upside down (bench/results/variants.md).\n",
             "\n`errors within 2.8 sigma`: fraction of support points whose 3D error is inside 2.8 reported sigmas "
             "(95 % if the reported per-coordinate sigma were exact); the uncertainty model was fitted on other "
             "seeds (batloc.uncertainty).\n",

@@ -65,9 +65,14 @@ class PointErrors:
                 "max_mm": self.max}
 
 
-def point_errors(result: LocalizationResult, truth: Truth, frame: str = "camera") -> PointErrors:
-    """Errors of the result's points against the truth, matched by id, in ``frame``."""
-    est = getattr(result.points, frame)
+def point_errors(result: LocalizationResult, truth: Truth, frame: str = "camera", *,
+                 estimated: bool = False) -> PointErrors:
+    """Errors of the result's points against the truth, matched by id, in ``frame``.
+
+    ``estimated``: of the estimates a rejected result withholds (``extras["points_estimated"]``),
+    for diagnosing a rejection; never what a robot is given."""
+    pts = result.extras.get("points_estimated", result.points) if estimated else result.points
+    est = getattr(pts, frame)
     if est is None or frame not in truth.frames:
         raise ValueError(f"frame {frame!r} missing in the result or the truth")
     index = {pid: i for i, pid in enumerate(truth.ids)}
