@@ -254,6 +254,36 @@ class _Posed:
         return u / np.linalg.norm(u)
 
 
+def _follow(points: SupportPoints, model, pose: _Posed, fit, sp_cam, normals, sigma_post, seen_and_sigma,
+            calibration, table_angle_deg: float, cfg: PipelineConfig, rigid_sigma_mm: float):
+    """The milling paths on the deformed surface (:func:`batloc.engagement.follow_paths`), each
+    sample's sigma and status from the same calibration and gates as the support points'."""
+    from .engagement import PathField, follow_paths
+
+    if not points.paths or not any(points.paths):
+        return ()
+    gates = cfg.gates
+
+    def verdict(X, _n, s_post):
+        n_seen, s, _ = seen_and_sigma(X, s_post)
+        status = np.where(n_seen < gates.min_seen_points, "unseen",
+                          np.where(~(s <= gates.max_sigma_mm), "uncertain", "ok"))
+        return s, status, n_seen
+
+    def frames(X, N):
+        loc = to_frames((), X, X, np.zeros(len(X)), calibration, table_angle_deg, normals_camera=N)
+        return {"object": loc.object, "robot": loc.robot, "normal_object": loc.normal_object,
+                "normal_robot": loc.normal_robot}
+
+    field = PathField(
+        np.asarray(model.points, float), np.asarray(model.normals, float), pose.T,
+        None if fit is None else fit.deform,
+        None if fit is None else (lambda X: fit.fine.deformation.transform(X, return_std=True)[1]),
+        np.asarray(sp_cam, float), np.asarray(normals, float), np.asarray(sigma_post, float), verdict, frames,
+        rigid_sigma_mm)
+    return follow_paths(points.ids, points.xyz, points.paths, field, gates)
+
+
 def _decide_on_deformed(pose, fit, coarse, model, places, points, cloud, scan_tree, cfg):
     """Fit the deformation under the coarse stage's closest rival (in another resting orientation)
     too, and check again where the two differ, on the deformed models: the chosen pose must
@@ -433,13 +463,16 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     counted = ~contact.removed
     fq = fit_quality(model, cloud, scan_tree, cfg.gates, model_expected=model_expected, scan_counted=counted)
     seen_tree = scan_tree if not contact.removed.any() else cKDTree(cloud.points[counted])
-    seen = np.array([len(ix) for ix in seen_tree.query_ball_point(sp_cam, fq["seen_radius_mm"])], int)
-    if cfg.stages == "rigid":  # no deformation model: the rigid fit's RMS is the honest error bar
-        sigma = sigma_post
-    else:
-        sigma = calibrated_sigma(sigma_post, seen, cfg.uncertainty)
-    c_term, c_dist = contact_sigma(sp_cam, contact, cfg.contact)
-    sigma = np.sqrt(sigma ** 2 + c_term ** 2)
+
+    def seen_and_sigma(X, s_post):
+        """Scan points within the seen radius of each camera-frame point, and its reported sigma."""
+        n_seen = np.array([len(ix) for ix in seen_tree.query_ball_point(X, fq["seen_radius_mm"])], int)
+        # rigid only: no deformation model, the rigid fit's RMS is the honest error bar
+        s = s_post if cfg.stages == "rigid" else calibrated_sigma(s_post, n_seen, cfg.uncertainty)
+        c_term, c_d = contact_sigma(X, contact, cfg.contact)
+        return n_seen, np.sqrt(s ** 2 + c_term ** 2), c_d
+
+    seen, sigma, c_dist = seen_and_sigma(sp_cam, sigma_post)
     dvec = sp_cam - sp_rigid
     disp = np.linalg.norm(dvec, axis=1)
     lateral = np.linalg.norm(dvec - np.outer(dvec @ stack_axis, stack_axis), axis=1)
@@ -461,6 +494,10 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
                           paths=points.paths)
     status = report.status
     reasons = list(report.reasons)
+    paths = _follow(points, model_ref, pose, fit if cfg.stages == "full" else None, sp_cam, normals, sigma_post,
+                    seen_and_sigma, calibration, table_angle_deg, cfg, float(coarse.fit_rmse_mm))
+    if status == "rejected":
+        paths = tuple(p.withheld() for p in paths)
     if status == "partial":
         n_bad = sum(s != "ok" for s in report.point_status)
         reasons.append(f"{n_bad} of {len(points)} support points are not ok (uncertain or unseen): mill only the "
@@ -511,6 +548,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         parameters=cfg.model_dump(mode="json"),
         table_angle_deg=float(table_angle_deg),
         placement=placement,
+        paths=paths,
         extras={"scan": cloud, "model_deformed": model, "reference_camera": pose.ref_cam, "coarse": coarse,
                 "gate_inputs": gq, "points_estimated": localized, "contact": contact},
     )

@@ -8,7 +8,7 @@ import numpy as np
 
 from .io import write_json_atomic, write_text_atomic
 
-__all__ = ["SCHEMA", "LocalizedPoints", "LocalizationResult", "write_result", "write_result_csv"]
+__all__ = ["SCHEMA", "LocalizedPoints", "LocalizedPath", "LocalizationResult", "write_result", "write_result_csv"]
 
 SCHEMA = "batloc.localization/2"
 TIMING_KEYS = ("preprocessing", "merging", "coarse_registration", "fine_registration", "total")
@@ -63,6 +63,79 @@ class LocalizedPoints:
 
 
 @dataclass(frozen=True)
+class LocalizedPath:
+    """One milling path followed on the deformed surface (mm); samples in path order.
+
+    Samples run from the path's first support point to its last through every support point in
+    the points file's order, no more than ``max_spacing_mm`` (1 mm) apart in the robot frame
+    (see ``docs/engagement.md``). Coordinates and normals are None in a rejected result and where
+    the calibration lacks the frame.
+
+    Attributes
+    ----------
+    name : str
+    ids : tuple of str, length V
+        The path's support points, in order.
+    vertices : ndarray of int, shape (V,)
+        Index of each support point among the samples (the first is 0, the last S - 1).
+    reference : ndarray, shape (S, 3)
+        Each sample on the reference surface (reference frame).
+    camera, object, robot : ndarray, shape (S, 3) or None
+    normal_camera, normal_object, normal_robot : ndarray, shape (S, 3) or None
+        Outward unit normal of the deformed surface at each sample.
+    sigma_mm : ndarray, shape (S,)
+        1-sigma per coordinate, combined like the support points'.
+    status : tuple of str, length S
+        ``ok``, ``uncertain`` or ``unseen`` per sample, by the support points' gates.
+    flags : tuple of str
+        One sentence per problem along the path (unseen or uncertain stretches, gaps over the
+        spacing); empty when every sample is ``ok``.
+    """
+
+    name: str
+    ids: tuple[str, ...]
+    vertices: np.ndarray
+    reference: np.ndarray
+    camera: np.ndarray | None
+    sigma_mm: np.ndarray
+    status: tuple[str, ...]
+    flags: tuple[str, ...] = ()
+    object: np.ndarray | None = None
+    robot: np.ndarray | None = None
+    normal_camera: np.ndarray | None = None
+    normal_object: np.ndarray | None = None
+    normal_robot: np.ndarray | None = None
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Boolean mask (S,) of the ``ok`` samples."""
+        return np.array([s == "ok" for s in self.status], bool)
+
+    def withheld(self) -> "LocalizedPath":
+        """The same path with every camera/object/robot coordinate and normal removed."""
+        return LocalizedPath(self.name, self.ids, self.vertices, self.reference, None, self.sigma_mm, self.status,
+                             self.flags)
+
+    def to_dict(self) -> dict:
+        """The contract's ``paths`` entry (frames only where given)."""
+        d: dict = {"name": self.name, "ids": list(self.ids), "vertices": [int(v) for v in self.vertices],
+                   "reference": np.round(self.reference, 4).tolist()}
+        if self.camera is not None:
+            for frame in ("camera", "object", "robot"):
+                a = getattr(self, frame)
+                if a is not None:
+                    d[frame] = np.round(a, 4).tolist()
+            for frame in ("camera", "object", "robot"):
+                a = getattr(self, f"normal_{frame}")
+                if a is not None:
+                    d[f"normal_{frame}"] = np.round(a, 6).tolist()
+        d["sigma_mm"] = np.round(self.sigma_mm, 4).tolist()
+        d["status"] = list(self.status)
+        d["flags"] = list(self.flags)
+        return d
+
+
+@dataclass(frozen=True)
 class LocalizationResult:
     """What :func:`batloc.localize` returns.
 
@@ -86,6 +159,8 @@ class LocalizationResult:
     parameters : dict
         The effective configuration.
     table_angle_deg : float
+    paths : tuple of LocalizedPath
+        Every milling path of two or more support points (no coordinates when rejected).
     """
 
     status: str
@@ -98,6 +173,7 @@ class LocalizationResult:
     parameters: dict
     table_angle_deg: float = 0.0
     placement: object = None
+    paths: tuple = ()
     extras: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -143,6 +219,7 @@ class LocalizationResult:
             "placement": None if self.placement is None else self.placement.to_dict(),
             "table_angle_deg": float(self.table_angle_deg),
             "points": pts,
+            **({"paths": [p.to_dict() for p in self.paths]} if self.paths else {}),
             "reference_to_camera": np.asarray(self.reference_to_camera).tolist(),
             "quality": self.quality,
             "timings_s": {k: float(self.timings_s.get(k, 0.0)) for k in TIMING_KEYS}
