@@ -29,7 +29,7 @@ import numpy as np
 from .io import write_text_atomic
 from .result import LocalizedPath
 
-__all__ = ["tool_quaternions", "path_directions", "path_groups", "write_poses_csv", "PathField", "follow_paths",
+__all__ = ["tool_quaternions", "path_directions", "path_groups", "write_poses_csv", "PathField", "follow_paths", "project_to_surface", "surface_normals",
            "POSES_HEADER"]
 
 POSES_HEADER = "id,x,y,z,qw,qx,qy,qz,sigma_mm,status"
@@ -165,8 +165,14 @@ class PathField:
     Attributes
     ----------
     reference_points, reference_normals : ndarray, shape (M, 3)
-        The reference surface samples and outward normals (reference frame): samples are
-        projected onto it.
+        The reference samples the cameras can see and their outward normals (reference frame).
+    surface : ndarray, shape (M', 3) or None
+        Samples of the whole reference surface, hidden faces included: where they are far from
+        any of ``reference_points`` (a face the module stands on), they join them with PCA
+        normals. Path samples are projected onto the union.
+    support_normals : ndarray, shape (K, 3)
+        Outward unit normals of the support points (reference frame): they sign the surface
+        normal along each segment.
     reference_to_camera : ndarray, shape (4, 4)
         The rigid pose.
     deform : callable or None
@@ -191,6 +197,8 @@ class PathField:
 
     reference_points: np.ndarray
     reference_normals: np.ndarray
+    surface: np.ndarray | None
+    support_normals: np.ndarray
     reference_to_camera: np.ndarray
     deform: Callable | None
     posterior_std: Callable | None
@@ -217,26 +225,69 @@ class PathField:
         return Y, deformed_normals(self.deform, X, N), std
 
 
+def surface_normals(points: np.ndarray, tree=None, k: int = 10) -> np.ndarray:
+    """Unit normals (M, 3) of a sampled surface by PCA over each sample's ``k`` nearest (sign free)."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, float)
+    tree = tree if tree is not None else cKDTree(P)
+    _, j = tree.query(P, k=min(k, len(P)))
+    Q = P[j] - P[j].mean(axis=1, keepdims=True)
+    _, vec = np.linalg.eigh(np.einsum("mki,mkj->mij", Q, Q))
+    return vec[:, :, 0]
+
+
 def project_to_surface(Q: np.ndarray, points: np.ndarray, normals: np.ndarray, tree=None, k: int = 6,
                        rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """Project points onto a sampled surface: onto the plane of the nearest samples (mean of the
-    ``k`` nearest points and of their normals that agree with the nearest one), a few rounds.
+    """Project points onto a sampled surface: onto the tangent plane, among the ``k`` nearest
+    samples', that passes closest to the point (the face it lies on: near a step or an edge the
+    nearest sample may be on the other face), a few rounds.
 
-    Returns the projected points (S, 3) and the surface normal there (S, 3)."""
+    Parameters
+    ----------
+    Q : ndarray, shape (S, 3)
+    points, normals : ndarray, shape (M, 3)
+        The surface samples and their unit normals (sign free).
+
+    Returns
+    -------
+    projected : ndarray, shape (S, 3)
+    normal : ndarray, shape (S, 3)
+        The surface's unit normal there (signed like the chosen sample's).
+    """
     from scipy.spatial import cKDTree
 
     tree = tree if tree is not None else cKDTree(points)
     X = np.array(Q, float, copy=True)
     n = np.zeros_like(X)
+    rows = np.arange(len(X))
     for _ in range(rounds):
-        _, j = tree.query(X, k=k)
+        d, j = tree.query(X, k=k)
         nn = normals[j]  # (S, k, 3)
-        agree = np.einsum("skc,sc->sk", nn, nn[:, 0]) > 0.8  # the same face as the nearest sample
-        w = agree.astype(float)
-        n = _unit(np.einsum("sk,skc->sc", w, nn))
-        c = np.einsum("sk,skc->sc", w, points[j]) / w.sum(axis=1, keepdims=True)
-        X = X - np.einsum("sc,sc->s", X - c, n)[:, None] * n
+        off = np.einsum("skc,skc->sk", X[:, None, :] - points[j], nn)
+        lateral = np.sqrt(np.maximum(d ** 2 - off ** 2, 0.0))
+        best = np.argmin(np.abs(off) + 0.1 * lateral, axis=1)
+        n = nn[rows, best]
+        X = X - off[rows, best][:, None] * n
     return X, n
+
+
+def _projection_cloud(field: PathField) -> tuple[np.ndarray, np.ndarray]:
+    """The visible reference samples with their normals, and the hidden faces' samples of the
+    whole surface with PCA normals."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(field.reference_points, float)
+    N = _unit(np.asarray(field.reference_normals, float))
+    S = None if field.surface is None else np.asarray(field.surface, float)
+    if S is None or not len(S):
+        return P, N
+    vis = cKDTree(P)
+    spacing = float(np.median(vis.query(P[:: max(1, len(P) // 2000)], k=2)[0][:, 1]))
+    far = vis.query(S, k=1)[0] > 1.5 * spacing
+    if not far.any():
+        return P, N
+    return np.vstack([P, S[far]]), np.vstack([N, surface_normals(S)[far]])
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -312,14 +363,12 @@ def follow_paths(ids, reference_xyz: np.ndarray, paths, field: PathField, gates,
     groups = {k: v for k, v in path_groups(paths).items() if len(v) >= 2}
     if not groups:
         return ()
-    Rp = np.asarray(field.reference_points, float)
-    Rn = _unit(np.asarray(field.reference_normals, float))
+    Rp, Rn = _projection_cloud(field)
     tree = cKDTree(Rp)
     ref_xyz = np.asarray(reference_xyz, float)
     ids = tuple(ids)
     # the field alone at the support points, to tie each segment's ends to the located points
-    nrm_support = project_to_surface(ref_xyz, Rp, Rn, tree, rounds=1)[1]
-    Y0, _, std0 = field.carry(ref_xyz, nrm_support)
+    Y0, _, std0 = field.carry(ref_xyz, _unit(np.asarray(field.support_normals, float)))
     resid = np.asarray(field.located, float) - Y0
     extra_var = np.maximum(np.asarray(field.located_sigma_post, float) ** 2 - std0 ** 2, 0.0)
 
@@ -371,9 +420,11 @@ def _evaluate(seg, idx, ref_xyz, field: PathField, Rp, Rn, tree, resid, extra_va
     is_vertex = (t == 0.0) | ((s == len(seg) - 1) & (t == 1.0))
     Rproj, Nref = project_to_surface(R, Rp, Rn, tree)
     Rproj[is_vertex] = R[is_vertex]  # support points stay where the file puts them
-    cam, nrm, std = field.carry(Rproj, Nref)
     a, b = idx[s], idx[s + 1]
     w = t[:, None]
+    outward = (1.0 - w) * field.support_normals[a] + w * field.support_normals[b]
+    Nref = np.where((np.einsum("ij,ij->i", Nref, outward) < 0)[:, None], -Nref, Nref)
+    cam, nrm, std = field.carry(Rproj, Nref)
     cam = cam + (1.0 - w) * resid[a] + w * resid[b]
     sig_post = np.sqrt(std ** 2 + (1.0 - t) * extra_var[a] + t * extra_var[b])
     vertices = np.r_[np.flatnonzero(t == 0.0), len(t) - 1]

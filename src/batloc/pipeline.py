@@ -276,7 +276,9 @@ def _follow(points: SupportPoints, model, pose: _Posed, fit, sp_cam, normals, si
                 "normal_robot": loc.normal_robot}
 
     field = PathField(
-        np.asarray(model.points, float), np.asarray(model.normals, float), pose.T,
+        np.asarray(model.points, float), np.asarray(model.normals, float),
+        getattr(model, "surface", None),  # a ReferenceModel keeps its hidden faces for this
+        _support_normals(points, model), pose.T,
         None if fit is None else fit.deform,
         None if fit is None else (lambda X: fit.fine.deformation.transform(X, return_std=True)[1]),
         np.asarray(sp_cam, float), np.asarray(normals, float), np.asarray(sigma_post, float), verdict, frames,

@@ -31,6 +31,8 @@ def register(app: typer.Typer) -> None:
         table_angle: float = typer.Option(0.0, "--table-angle", help="Table angle (deg) for the robot frame."),
         out: Path = typer.Option(..., "--out", help="Result JSON."),
         csv: Optional[Path] = typer.Option(None, "--csv", help="Also write the points as CSV."),
+        poses: Optional[Path] = typer.Option(None, "--poses", help="Also write one tool pose per ok point, robot "
+                                             "frame (id,x,y,z,qw,qx,qy,qz,sigma_mm,status; docs/engagement.md)."),
         report: Optional[Path] = typer.Option(None, "--report", help="Write an HTML + PNG report into this folder."),
         cache: Optional[Path] = typer.Option(None, "--cache", help="Reference cache folder (default ~/.cache/batloc)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or tables."),
@@ -42,6 +44,6 @@ def register(app: typer.Typer) -> None:
 
         code = run_localize(reference=reference, points=points, scan=scan, views=views, calibration=calibration,
                             preset=preset, config=config, stages=None if stages is None else stages.value,
-                            table_angle=table_angle, out=out, csv=csv, report=report, cache=cache, quiet=quiet,
+                            table_angle=table_angle, out=out, csv=csv, poses=poses, report=report, cache=cache, quiet=quiet,
                             fixture=fixture, reference_up=reference_up)
         raise typer.Exit(code)

@@ -104,12 +104,27 @@ def parse_vector(text: str | None, what: str):
     return v
 
 
+def check_poses_calibration(poses, calibration) -> None:
+    """``--poses`` are robot-frame tool poses: refuse them up front without ``camera_to_robot``."""
+    from .. import io
+    from ..errors import InputError
+
+    if poses is None:
+        return
+    calib = io.read_calibration(calibration) if calibration is not None else None
+    if calib is None or calib.camera_to_robot is None:
+        raise InputError(calibration, "--poses writes robot-frame tool poses: the calibration needs camera_to_robot "
+                         "(run `batloc calibrate hand-eye`)")
+
+
 def run_localize(*, reference, points, scan, views, calibration, preset, config, stages, table_angle, out,
-                 csv, report, cache, quiet, fixture=None, reference_up=None) -> int:
+                 csv, report, cache, quiet, fixture=None, reference_up=None, poses=None) -> int:
     from ..config import load_config
+    from ..engagement import write_poses_csv
     from ..errors import InputError
     from ..result import write_result, write_result_csv
 
+    check_poses_calibration(poses, calibration)
     if preset is not None and config is not None:
         raise InputError(config, "give --preset or --config, not both (a config file may say preset = \"A\")")
     cfg = load_config(config, preset)
@@ -128,6 +143,7 @@ def run_localize(*, reference, points, scan, views, calibration, preset, config,
     write_result(out, result)
     if csv is not None:
         write_result_csv(csv, result)
+    n_poses = write_poses_csv(poses, result) if poses is not None else None
     if report is not None:
         from ..report import write_report
 
@@ -136,6 +152,8 @@ def run_localize(*, reference, points, scan, views, calibration, preset, config,
         so = stdout_console()
         so.print(timings_table(result))
         so.print(status_line(result, out))
+        if n_poses is not None:
+            so.print(f"{n_poses} tool poses (ok points, robot frame) -> {poses}")
     return result.exit_code
 
 
@@ -186,6 +204,9 @@ def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> in
     if not quiet:
         so.print(f"compiled kernels ready in {t_warm:.1f} s (once per install; not in the timings)")
     write_result(out / "result.json", result)
+    from ..engagement import write_poses_csv
+
+    n_poses = write_poses_csv(out / "poses.csv", result)
     truth = read_truth(case_dir / "truth.csv")
     errs = point_errors(result, truth, "robot") if result.points.robot is not None else None
     from ..report import write_report
@@ -202,5 +223,6 @@ def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> in
             t.add_row(str(len(errs.ids)), f"{errs.median:.2f}", f"{errs.p95:.2f}", f"{errs.max:.2f}")
             so.print(t)
         so.print(status_line(result, out / "result.json"))
-        so.print(f"result: {out / 'result.json'}  report: {out / 'report' / 'index.html'}")
+        so.print(f"result: {out / 'result.json'}  tool poses ({n_poses}): {out / 'poses.csv'}  "
+                 f"report: {out / 'report' / 'index.html'}")
     return result.exit_code
