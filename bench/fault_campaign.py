@@ -6,8 +6,15 @@ up to 3x nominal, 1-5 % flying pixels, missing views — with deliberately wrong
 wrong turntable calibration). Each run is classified:
 
 - correct: status ok and every support point within 2 mm of truth (robot frame);
+- partial: status partial (exit 4) and every `ok` point within 2 mm (the others flagged);
 - rejected: status rejected (exit 3) or refused as bad input (exit 2);
-- silently wrong: status ok but some point more than 2 mm off. The goal is zero.
+- silently wrong: some point the result calls `ok` more than 2 mm off. The goal is zero.
+
+Half the cases are the real cell's variants (issue 12): clamp jaws in contact, a base block or
+pallet, no fixture; the CAD in a random export frame; a quarter of those with the stack
+horizontal. The fixture mesh is given (``--fixture``) in half of the cases that have one. The up
+direction is given (``--reference-up``) as a cell that knows how it loads its modules: without
+it the twin's near-symmetric modules are refused as ambiguous (bench/results/variants.md).
 
 A plant has a few module types, each with its CAD reference made once: the campaign draws from
 four module types so the references are cached, as in production.
@@ -53,8 +60,16 @@ def draw_case(i: int, rng: np.random.Generator, bad_fraction: float, seed_offset
     )
     n_missing = int(rng.choice([0, 0, 0, 1, 2]))
     bad = str(rng.choice(BAD_KINDS)) if rng.random() < bad_fraction else "none"
+    given_fixture = False
+    if rng.random() < 0.5:  # a real cell's variant
+        from batloc.sim._variants import FIXTURES
+
+        cfg = cfg.model_copy(update={
+            "fixture": str(rng.choice(FIXTURES)), "export_frame": str(rng.choice(["canonical", "random"])),
+            "orientation": "horizontal" if rng.random() < 0.25 else "vertical"})
+        given_fixture = bool(rng.random() < 0.5)
     return {"index": i, "module_type": mt, "config": cfg, "missing_views": n_missing, "bad": bad,
-            "seed": 1000 + i + seed_offset}
+            "seed": 1000 + i + seed_offset, "fixture_given": given_fixture}
 
 
 def run_one(spec: dict, preset: str, cache: Path, rng: np.random.Generator) -> dict:
@@ -70,6 +85,9 @@ def run_one(spec: dict, preset: str, cache: Path, rng: np.random.Generator) -> d
     types = module_types()
     case = simulate_case(spec["seed"], module=types[spec["module_type"]], config=spec["config"])
     cfg = get_preset(preset)
+    up = tuple(float(x) for x in np.asarray(case.reference_to_object)[:3, :3].T @ [0.0, 0.0, 1.0])
+    cfg = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={
+        "placement": cfg.reference.placement.model_copy(update={"reference_up": up})})})
     ref_type = spec["module_type"]
     if spec["bad"] == "wrong_module":
         ref_type = (ref_type + 1 + int(rng.integers(len(types) - 1))) % len(types)
@@ -96,11 +114,14 @@ def run_one(spec: dict, preset: str, cache: Path, rng: np.random.Generator) -> d
                            [0.0, 5.0, 0.0])
         calib = Calibration(calib.camera_to_robot, calib.object_to_camera @ d)
     out = {k: v for k, v in spec.items() if k != "config"}
-    out.update(noise_mm=spec["config"].depth_noise_mm, flying=spec["config"].flying_pixel_fraction,
-               stack_change_mm=float(case.params["stack_length_change_mm"]), n_views=len(views))
+    c = spec["config"]
+    out.update(noise_mm=c.depth_noise_mm, flying=c.flying_pixel_fraction,
+               stack_change_mm=float(case.params["stack_length_change_mm"]), n_views=len(views),
+               variant=f"{c.orientation}/{c.fixture}/{c.export_frame}")
+    fixture = case.fixture_mesh if spec.get("fixture_given") else None
     t0 = time.perf_counter()
     try:
-        res = localize(ref, pts, views=views, calibration=calib, config=cfg)
+        res = localize(ref, pts, views=views, calibration=calib, config=cfg, fixture=fixture)
     except InputError as e:
         out.update(outcome="refused", status="input_error", reasons=[str(e)], time_s=time.perf_counter() - t0)
         return out
@@ -109,15 +130,20 @@ def run_one(spec: dict, preset: str, cache: Path, rng: np.random.Generator) -> d
     out["quality"] = {k: v for k, v in res.quality.items() if isinstance(v, (int, float)) and v is not None}
     out["tripped"] = [k for k, v in res.quality["gates"].items() if not v["ok"]]
     if spec["bad"] == "wrong_module":
-        err = np.array([np.inf])  # no answer can be right for a reference of another module
+        err = np.full(len(pts), np.inf)  # no answer can be right for a reference of another module
     else:
-        err = point_errors(res, Truth(case.truth.ids, {"robot": case.truth.robot}), "robot").errors_mm
-    out["max_err_mm"] = float(np.max(err))
-    out["median_err_mm"] = float(np.median(err))
-    if res.status != "ok":
+        err = point_errors(res, Truth(case.truth.ids, {"robot": case.truth.robot}), "robot",
+                           estimated=True).errors_mm
+    ok = res.points.ok if res.status != "rejected" else np.zeros(len(err), bool)
+    out["n_ok"], out["n_points"] = int(ok.sum()), int(len(err))
+    out["max_err_mm"] = float(np.max(err[ok])) if ok.any() else float("nan")
+    out["median_err_mm"] = float(np.median(err[ok])) if ok.any() else float("nan")
+    if res.status == "rejected":
         out["outcome"] = "rejected"
+    elif np.any(err[ok] > TOL_MM):
+        out["outcome"] = "silently_wrong"
     else:
-        out["outcome"] = "correct" if np.all(err <= TOL_MM) else "silently_wrong"
+        out["outcome"] = "correct" if res.status == "ok" else "partial"
     return out
 
 
@@ -149,10 +175,16 @@ def main(argv=None):
     good = lambda r: r["bad"] == "none"  # noqa: E731
     bad = lambda r: r["bad"] != "none"  # noqa: E731
     n_good, n_bad = sum(map(good, rows)), sum(map(bad, rows))
-    table = [["good inputs", n_good, count(good, "correct"), count(good, "rejected") + count(good, "refused"),
-              count(good, "silently_wrong")],
-             ["wrong inputs", n_bad, count(bad, "correct"), count(bad, "rejected") + count(bad, "refused"),
-              count(bad, "silently_wrong")]]
+    table = [["good inputs", n_good, count(good, "correct"), count(good, "partial"),
+              count(good, "rejected") + count(good, "refused"), count(good, "silently_wrong")],
+             ["wrong inputs", n_bad, count(bad, "correct"), count(bad, "partial"),
+              count(bad, "rejected") + count(bad, "refused"), count(bad, "silently_wrong")]]
+    variants = sorted({r["variant"] for r in rows})
+    by_variant = [[v, sum(good(r) and r["variant"] == v for r in rows)]
+                  + [sum(good(r) and r["variant"] == v and r["outcome"] == o for r in rows)
+                     for o in ("correct", "partial", "rejected", "silently_wrong")] for v in variants]
+    ok_points = sum(r.get("n_ok", 0) for r in rows if good(r))
+    all_points = sum(r.get("n_points", 0) for r in rows if good(r) and r["outcome"] != "refused")
     by_bad = [[k, sum(r["bad"] == k for r in rows), sum(r["bad"] == k and r["outcome"] in ("rejected", "refused")
                                                         for r in rows),
                sum(r["bad"] == k and r["outcome"] == "silently_wrong" for r in rows)] for k in BAD_KINDS]
@@ -171,8 +203,11 @@ def main(argv=None):
             f"- reproduce: `.venv/bin/python bench/fault_campaign.py --cases {a.cases} --preset {a.preset} "
             f"--seed {a.seed}" + (f" --out {a.out}" if a.out != ap.get_default("out") else "") + "`\n",
             "\n## Outcomes\n",
-            md_table(["inputs", "cases", "correct", "rejected or refused", "silently wrong"], table),
-            f"\nRejection rate on good inputs: {1 - count(good, 'correct') / max(n_good, 1) - count(good, 'silently_wrong') / max(n_good, 1):.1%}\n",
+            md_table(["inputs", "cases", "correct", "partial", "rejected or refused", "silently wrong"], table),
+            f"\nRejection rate on good inputs: {(count(good, 'rejected') + count(good, 'refused')) / max(n_good, 1):.1%}; "
+            f"points `ok` on good inputs: {ok_points} of {all_points}\n",
+            "\n## Good inputs by variant (orientation / fixture / CAD frame)\n",
+            md_table(["variant", "cases", "correct", "partial", "rejected", "silently wrong"], by_variant),
             "\n## Wrong inputs by kind\n", md_table(["kind", "cases", "rejected or refused", "silently wrong"], by_bad),
             "\n## Why good inputs were rejected (gates tripped; a case may trip several)\n",
             md_table(["gate", "cases"], sorted(([k, v] for k, v in reasons.items()), key=lambda x: -x[1])),
