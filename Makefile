@@ -17,6 +17,7 @@ demo: $(STAMP)
 	$(BATLOC) demo --out out/demo
 
 test: $(STAMP)
+	$(PY) -m ruff check .
 	$(PY) -m pytest -n 2 -q
 
 test-fast: $(STAMP)

@@ -23,10 +23,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 sys.path.insert(0, str(Path(__file__).parents[1] / "tests"))
 import _cad_parts as parts  # noqa: E402
-from _env import machine_header, md_table  # noqa: E402
 
 from batloc import cad  # noqa: E402
 from batloc.reference import ReferenceConfig, build_reference  # noqa: E402
+
+from _env import machine_header, md_table  # noqa: E402
 
 TOLERANCES = (0.2, 0.05, 0.01)
 

@@ -47,13 +47,14 @@ def scan_normals(scan_cam, at_cam, ref_normals, radius=3.0):
 
 
 def main() -> None:
-    from _env import machine_header
     from _upright import upright
 
     from batloc.pipeline import _support_normals, localize
     from batloc.reference import build_reference
     from batloc.sim import small_case
     from batloc.transforms import apply
+
+    from _env import machine_header
 
     cfg = upright(spacing_mm=3.0)
     rows, all_err = [], {"field": [], "rigid": [], "scan": []}

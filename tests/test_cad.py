@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import sys
 
+import _cad_parts as parts
 import numpy as np
 import pytest
 
 from batloc import cad
 from batloc.errors import InputError
 from batloc.reference import ReferenceConfig, build_reference, winding_is_outward
-
-import _cad_parts as parts
 
 
 def _exact_volume_area(shape):
@@ -280,7 +279,8 @@ def test_cli_reference_reads_step(tmp_path):
     out = tmp_path / "ref.ply"
     assert main(["reference", str(path), "--out", str(out)]) == 0
     P = read_cloud(out).points
-    assert len(P) > 100 and np.all(P.min(axis=0) >= -0.1) and np.all(P.max(axis=0) <= np.array([40.0, 30.0, 20.0]) + 0.1)
+    assert len(P) > 100 and np.all(P.min(axis=0) >= -0.1)
+    assert np.all(P.max(axis=0) <= np.array([40.0, 30.0, 20.0]) + 0.1)
     bad = tmp_path / "bad.step"
     bad.write_text("ISO-10303-21;\nthis is not a step file\n")
     assert main(["reference", str(bad), "--out", str(tmp_path / "b.ply")]) == 2

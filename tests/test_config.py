@@ -37,3 +37,15 @@ def test_bad_config_names_the_file(tmp_path, text, msg):
 def test_config_is_frozen():
     with pytest.raises(Exception):
         PRESETS["B"].fine.n_points = 3
+
+
+@pytest.mark.parametrize("table,problem", [("[coarse.teaser]\nnoise_bound = 3.0\n", "noise_bound_factor"),
+                                           ("[coarse.teaser.rotation_prior]\nmax_angle_deg = 4.0\n", "reference_up")])
+def test_fields_the_coarse_stage_sets_are_refused(tmp_path, table, problem):
+    from batloc.config import load_config
+    from batloc.errors import InputError
+
+    p = tmp_path / "c.toml"
+    p.write_text(table)
+    with pytest.raises(InputError, match=problem):
+        load_config(p)

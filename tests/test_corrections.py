@@ -2,13 +2,12 @@
 a prismatic module whose housing hides the cells, where BCPD alone leaves points ~2 mm off."""
 import numpy as np
 import pytest
+from _upright import upright
 
 from batloc.evaluate import Truth, point_errors
 from batloc.pipeline import localize
 from batloc.reference import build_reference
 from batloc.sim import small_case
-
-from _upright import upright
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from _upright import upright
 
 from batloc.cli import main
 from batloc.engagement import POSES_HEADER, path_directions, tool_quaternions, write_poses_csv
@@ -12,8 +13,6 @@ from batloc.io import SupportPoints
 from batloc.pipeline import localize
 from batloc.reference import build_reference
 from batloc.transforms import apply
-
-from _upright import upright
 
 CFG = upright(spacing_mm=3.0)
 

@@ -3,13 +3,12 @@ import dataclasses
 
 import numpy as np
 import pytest
+from _upright import upright
 
 from batloc.gates import GateConfig, evaluate_gates
 from batloc.io import Cloud, SupportPoints
 from batloc.pipeline import localize
 from batloc.reference import build_reference
-
-from _upright import upright
 
 CFG = upright(spacing_mm=3.0)
 

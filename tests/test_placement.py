@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _upright import upright
 from scipy.spatial.transform import Rotation
 
 from batloc.pipeline import localize
 from batloc.placement import find_stack_axis, mesh_surface_elements, resting_candidates
 from batloc.reference import build_reference
 from batloc.sim import small_case
-
-from _upright import upright
 
 
 def _box(lo, hi):

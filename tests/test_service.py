@@ -10,10 +10,9 @@ import json
 import time
 from pathlib import Path
 
+import httpx  # the [serve] extra (scripts/setup.sh installs it)
 import numpy as np
 import pytest
-
-import httpx  # the [serve] extra (scripts/setup.sh installs it)
 
 from batloc import io
 from batloc.service import Service, ServiceLimits
@@ -124,7 +123,8 @@ def test_job_state_and_listing(served, finished_job):
     listed = c.get("/v1/jobs").json()["jobs"]
     assert any(x["id"] == finished_job["id"] and x["state"] == "done" for x in listed)
     scene = c.get(f"/v1/jobs/{finished_job['id']}/scene").json()
-    assert len(scene["scan"]) > 1000 and len(scene["model"]) > 1000 and len(scene["points"]) == len(j["result"]["points"])
+    assert len(scene["scan"]) > 1000 and len(scene["model"]) > 1000
+    assert len(scene["points"]) == len(j["result"]["points"])
 
 
 def test_duplicate_angle_conflict(served, case_files):

@@ -8,8 +8,17 @@ import numpy as np
 import pytest
 
 from batloc import io
-from batloc.acquisition.devices import (Camera, ManualTurntable, ReplayCamera, SimCamera, Turntable,
-                                        VirtualTurntable, ZividCamera, acquire_views, default_angles)
+from batloc.acquisition.devices import (
+    Camera,
+    ManualTurntable,
+    ReplayCamera,
+    SimCamera,
+    Turntable,
+    VirtualTurntable,
+    ZividCamera,
+    acquire_views,
+    default_angles,
+)
 from batloc.cli import main
 from batloc.errors import InputError
 

@@ -59,8 +59,24 @@ def _ocp(path: Path):
     """Import OCP or raise the InputError that names the extra."""
     try:
         import OCP  # noqa: F401  (the package first: a blocked or missing OCP fails here)
-        from OCP import (BRep, BRepBuilderAPI, BRepLib, BRepMesh, BRepTools, GeomAPI, IFSelect, IGESControl,
-                         Interface, Message, STEPControl, TopAbs, TopExp, TopLoc, TopoDS, gp)
+        from OCP import (
+            BRep,
+            BRepBuilderAPI,
+            BRepLib,
+            BRepMesh,
+            BRepTools,
+            GeomAPI,
+            IFSelect,
+            IGESControl,
+            Interface,
+            Message,
+            STEPControl,
+            TopAbs,
+            TopExp,
+            TopLoc,
+            TopoDS,
+            gp,
+        )
     except ImportError:
         raise InputError(path, _EXTRA_HINT) from None
     return {"BRep": BRep, "BRepBuilderAPI": BRepBuilderAPI, "BRepLib": BRepLib, "BRepMesh": BRepMesh,

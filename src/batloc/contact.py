@@ -76,7 +76,7 @@ class ContactRegions:
     fraction: float
 
     @classmethod
-    def none(cls, n: int) -> "ContactRegions":
+    def none(cls, n: int) -> ContactRegions:
         return cls(np.zeros(n, bool), np.zeros((0, 3)), 0, 0.0)
 
 

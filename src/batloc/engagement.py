@@ -20,16 +20,17 @@ gates; nothing is smoothed, problems are flagged.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from .io import write_text_atomic
 from .result import LocalizedPath
 
-__all__ = ["tool_quaternions", "path_directions", "path_groups", "write_poses_csv", "PathField", "follow_paths", "project_to_surface", "surface_normals",
+__all__ = ["tool_quaternions", "path_directions", "path_groups", "write_poses_csv", "PathField", "follow_paths",
+           "project_to_surface", "surface_normals",
            "POSES_HEADER"]
 
 POSES_HEADER = "id,x,y,z,qw,qx,qy,qz,sigma_mm,status"

@@ -33,7 +33,8 @@ class GateConfig(BaseModel):
     min_rigid_inlier_ratio: float = Field(0.0, description="fewest inliers / correspondences accepted")
     require_certificate: bool = Field(False, description="refuse a rigid pose the certifier did not certify")
     min_flip_margin: float = Field(0.05, description="least margin between the best pose and its flipped rival")
-    max_rigid_rmse_mm: float = Field(6.0, description="largest RMS distance of the rigidly placed reference to the scan")
+    max_rigid_rmse_mm: float = Field(6.0, description="largest RMS distance of the rigidly placed reference to "
+                                     "the scan")
     max_fit_residual_mm: float = Field(0.8, description="largest median distance of the fitted model to the scan")
     min_coverage: float = Field(0.80, description="least fraction of the fitted model with a scan point nearby")
     min_scan_explained: float = Field(0.85, description="least fraction of scan points near the fitted model")
@@ -123,8 +124,8 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
     if q.flip_margin is not None:
         gate("flip_margin", q.flip_margin, cfg.min_flip_margin, q.flip_margin >= cfg.min_flip_margin,
              f"The rigid pose is ambiguous: the module turned 180 degrees (its rival pose) fits almost as well (margin "
-             f"{q.flip_margin:.3f} < {cfg.min_flip_margin}); if you know which way it stands, give --reference-up X,Y,Z "
-             "(the reference direction that points up).")
+             f"{q.flip_margin:.3f} < {cfg.min_flip_margin}); if you know which way it stands, give "
+             "--reference-up X,Y,Z (the reference direction that points up).")
     gate("rigid_rmse_mm", q.rigid_rmse_mm, cfg.max_rigid_rmse_mm, q.rigid_rmse_mm <= cfg.max_rigid_rmse_mm,
          f"The rigid pose does not fit the scan (RMS {q.rigid_rmse_mm:.2f} mm > {cfg.max_rigid_rmse_mm} mm).")
     if q.fit_residual_mm is not None:

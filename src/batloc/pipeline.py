@@ -15,17 +15,17 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
 from .config import PipelineConfig, resolve_config
 from .errors import InputError
 from .gates import GateInputs, evaluate_gates
-from .types import Calibration, Cloud, SupportPoints
 from .result import LocalizationResult, LocalizedPoints
 from .transforms import apply, make_transform, rot_z
+from .types import Calibration, Cloud, SupportPoints
 from .uncertainty import calibrated_sigma
 
 log = logging.getLogger(__name__)
@@ -239,7 +239,7 @@ class _Posed:
     stack_axis: np.ndarray
 
     @classmethod
-    def make(cls, model, places, k: int, T: np.ndarray, points: SupportPoints) -> "_Posed":
+    def make(cls, model, places, k: int, T: np.ndarray, points: SupportPoints) -> _Posed:
         T = np.asarray(T, float)
         R = T[:3, :3]
         ref_k = model.subset(places[k][1])
@@ -375,8 +375,15 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     """
     from scipy.spatial import cKDTree
 
-    from .contact import (ContactRegions, contact_sigma, find_contact, fixture_in_camera, hidden_by_mesh,
-                          points_near_mesh, view_centres)
+    from .contact import (
+        ContactRegions,
+        contact_sigma,
+        find_contact,
+        fixture_in_camera,
+        hidden_by_mesh,
+        points_near_mesh,
+        view_centres,
+    )
     from .deformation import fit_deformation
     from .placement import Placement
     from .reference import as_reference_model

@@ -38,7 +38,8 @@ from .placement import PlacementConfig, RestingCandidate, find_stack_axis, resti
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ReferenceConfig", "ReferenceModel", "build_reference", "as_reference_model", "sample_mesh", "winding_is_outward", "reference_viewpoints",
+__all__ = ["ReferenceConfig", "ReferenceModel", "build_reference", "as_reference_model", "sample_mesh",
+           "winding_is_outward", "reference_viewpoints",
            "visible_mask",
            "default_cache_dir", "cache_key"]
 

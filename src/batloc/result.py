@@ -56,7 +56,7 @@ class LocalizedPoints:
         """Boolean mask (K,) of the ``ok`` points."""
         return np.array([s == "ok" for s in self.status], bool)
 
-    def withheld(self) -> "LocalizedPoints":
+    def withheld(self) -> LocalizedPoints:
         """The same points with every camera/object/robot coordinate and normal removed."""
         return LocalizedPoints(self.ids, self.reference, None, self.sigma_mm, None, None, self.status, self.reasons,
                                paths=self.paths)
@@ -111,7 +111,7 @@ class LocalizedPath:
         """Boolean mask (S,) of the ``ok`` samples."""
         return np.array([s == "ok" for s in self.status], bool)
 
-    def withheld(self) -> "LocalizedPath":
+    def withheld(self) -> LocalizedPath:
         """The same path with every camera/object/robot coordinate and normal removed."""
         return LocalizedPath(self.name, self.ids, self.vertices, self.reference, None, self.sigma_mm, self.status,
                              self.flags)

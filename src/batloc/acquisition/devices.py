@@ -16,8 +16,9 @@ Implementations: :class:`ReplayCamera` (a views folder, for tests and dry runs),
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Callable, Iterator, Protocol, Sequence, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 

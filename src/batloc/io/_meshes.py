@@ -92,4 +92,5 @@ def read_reference_input(path: str | Path) -> tuple[str, object]:
         return ("mesh", read_mesh(path)) if has_faces else ("cloud", read_cloud(path))
     if ext in (".pcd", ".xyz"):
         return "cloud", read_cloud(path)
-    raise InputError(path, f"unsupported reference format {path.suffix!r}; use .stl, .obj, .ply, .pcd, .xyz, or .step/.stp/.iges/.igs with batloc[cad]")
+    raise InputError(path, f"unsupported reference format {path.suffix!r}; use .stl, .obj, .ply, .pcd, .xyz, "
+                     "or .step/.stp/.iges/.igs with batloc[cad]")

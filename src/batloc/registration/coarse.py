@@ -31,10 +31,10 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ..types import Cloud
 from ..placement import unit_vector as _unit
+from ..types import Cloud
 from .features import FeatureConfig, Features, compute_features, match_features
 from .teaser import Certificate, RotationPrior, TeaserConfig, TeaserResult, teaser_register
 
@@ -119,6 +119,19 @@ class CoarseConfig(BaseModel):
     asymmetry_radius_mm: float = Field(3.0, gt=0.0)
     rival_min_angle_deg: float = Field(5.0, gt=0.0)
     rival_min_shift_factor: float = Field(2.0, gt=0.0)
+
+    @model_validator(mode="after")
+    def _teaser_fields_this_stage_sets(self):
+        """``teaser.noise_bound`` and ``teaser.rotation_prior`` are set by this stage (from the
+        voxel and the resting orientations): a value given for them would be ignored, so refuse it."""
+        base = TeaserConfig()
+        if self.teaser.noise_bound != base.noise_bound:
+            raise ValueError("coarse.teaser.noise_bound is set by the coarse stage; set coarse.noise_bound_factor "
+                             "(in voxels) instead")
+        if self.teaser.rotation_prior is not None:
+            raise ValueError("coarse.teaser.rotation_prior is set by the coarse stage from the resting orientations; "
+                             "give reference.placement.reference_up instead")
+        return self
 
 
 @dataclass(frozen=True)
@@ -206,7 +219,7 @@ def _flip(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return T
 
 
-def _distinct(T1: np.ndarray, T2: np.ndarray, cfg: "CoarseConfig", voxel: float) -> bool:
+def _distinct(T1: np.ndarray, T2: np.ndarray, cfg: CoarseConfig, voxel: float) -> bool:
     """True when two poses differ by more than the rival thresholds (angle or shift)."""
     D = np.linalg.inv(T1) @ T2
     ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
@@ -270,7 +283,8 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
             pc, qc = p.mean(0), q.mean(0)
             dR = project_to_so3((q - qc).T @ (p - pc))
             t = qc - dR @ pc
-            w = np.zeros(3) if np.allclose(dR, np.eye(3)) else np.array([np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))])
+            w = np.zeros(3) if np.allclose(dR, np.eye(3)) else \
+                np.array([np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))])
         T = make_transform(dR, t) @ T
         if np.linalg.norm(w) < 1e-9 and np.linalg.norm(t) < 1e-9:
             break

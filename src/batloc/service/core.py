@@ -30,10 +30,10 @@ import threading
 import time
 import uuid
 from collections import OrderedDict
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -325,7 +325,8 @@ class Job:
         r = self.result or {}
         return {"id": self.id, "module": self.module, "state": self.state, "status": r.get("status"),
                 "reasons": list(r.get("reasons", [])) + ([self.error] if self.error else []),
-                "preset": getattr(self.config, "name", None), "views": sorted(self.views) or self.timings.get("angles", []),
+                "preset": getattr(self.config, "name", None),
+                "views": sorted(self.views) or self.timings.get("angles", []),
                 "created": self.created, "timings_s": {**self.timings.get("service", {}),
                                                        **{k: v for k, v in r.get("timings_s", {}).items()
                                                           if isinstance(v, float)}}}

@@ -26,7 +26,7 @@ from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from .core import BadRequest, Conflict, scene_json, Service, ServiceError, TooLarge, token_matches
+from .core import BadRequest, Conflict, Service, ServiceError, TooLarge, scene_json, token_matches
 
 log = logging.getLogger(__name__)
 

@@ -12,9 +12,9 @@ import numpy as np
 from ..errors import InputError
 from ..io import Board
 from ..transforms import make_transform, rot_z
-from ._linalg import transform_points
 from ._camera import CameraModel, capture, make_scene
 from ._config import SimConfig
+from ._linalg import transform_points
 from ._mesh import chamfered_box
 from ._scene import axis_angle, table_mesh
 

@@ -28,7 +28,7 @@ class CameraModel:
     cy: float
 
     @classmethod
-    def from_config(cls, config: SimConfig) -> "CameraModel":
+    def from_config(cls, config: SimConfig) -> CameraModel:
         w, h, f = config.image_width, config.image_height, config.focal_px
         return cls(w, h, f, f, (w - 1) / 2, (h - 1) / 2)
 

@@ -75,7 +75,7 @@ class ModuleSpec(BaseModel):
     tolerance_scale: float = Field(1.0, ge=0, le=1)  # stack tolerance = SimConfig's x this (rigid rows: 0.2)
 
     @model_validator(mode="after")
-    def _cells_fit(self) -> "ModuleSpec":
+    def _cells_fit(self) -> ModuleSpec:
         if self.kind == "cylindrical":
             pitch_x = self.cell_width_mm / self.cells_per_row
             if min(pitch_x, self.cell_thickness_mm) <= self.cell_diameter_mm:
@@ -86,17 +86,17 @@ class ModuleSpec(BaseModel):
         return self
 
     @classmethod
-    def pouch(cls, n_cells: int = 12, **kw) -> "ModuleSpec":
+    def pouch(cls, n_cells: int = 12, **kw) -> ModuleSpec:
         """A pouch-cell module (defaults: 12 cells, 300 x 100 x 10 mm)."""
         return cls(kind="pouch", n_cells=n_cells, **kw)
 
     @classmethod
-    def prismatic(cls, n_cells: int = 8, **kw) -> "ModuleSpec":
+    def prismatic(cls, n_cells: int = 8, **kw) -> ModuleSpec:
         """A prismatic-cell module (defaults: 8 cells of 148 x 91 x 26 mm, side housing plates)."""
         return cls(**{**_PRISMATIC, "n_cells": n_cells, **kw})
 
     @classmethod
-    def cylindrical(cls, n_cells: int = 8, cells_per_row: int = 8, pitch_mm: float = 23.0, **kw) -> "ModuleSpec":
+    def cylindrical(cls, n_cells: int = 8, cells_per_row: int = 8, pitch_mm: float = 23.0, **kw) -> ModuleSpec:
         """A cylindrical-cell module: ``n_cells`` rows (the stack) of ``cells_per_row`` 21700 cells
         at ``pitch_mm`` row and column pitch in a plastic holder, nickel strips on the +y caps."""
         return cls(**{**_CYLINDRICAL, "n_cells": n_cells, "cells_per_row": cells_per_row,
@@ -104,7 +104,7 @@ class ModuleSpec(BaseModel):
 
     @classmethod
     def draw(cls, rng: np.random.Generator, kind: str | None = None,
-             n_cells: int | None = None) -> "ModuleSpec":
+             n_cells: int | None = None) -> ModuleSpec:
         """A module drawn from ``rng``: kind (if not given: pouch or prismatic), cell count and small
         size variations (cylindrical: rows, cells per row and pitch)."""
         k = kind or ("pouch" if rng.random() < 0.5 else "prismatic")
@@ -188,7 +188,8 @@ class SimConfig(BaseModel):
     calib_stride: int = Field(3, ge=1)
     n_turntable_captures: int = Field(8, ge=3)
     n_handeye_captures: int = Field(14, ge=3)
-    turntable_board_corners: tuple[int, int] = (7, 4)  # inner corners (cols, rows) on the table; odd x even: no 180° symmetry
+    # inner corners (cols, rows) of the board on the table; odd x even: no 180° symmetry
+    turntable_board_corners: tuple[int, int] = (7, 4)
     turntable_board_square_mm: float = 32.0
     handeye_board_corners: tuple[int, int] = (9, 6)    # the board on the robot flange
     handeye_board_square_mm: float = 20.0

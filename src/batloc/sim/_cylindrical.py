@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from ._config import ModuleSpec
-from ._mesh import MeshBuilder, chamfered_box, cylinder_y
 from ._geometry import ModuleGeometry, Points, finish
+from ._mesh import MeshBuilder, chamfered_box, cylinder_y
 
 __all__ = ["build_cylindrical"]
 

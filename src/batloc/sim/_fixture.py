@@ -78,7 +78,8 @@ def fixture_parts(config: SimConfig, draw: FixtureDraw, stand: Stand, V_stand: n
         mg = draw.block_margin.copy()
         if jaws:
             mg[2 * along:2 * along + 2] = np.maximum(mg[2 * along:2 * along + 2], jt + 5.0)
-        mb.add("base_block", "block", box((lo[0] - mg[0], lo[1] - mg[2], 0.0), (hi[0] + mg[1], hi[1] + mg[3], stand.base_mm)))
+        mb.add("base_block", "block",
+               box((lo[0] - mg[0], lo[1] - mg[2], 0.0), (hi[0] + mg[1], hi[1] + mg[3], stand.base_mm)))
     if not jaws:
         return mb
     b_lo, b_hi = _extent(bottom_plate)
@@ -90,7 +91,8 @@ def fixture_parts(config: SimConfig, draw: FixtureDraw, stand: Stand, V_stand: n
         mb.add("jaw_0", "jaw", box((b_lo[0] - jt, yc - dy, z0), (b_lo[0], yc + dy, z1)))
         mb.add("jaw_1", "jaw", box((b_hi[0], yc - dy, z0), (b_hi[0] + jt, yc + dy, z1)))
     else:  # one jaw on each end plate's outer face (the bottom plate is at +y in the stand frame)
-        for k, (lo, hi, y0, y1) in enumerate(((b_lo, b_hi, b_hi[1], b_hi[1] + jt), (t_lo, t_hi, t_lo[1] - jt, t_lo[1]))):
+        plates = ((b_lo, b_hi, b_hi[1], b_hi[1] + jt), (t_lo, t_hi, t_lo[1] - jt, t_lo[1]))
+        for k, (lo, hi, y0, y1) in enumerate(plates):
             xc, dx = (lo[0] + hi[0]) / 2, draw.jaw_width_fraction * (hi[0] - lo[0]) / 2
             z1 = z0 + draw.jaw_height_fraction * (hi[2] - lo[2])
             mb.add(f"jaw_{k}", "jaw", box((xc - dx, y0, z0), (xc + dx, y1, z1)))

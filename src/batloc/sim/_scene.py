@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..transforms import make_transform, rot_z
-from ._linalg import transform_points
 from ._config import ModuleSpec, SimConfig
+from ._linalg import transform_points
 from ._mesh import cylinder
 
 __all__ = ["Cell", "Stand", "make_stand", "draw_cell", "working_distance", "table_mesh", "clamp_mesh",

@@ -13,13 +13,12 @@ import numpy as np
 
 from .. import io
 from ..transforms import rot_z
-from ._linalg import transform_points
 from ._calib_scenes import CalibrationScene, handeye_scene, turntable_scene
-from ._camera import CameraModel, cast, capture, make_scene
+from ._camera import CameraModel, capture, cast, make_scene
 from ._config import ModuleSpec, SimConfig
 from ._deform import Deformation, draw_deformation
 from ._fixture import build_fixture, draw_fixture, has_block
-from ._linalg import rotate
+from ._linalg import rotate, transform_points
 from ._modules import build_module
 from ._scene import draw_cell, make_stand, table_mesh
 
