@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, RejectedError
+from ..io._checks import check_flange_units
 from ..transforms import make_transform, project_to_so3
 from ..types import Board, CaptureSet
 from ._board import BoardDetection, board_symmetries, reorient
@@ -290,7 +291,8 @@ def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board
     Raises
     ------
     InputError
-        Unknown method, inconsistent lengths, too few poses or no rotation spread.
+        Unknown method, inconsistent lengths, flange poses in metres, too few poses or no rotation
+        spread.
     RejectedError
         Implausible residual (overall RMS, a pose's RMS, or a pose's rotation residual).
     """
@@ -305,6 +307,7 @@ def fit_hand_eye(detections: list[BoardDetection], flange_to_robot, board: Board
     poses = np.stack([np.asarray(F, dtype=float) for F in flange_to_robot])
     if len(detections) != len(poses):
         raise InputError(where, f"{len(detections)} detections but {len(poses)} flange_to_robot poses")
+    check_flange_units(where, poses)
     _check_spread(poses, cfg, where)
     dets = _resolve_orientation(list(detections), poses, board, cfg)
     Q = board.object_points()
@@ -393,6 +396,7 @@ def calibrate_hand_eye(captures: CaptureSet, method: str = "all", *, refine: boo
     if method.lower() != "all" and method.lower() not in HAND_EYE_METHODS:
         raise InputError(None, f"unknown hand-eye method {method!r}; use all or one of "
                          f"{', '.join(HAND_EYE_METHODS)}")
+    check_flange_units(idx, captures.flange_to_robot)  # a CaptureSet built in code, not read
     _check_spread(np.stack(captures.flange_to_robot), cfg, idx)
     used, dets, skipped = detect_all(captures, cfg.board, skip_undetected=cfg.skip_undetected)
     poses = [captures.flange_to_robot[i] for i in used]

@@ -3,14 +3,32 @@ its body is not truncated, and its coordinates are millimetres."""
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
 
-#: A cloud or mesh whose bounding box is smaller than this (mm) is taken to be in metres.
+log = logging.getLogger(__package__)
+
+#: A cloud, mesh or support points file whose bounding box is smaller than this (mm) is taken to be
+#: in metres (a module is tens to hundreds of mm across; in metres its numbers are below ~2).
 MIN_EXTENT_MM = 2.0
+
+#: A calibration or flange translation shorter than this (mm) is taken to be in metres. No real cell
+#: has a camera within 20 mm of its table axis (object_to_camera) or of the robot base origin
+#: (camera_to_robot), nor a flange within 20 mm of the base origin; in metres the same numbers are
+#: below ~5. An exactly zero translation is a declared identity frame and passes.
+MIN_TRANSLATION_MM = 20.0
+
+#: object_to_camera shorter than this (mm) is warned about: no structured-light camera works closer
+#: than ~150 mm to what it scans (the closest-range ones start near 160 mm).
+MIN_CAMERA_TABLE_MM = 150.0
+
+#: camera_to_robot shorter than this (mm) is warned about: the robot base origin lies inside the
+#: robot's base, so a camera this close to it is almost certainly a wrong calibration.
+MIN_CAMERA_ROBOT_MM = 100.0
 
 
 def _require_file(path: Path, what: str = "file") -> Path:
@@ -42,16 +60,52 @@ def _header_says_metres(path: Path) -> bool:
     return False
 
 
+def _metres_problem(what: str, size: float, scale: str = "the file") -> str:
+    """The one-line problem for numbers that read as metres: ``what`` is only ``size``."""
+    return (f"{what} is only {size:.4g}: this looks like metres; batloc needs millimetres "
+            f"(scale {scale} by 1000)")
+
+
+def _check_translation(path: Path | None, name: str, T: np.ndarray, warn_below: float, why: str) -> None:
+    """Refuse a rigid transform's translation that reads as metres; warn about an implausibly short one.
+
+    Parameters
+    ----------
+    path : Path or None
+        The file at fault (leads the message).
+    name : str
+        The matrix's key (``camera_to_robot``...).
+    T : ndarray, shape (4, 4)
+        Rigid transform, translation in mm.
+    warn_below : float
+        Translations shorter than this (mm), yet not metres, are logged as a warning.
+    why : str
+        What the translation is, for the warning.
+    """
+    d = float(np.linalg.norm(np.asarray(T, dtype=float)[:3, 3]))
+    if d == 0.0:
+        return
+    if d < MIN_TRANSLATION_MM:
+        raise InputError(path, _metres_problem(f"the translation of {name}", d, "translations"))
+    if d < warn_below:
+        log.warning("%s: %s is only %.1f mm; %s", path, name, d, why)
+
+
+def check_flange_units(path: Path | None, poses) -> None:
+    """Refuse flange poses (K, 4, 4) whose translations all read as metres (every one under
+    :data:`MIN_TRANSLATION_MM` from the robot base origin)."""
+    t = np.linalg.norm(np.asarray(poses, dtype=float)[:, :3, 3], axis=1)
+    if len(t) and float(t.max()) < MIN_TRANSLATION_MM:
+        raise InputError(path, _metres_problem("the largest flange_to_robot translation", float(t.max()),
+                                               "translations"))
+
+
 def _check_units(path: Path, points: np.ndarray):
     if _header_says_metres(path):
         raise InputError(path, "declares units of metres; batloc needs millimetres (scale by 1000)")
     extent = float(np.max(np.ptp(points, axis=0))) if len(points) > 1 else 0.0
     if len(points) > 1 and extent < MIN_EXTENT_MM:
-        raise InputError(
-            path,
-            f"extent is only {extent:.4g} across: this looks like metres; batloc needs millimetres "
-            "(scale the file by 1000)",
-        )
+        raise InputError(path, _metres_problem("extent", extent).replace(": this", " across: this"))
 
 
 def _check_ext(path: Path, allowed: tuple[str, ...], what: str):

@@ -10,7 +10,7 @@ from ..errors import InputError
 from ..transforms import check_rigid
 from ..types import Board, CaptureSet, Cloud, ViewSet
 from ._atomic import atomic_path, write_json_atomic
-from ._checks import _check_units, _load_json, _require_file
+from ._checks import _check_units, _load_json, _require_file, check_flange_units
 from ._clouds import write_cloud
 
 __all__ = ["read_views", "write_views", "read_captures", "read_capture", "write_capture", "write_captures"]
@@ -98,6 +98,7 @@ def read_captures(folder: str | Path) -> CaptureSet:
         if not isinstance(poses, list) or not poses:
             raise InputError(idx, "'flange_to_robot' must be a non-empty list of 4x4 matrices")
         mats = tuple(check_rigid(p, idx, f"flange_to_robot[{i}]") for i, p in enumerate(poses))
+        check_flange_units(idx, mats)
         files = _files_list(idx, d, "flange_to_robot", len(mats))
         return CaptureSet(idx.parent, board, files, flange_to_robot=mats)
     if "angles_deg" in d:

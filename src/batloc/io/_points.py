@@ -10,7 +10,7 @@ import numpy as np
 from ..errors import InputError
 from ..types import SupportPoints
 from ._atomic import write_text_atomic
-from ._checks import _require_file
+from ._checks import MIN_EXTENT_MM, _check_units, _metres_problem, _require_file
 
 log = logging.getLogger(__package__)
 
@@ -18,7 +18,9 @@ __all__ = ["read_points", "write_points", "read_matrix_txt"]
 
 
 def read_points(path: str | Path) -> SupportPoints:
-    """Read support points CSV: header ``id,x,y,z`` (+ optional ``nx,ny,nz``, ``path``), mm."""
+    """Read support points CSV: header ``id,x,y,z`` (+ optional ``nx,ny,nz``, ``path``), mm.
+
+    Points in metres are refused (see :func:`_check_points_units`)."""
     path = _require_file(Path(path), "support points CSV")
     try:
         with open(path, newline="") as f:
@@ -70,9 +72,21 @@ def read_points(path: str | Path) -> SupportPoints:
         seen.add(i)
     if dups:
         raise InputError(path, f"duplicate support point id(s): {', '.join(sorted(set(dups))[:5])}")
+    _check_points_units(path, np.array(xyz, dtype=float))
     return SupportPoints(tuple(ids), np.array(xyz, dtype=float),
                          np.array(nrm, dtype=float) if has_n else None,
                          tuple(paths) if "path" in col else None)
+
+
+def _check_points_units(path: Path, xyz: np.ndarray) -> None:
+    """Refuse support points in metres: several points spanning under :data:`MIN_EXTENT_MM`, or a
+    single point under :data:`MIN_EXTENT_MM` from the origin (yet not at it)."""
+    if len(xyz) > 1:
+        _check_units(path, xyz)
+        return
+    r = float(np.abs(xyz).max())
+    if 0.0 < r < MIN_EXTENT_MM:
+        raise InputError(path, _metres_problem("the only support point's largest coordinate", r))
 
 
 def write_points(path: str | Path, pts: SupportPoints) -> None:
