@@ -2,6 +2,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -173,3 +174,171 @@ def test_localize_with_up_and_fixture_exit_codes(case_dir, tmp_path, capsys):
     assert code == 4 and d["status"] == "partial", err
     under = [p for p in d["points"] if p["id"] == "under_the_module"][0]
     assert under["status"] == "unseen" and under["reasons"] and "robot" in under
+
+
+# --------------------------------------------------------------- inputs that cannot hurt (issue 13)
+def _calib_without_c2r(case_dir, tmp_path, scale=1.0):
+    d = json.loads((case_dir / "calibration.json").read_text())
+    T = np.asarray(d["object_to_camera"], dtype=float)
+    T[:3, 3] *= scale
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"units": "mm", "object_to_camera": T.tolist()}))
+    return p
+
+
+@pytest.mark.parametrize("what", ["calib_metres", "points_metres"])
+def test_metres_inputs_exit_2(case_dir, tmp_path, capsys, what):
+    out = tmp_path / "r.json"
+    if what == "calib_metres":
+        over = {"--calibration": _calib_without_c2r(case_dir, tmp_path, 1e-3)}
+    else:
+        lines = (case_dir / "points.csv").read_text().splitlines()
+        rows = [l.split(",") for l in lines[1:]]
+        text = lines[0] + "\n" + "\n".join(",".join([r[0]] + [f"{float(v) / 1000:.6f}" for v in r[1:4]] + r[4:])
+                                           for r in rows) + "\n"
+        over = {"--points": _bad(tmp_path, "p.csv", text)}
+    code, _, err = _run(capsys, *_loc_args(case_dir, out, **over))
+    msg = [l for l in err.strip().splitlines() if l.strip()]
+    assert code == 2 and len(msg) == 1 and "looks like metres" in msg[0], err
+    assert str(over.popitem()[1]) in msg[0] and not out.exists()
+
+
+STAGES = ("preprocessing", "merging", "coarse_registration", "fine_registration")
+
+
+@pytest.fixture(scope="module")
+def loc_result(case_dir):
+    """The small case localized once through the library (views, fixture, up given: ok or partial);
+    the CLI tests below replay it."""
+    from batloc.cli._runner import load_inputs
+    from batloc.config import load_config
+    from batloc.pipeline import localize
+
+    cfg = load_config(case_dir / "fast.toml", None)
+    placement = cfg.reference.placement.model_copy(update={"reference_up": (0.0, 0.0, 1.0)})
+    cfg = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={"placement": placement})})
+    ref, sp, _, views, calib, fix = load_inputs(case_dir / "reference.stl", case_dir / "points.csv", None,
+                                                case_dir / "views", case_dir / "calibration.json", cfg,
+                                                case_dir / "cache", case_dir / "fixture.stl")
+    result = localize(ref, sp, views=views, calibration=calib, fixture=fix, config=cfg)
+    assert result.status in ("ok", "partial"), result.reasons
+    return result
+
+
+@pytest.fixture()
+def replay(monkeypatch, loc_result):
+    """``batloc.pipeline.localize`` replaced by the cached result (its stages still reported)."""
+    import batloc.pipeline
+
+    def fake(ref, sp, on_stage=None, **kw):
+        for s in STAGES:
+            on_stage(s)
+        return loc_result
+
+    monkeypatch.setattr(batloc.pipeline, "localize", fake)
+    return loc_result
+
+
+def _new_files(tmp_path, before):
+    return sorted(p.name for p in tmp_path.iterdir() if p.name not in before)
+
+
+@pytest.mark.parametrize("where", ["localize", "report"])
+def test_ctrl_c_leaves_nothing_new(case_dir, tmp_path, capsys, monkeypatch, replay, where):
+    import batloc.pipeline
+    import batloc.report
+
+    out, csv, rep = tmp_path / "r.json", tmp_path / "r.csv", tmp_path / "report"
+    out.write_text("previous result\n")
+    rep.mkdir()
+    (rep / "index.html").write_text("previous report")
+    before = {p.name for p in tmp_path.iterdir()}
+
+    def interrupted(*a, **k):
+        if where == "report":  # half-way through the report: its folder has a file already
+            folder = Path(a[0])
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / "overview.png").write_bytes(b"x")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(batloc.pipeline if where == "localize" else batloc.report,
+                        "localize" if where == "localize" else "write_report", interrupted)
+    code, _, err = _run(capsys, *_loc_args(case_dir, out), "--csv", csv, "--report", rep)
+    assert code == 130 and err.strip().splitlines()[-1] == "batloc: interrupted; nothing written", err
+    assert _new_files(tmp_path, before) == []  # no CSV, no lock, no staging folder
+    assert out.read_text() == "previous result\n"
+    assert sorted(p.name for p in rep.iterdir()) == ["index.html"]
+
+
+def test_outputs_replace_previous_as_one_unit(case_dir, tmp_path, capsys, replay):
+    out, csv, rep = tmp_path / "r.json", tmp_path / "r.csv", tmp_path / "report"
+    rep.mkdir()
+    (rep / "stale.txt").write_text("from an older run")
+    code, _, err = _run(capsys, *_loc_args(case_dir, out), "--csv", csv, "--report", rep)
+    assert code == replay.exit_code, err
+    assert json.loads(out.read_text())["status"] == replay.status and csv.exists()
+    assert (rep / "index.html").exists() and not (rep / "stale.txt").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.csv", "r.json", "report"]
+
+
+def test_second_run_on_same_out_refused(case_dir, tmp_path, capsys, replay):
+    out = tmp_path / "r.json"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom batloc.io import output_lock\n"
+                               f"with output_lock({str(out)!r}):\n    print('held', flush=True)\n"
+                               "    sys.stdin.read()\n"],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        code, _, err = _run(capsys, *_loc_args(case_dir, out))
+        msg = [l for l in err.strip().splitlines() if l.strip()]
+        assert code == 2 and len(msg) == 1 and f"another batloc run is writing {out}" in msg[0], err
+        assert not out.exists()
+    finally:
+        holder.communicate("", timeout=30)
+    assert holder.returncode == 0 and not (tmp_path / "r.json.lock").exists()
+    code, _, err = _run(capsys, *_loc_args(case_dir, out))  # the lock released: the run goes ahead
+    assert code == replay.exit_code and out.exists(), err
+
+
+def test_compile_notice_and_plain_stage_lines(case_dir, tmp_path, capsys, monkeypatch, replay):
+    import time
+
+    import batloc.cli._runner as runner
+    import batloc.pipeline
+
+    monkeypatch.setattr(runner, "COMPILE_NOTICE_AFTER_S", 0.05)
+    monkeypatch.setattr(batloc.pipeline, "warm_up", lambda: time.sleep(0.5) or 0.5)
+    args = [a for a in _loc_args(case_dir, tmp_path / "r.json") if a != "--quiet"]
+    code, _, err = _run(capsys, *args)
+    lines = err.strip().splitlines()
+    assert code == replay.exit_code, err
+    assert "batloc: compiling kernels (once per install, about 15 s)..." in lines
+    assert lines.index("batloc: compiling kernels (once per install, about 15 s)...") < lines.index(
+        "batloc: coarse registration (FPFH + TEASER++)")
+    assert "batloc: fine registration (BCPD++)" in lines and "_runner.py" not in err and "[dim]" not in err
+    monkeypatch.setattr(batloc.pipeline, "warm_up", lambda: 0.0)  # warm: no notice
+    _, _, err = _run(capsys, *args)
+    assert "compiling" not in err
+    _, _, err = _run(capsys, *args, "--quiet")
+    assert err == ""
+
+
+@pytest.mark.slow
+def test_progress_without_terminal_and_no_robot_warning(case_dir, tmp_path):
+    """A real run, stderr a pipe: plain stage lines, no markup or source locations, and one warning
+    line for a calibration without camera_to_robot (the result has no robot coordinates)."""
+    out = tmp_path / "r.json"
+    over = {"--calibration": _calib_without_c2r(case_dir, tmp_path), "--scan": None, "--views": case_dir / "views",
+            "--fixture": case_dir / "fixture.stl", "--reference-up": "0,0,1"}
+    args = [str(a) for a in _loc_args(case_dir, out, **over) if a != "--quiet"]
+    p = subprocess.run([sys.executable, "-m", "batloc", *args], capture_output=True, text=True, timeout=600)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode in (0, 4), p.stderr
+    assert [l for l in lines if "no camera_to_robot: no robot coordinates" in l] == [
+        "batloc: warning: no camera_to_robot: no robot coordinates (camera and object frames only)"]
+    for stage in ("reading inputs", "coarse registration (FPFH + TEASER++)", "fine registration (BCPD++)",
+                  "writing outputs"):
+        assert f"batloc: {stage}" in lines, p.stderr
+    assert "_runner.py" not in p.stderr and "\x1b[" not in p.stderr and "[dim]" not in p.stderr
+    pts = json.loads(out.read_text())["points"]
+    assert all("camera" in pt and "robot" not in pt for pt in pts if pt["status"] == "ok")

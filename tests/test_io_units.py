@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -120,3 +121,37 @@ def test_cli_hand_eye_in_metres_exit_2(tmp_path, capsys):
     lines = [l for l in err.splitlines() if l.strip()]
     assert code == 2 and len(lines) == 1 and "looks like metres" in lines[0] and len(lines[0]) < 300, err
     assert not (tmp_path / "c.json").exists()
+
+
+def test_write_together_interrupted_while_placing_restores(tmp_path, monkeypatch):
+    """Ctrl-C between two renames: what was placed is taken back, the previous outputs return."""
+    import os
+
+    import batloc.io._atomic as atomic
+
+    f, d, g = tmp_path / "r.json", tmp_path / "report", tmp_path / "new.csv"
+    f.write_text("old json")
+    d.mkdir()
+    (d / "index.html").write_text("old report")
+    real, calls = os.replace, []
+
+    def flaky(a, b):
+        calls.append(b)
+        if Path(b) == g:  # the third output's rename
+            raise KeyboardInterrupt
+        real(a, b)
+
+    monkeypatch.setattr(atomic.os, "replace", flaky)
+
+    def write_dir(p):
+        p.mkdir()
+        (p / "index.html").write_text("new report")
+
+    with pytest.raises(KeyboardInterrupt):
+        io.write_together([(f, lambda p: p.write_text("new json")), (d, write_dir), (g, lambda p: p.write_text("x"))])
+    assert f.read_text() == "old json" and (d / "index.html").read_text() == "old report"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json", "report"]
+    monkeypatch.setattr(atomic.os, "replace", real)
+    io.write_together([(f, lambda p: p.write_text("new json")), (d, write_dir), (g, lambda p: p.write_text("x"))])
+    assert f.read_text() == "new json" and (d / "index.html").read_text() == "new report" and g.read_text() == "x"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new.csv", "r.json", "report"]

@@ -4,28 +4,51 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import sys
+import threading
 import time
 from pathlib import Path
 
-from ._common import console, stdout_console
+from ._common import console, progress_line, stdout_console
 
 log = logging.getLogger(__name__)
 
 DEFAULT_CACHE = Path.home() / ".cache" / "batloc"
 
+#: A warm-up still running after this many seconds is compiling the kernels: say so.
+COMPILE_NOTICE_AFTER_S = 1.0
+COMPILE_NOTICE = "compiling kernels (once per install, about 15 s)..."
+INTERRUPTED = "batloc: interrupted; nothing written"
+NO_ROBOT = "batloc: warning: no camera_to_robot: no robot coordinates (camera and object frames only)"
+
+_STAGE_NAMES = {"preprocessing": "preprocessing views", "merging": "merging", "coarse_registration":
+                "coarse registration (FPFH + TEASER++)", "fine_registration": "fine registration (BCPD++)"}
+
 
 def _stage_status(con):
-    """A Rich status line that follows the pipeline's stages."""
+    """A Rich status line that follows the pipeline's stages on a terminal; without one, one plain
+    line per stage (nothing under ``--quiet``)."""
     status = con.status("starting", spinner="dots")
-    names = {"preprocessing": "preprocessing views", "merging": "merging", "coarse_registration":
-             "coarse registration (FPFH + TEASER++)", "fine_registration": "fine registration (BCPD++)"}
 
     def on_stage(name: str):
-        status.update(names.get(name, name))
-        if con.is_terminal and not con.quiet:
-            con.log(f"[dim]{names.get(name, name)}[/dim]")
+        status.update(_STAGE_NAMES.get(name, name))
+        progress_line(con, _STAGE_NAMES.get(name, name))
 
     return status, on_stage
+
+
+def warm_up_with_notice(con) -> float:
+    """Run :func:`batloc.pipeline.warm_up`; if it is still running after
+    :data:`COMPILE_NOTICE_AFTER_S` it is compiling (the first run after an install): say so."""
+    from ..pipeline import warm_up
+
+    notice = threading.Timer(COMPILE_NOTICE_AFTER_S, progress_line, (con, COMPILE_NOTICE))
+    notice.daemon = True
+    notice.start()
+    try:
+        return warm_up()
+    finally:
+        notice.cancel()
 
 
 def timings_table(result):
@@ -42,9 +65,9 @@ def timings_table(result):
 def localize_with_progress(con, ref, sp, **kwargs):
     """Warm the compiled kernels, then run :func:`batloc.localize` under a status line that follows
     its stages. Returns ``(result, warm_up_seconds)``; the warm-up is not in the result's timings."""
-    from ..pipeline import localize, warm_up
+    from ..pipeline import localize
 
-    t_warm = warm_up()
+    t_warm = warm_up_with_notice(con)
     status, on_stage = _stage_status(con)
     with status if con.is_terminal and not con.quiet else contextlib.nullcontext():
         result = localize(ref, sp, on_stage=on_stage, **kwargs)
@@ -119,10 +142,22 @@ def check_poses_calibration(poses, calibration) -> None:
 
 def run_localize(*, reference, points, scan, views, calibration, preset, config, stages, table_angle, out,
                  csv, report, cache, quiet, fixture=None, reference_up=None, poses=None) -> int:
+    """``batloc localize``: a Ctrl-C anywhere leaves no new output and returns 130 with one line."""
+    try:
+        return _run_localize(reference=reference, points=points, scan=scan, views=views, calibration=calibration,
+                             preset=preset, config=config, stages=stages, table_angle=table_angle, out=out, csv=csv,
+                             report=report, cache=cache, quiet=quiet, fixture=fixture, reference_up=reference_up,
+                             poses=poses)
+    except KeyboardInterrupt:  # Typer would turn it into a silent exit 130
+        print(INTERRUPTED, file=sys.stderr)
+        return 130
+
+
+def _run_localize(*, reference, points, scan, views, calibration, preset, config, stages, table_angle, out,
+                  csv, report, cache, quiet, fixture, reference_up, poses) -> int:
     from ..config import load_config
-    from ..engagement import write_poses_csv
     from ..errors import InputError
-    from ..result import write_result, write_result_csv
+    from ..io import output_lock
 
     check_poses_calibration(poses, calibration)
     if preset is not None and config is not None:
@@ -135,19 +170,18 @@ def run_localize(*, reference, points, scan, views, calibration, preset, config,
         placement = cfg.reference.placement.model_copy(update={"reference_up": up})
         cfg = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={"placement": placement})})
     con = console(quiet)
+    progress_line(con, "reading inputs")
     ref, sp, scan_cloud, views_loaded, calib, fix = load_inputs(reference, points, scan, views, calibration, cfg,
                                                                 cache, fixture)
-    result, t_warm = localize_with_progress(con, ref, sp, scan=scan_cloud, views=views_loaded, calibration=calib,
-                                            fixture=fix, config=cfg, table_angle_deg=table_angle)
-    log.info("kernels ready in %.2f s", t_warm)
-    write_result(out, result)
-    if csv is not None:
-        write_result_csv(csv, result)
-    n_poses = write_poses_csv(poses, result) if poses is not None else None
-    if report is not None:
-        from ..report import write_report
-
-        write_report(report, result)
+    with output_lock(out):  # held from here to the last output: a second run on --out is refused
+        if calib is None or calib.camera_to_robot is None:
+            print(NO_ROBOT, file=sys.stderr)
+        result, t_warm = localize_with_progress(con, ref, sp, scan=scan_cloud, views=views_loaded,
+                                                calibration=calib, fixture=fix, config=cfg,
+                                                table_angle_deg=table_angle)
+        log.info("kernels ready in %.2f s", t_warm)
+        progress_line(con, "writing outputs")
+        n_poses = write_outputs(result, out=out, csv=csv, poses=poses, report=report)
     if not quiet:
         so = stdout_console()
         so.print(timings_table(result))
@@ -155,6 +189,29 @@ def run_localize(*, reference, points, scan, views, calibration, preset, config,
         if n_poses is not None:
             so.print(f"{n_poses} tool poses (ok points, robot frame) -> {poses}")
     return result.exit_code
+
+
+def write_outputs(result, *, out, csv=None, poses=None, report=None) -> int | None:
+    """Write a run's outputs as one unit (:func:`batloc.io.write_together`): the CSV, the tool poses,
+    the report folder, then the result JSON, each built aside and moved in only when all are
+    written. Returns the number of tool poses written, or None without ``poses``."""
+    from ..engagement import write_poses_csv
+    from ..io import write_together
+    from ..result import write_result, write_result_csv
+
+    n_poses: list[int] = []
+    items = []
+    if csv is not None:
+        items.append((csv, lambda p: write_result_csv(p, result)))
+    if poses is not None:
+        items.append((poses, lambda p: n_poses.append(write_poses_csv(p, result))))
+    if report is not None:
+        from ..report import write_report
+
+        items.append((report, lambda p: write_report(p, result)))
+    items.append((out, lambda p: write_result(p, result)))
+    write_together(items)
+    return n_poses[0] if n_poses else None
 
 
 def status_line(result, out) -> str:

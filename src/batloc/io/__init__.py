@@ -11,7 +11,8 @@ All coordinates are millimetres. The data types the readers return live in
 =================  ==========================================================
 module             holds
 =================  ==========================================================
-``_atomic``        :func:`atomic_path`, :func:`write_text_atomic`, :func:`write_json_atomic`
+``_atomic``        :func:`atomic_path`, :func:`write_text_atomic`, :func:`write_json_atomic`,
+                   :func:`write_together`, :func:`output_lock`
 ``_checks``        the shared input checks (existence, suffix, header, truncation, units)
 ``_clouds``        :func:`read_cloud`, :func:`write_cloud` (``.ply``, ``.pcd``, ``.xyz``)
 ``_meshes``        :func:`read_mesh`, :func:`write_mesh`, :func:`read_reference_input`
@@ -23,7 +24,7 @@ module             holds
 from __future__ import annotations
 
 from ..types import Board, Calibration, CaptureSet, Cloud, SupportPoints, ViewSet
-from ._atomic import atomic_path, write_json_atomic, write_text_atomic
+from ._atomic import atomic_path, output_lock, write_json_atomic, write_text_atomic, write_together
 from ._calibration import read_calibration, write_calibration
 from ._checks import MIN_EXTENT_MM
 from ._clouds import CLOUD_EXTS, MAX_CLOUD_POINTS, read_cloud, write_cloud
@@ -45,6 +46,8 @@ __all__ = [
     "atomic_path",
     "write_text_atomic",
     "write_json_atomic",
+    "write_together",
+    "output_lock",
     "read_cloud",
     "write_cloud",
     "read_mesh",
