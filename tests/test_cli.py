@@ -336,7 +336,7 @@ def test_progress_without_terminal_and_no_robot_warning(case_dir, tmp_path):
     assert p.returncode in (0, 4), p.stderr
     assert [l for l in lines if "no camera_to_robot: no robot coordinates" in l] == [
         "batloc: warning: no camera_to_robot: no robot coordinates (camera and object frames only)"]
-    for stage in ("reading inputs", "coarse registration (FPFH + TEASER++)", "fine registration (BCPD++)",
+    for stage in ("coarse registration (FPFH + TEASER++)", "fine registration (BCPD++)",
                   "writing outputs"):
         assert f"batloc: {stage}" in lines, p.stderr
     assert "_runner.py" not in p.stderr and "\x1b[" not in p.stderr and "[dim]" not in p.stderr

@@ -170,7 +170,6 @@ def _run_localize(*, reference, points, scan, views, calibration, preset, config
         placement = cfg.reference.placement.model_copy(update={"reference_up": up})
         cfg = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={"placement": placement})})
     con = console(quiet)
-    progress_line(con, "reading inputs")
     ref, sp, scan_cloud, views_loaded, calib, fix = load_inputs(reference, points, scan, views, calibration, cfg,
                                                                 cache, fixture)
     with output_lock(out):  # held from here to the last output: a second run on --out is refused
