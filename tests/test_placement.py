@@ -153,3 +153,16 @@ def test_rejected_result_hands_out_no_coordinates(jaws_case, jaws_ref):
     d = res.to_dict()
     assert d["schema"] == "batloc.localization/2"
     assert all(not {"camera", "object", "robot", "normal_robot"} & set(p) for p in d["points"])
+
+
+def test_report_of_a_rejected_result_shows_the_withheld_estimates(jaws_case, jaws_ref, tmp_path):
+    from batloc.report import write_report
+
+    case = jaws_case
+    other = small_case(8, kind="prismatic", stride=4)
+    res = localize(jaws_ref, case.points, views=other.views, calibration=other.calibration,
+                   config=upright(spacing_mm=2.0, up=_true_up(case)))
+    assert res.status == "rejected"
+    page = write_report(tmp_path / "rep", res).read_text()
+    assert "withheld: rejected" in page and "robot xyz mm" not in page
+    assert (tmp_path / "rep" / "overview.png").stat().st_size > 1000

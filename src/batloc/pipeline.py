@@ -503,6 +503,9 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
                           paths=points.paths)
     status = report.status
     reasons = list(report.reasons)
+    if calibration is None or calibration.camera_to_robot is None:
+        reasons.append("The calibration has no camera_to_robot: no robot coordinates (camera and object frames only; "
+                       "run `batloc calibrate hand-eye`).")
     paths = _follow(points, model_ref, pose, fit if cfg.stages == "full" else None, sp_cam, normals, sigma_post,
                     seen_and_sigma, calibration, table_angle_deg, cfg, float(coarse.fit_rmse_mm))
     if status == "rejected":

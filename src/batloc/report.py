@@ -139,10 +139,26 @@ def _b64(path: Path) -> str:
     return base64.b64encode(path.read_bytes()).decode("ascii")
 
 
+def _shown(result: LocalizationResult) -> LocalizationResult:
+    """The result with its points' estimates for drawing: a rejected result withholds them from
+    the robot, but a person diagnosing the refusal wants to see where they came out."""
+    import dataclasses
+
+    if result.points.camera is not None:
+        return result
+    est = result.extras.get("points_estimated")
+    if est is None or est.camera is None:
+        n = len(result.points.ids)
+        est = dataclasses.replace(result.points, camera=np.full((n, 3), np.nan))
+    return dataclasses.replace(result, points=est)
+
+
 def write_report(folder: str | Path, result: LocalizationResult, truth=None) -> Path:
     """Write ``index.html``, ``overview.png`` and ``points.png`` into ``folder``; returns the HTML path."""
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
+    withheld = result.points.camera is None  # a rejected result: the report shows the estimates, marked
+    result = _shown(result)
     err = _errors(result, truth)
     fig, disp = _figure(result, err)
     _pngs(out, result, disp, err)
@@ -153,14 +169,17 @@ def write_report(folder: str | Path, result: LocalizationResult, truth=None) -> 
     P = result.points
     pt_rows = []
     for i, pid in enumerate(P.ids):
-        row = [pid, f"{disp[i]:.2f}", f"{P.sigma_mm[i]:.2f}"]
+        st = P.status[i] if P.status else ""
+        why = "; ".join(P.reasons[i]) if P.reasons else ""
+        row = [pid, st + (" (withheld: rejected)" if withheld else ""), why, f"{disp[i]:.2f}", f"{P.sigma_mm[i]:.2f}"]
         if err is not None:
             row.append(f"{err[i]:.2f}")
-        if result.ok and P.robot is not None:
+        if not withheld and P.robot is not None:
             row.append(", ".join(f"{v:.2f}" for v in P.robot[i]))
         pt_rows.append(row)
-    pt_header = ["id", "displacement mm", "sigma mm"] + (["error vs truth mm"] if err is not None else []) \
-        + (["robot xyz mm"] if result.ok and P.robot is not None else [])
+    pt_header = ["id", "status", "why not ok", "displacement mm", "sigma mm"] \
+        + (["error vs truth mm"] if err is not None else []) + (["robot xyz mm"] if not withheld and P.robot is not None
+                                                                else [])
     summary = ""
     if err is not None:
         summary = (f"<p><b>Accuracy against truth</b>: median {np.median(err):.2f} mm, "
