@@ -52,14 +52,12 @@ def run_case(seed: int, kind: str, presets, target_mm: float, cache: Path):
     truth = Truth(case.truth.ids, {"camera": case.truth.camera, "robot": case.truth.robot})
     rows = []
     for p in presets:
-        from batloc.config import get_preset
+        from batloc.config import get_preset, with_reference_up
 
         cfg = get_preset(p)
         # the up direction given, as a cell that knows how it loads the module (the twin's modules
         # are nearly symmetric upside down: without it they are refused as ambiguous, variants.md)
-        up = tuple(float(x) for x in np.asarray(case.reference_to_object)[:3, :3].T @ [0.0, 0.0, 1.0])
-        cfg = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={
-            "placement": cfg.reference.placement.model_copy(update={"reference_up": up})})})
+        cfg = with_reference_up(cfg, np.asarray(case.reference_to_object)[:3, :3].T @ [0.0, 0.0, 1.0])
         ref = build_reference(case.reference_mesh, cfg.reference, cache_dir=cache)
         res = localize(ref, case.points, views=case.views, calibration=case.calibration, config=cfg)
         e = point_errors(res, truth, "robot", estimated=True).errors_mm  # all points, to diagnose refusals too

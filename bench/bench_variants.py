@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "variants"))
     args = ap.parse_args(argv)
 
-    from batloc.config import get_preset
+    from batloc.config import get_preset, with_reference_up
     from batloc.pipeline import warm_up
     from batloc.reference import build_reference
     from batloc.sim import VARIANTS, SimConfig, simulate_case, split_variant, variant_by_name
@@ -84,8 +84,7 @@ def main(argv=None) -> int:
             case = simulate_case(seed, None, SimConfig(calibration_captures=False, **over), kind=kind)
             V, F = case.reference_mesh
             ref = build_reference((V, F), cfg.reference, cache_dir=cache)
-            hinted = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={
-                "placement": cfg.reference.placement.model_copy(update={"reference_up": true_up(case)})})})
+            hinted = with_reference_up(cfg, true_up(case))
             ref_h = build_reference((V, F), hinted.reference, cache_dir=cache)
             for with_fixture, hint in ((True, False), (False, False), (True, True)):
                 r = run_one(case, ref_h if hint else ref, hinted if hint else cfg, with_fixture)

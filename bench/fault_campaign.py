@@ -73,7 +73,7 @@ def draw_case(i: int, rng: np.random.Generator, bad_fraction: float, seed_offset
 
 
 def run_one(spec: dict, preset: str, cache: Path, rng: np.random.Generator) -> dict:
-    from batloc.config import get_preset
+    from batloc.config import get_preset, with_reference_up
     from batloc.errors import InputError
     from batloc.evaluate import Truth, point_errors
     from batloc.io import Calibration
@@ -85,9 +85,7 @@ def run_one(spec: dict, preset: str, cache: Path, rng: np.random.Generator) -> d
     types = module_types()
     case = simulate_case(spec["seed"], module=types[spec["module_type"]], config=spec["config"])
     cfg = get_preset(preset)
-    up = tuple(float(x) for x in np.asarray(case.reference_to_object)[:3, :3].T @ [0.0, 0.0, 1.0])
-    cfg = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={
-        "placement": cfg.reference.placement.model_copy(update={"reference_up": up})})})
+    cfg = with_reference_up(cfg, np.asarray(case.reference_to_object)[:3, :3].T @ [0.0, 0.0, 1.0])
     ref_type = spec["module_type"]
     if spec["bad"] == "wrong_module":
         ref_type = (ref_type + 1 + int(rng.integers(len(types) - 1))) % len(types)

@@ -4,17 +4,15 @@ nearly symmetric upside down (identical end plates; only busbar and terminal-blo
 mm tell), so without it the placement search refuses them as ambiguous (tests/test_placement.py)."""
 from __future__ import annotations
 
-from batloc.config import PipelineConfig, get_preset
+from batloc.config import PipelineConfig, get_preset, with_reference_up
 from batloc.reference import ReferenceConfig
 
 
 def upright(preset: str = "B", spacing_mm: float | None = None, up=(0.0, 0.0, 1.0)) -> PipelineConfig:
-    cfg = get_preset(preset)
-    ref = cfg.reference.model_copy(update={"placement": cfg.reference.placement.model_copy(
-        update={"reference_up": tuple(up)})})
+    cfg = with_reference_up(get_preset(preset), up)
     if spacing_mm is not None:
-        ref = ref.model_copy(update={"spacing_mm": spacing_mm})
-    return cfg.model_copy(update={"reference": ref})
+        cfg = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={"spacing_mm": spacing_mm})})
+    return cfg
 
 
 def upright_reference(spacing_mm: float = 3.0) -> ReferenceConfig:

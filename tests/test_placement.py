@@ -6,19 +6,12 @@ import numpy as np
 import pytest
 from _upright import upright
 from scipy.spatial.transform import Rotation
+from test_reference import box as _box
 
 from batloc.pipeline import localize
 from batloc.placement import find_stack_axis, mesh_surface_elements, resting_candidates
 from batloc.reference import build_reference
 from batloc.sim import small_case
-
-
-def _box(lo, hi):
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    V = np.array([[x, y, z] for z in (lo[2], hi[2]) for y in (lo[1], hi[1]) for x in (lo[0], hi[0])])
-    F = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
-                  [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]])
-    return V, F
 
 
 def _true_up(case):
@@ -129,8 +122,7 @@ def test_without_the_up_direction_a_symmetric_module_is_right_or_refused(jaws_ca
     orientations either finds the right pose or refuses the module as ambiguous, never a wrong
     pose with coordinates."""
     case = jaws_case
-    cfg = upright(spacing_mm=2.0).model_copy(update={"reference": upright(spacing_mm=2.0).reference.model_copy(
-        update={"placement": upright().reference.placement.model_copy(update={"reference_up": None})})})
+    cfg = upright(spacing_mm=2.0, up=None)
     ref = build_reference(case.reference_mesh, cfg.reference)
     res = localize(ref, case.points, views=case.views, calibration=case.calibration, fixture=case.fixture_mesh,
                    config=cfg)

@@ -25,7 +25,7 @@ from .registration.lateral import LateralConfig
 from .registration.stack import StackConfig
 from .uncertainty import UncertaintyConfig
 
-__all__ = ["PipelineConfig", "PRESETS", "get_preset", "resolve_config", "load_config"]
+__all__ = ["PipelineConfig", "PRESETS", "get_preset", "resolve_config", "load_config", "with_reference_up"]
 
 
 class PipelineConfig(BaseModel):
@@ -116,3 +116,11 @@ def resolve_config(config: PipelineConfig | str | None) -> PipelineConfig:
     if isinstance(config, str):
         return get_preset(config)
     return config
+
+
+def with_reference_up(config: PipelineConfig, up) -> PipelineConfig:
+    """``config`` with the reference direction that points up on the table given (what
+    ``batloc localize --reference-up`` sets): the placement is then not searched."""
+    up = None if up is None else tuple(float(x) for x in up)
+    placement = config.reference.placement.model_copy(update={"reference_up": up})
+    return config.model_copy(update={"reference": config.reference.model_copy(update={"placement": placement})})

@@ -167,8 +167,9 @@ def _run_localize(*, reference, points, scan, views, calibration, preset, config
         cfg = cfg.model_copy(update={"stages": stages})
     up = parse_vector(reference_up, "--reference-up")
     if up is not None:
-        placement = cfg.reference.placement.model_copy(update={"reference_up": up})
-        cfg = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={"placement": placement})})
+        from ..config import with_reference_up
+
+        cfg = with_reference_up(cfg, up)
     con = console(quiet)
     ref, sp, scan_cloud, views_loaded, calib, fix = load_inputs(reference, points, scan, views, calibration, cfg,
                                                                 cache, fixture)
@@ -227,7 +228,7 @@ def status_line(result, out) -> str:
 def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> int:
     import numpy as np
 
-    from ..config import get_preset
+    from ..config import get_preset, with_reference_up
     from ..evaluate import point_errors, read_truth
     from ..result import write_result
     from ..sim import simulate_case, write_case
@@ -246,8 +247,7 @@ def run_demo(*, out: Path, seed: int, kind: str, preset: str, quiet: bool) -> in
     # the twin's modules are nearly symmetric upside down (identical end plates): like a cell that
     # knows how it loads its modules, the demo says which reference direction points up
     up = np.asarray(case.reference_to_object)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
-    placement = cfg.reference.placement.model_copy(update={"reference_up": tuple(float(x) for x in up)})
-    cfg = cfg.model_copy(update={"reference": cfg.reference.model_copy(update={"placement": placement})})
+    cfg = with_reference_up(cfg, up)
     if not quiet:
         so.print(f"reference up given as {', '.join(f'{x:.3f}' for x in up)} (how the cell loads this module type; "
                  "`batloc localize --reference-up`)")
