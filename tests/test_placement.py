@@ -158,3 +158,28 @@ def test_report_of_a_rejected_result_shows_the_withheld_estimates(jaws_case, jaw
     page = write_report(tmp_path / "rep", res).read_text()
     assert "withheld: rejected" in page and "robot xyz mm" not in page
     assert (tmp_path / "rep" / "overview.png").stat().st_size > 1000
+
+
+def test_scanned_reference_without_a_clear_stack_axis_is_refused_until_given():
+    """A reference scanned from a good module (a sparse scan: the grooves between cells barely
+    show): the stack axis cannot be found from it, so the module is refused rather than corrected
+    along a wrong axis (that gave ok points 5.9 mm off); given the axis, it is localized."""
+    from batloc.io import SupportPoints
+
+    good = small_case(3, kind="pouch", stride=4, thickness_tolerance=0.0, bulge_mm=(0.0, 0.0))
+    worn = small_case(3, kind="pouch", stride=4)  # the same module, swollen
+    o2c = good.calibration.object_to_camera
+    pts = SupportPoints(good.points.ids, good.truth.camera)  # the plan, on the good module's scan
+    ref = build_reference(good.scan, object_to_camera=o2c)
+    assert ref.source == "given" and abs(ref.candidates[0].up @ o2c[:3, 2]) > 0.999  # up from the calibration
+    res = localize(ref, pts, views=worn.views, calibration=worn.calibration)
+    assert res.status == "rejected" and any("stack axis" in r for r in res.reasons)
+    cfg = upright(up=o2c[:3, 2])
+    rc = cfg.reference.model_copy(update={"placement": cfg.reference.placement.model_copy(
+        update={"stack_axis": tuple(o2c[:3, 2])})})
+    cfg = cfg.model_copy(update={"reference": rc})
+    res = localize(build_reference(good.scan, rc, object_to_camera=o2c), pts, views=worn.views,
+                   calibration=worn.calibration, config=cfg)
+    assert res.status in ("ok", "partial"), res.reasons
+    err = np.linalg.norm(res.points.camera - worn.truth.camera, axis=1)
+    assert err[res.points.ok].max() < 2.0 and res.points.ok.mean() > 0.8

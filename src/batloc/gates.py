@@ -48,6 +48,10 @@ class GateConfig(BaseModel):
     min_seen_points: int = Field(3, description="...at least this many, else it lies where the scan saw nothing")
     max_point_offset_mm: float = Field(5.0, description="support points farther than this from the reference "
                                        "surface are refused as bad input")
+    min_stack_periodicity: float = Field(0.5, description="least repetition score of the stack axis found from "
+                                         "the reference (twin CAD: 0.76-1.05; a sparse or noisy scanned reference "
+                                         "can fall below): a wrong axis would steer the along-stack step wrong; "
+                                         "give reference.placement.stack_axis instead")
     max_contact_fraction: float = Field(0.35, description="largest fraction of the scan in contact regions "
                                         "(touching the module, not explained by it) accepted")
 
@@ -72,6 +76,7 @@ class GateInputs:
     ids: tuple[str, ...]
     fixture_hidden: np.ndarray | None = None
     contact_fraction: float = 0.0
+    stack_periodicity: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -154,6 +159,11 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
     per_point_max("max_lateral_displacement_mm", q.lateral_displacement_mm, cfg.max_lateral_displacement_mm,
                   f"moved more than {cfg.max_lateral_displacement_mm} mm across the stack axis: the module is "
                   "wider or narrower than the reference (another module type?).")
+    if np.isfinite(q.stack_periodicity):  # NaN: the axis was given
+        gate("stack_periodicity", q.stack_periodicity, cfg.min_stack_periodicity,
+             q.stack_periodicity >= cfg.min_stack_periodicity,
+             f"The stack axis could not be found from the reference (repetition score {q.stack_periodicity:.2f} < "
+             f"{cfg.min_stack_periodicity}); give it: [reference.placement] stack_axis = [x, y, z] in a config file.")
     gate("contact_fraction", q.contact_fraction, cfg.max_contact_fraction,
          q.contact_fraction <= cfg.max_contact_fraction,
          f"{q.contact_fraction:.0%} of the scan touches the module without being part of it (> "

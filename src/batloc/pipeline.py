@@ -493,7 +493,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         rigid_rmse_mm=float(coarse.fit_rmse_mm), fit_residual_mm=fq["fit_residual_mm"], coverage=fq["coverage"],
         scan_explained=fq["scan_explained"], displacement_mm=disp, lateral_displacement_mm=lateral,
         sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=hidden_pts,
-        contact_fraction=contact.fraction,
+        contact_fraction=contact.fraction, stack_periodicity=float(model_ref.stack_periodicity),
     )
     report = evaluate_gates(gq, cfg.gates)
     timings["total"] = time.perf_counter() - t_start
