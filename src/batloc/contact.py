@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 
 from .transforms import apply, rot_z
 
-__all__ = ["ContactConfig", "ContactRegions", "fixture_in_camera", "view_centres", "points_near_mesh",
+__all__ = ["ContactConfig", "ContactRegions", "contact_term", "fixture_in_camera", "view_centres", "points_near_mesh",
            "hidden_by_mesh", "find_contact", "contact_sigma"]
 
 
@@ -227,5 +227,12 @@ def contact_sigma(points: np.ndarray, regions: ContactRegions, config: ContactCo
     if len(regions.points) == 0 or len(P) == 0:
         return np.zeros(len(P)), np.full(len(P), np.inf)
     d, _ = cKDTree(regions.points).query(P, k=1)
-    term = config.sigma_mm * np.clip(1.0 - d / config.sigma_radius_mm, 0.0, 1.0)
-    return term, d
+    return contact_term(d, config), d
+
+
+def contact_term(distance_mm: np.ndarray, config: ContactConfig) -> np.ndarray:
+    """The contact term (mm, per coordinate) of points ``distance_mm`` (shape (K,), inf: no region)
+    from the nearest contact region: ``sigma_mm`` at the region, falling linearly to 0 at
+    ``sigma_radius_mm``."""
+    d = np.asarray(distance_mm, float)
+    return config.sigma_mm * np.clip(1.0 - d / config.sigma_radius_mm, 0.0, 1.0)
