@@ -175,17 +175,18 @@ def fit_uncertainty(errors_mm: np.ndarray, sigma_posterior_mm: np.ndarray, seen_
     x = 1.0 / (n + 1.0)
     tiny = 1e-12  # keeps the variance positive where posterior and floor are both 0
 
-    def nll(p):
-        v = base + p[0] ** 2 + p[1] ** 2 * x + tiny
+    def nll(p):  # in the variances (floor^2, visibility^2): no false stationary point at 0
+        v = base + p[0] + p[1] * x + tiny
         r = 1.5 / v - e ** 2 / (2.0 * v ** 2)  # d nll_i / d v_i
-        return maxwell_neg_log_lik(v, e), np.array([np.sum(r * 2 * p[0]), np.sum(r * 2 * p[1] * x)])
+        return maxwell_neg_log_lik(v, e), np.array([np.sum(r), np.sum(r * x)])
 
-    # starts: all the excess variance in the floor, or all in the visibility term
+    # starts: all the excess variance in the floor, in the visibility term, or split
     excess = max(float(np.mean(e ** 2) / 3.0 - np.mean(base)), 1e-6)
-    starts = [(math.sqrt(excess), 0.0), (0.0, math.sqrt(excess / max(float(np.mean(x)), 1e-9))), (0.1, 0.1)]
+    vis0 = excess / max(float(np.mean(x)), 1e-9)
+    starts = [(excess, 0.0), (0.0, vis0), (excess / 2, vis0 / 2)]
     fits = [minimize(nll, x0=s0, jac=True, method="L-BFGS-B", bounds=[(0, None), (0, None)]) for s0 in starts]
     best = min(fits, key=lambda f: f.fun)
-    floor, vis = (float(v) for v in best.x)
+    floor, vis = (math.sqrt(max(float(c), 0.0)) for c in best.x)
     # expected Fisher information in (floor^2, visibility^2): sum 3/(2 v^2) [1, x] [1, x]^T
     v = base + floor ** 2 + vis ** 2 * x + tiny
     w = 1.5 / v ** 2

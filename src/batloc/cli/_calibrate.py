@@ -1,4 +1,5 @@
-"""``batloc calibrate turntable|hand-eye``: the two calibrations from captures folders."""
+"""``batloc calibrate turntable|hand-eye|uncertainty``: the two calibrations from captures folders,
+and the uncertainty's coefficients from the cell's own cases with measured truth."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,7 +7,21 @@ from typing import Optional
 
 import typer
 
-HELP = "Calibrate the turntable axis or the eye-to-hand camera pose from checkerboard captures."
+HELP = ("Calibrate the turntable axis or the eye-to-hand camera pose from checkerboard captures, "
+        "or the uncertainty from cases with measured truth.")
+
+
+def uncertainty_toml(cfg, report: dict, source: Path) -> str:
+    """The ``[uncertainty]`` table of a config TOML (``batloc localize --config``), with a comment
+    saying where it comes from."""
+    se = {k: ("" if report[f"{k}_se_mm"] is None else f"  # +- {report[f'{k}_se_mm']:.3f} (1 sigma)")
+          for k in ("floor", "visibility")}
+    return (f"# batloc calibrate uncertainty: maximum-likelihood fit on {report['n_points']} points "
+            f"from {report['n_cases']} cases in {source}\n"
+            "[uncertainty]\n"
+            f"posterior_scale = {cfg.posterior_scale!r}\n"
+            f"floor_mm = {round(cfg.floor_mm, 4)!r}{se['floor']}\n"
+            f"visibility_mm = {round(cfg.visibility_mm, 4)!r}{se['visibility']}\n")
 
 
 def register(app: typer.Typer) -> None:
@@ -64,5 +79,32 @@ def register(app: typer.Typer) -> None:
         skipped = f" ({len(he.skipped)} skipped: no board)" if he.skipped else ""
         typer.echo(f"hand-eye: {he.n_used} poses{skipped}, seed {he.method}, RMS residual {he.rms_mm:.3f} mm, "
                    f"max rotation residual {float(he.residual_rot_deg.max()):.3f}°; wrote {out}")
+
+    @calib.command("uncertainty")
+    def uncertainty(
+        cases_dir: Path = typer.Argument(..., help="Folder with one subfolder per case: result.json (a "
+                                         "localize result) and truth.csv (id,robot_x,robot_y,robot_z, mm)."),
+        out: Path = typer.Option(..., "--out", help="Config TOML to write ([uncertainty]; for localize --config)."),
+    ):
+        """Refit floor_mm and visibility_mm of sigma_mm on the cell's own cases (maximum likelihood)."""
+        import numpy as np
+
+        from ..io import write_text_atomic
+        from ..uncertainty import COVERAGE_K, calibrated_sigma, coverage, fit_uncertainty, read_truth_cases
+
+        tc = read_truth_cases(cases_dir)
+        cfg, rep = fit_uncertainty(tc.errors_mm, tc.sigma_posterior_mm, tc.seen_points, cases=tc.case,
+                                   extra_sigma_mm=tc.contact_sigma_mm)
+        after = np.hypot(calibrated_sigma(tc.sigma_posterior_mm, tc.seen_points, cfg), tc.contact_sigma_mm)
+        write_text_atomic(out, uncertainty_toml(cfg, rep, cases_dir))
+        skipped = f" ({len(tc.skipped)} skipped: {'; '.join(f'{c}: {w}' for c, w in tc.skipped)})" \
+            if tc.skipped else ""
+        typer.echo(f"uncertainty: {rep['n_points']} points from {rep['n_cases']} cases{skipped}; "
+                   f"median error {np.median(tc.errors_mm):.2f} mm, max {tc.errors_mm.max():.2f} mm")
+        typer.echo(f"fit: floor {cfg.floor_mm:.3f} mm, visibility {cfg.visibility_mm:.3f} mm "
+                   f"(posterior scale {cfg.posterior_scale:g})")
+        typer.echo(f"within {COVERAGE_K} sigma: before {coverage(tc.errors_mm, tc.sigma_mm):.3f} "
+                   f"(the results' sigma_mm), after {coverage(tc.errors_mm, after):.3f} (a Maxwell law: 0.95); "
+                   f"wrote {out}")
 
     app.add_typer(calib, name="calibrate")
