@@ -10,7 +10,9 @@ the unseen-region gate's radius), and fits ``floor`` and ``visibility`` of::
     sigma^2 = sigma_post^2 + floor^2 + visibility^2 / (n_seen + 1)
 
 by maximum likelihood, the 3D error of a point being Maxwell distributed with that per-coordinate
-sigma (``p(e) = sqrt(2/pi) e^2 / sigma^3 exp(-e^2 / 2 sigma^2)``).
+sigma (``p(e) = sqrt(2/pi) e^2 / sigma^3 exp(-e^2 / 2 sigma^2)``): the fit is
+:func:`batloc.uncertainty.fit_uncertainty`, the one ``batloc calibrate uncertainty`` runs on a
+real cell's cases.
 
     .venv/bin/python bench/fit_uncertainty.py [--seeds 300-305]
 
@@ -23,9 +25,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import minimize
 
 sys.path.insert(0, str(Path(__file__).parent))
+from batloc.uncertainty import calibrated_sigma, coverage, fit_uncertainty  # noqa: E402
+
 from _env import machine_header, md_table  # noqa: E402
 from bench_pipeline import draw_case  # noqa: E402
 
@@ -58,10 +61,8 @@ def collect(seeds, cache: Path):
     return rows
 
 
-def neg_log_lik(params, e, sp, seen):
-    floor, vis = np.abs(params)
-    s2 = sp ** 2 + floor ** 2 + vis ** 2 / (seen + 1.0)
-    return float(np.sum(1.5 * np.log(s2) - 2 * np.log(np.maximum(e, 1e-9)) + e ** 2 / (2 * s2)))
+def _se(v):
+    return "n/a (at 0)" if v is None else f"{v:.2f}"
 
 
 def main(argv=None):
@@ -74,15 +75,17 @@ def main(argv=None):
     rows = collect(range(lo, hi + 1), Path(a.out).parent / ".cache")
     e = np.concatenate([r[2] for r in rows])
     sp = np.concatenate([r[3] for r in rows])
-    seen = np.concatenate([r[4] for r in rows]).astype(float)
-    fit = minimize(neg_log_lik, x0=[0.3, 2.0], args=(e, sp, seen), method="Nelder-Mead")
-    floor, vis = np.abs(fit.x)
-    sig = np.sqrt(sp ** 2 + floor ** 2 + vis ** 2 / (seen + 1))
-    cover = [[k, f"{np.mean(e <= k * sig):.3f}", f"{np.mean(e <= k * sp):.3f}"] for k in (1.6, 2.0, 2.8, 3.4)]
+    seen = np.concatenate([r[4] for r in rows])
+    case = np.concatenate([[f"{r[0]} {r[1]}"] * len(r[2]) for r in rows])
+    cfg, rep = fit_uncertainty(e, sp, seen, cases=case)
+    floor, vis = cfg.floor_mm, cfg.visibility_mm
+    sig = calibrated_sigma(sp, seen, cfg)
+    cover = [[k, f"{coverage(e, sig, k):.3f}", f"{coverage(e, sp, k):.3f}"] for k in (1.6, 2.0, 2.8, 3.4)]
     text = ["# Calibrated uncertainty: fit\n", header,
             f"- {len(rows)} cases (seeds {a.seeds}, pouch and prismatic, preset B), {len(e)} support points\n",
             f"- reproduce: `.venv/bin/python bench/fit_uncertainty.py --seeds {a.seeds}`\n",
-            f"\n**floor = {floor:.2f} mm, visibility = {vis:.2f} mm** (maximum likelihood, Maxwell law)\n\n",
+            f"\n**floor = {floor:.2f} mm, visibility = {vis:.2f} mm** (maximum likelihood, Maxwell law; "
+            f"standard errors {_se(rep['floor_se_mm'])} and {_se(rep['visibility_se_mm'])} mm)\n\n",
             f"Median error {np.median(e):.2f} mm, max {e.max():.2f} mm; median posterior sigma {np.median(sp):.2f} mm.\n\n",
             "Fraction of points with error within k sigma (a Maxwell law puts 2.8 sigma at 95 %, 3.4 at 99 %):\n\n",
             md_table(["k", "calibrated sigma", "posterior only"], cover)]
