@@ -84,7 +84,8 @@ def register(app: typer.Typer) -> None:
     def uncertainty(
         cases_dir: Path = typer.Argument(..., help="Folder with one subfolder per case: result.json (a "
                                          "localize result) and truth.csv (id,robot_x,robot_y,robot_z, mm)."),
-        out: Path = typer.Option(..., "--out", help="Config TOML to write ([uncertainty]; for localize --config)."),
+        out: Path = typer.Option(..., "--out", help="Config TOML to write (its uncertainty table; "
+                                 "for localize --config)."),
     ):
         """Refit floor_mm and visibility_mm of sigma_mm on the cell's own cases (maximum likelihood)."""
         import numpy as np
@@ -106,5 +107,8 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"within {COVERAGE_K} sigma: before {coverage(tc.errors_mm, tc.sigma_mm):.3f} "
                    f"(the results' sigma_mm), after {coverage(tc.errors_mm, after):.3f} (a Maxwell law: 0.95); "
                    f"wrote {out}")
+        if cfg.floor_mm < 1e-3 and cfg.visibility_mm < 1e-3:
+            typer.echo("note: the posterior alone already covers these errors; the reported sigma is never "
+                       "set below it (posterior_scale 1)")
 
     app.add_typer(calib, name="calibrate")
