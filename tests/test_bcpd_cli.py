@@ -56,3 +56,26 @@ def test_cli_bad_input_exit_2_and_no_output(tmp_path, shared_data, capsys):
     assert not out.exists()
     err = capsys.readouterr().err
     assert "missing.txt" in err and "Traceback" not in err
+
+
+def test_cli_kdtree_sigma_flag_reaches_the_config(shared_data, tmp_path, monkeypatch):
+    """``-f`` / ``--kdtree-sigma``: the reference's default 0.20 when absent, the value when given."""
+    import batloc.registration.bcpd as mod
+
+    seen = []
+    real = mod.bcpd
+
+    def spy(X, Y, cfg, **kw):
+        seen.append(cfg.kdtree_sigma)
+        return real(X, Y, cfg, **kw)
+
+    monkeypatch.setattr(mod, "bcpd", spy)
+    d = shared_data / "bcpd_reference" / "fish2d"
+    base = ["bcpd", "-x", str(d / "fish-x.txt"), "-y", str(d / "fish-y.txt"), "-p", "-g3.0",
+            "--out", str(tmp_path / "y.txt")]
+    assert main(base) == 0
+    assert main(base + ["-f0.3"]) == 0
+    assert main(base + ["--kdtree-sigma", "0.05"]) == 0
+    assert seen == [0.20, 0.3, 0.05]
+    assert main(base + ["-f", "0"]) == 2  # must be > 0
+    assert len(seen) == 3

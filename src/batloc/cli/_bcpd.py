@@ -6,6 +6,10 @@ from typing import Optional
 
 import typer
 
+#: the reference program's default for ``-f`` (``BCPDConfig.kdtree_sigma`` keeps the library's
+#: own default, tuned for the pipeline)
+REFERENCE_KDTREE_SIGMA = 0.20
+
 
 def _read_points(path: Path):
     from ..errors import InputError
@@ -66,6 +70,9 @@ def register(app: typer.Typer) -> None:
         nystrom_g: Optional[int] = typer.Option(None, "--nystrom-g", "-K", help="Nystrom samples for G."),
         nystrom_p: Optional[int] = typer.Option(None, "--nystrom-p", "-J", help="Nystrom samples for P."),
         kdtree: bool = typer.Option(False, "--kdtree", "-p", help="KD-tree E-step once sigma is small."),
+        kdtree_sigma: float = typer.Option(
+            REFERENCE_KDTREE_SIGMA, "--kdtree-sigma", "-f",
+            help="With --kdtree: sigma (normalised) below which the KD-tree takes over."),
         downsample: Optional[str] = typer.Option(None, "--downsample", "-D",
                                                  help="BCPD++: 'B,5000,0.02' (X|Y|B, count, voxel)."),
         seed: int = typer.Option(0, "--seed", "-r", help="Random seed."),
@@ -84,6 +91,7 @@ def register(app: typer.Typer) -> None:
             cfg = BCPDConfig(omega=omega, lmbd=lmbd, beta=beta, gamma=gamma, kappa=kappa, tol=tol,
                              max_iter=max_iter, min_iter=min_iter, kernel=kernel, normalize=normalize,
                              nystrom_g=nystrom_g, nystrom_p=nystrom_p, kdtree=kdtree,
+                             kdtree_sigma=kdtree_sigma,
                              downsample=downsample, seed=seed)
         except ValidationError as e:
             err = e.errors()[0]
