@@ -11,7 +11,7 @@ where ``p_mn = (1-w) a_m phi_mn / (w / V + (1-w) sum_m' a_m' phi_m'n)`` and
 in column blocks (O(M * block) memory), the KD-tree variant keeps ``k`` neighbours per target
 point (O(N k)), the Nystrom variant uses ``J`` landmark points (O((M + N) J)).
 The dense and KD-tree variants work in the log domain per column, so nothing underflows
-when sigma is small. The KD-tree variant is a serial numba kernel; the dense one stays in
+when sigma is small. The KD-tree variant is a numba kernel (``_bcpd_jit``, loaded on first use); the dense one stays in
 numpy, whose vectorised ``exp`` is faster than a scalar loop.
 """
 from __future__ import annotations
@@ -20,8 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
-from numba import njit
-from scipy.spatial import cKDTree
 
 from ._kernels import sqdist
 
@@ -88,62 +86,11 @@ def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray,
 def knn(X: np.ndarray, Yh: np.ndarray, k: int, radius: float, workers: int = 1) -> np.ndarray:
     """Indices (N, k) of the ``k`` nearest points of ``Yh`` to each ``X`` within ``radius``
     (``len(Yh)`` where fewer are found)."""
+    from scipy.spatial import cKDTree
+
     k = min(k, len(Yh))
     _, idx = cKDTree(Yh).query(X, k=k, distance_upper_bound=radius, workers=workers)
     return idx[:, None] if k == 1 else idx
-
-
-@njit(cache=True, nogil=True)
-def _neighbour_estep(X, Yh, idx, logc, lout, inv2s, r2, nx, ny, inv_tau, use_normals):  # pragma: no cover
-    """Numba kernel of :func:`estep_kdtree` (one pass over the N x k neighbour lists)."""
-    N, K = idx.shape
-    M, D = Yh.shape
-    nu = np.zeros(M)
-    PX = np.zeros((M, D))
-    nup = np.zeros(N)
-    L = np.empty(K)
-    for n in range(N):
-        a = lout
-        for j in range(K):
-            m = idx[n, j]
-            L[j] = -np.inf
-            if m >= M:
-                continue
-            d2 = 0.0
-            for d in range(D):
-                t = Yh[m, d] - X[n, d]
-                d2 += t * t
-            if d2 > r2:
-                continue
-            v = logc[m] - d2 * inv2s
-            if use_normals:
-                dot = 0.0
-                for d in range(D):
-                    dot += ny[m, d] * nx[n, d]
-                v += (abs(dot) - 1.0) * inv_tau
-            L[j] = v
-            if v > a:
-                a = v
-        if a == -np.inf:
-            continue
-        den = np.exp(lout - a)
-        for j in range(K):
-            if L[j] > -np.inf:
-                L[j] = np.exp(L[j] - a)
-                den += L[j]
-            else:
-                L[j] = 0.0
-        tot = 0.0
-        for j in range(K):
-            if L[j] > 0.0:
-                p = L[j] / den
-                m = idx[n, j]
-                nu[m] += p
-                for d in range(D):
-                    PX[m, d] += p * X[n, d]
-                tot += p
-        nup[n] = tot
-    return nu, nup, PX
 
 
 def estep_kdtree(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
@@ -161,7 +108,9 @@ def estep_kdtree(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray
     if idx is None:
         idx = knn(X, Yh, k, radius, workers)
     nx, ny, inv_tau, use = _normal_args(normals, D)
-    nu, nup, PX = _neighbour_estep(np.ascontiguousarray(X), np.ascontiguousarray(Yh),
+    from ._bcpd_jit import neighbour_estep
+
+    nu, nup, PX = neighbour_estep(np.ascontiguousarray(X), np.ascontiguousarray(Yh),
                                    np.ascontiguousarray(idx, dtype=np.int64), logc, float(lout),
                                    0.5 / sigma2, radius * radius, nx, ny, inv_tau, use)
     return EStats(nu, nup, PX)

@@ -10,33 +10,28 @@ The kernel ``k(y, y')`` of the displacement prior, as the reference program defi
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 KERNELS = ("gauss", "imq", "rq")
 
-
-@njit(cache=True, nogil=True)
-def _sqdist(A, B):  # pragma: no cover
-    n, D = A.shape
-    m = B.shape[0]
-    out = np.empty((n, m))
-    for i in range(n):
-        for j in range(m):
-            s = 0.0
-            for d in range(D):
-                t = A[i, d] - B[j, d]
-                s += t * t
-            out[i, j] = s
-    return out
+#: below this many pairs ``sqdist`` stays in numpy: loading numba costs ~0.4 s per process
+#: (import and the first cached kernel), far more than small problems take
+NUMPY_MAX_PAIRS = 40_000
 
 
 def sqdist(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Squared Euclidean distances, shape (len(A), len(B)).
 
     Computed from the differences (exact to rounding, unlike |a|^2 + |b|^2 - 2 a.b), in a
-    numba loop: for D = 2 or 3 that is ~3x faster than the GEMM form.
+    numba loop: for D = 2 or 3 that is ~3x faster than the GEMM form (numpy broadcasting for
+    fewer than ``NUMPY_MAX_PAIRS`` pairs, where numba's start-up would dominate).
     """
-    return _sqdist(np.ascontiguousarray(A, dtype=np.float64), np.ascontiguousarray(B, dtype=np.float64))
+    if len(A) * len(B) <= NUMPY_MAX_PAIRS:
+        diff = np.asarray(A, dtype=np.float64)[:, None, :] - np.asarray(B, dtype=np.float64)[None, :, :]
+        diff *= diff
+        return diff.sum(axis=2)
+    from ._bcpd_jit import sqdist_jit
+
+    return sqdist_jit(np.ascontiguousarray(A, dtype=np.float64), np.ascontiguousarray(B, dtype=np.float64))
 
 
 def kernel_from_sqdist(d2: np.ndarray, beta: float, kind: str) -> np.ndarray:

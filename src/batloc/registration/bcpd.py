@@ -34,7 +34,6 @@ import numpy as np
 import scipy.linalg
 import scipy.linalg.blas
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-from scipy.special import digamma
 
 from ..errors import InputError
 from ._downsample import downsample_indices, parse_downsample
@@ -417,6 +416,8 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
             sig2m = np.einsum("ij,ij->i", Q @ S, Q)
             sbar2 = float(nu @ sig2m) / Np
         if not uniform_alpha:
+            from scipy.special import digamma
+
             alpha = np.exp(digamma(cfg.kappa + nu) - digamma(cfg.kappa * Mr + Np))
         # ---- similarity transform
         if cfg.transform != "none":
