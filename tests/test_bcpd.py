@@ -237,3 +237,44 @@ def test_field_transform_matches_query(rng):
     np.testing.assert_allclose(P, res.query_y, atol=1e-9)
     np.testing.assert_allclose(std, res.query_std, atol=1e-12)
     np.testing.assert_allclose(res.deformation.transform(Y), res.y, atol=1e-9)
+
+
+def test_estep_same_result_on_any_number_of_threads(rng):
+    """The E-steps cut the work into fixed ranges: 1 thread and 3 threads agree bit for bit."""
+    X = rng.normal(size=(3000, 3))
+    Y = rng.normal(size=(400, 3))
+    a = np.full(400, 1 / 400)
+    for f in (lambda w: estep_dense(X, Y, 0.5, a, 0.1, 50.0, block_entries=50_000, workers=w),
+              lambda w: estep_kdtree(X, Y, 0.05, a, 0.1, 50.0, 100, 1.5, workers=w),
+              lambda w: estep_nystrom(X, Y, 2.0, a, 0.1, 50.0, 200, np.random.default_rng(3), workers=w)):
+        one, three = f(1), f(3)
+        for name in ("nu", "nup", "PX"):
+            assert np.array_equal(getattr(one, name), getattr(three, name)), name
+    # and the several-range result is the single-range one up to rounding
+    from batloc.registration import _estep
+
+    ref = estep_dense(X, Y, 0.5, a, 0.1, 50.0, block_entries=10**9, workers=1)
+    split = estep_dense(X, Y, 0.5, a, 0.1, 50.0, workers=3)
+    np.testing.assert_allclose(split.nu, ref.nu, rtol=1e-12)
+    np.testing.assert_allclose(split.PX, ref.PX, rtol=1e-12, atol=1e-14)
+    assert _estep.CHUNKS > 1
+
+
+def test_nystrom_sigma2_terms_from_one_product(rng):
+    """pxx (sum_n p_mn |x_n|^2) comes with nu and PX from the same low-rank product: the sigma^2
+    numerator sum_m pxx - 2 PX.y + nu |y|^2 is a weighted sum of squared distances and matches
+    the exact one where the approximation is good (large sigma)."""
+    X = rng.normal(size=(800, 3))
+    Y = X[:600] + 0.05 * rng.normal(size=(600, 3))
+    a = np.full(600, 1 / 600)
+    n = estep_nystrom(X, Y, 1.0, a, 0.0, 50.0, 400, rng)
+    d = estep_dense(X, Y, 1.0, a, 0.0, 50.0)
+
+    def num(e, pxx):
+        return pxx - 2 * np.sum(e.PX * Y) + e.nu @ np.einsum("ij,ij->i", Y, Y)
+
+    xx = np.einsum("ij,ij->i", X, X)
+    exact = num(d, d.nup @ xx)
+    assert num(n, n.pxx.sum()) == pytest.approx(exact, rel=0.02)
+    assert n.pxx.shape == (600,) and np.all(n.pxx >= 0)
+    assert d.pxx is None

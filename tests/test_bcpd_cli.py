@@ -77,5 +77,8 @@ def test_cli_kdtree_sigma_flag_reaches_the_config(shared_data, tmp_path, monkeyp
     assert main(base + ["-f0.3"]) == 0
     assert main(base + ["--kdtree-sigma", "0.05"]) == 0
     assert seen == [0.20, 0.3, 0.05]
+    from batloc.cli._bcpd import REFERENCE_KDTREE_SIGMA
+
+    assert REFERENCE_KDTREE_SIGMA == mod.BCPDConfig().kdtree_sigma == 0.20
     assert main(base + ["-f", "0"]) == 2  # must be > 0
     assert len(seen) == 3

@@ -6,8 +6,8 @@ from typing import Optional
 
 import typer
 
-#: the reference program's default for ``-f`` (``BCPDConfig.kdtree_sigma`` keeps the library's
-#: own default, tuned for the pipeline)
+#: the reference program's default for ``-f``, the same as ``BCPDConfig.kdtree_sigma``'s (repeated
+#: here so that the option list does not import the registration code; a test keeps them equal)
 REFERENCE_KDTREE_SIGMA = 0.20
 
 

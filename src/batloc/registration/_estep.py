@@ -13,9 +13,17 @@ point (O(N k)), the Nystrom variant uses ``J`` landmark points (O((M + N) J)).
 The dense and KD-tree variants work in the log domain per column, so nothing underflows
 when sigma is small. The KD-tree variant is a numba kernel (``_bcpd_jit``, loaded on first use); the dense one stays in
 numpy, whose vectorised ``exp`` is faster than a scalar loop.
+
+Both cores (or ``workers`` threads): the target points are cut into ``CHUNKS`` fixed row
+ranges (the cut depends on the sizes only, never on the number of threads) and each range is
+reduced by one thread (numpy's ufuncs, BLAS and the ``nogil`` numba kernels release the GIL);
+the partial sums are added in range order, so the result is the same bit for bit whatever
+``workers`` is.
 """
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,11 +32,68 @@ import scipy.linalg
 from ._kernels import sqdist
 
 
+#: fixed number of row ranges the E-step is cut into (up to this many threads are used)
+CHUNKS = 4
+#: below this many point pairs (dense) or neighbour entries (KD-tree) one range, one thread
+MIN_PARALLEL_WORK = 250_000
+
+
 @dataclass(frozen=True)
 class EStats:
+    """``nu`` (M,), ``nup`` (N,), ``PX`` (M, D); ``pxx`` (M,) ``sum_n p_mn |x_n|^2`` where the
+    E-step gives it consistently with ``nu`` and ``PX`` (Nystrom), else None (use ``nup @ |x|^2``)."""
+
     nu: np.ndarray
     nup: np.ndarray
     PX: np.ndarray
+    pxx: np.ndarray | None = None
+
+
+def n_workers(workers: int | None) -> int:
+    """Threads to use: ``workers``, or the cores this process may run on when None."""
+    if workers is not None:
+        return max(1, int(workers))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _ranges(n: int, work: int) -> list[tuple[int, int]]:
+    """Fixed row ranges of ``range(n)``: ``CHUNKS`` of them when ``work`` is large, else one."""
+    k = CHUNKS if work >= MIN_PARALLEL_WORK else 1
+    k = max(1, min(k, n))
+    cuts = [n * i // k for i in range(k + 1)]
+    return [(cuts[i], cuts[i + 1]) for i in range(k)]
+
+
+def map_ranges(fn, n: int, work: int, workers: int | None):
+    """``[fn(lo, hi) for (lo, hi) in _ranges(n, work)]``, run on up to ``workers`` threads."""
+    rr = _ranges(n, work)
+    w = min(n_workers(workers), len(rr))
+    if w <= 1:
+        return [fn(lo, hi) for lo, hi in rr]
+    pool = _POOLS.get(w)
+    if pool is None:
+        pool = _POOLS[w] = ThreadPoolExecutor(max_workers=w, thread_name_prefix="batloc-estep")
+    return list(pool.map(lambda r: fn(*r), rr))
+
+
+def gauss_affinity(A: np.ndarray, B: np.ndarray, sigma2: float, workers: int | None = None) -> np.ndarray:
+    """``exp(-|a_i - b_j|^2 / (2 sigma2))``, shape (len(A), len(B)), rows computed in parallel."""
+    out = np.empty((len(A), len(B)))
+    inv2s = -0.5 / sigma2
+
+    def part(lo, hi):
+        blk = sqdist(A[lo:hi], B)
+        blk *= inv2s
+        np.exp(blk, out=out[lo:hi])
+
+    map_ranges(part, len(A), len(A) * len(B), workers)
+    return out
 
 
 def _log_terms(alpha: np.ndarray, sigma2: float, omega: float, vol: float, D: int):
@@ -47,39 +112,51 @@ def _normal_args(normals, D: int):
 
 
 def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
-                vol: float, block_entries: int = 2_000_000, normals=None) -> EStats:
-    """Exact E-step, O(M N D) time, O(M * block) memory.
+                vol: float, block_entries: int = 2_000_000, normals=None, workers: int | None = None
+                ) -> EStats:
+    """Exact E-step, O(M N D) time, O(M * block) memory per thread.
 
     ``normals``: optional ``(nx (N, 3), ny (M, 3), tau)``; multiplies ``phi_mn`` by the axial
-    normal-agreement factor ``exp((|nx_n . ny_m| - 1) / tau)``.
+    normal-agreement factor ``exp((|nx_n . ny_m| - 1) / tau)``. ``workers``: threads (None: all
+    cores); the result does not depend on it.
     """
     N, D = X.shape
     M = len(Yh)
     logc, lout = _log_terms(alpha, sigma2, omega, vol, D)
-    nu = np.zeros(M)
-    PX = np.zeros((M, D))
     nup = np.empty(N)
     step = max(1, block_entries // M)
     inv2s = -0.5 / sigma2
-    for i in range(0, N, step):
-        Xb = X[i:i + step]
-        L = sqdist(Yh, Xb)
-        L *= inv2s
-        L += logc[:, None]
-        if normals is not None:
-            nx, ny, tau = normals
-            L += (np.abs(ny @ nx[i:i + step].T) - 1.0) / tau
-        a = L.max(axis=0)
-        np.maximum(a, lout, out=a)
-        L -= a[None, :]
-        np.exp(L, out=L)
-        den = L.sum(axis=0)
-        if omega > 0:
-            den += np.exp(lout - a)
-        L /= den[None, :]
-        nu += L.sum(axis=1)
-        PX += L @ Xb
-        nup[i:i + step] = L.sum(axis=0)
+
+    def part(lo, hi):
+        nu = np.zeros(M)
+        PX = np.zeros((M, D))
+        for i in range(lo, hi, step):
+            j = min(i + step, hi)
+            Xb = X[i:j]
+            L = sqdist(Yh, Xb)
+            L *= inv2s
+            L += logc[:, None]
+            if normals is not None:
+                nx, ny, tau = normals
+                L += (np.abs(ny @ nx[i:j].T) - 1.0) / tau
+            a = L.max(axis=0)
+            np.maximum(a, lout, out=a)
+            L -= a[None, :]
+            np.exp(L, out=L)
+            den = L.sum(axis=0)
+            if omega > 0:
+                den += np.exp(lout - a)
+            L /= den[None, :]
+            nu += L.sum(axis=1)
+            PX += L @ Xb
+            nup[i:j] = L.sum(axis=0)
+        return nu, PX
+
+    parts = map_ranges(part, N, M * N, workers)
+    nu, PX = parts[0]
+    for a, b in parts[1:]:
+        nu += a
+        PX += b
     return EStats(nu, nup, PX)
 
 
@@ -94,35 +171,50 @@ def knn(X: np.ndarray, Yh: np.ndarray, k: int, radius: float, workers: int = 1) 
 
 
 def estep_kdtree(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
-                 vol: float, k: int, radius: float, workers: int = 1, normals=None,
+                 vol: float, k: int, radius: float, workers: int | None = None, normals=None,
                  idx: np.ndarray | None = None) -> EStats:
     """E-step over the ``k`` nearest source points of each target point within ``radius``.
 
     O(N k) time and memory; the terms left out are those of farther points (Gaussian tails).
     ``idx``: neighbour lists from :func:`knn` to reuse (distances are recomputed exactly
     from the current ``Yh``, and the ``radius`` cut applied again). ``normals`` as in
-    :func:`estep_dense`.
+    :func:`estep_dense`; ``workers`` threads (None: all cores), the result does not depend on it.
     """
+    from ._bcpd_jit import neighbour_estep
+
     D = X.shape[1]
     logc, lout = _log_terms(alpha, sigma2, omega, vol, D)
     if idx is None:
-        idx = knn(X, Yh, k, radius, workers)
+        idx = knn(X, Yh, k, radius, n_workers(workers))
     nx, ny, inv_tau, use = _normal_args(normals, D)
-    from ._bcpd_jit import neighbour_estep
+    X = np.ascontiguousarray(X)
+    Yh = np.ascontiguousarray(Yh)
+    idx = np.ascontiguousarray(idx, dtype=np.int64)
+    nup = np.empty(len(X))
 
-    nu, nup, PX = neighbour_estep(np.ascontiguousarray(X), np.ascontiguousarray(Yh),
-                                   np.ascontiguousarray(idx, dtype=np.int64), logc, float(lout),
-                                   0.5 / sigma2, radius * radius, nx, ny, inv_tau, use)
+    def part(lo, hi):
+        nu, nup[lo:hi], PX = neighbour_estep(X[lo:hi], Yh, idx[lo:hi], logc, float(lout), 0.5 / sigma2,
+                                             radius * radius, nx[lo:hi] if use else nx, ny, inv_tau, use)
+        return nu, PX
+
+    parts = map_ranges(part, len(X), idx.size, workers)
+    nu, PX = parts[0]
+    for a, b in parts[1:]:
+        nu += a
+        PX += b
     return EStats(nu, nup, PX)
 
 
 def estep_nystrom(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
-                  vol: float, n_samples: int, rng: np.random.Generator) -> EStats:
+                  vol: float, n_samples: int, rng: np.random.Generator, workers: int | None = None
+                  ) -> EStats:
     """E-step with a Nystrom approximation of the Gaussian affinity ``exp(-|x - y|^2 / 2 s2)``.
 
     ``J = n_samples`` landmarks are drawn from the union of X and Y each call;
     O((M + N) J) time and memory. Good while sigma is large; poor once it is small
-    (use the KD-tree variant there).
+    (use the KD-tree variant there). ``pxx`` comes from the same low-rank product as ``nu``
+    and ``PX``, so that the sigma^2 update ``sum_m pxx_m - 2 PX_m . y_m + nu_m |y_m|^2`` is one
+    approximation of ``sum_mn p_mn |x_n - y_m|^2``, not a difference of two different ones.
     """
     N, D = X.shape
     pool = np.vstack([X, Yh])
@@ -132,8 +224,8 @@ def estep_nystrom(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarra
     Kzz = np.exp(sqdist(Z, Z) * inv2s)
     Kzz[np.diag_indices(J)] += 1e-8 * J  # jitter: Kzz is near singular once sigma is small
     cho = scipy.linalg.cho_factor(Kzz, lower=True, check_finite=False)
-    Kxz = np.exp(sqdist(X, Z) * inv2s)   # (N, J)
-    Kyz = np.exp(sqdist(Yh, Z) * inv2s)  # (M, J)
+    Kxz = gauss_affinity(X, Z, sigma2, workers)   # (N, J)
+    Kyz = gauss_affinity(Yh, Z, sigma2, workers)  # (M, J)
     norm = (2.0 * np.pi * sigma2) ** (-0.5 * D)
     # products right to left: O((M + N) J (1 + D) + J^3), never (M + N) J^2
     s_n = np.maximum(Kxz @ scipy.linalg.cho_solve(cho, Kyz.T @ alpha, check_finite=False), 0.0)
@@ -145,8 +237,11 @@ def estep_nystrom(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarra
     ok = den > 0
     c_n[ok] = (1.0 - omega) * norm / den[ok]
     nup = c_n * s_n
-    G = scipy.linalg.cho_solve(cho, Kxz.T @ np.column_stack([c_n, c_n[:, None] * X]), check_finite=False)
-    H = (Kyz @ G) * alpha[:, None]                           # (M, 1 + D)
+    rhs = np.column_stack([c_n, c_n[:, None] * X, c_n * np.einsum("ij,ij->i", X, X)])
+    G = scipy.linalg.cho_solve(cho, Kxz.T @ rhs, check_finite=False)
+    H = (Kyz @ G) * alpha[:, None]                           # (M, 2 + D)
+    ok = H[:, :1] > 0
     nu = np.maximum(H[:, 0], 0.0)
-    PX = np.where(H[:, :1] > 0, H[:, 1:], 0.0)
-    return EStats(nu, nup, PX)
+    PX = np.where(ok, H[:, 1:1 + D], 0.0)
+    pxx = np.where(ok[:, 0], H[:, 1 + D], 0.0)
+    return EStats(nu, nup, PX, pxx)

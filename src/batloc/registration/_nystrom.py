@@ -64,9 +64,12 @@ def exact_basis(Y: np.ndarray, kind: str, beta: float, rel_tol: float = 1e-12
     """
     G = kernel_matrix(Y, Y, beta, kind)
     lam_max_bound = float(np.max(np.abs(G).sum(axis=1)))  # Gershgorin bound on lam_max
-    lam, U = scipy.linalg.eigh(G, subset_by_value=(rel_tol * lam_max_bound, np.inf),
-                               driver="evr", overwrite_a=True, check_finite=False)
-    keep = lam > rel_tol * (lam.max() if len(lam) else 1.0)
+    # the whole spectrum by MRRR (dsyevr): as fast as asking for the eigenvalues above a bound
+    # when few are kept, and ~3x faster when many are (imq), since a value range switches
+    # LAPACK to bisection and inverse iteration
+    lam, U = scipy.linalg.eigh(G, driver="evr", overwrite_a=True, check_finite=False)
+    keep = lam > rel_tol * lam_max_bound
+    keep &= lam > rel_tol * (lam.max() if len(lam) else 1.0)
     lam, U = lam[keep], U[:, keep]
     return KernelBasis(Y, U / lam, lam, kind, beta), U
 

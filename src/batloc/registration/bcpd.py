@@ -37,13 +37,17 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..errors import InputError
 from ._downsample import downsample_indices, parse_downsample
-from ._estep import EStats, estep_dense, estep_kdtree, estep_nystrom, knn
+from ._estep import EStats, estep_dense, estep_kdtree, estep_nystrom, knn, map_ranges, n_workers
 from ._gp import DisplacementField, interpolate, posterior_var_from_features
 from ._nystrom import exact_basis, nystrom_basis
 
 log = logging.getLogger(__name__)
 
 __all__ = ["BCPDConfig", "BCPDResult", "bcpd"]
+
+#: the M x r x r Gram matrix of the displacement update is split over threads from
+#: M r^2 / GRAM_WORK_PER_ENTRY >= the E-step's MIN_PARALLEL_WORK (about M r^2 >= 5e7)
+GRAM_WORK_PER_ENTRY = 200
 
 
 class BCPDConfig(BaseModel):
@@ -77,7 +81,7 @@ class BCPDConfig(BaseModel):
     use_covariance: bool = Field(False, description="posterior covariance in the updates [-a]")
     normal_tau: float = Field(
         0.2, gt=0.0, description="with normals given: matching weight exp((|n_x . n_y| - 1) / tau)")
-    kdtree_sigma: float = Field(0.15, gt=0.0, description="sigma below which the KD-tree takes over [-f]")
+    kdtree_sigma: float = Field(0.20, gt=0.0, description="sigma below which the KD-tree takes over [-f]")
     kdtree_k: int = Field(40, ge=1, description="neighbours per target point in the KD-tree E-step")
     kdtree_radius: float = Field(7.0, gt=0.0, description="KD-tree search radius, in units of sigma [-d]")
     kdtree_stall: int = Field(
@@ -91,6 +95,9 @@ class BCPDConfig(BaseModel):
     auto_nystrom_g: int = Field(300, ge=2, description="Nystrom samples for G chosen automatically")
     auto_nystrom_p: int = Field(300, ge=2, description="Nystrom samples for P chosen automatically")
     eig_rel_tol: float = Field(1e-12, gt=0.0, lt=1.0, description="dense G: eigenvalues kept above this * max")
+    threads: int | None = Field(
+        None, ge=1, description="threads for the E-step, the Nystrom affinities and the KD-tree queries "
+        "(None: every core this process may use); the result does not depend on it")
     blas_threads: int | None = Field(
         1, ge=1, description="cap on BLAS threads while running (None: leave as is); many small BLAS "
         "calls on a shared machine are far slower with more than one thread")
@@ -200,11 +207,11 @@ class _Neighbours:
     age: int = 0
     forced: bool = False  # the Nystrom E-step stalled: KD-tree from now on
 
-    def get(self, X, yh, k, radius, sigma, max_age):
+    def get(self, X, yh, k, radius, sigma, max_age, workers):
         stale = (self.idx is None or self.age >= max_age or radius > self.radius
                  or float(np.max(np.abs(yh - self.yh))) > 0.5 * sigma)
         if stale:
-            self.idx, self.yh, self.radius, self.age = knn(X, yh, k, radius), yh.copy(), radius, 0
+            self.idx, self.yh, self.radius, self.age = knn(X, yh, k, radius, workers), yh.copy(), radius, 0
         self.age += 1
         return self.idx
 
@@ -215,25 +222,32 @@ def _estep(cfg: BCPDConfig, Xn, yh, st: _State, alpha, vol, nys_p, rng, nrm, nbr
     normals = None if nrm is None else (nrm[0], nrm[1] @ st.R.T, cfg.normal_tau)
     if cfg.kdtree and (sigma < cfg.kdtree_sigma or nbrs.forced):
         radius = cfg.kdtree_radius * sigma
-        idx = nbrs.get(Xn, yh, cfg.kdtree_k, radius, sigma, cfg.kdtree_reuse)
+        idx = nbrs.get(Xn, yh, cfg.kdtree_k, radius, sigma, cfg.kdtree_reuse, n_workers(cfg.threads))
         return estep_kdtree(Xn, yh, st.sigma2, alpha, cfg.omega, vol, cfg.kdtree_k, radius,
-                            normals=normals, idx=idx), "kdtree"
+                            normals=normals, idx=idx, workers=cfg.threads), "kdtree"
     if nys_p is not None:
-        return estep_nystrom(Xn, yh, st.sigma2, alpha, cfg.omega, vol, nys_p, rng), "nystrom"
-    return estep_dense(Xn, yh, st.sigma2, alpha, cfg.omega, vol, normals=normals), "dense"
+        return estep_nystrom(Xn, yh, st.sigma2, alpha, cfg.omega, vol, nys_p, rng, cfg.threads), "nystrom"
+    return estep_dense(Xn, yh, st.sigma2, alpha, cfg.omega, vol, normals=normals, workers=cfg.threads), "dense"
 
 
-def _solve_w(Q, lam, nu, rhs, c, lmbd):
+def _solve_w(Q, lam, nu, rhs, c, lmbd, workers=None):
     """``w = c S Q^T rhs`` with ``S = (lmbd diag(1/lam) + c Q^T diag(nu) Q)^-1``.
 
     Solved in the scaled form ``S = L^1/2 (lmbd I + c L^1/2 A L^1/2)^-1 L^1/2`` (well
     conditioned however small the eigenvalues). Returns ``w`` and the Cholesky factor.
+    The ``O(M r^2)`` Gram matrix is summed over fixed row ranges of ``Q``, one thread each
+    (single-threaded BLAS inside: OpenBLAS' own threads lose badly on a loaded machine), so
+    the result does not depend on ``workers``.
     """
     r = len(lam)
     ls = np.sqrt(lam)
-    # lower triangle of c L^1/2 Q^T diag(nu) Q L^1/2 + lmbd I by one symmetric rank-k update
+    # lower triangle of c L^1/2 Q^T diag(nu) Q L^1/2 + lmbd I by symmetric rank-k updates
     Qs = Q * np.sqrt(np.maximum(nu, 0.0))[:, None] * ls[None, :]
-    B = scipy.linalg.blas.dsyrk(c, Qs, trans=1, lower=1)
+    parts = map_ranges(lambda lo, hi: scipy.linalg.blas.dsyrk(c, Qs[lo:hi], trans=1, lower=1),
+                       len(Qs), len(Qs) * r * r // GRAM_WORK_PER_ENTRY, workers)
+    B = parts[0]
+    for p in parts[1:]:
+        B += p
     B[np.diag_indices(r)] += lmbd
     cho = scipy.linalg.cho_factor(B, lower=True, check_finite=False)
     w = c * ls[:, None] * scipy.linalg.cho_solve(cho, ls[:, None] * (Q.T @ rhs), check_finite=False)
@@ -407,7 +421,7 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
         # ---- displacement posterior
         c = st.s ** 2 / st.sigma2
         rhs = ((PX - nu[:, None] * st.t) @ st.R) / st.s - nu[:, None] * Yr  # diag(nu)(T^-1(xhat) - y)
-        w, cho, ls = _solve_w(Q, lam, nu, rhs, c, cfg.lmbd)
+        w, cho, ls = _solve_w(Q, lam, nu, rhs, c, cfg.lmbd, cfg.threads)
         v = Q @ w
         u = Yr + v
         sbar2 = 0.0
@@ -434,7 +448,8 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
             st.t = xbar - st.s * (R @ ubar)
         yh = st.s * u @ st.R.T + st.t
         # ---- noise
-        s2 = (float(est.nup @ xx) - 2.0 * float(np.sum(PX * yh))
+        xpx = float(est.nup @ xx) if est.pxx is None else float(est.pxx.sum())
+        s2 = (xpx - 2.0 * float(np.sum(PX * yh))
               + float(nu @ np.einsum("ij,ij->i", yh, yh))) / (Np * D)
         s2 += st.s ** 2 * sbar2
         if not (np.isfinite(s2) and s2 > 1e-16):
