@@ -104,6 +104,10 @@ def main(argv=None):
                          d_peer, float(np.linalg.norm(res.y - Yref, axis=1).mean()) / diag,
                          " ".join(peer_args(kw)), a.reps])
             print("   ", rows[-1], file=sys.stderr, flush=True)
+            write(a, header, have_peer, peer, rows)  # after every case: a cut-off run keeps its rows
+
+
+def write(a, header, have_peer, peer, rows):
     la = os.getloadavg()
     cols = ["case", "variant", "N", "M", "ours s (median)", "original s (median)", "original / ours",
             "our loops", "mean |ours - original| / diag", "mean |ours - reference file| / diag",
@@ -121,7 +125,7 @@ def main(argv=None):
             f"{' --only ' + ' '.join(a.only) if a.only else ''}{' --skip ' + ' '.join(a.skip) if a.skip else ''}`\n\n"
             + md_table(cols, rows))
     Path(a.out).write_text(text)
-    print(text)
+    return text
 
 
 if __name__ == "__main__":

@@ -242,12 +242,17 @@ def _solve_w(Q, lam, nu, rhs, c, lmbd, workers=None):
     r = len(lam)
     ls = np.sqrt(lam)
     # lower triangle of c L^1/2 Q^T diag(nu) Q L^1/2 + lmbd I by symmetric rank-k updates
-    Qs = Q * np.sqrt(np.maximum(nu, 0.0))[:, None] * ls[None, :]
-    parts = map_ranges(lambda lo, hi: scipy.linalg.blas.dsyrk(c, Qs[lo:hi], trans=1, lower=1),
-                       len(Qs), len(Qs) * r * r // GRAM_WORK_PER_ENTRY, workers)
+    sq = np.sqrt(np.maximum(nu, 0.0))
+
+    def gram(lo, hi):
+        return scipy.linalg.blas.dsyrk(c, Q[lo:hi] * sq[lo:hi, None], trans=1, lower=1)
+
+    parts = map_ranges(gram, len(Q), len(Q) * r * r // GRAM_WORK_PER_ENTRY, workers)
     B = parts[0]
     for p in parts[1:]:
         B += p
+    B *= ls[:, None]
+    B *= ls[None, :]
     B[np.diag_indices(r)] += lmbd
     cho = scipy.linalg.cho_factor(B, lower=True, check_finite=False)
     w = c * ls[:, None] * scipy.linalg.cho_solve(cho, ls[:, None] * (Q.T @ rhs), check_finite=False)
