@@ -27,7 +27,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from ._kernels import sqdist
 
@@ -216,6 +215,8 @@ def estep_nystrom(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarra
     and ``PX``, so that the sigma^2 update ``sum_m pxx_m - 2 PX_m . y_m + nu_m |y_m|^2`` is one
     approximation of ``sum_mn p_mn |x_n - y_m|^2``, not a difference of two different ones.
     """
+    import scipy.linalg
+
     N, D = X.shape
     pool = np.vstack([X, Yh])
     J = min(int(n_samples), len(pool))

@@ -14,9 +14,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from ._kernels import kernel_diag, kernel_matrix
+
+
+#: up to this many points the small dense linear algebra of BCPD stays in numpy: importing
+#: scipy.linalg costs ~0.3 s per process, more than a registration of that size takes
+NUMPY_LINALG_MAX = 256
 
 
 @dataclass(frozen=True)
@@ -67,7 +71,12 @@ def exact_basis(Y: np.ndarray, kind: str, beta: float, rel_tol: float = 1e-12
     # the whole spectrum by MRRR (dsyevr): as fast as asking for the eigenvalues above a bound
     # when few are kept, and ~3x faster when many are (imq), since a value range switches
     # LAPACK to bisection and inverse iteration
-    lam, U = scipy.linalg.eigh(G, driver="evr", overwrite_a=True, check_finite=False)
+    if len(Y) <= NUMPY_LINALG_MAX:
+        lam, U = np.linalg.eigh(G)
+    else:
+        import scipy.linalg
+
+        lam, U = scipy.linalg.eigh(G, driver="evr", overwrite_a=True, check_finite=False)
     keep = lam > rel_tol * lam_max_bound
     keep &= lam > rel_tol * (lam.max() if len(lam) else 1.0)
     lam, U = lam[keep], U[:, keep]

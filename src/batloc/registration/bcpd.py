@@ -31,15 +31,13 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-import scipy.linalg
-import scipy.linalg.blas
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..errors import InputError
 from ._downsample import downsample_indices, parse_downsample
 from ._estep import EStats, estep_dense, estep_kdtree, estep_nystrom, knn, map_ranges, n_workers
 from ._gp import DisplacementField, interpolate, posterior_var_from_features
-from ._nystrom import exact_basis, nystrom_basis
+from ._nystrom import NUMPY_LINALG_MAX, exact_basis, nystrom_basis
 
 log = logging.getLogger(__name__)
 
@@ -243,25 +241,49 @@ def _solve_w(Q, lam, nu, rhs, c, lmbd, workers=None):
     ls = np.sqrt(lam)
     # lower triangle of c L^1/2 Q^T diag(nu) Q L^1/2 + lmbd I by symmetric rank-k updates
     sq = np.sqrt(np.maximum(nu, 0.0))
+    if r <= NUMPY_LINALG_MAX and len(Q) <= NUMPY_LINALG_MAX:
+        Qw = Q * sq[:, None]
+        B = c * (Qw.T @ Qw)
+    else:
+        import scipy.linalg.blas
 
-    def gram(lo, hi):
-        return scipy.linalg.blas.dsyrk(c, Q[lo:hi] * sq[lo:hi, None], trans=1, lower=1)
+        def gram(lo, hi):
+            return scipy.linalg.blas.dsyrk(c, Q[lo:hi] * sq[lo:hi, None], trans=1, lower=1)
 
-    parts = map_ranges(gram, len(Q), len(Q) * r * r // GRAM_WORK_PER_ENTRY, workers)
-    B = parts[0]
-    for p in parts[1:]:
-        B += p
+        parts = map_ranges(gram, len(Q), len(Q) * r * r // GRAM_WORK_PER_ENTRY, workers)
+        B = parts[0]
+        for p in parts[1:]:
+            B += p
     B *= ls[:, None]
     B *= ls[None, :]
     B[np.diag_indices(r)] += lmbd
-    cho = scipy.linalg.cho_factor(B, lower=True, check_finite=False)
-    w = c * ls[:, None] * scipy.linalg.cho_solve(cho, ls[:, None] * (Q.T @ rhs), check_finite=False)
+    cho = _cholesky(B)
+    w = c * ls[:, None] * _cho_solve(cho, ls[:, None] * (Q.T @ rhs))
     return w, cho, ls
+
+
+def _cholesky(B):
+    """Lower Cholesky factor of the SPD ``B`` (only its lower triangle is read): numpy's for
+    small ``B`` (no scipy import), scipy's otherwise."""
+    if len(B) <= NUMPY_LINALG_MAX:
+        return np.linalg.cholesky(np.tril(B) + np.tril(B, -1).T)
+    import scipy.linalg
+
+    return scipy.linalg.cho_factor(B, lower=True, check_finite=False)
+
+
+def _cho_solve(cho, b):
+    """``B^-1 b`` from :func:`_cholesky`'s factor."""
+    if isinstance(cho, np.ndarray):
+        return np.linalg.solve(cho.T, np.linalg.solve(cho, b))
+    import scipy.linalg
+
+    return scipy.linalg.cho_solve(cho, b, check_finite=False)
 
 
 def _posterior_S(cho, ls) -> np.ndarray:
     """``S = L^1/2 B^-1 L^1/2`` from the Cholesky factor of ``B`` (see :func:`_solve_w`)."""
-    return ls[:, None] * scipy.linalg.cho_solve(cho, np.diag(ls), check_finite=False)
+    return ls[:, None] * _cho_solve(cho, np.diag(ls))
 
 
 def _rotation(Sxu: np.ndarray) -> np.ndarray:
