@@ -111,9 +111,13 @@ def _normal_args(normals, D: int):
 
 
 def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
-                vol: float, block_entries: int = 2_000_000, normals=None, workers: int | None = None
+                vol: float, block_entries: int = 200_000, normals=None, workers: int | None = None
                 ) -> EStats:
-    """Exact E-step, O(M N D) time, O(M * block) memory per thread.
+    """Exact E-step, O(M N D) time, O(block_entries) memory per thread.
+
+    ``block_entries``: columns are taken ``block_entries // M`` at a time; the default (1.6 MB
+    of doubles) keeps each block in a core's cache through the ~10 passes over it, 2-3x faster
+    than 16 MB blocks on the 2000 x 2000 case.
 
     ``normals``: optional ``(nx (N, 3), ny (M, 3), tau)``; multiplies ``phi_mn`` by the axial
     normal-agreement factor ``exp((|nx_n . ny_m| - 1) / tau)``. ``workers``: threads (None: all
