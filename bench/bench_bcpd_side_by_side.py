@@ -64,6 +64,8 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--only", nargs="+", default=None, help="only cases whose name+variant contain these")
     ap.add_argument("--skip", nargs="+", default=[], help="skip cases whose name+variant contain these")
+    ap.add_argument("--peer-threads", type=int, default=None,
+                    help="run the original with OMP_NUM_THREADS / OPENBLAS_NUM_THREADS = this (default: its own)")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "bcpd_side_by_side.md"))
     a = ap.parse_args(argv)
     header = machine_header()
@@ -76,6 +78,9 @@ def main(argv=None):
     # warm-up: numba kernels loaded, thread pool started
     fx = DATA / "fish2d"
     bcpd(np.loadtxt(fx / "fish-x.txt"), np.loadtxt(fx / "fish-y.txt"), BCPDConfig(gamma=3.0))
+    env = dict(os.environ)
+    if a.peer_threads:
+        env.update(OMP_NUM_THREADS=str(a.peer_threads), OPENBLAS_NUM_THREADS=str(a.peer_threads))
     rows = []
     with tempfile.TemporaryDirectory() as td:
         for name, variant, xf, yf, reff, kw in todo:
@@ -88,7 +93,7 @@ def main(argv=None):
             for _ in range(a.reps):
                 if cmd:
                     t0 = time.perf_counter()
-                    subprocess.run(cmd, capture_output=True, check=True, cwd=td)
+                    subprocess.run(cmd, capture_output=True, check=True, cwd=td, env=env)
                     orig.append(time.perf_counter() - t0)
                     yp = np.loadtxt(f"{td}/p_y.txt")
                 t0 = time.perf_counter()
@@ -104,10 +109,10 @@ def main(argv=None):
                          d_peer, float(np.linalg.norm(res.y - Yref, axis=1).mean()) / diag,
                          " ".join(peer_args(kw)), a.reps])
             print("   ", rows[-1], file=sys.stderr, flush=True)
-            write(a, header, have_peer, peer, rows)  # after every case: a cut-off run keeps its rows
+            write(a, header, have_peer, peer, rows, env)  # after every case: a cut-off run keeps its rows
 
 
-def write(a, header, have_peer, peer, rows):
+def write(a, header, have_peer, peer, rows, env):
     la = os.getloadavg()
     cols = ["case", "variant", "N", "M", "ours s (median)", "original s (median)", "original / ours",
             "our loops", "mean |ours - original| / diag", "mean |ours - reference file| / diag",
@@ -115,14 +120,15 @@ def write(a, header, have_peer, peer, rows):
     text = ("# BCPD side by side: ours vs the original C program (bcpd 0.98), one run, interleaved\n\n"
             + header + f"- load average at end: {la[0]:.2f} / {la[1]:.2f} / {la[2]:.2f}\n"
             f"- original: `{peer if have_peer else 'peer not built'}` (its own makefile: -O3 -fopenmp, "
-            f"OpenBLAS; default threads, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}), "
+            f"OpenBLAS; default threads, OMP_NUM_THREADS={env.get('OMP_NUM_THREADS', 'unset')}), "
             "a fresh process per run, its time includes reading its text inputs; ours: `bcpd()` in this "
             "process after a warm-up, E-step threads = all cores (`BCPDConfig.threads`), BLAS 1 thread.\n"
             "- each repetition runs the original then ours; medians of the repetitions shown. With -J/-K/-D "
             "both draw random samples with different generators, so their outputs differ by about the "
             "spread of the method; dense runs are deterministic.\n"
             f"- command: `bench/bench_bcpd_side_by_side.py --reps {a.reps}"
-            f"{' --only ' + ' '.join(a.only) if a.only else ''}{' --skip ' + ' '.join(a.skip) if a.skip else ''}`\n\n"
+            f"{' --only ' + ' '.join(a.only) if a.only else ''}{' --skip ' + ' '.join(a.skip) if a.skip else ''}"
+            f"{f' --peer-threads {a.peer_threads}' if a.peer_threads else ''}`\n\n"
             + md_table(cols, rows))
     Path(a.out).write_text(text)
     return text

@@ -54,7 +54,7 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as td:
         cmds = commands(Path(td))
         times = {k: [] for k in cmds}
-        for k, c in cmds.items():  # warm-up (numba cache, page cache)
+        for c in cmds.values():  # warm-up (numba cache, page cache)
             subprocess.run(c, env=env, capture_output=True, check=True)
         for _ in range(a.reps):
             for k, c in cmds.items():

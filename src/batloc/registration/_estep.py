@@ -30,7 +30,6 @@ import numpy as np
 
 from ._kernels import sqdist
 
-
 #: fixed number of row ranges the E-step is cut into (up to this many threads are used)
 CHUNKS = 4
 #: below this many point pairs (dense) or neighbour entries (KD-tree) one range, one thread

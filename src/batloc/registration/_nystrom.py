@@ -17,7 +17,6 @@ import numpy as np
 
 from ._kernels import kernel_diag, kernel_matrix
 
-
 #: up to this many points the small dense linear algebra of BCPD stays in numpy: importing
 #: scipy.linalg costs ~0.3 s per process, more than a registration of that size takes
 NUMPY_LINALG_MAX = 256
