@@ -36,6 +36,12 @@ BENCHES = {
     "fit_uncertainty": ([], ["--seeds", "300-301"]),
     "large_input": ([], ["--points", "2000000"]),
     "cad": ([], []),
+    "variants": ([], ["--seeds", "1", "--variants", "pouch_vertical_jaws_random,prismatic_horizontal_jaws_random"]),
+    "engagement": ([], []),
+    "bcpd_side_by_side": ([], ["--reps", "1", "--only", "fish2d", "monkey2000 dense gauss"]),
+    "bcpd_threads": ([], ["--reps", "1", "--only", "monkey2000 dense gauss"]),
+    "cli_startup": ([], ["--reps", "3"]),
+    "service": ([], ["--jobs", "20", "--latency-jobs", "5", "--max-seconds", "300"]),
 }
 #: benchmarks whose script is not bench_NAME.py
 SCRIPTS = {"fault_campaign": "fault_campaign.py", "fault_campaign_heldout": "fault_campaign.py",
