@@ -1,7 +1,7 @@
 """batloc: find planned support points on a deformed Li-ion battery module.
 
-The public API is listed in ``__all__``. Heavy parts (Open3D, registration, the twin) load
-lazily on first use, so ``import batloc`` stays fast.
+The public API is listed in ``__all__``. Everything but the errors loads lazily on first use
+(NumPy included), so ``import batloc`` and ``batloc --version`` stay fast.
 
 >>> import batloc
 >>> res = batloc.localize(reference, points, views=views, calibration=calib, config="B")  # doctest: +SKIP
@@ -12,18 +12,30 @@ import importlib
 
 __version__ = "0.1.0"
 
-from . import io
 from .errors import BatlocError, InputError, RejectedError
-from .transforms import Transform, rot_z, rotation_error_deg, translation_error
 
 _LAZY = {
+    "Transform": "batloc.transforms",
+    "rot_z": "batloc.transforms",
+    "rotation_error_deg": "batloc.transforms",
+    "translation_error": "batloc.transforms",
     "localize": "batloc.pipeline",
     "LocalizationResult": "batloc.result",
     "PipelineConfig": "batloc.config",
     "PRESETS": "batloc.config",
     "load_config": "batloc.config",
+    "with_reference_up": "batloc.config",
     "build_reference": "batloc.reference",
     "ReferenceConfig": "batloc.reference",
+    "ReferenceModel": "batloc.reference",
+    "PlacementConfig": "batloc.placement",
+    "resting_candidates": "batloc.placement",
+    "find_stack_axis": "batloc.placement",
+    "fit_deformation": "batloc.deformation",
+    "tool_quaternions": "batloc.engagement",
+    "write_poses_csv": "batloc.engagement",
+    "fit_uncertainty": "batloc.uncertainty",
+    "read_cad": "batloc.cad",
     "Merger": "batloc.acquisition",
     "merge_views": "batloc.acquisition",
     "coarse_register": "batloc.registration.coarse",
@@ -45,15 +57,13 @@ __all__ = [
     "BatlocError",
     "InputError",
     "RejectedError",
-    "Transform",
-    "rot_z",
-    "rotation_error_deg",
-    "translation_error",
     *_LAZY,
 ]
 
 
 def __getattr__(name: str):
+    if name == "io":  # the I/O package, loaded on first use like the rest (it imports NumPy)
+        return importlib.import_module("batloc.io")
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'batloc' has no attribute {name!r}")
