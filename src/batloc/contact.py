@@ -21,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
+from ._raycast import mesh_distance, mesh_scene
 from .transforms import apply, rot_z
 
 __all__ = ["ContactConfig", "ContactRegions", "contact_term", "fixture_in_camera", "view_centres", "points_near_mesh",
@@ -97,22 +98,9 @@ def view_centres(object_to_camera: np.ndarray, angles_deg) -> np.ndarray:
     return np.array([apply(o2c @ rot_z(-float(a)), c_obj[None])[0] for a in angles_deg]).reshape(-1, 3)
 
 
-def _scene(mesh):
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(np.asarray(mesh[0], np.float32), np.asarray(mesh[1], np.uint32))
-    return scene
-
-
 def points_near_mesh(points: np.ndarray, mesh: tuple[np.ndarray, np.ndarray], margin_mm: float) -> np.ndarray:
     """Which points lie within ``margin_mm`` of the mesh surface (bool (N,))."""
-    import open3d as o3d
-
-    if len(points) == 0:
-        return np.zeros(0, bool)
-    d = _scene(mesh).compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy()
-    return d < margin_mm
+    return mesh_distance(points, mesh) < margin_mm
 
 
 def hidden_by_mesh(points: np.ndarray, normals: np.ndarray, eyes: np.ndarray, mesh: tuple[np.ndarray, np.ndarray],
@@ -142,7 +130,7 @@ def hidden_by_mesh(points: np.ndarray, normals: np.ndarray, eyes: np.ndarray, me
     N = np.asarray(normals, float)
     if len(P) == 0:
         return np.zeros(0, bool)
-    scene = _scene(mesh)
+    scene = mesh_scene(*mesh)
     facing_any = np.zeros(len(P), bool)
     clear_any = np.zeros(len(P), bool)
     for e in np.asarray(eyes, float).reshape(-1, 3):
@@ -157,8 +145,7 @@ def hidden_by_mesh(points: np.ndarray, normals: np.ndarray, eyes: np.ndarray, me
         t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
         facing_any[idx] = True
         clear_any[idx[~(t < dist[idx] - 0.2)]] = True
-    d = scene.compute_distance(o3d.core.Tensor(P.astype(np.float32))).numpy()
-    return (facing_any & ~clear_any) | (d < contact_mm)
+    return (facing_any & ~clear_any) | (mesh_distance(P, mesh, scene) < contact_mm)
 
 
 def find_contact(scan, model: np.ndarray, config: ContactConfig, scan_tree: cKDTree | None = None,

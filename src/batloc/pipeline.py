@@ -157,12 +157,9 @@ def check_points_on_reference(points: SupportPoints, reference, max_offset_mm: f
         sub = tree.data[:: max(1, len(tree.data) // 2000)]
         max_offset_mm = max_offset_mm + 2.0 * float(np.median(tree.query(sub, k=2)[0][:, 1]))
     else:
-        import open3d as o3d
+        from ._raycast import mesh_distance
 
-        V, F = reference
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(np.asarray(V, np.float32)), o3d.core.Tensor(np.asarray(F, np.uint32)))
-        d = scene.compute_distance(o3d.core.Tensor(np.asarray(points.xyz, np.float32))).numpy()
+        d = mesh_distance(points.xyz, reference)
     bad = np.flatnonzero(d > max_offset_mm)
     if len(bad):
         names = ", ".join(points.ids[i] for i in bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")

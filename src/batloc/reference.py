@@ -31,6 +31,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from ._raycast import mesh_scene
 from .acquisition import PreprocessConfig, preprocess_scan
 from .errors import InputError
 from .io import MIN_EXTENT_MM, Cloud, atomic_path, read_cloud, read_reference_input, write_cloud
@@ -371,8 +372,7 @@ def visible_mask(points: np.ndarray, normals: np.ndarray, viewpoints: np.ndarray
     if config.visibility == "raycast":
         if mesh is None:
             raise ValueError("visibility='raycast' needs the mesh")
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(np.asarray(mesh[0], np.float32), np.asarray(mesh[1], np.uint32))
+        scene = mesh_scene(*mesh)
     diameter = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0)))
     radius = config.hpr_radius_factor * diameter
     for k, eye in enumerate(eyes):
@@ -432,8 +432,7 @@ def _touching_faces(V: np.ndarray, F: np.ndarray, P: np.ndarray, N: np.ndarray) 
     inside tests fail on meshes of touching parts; the first hit's side does not.)"""
     import open3d as o3d
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(np.asarray(V, np.float32), np.asarray(F, np.uint32))
+    scene = mesh_scene(V, F)
     out = np.zeros(len(P), bool)
     for a in range(0, len(P), 1_000_000):
         p, n = P[a:a + 1_000_000], N[a:a + 1_000_000]
