@@ -129,10 +129,10 @@ def to_frames(ids, reference_xyz, camera_xyz, sigma_mm, calibration: Calibration
         T_c2r = calibration.camera_to_robot
     if T_c2o is not None:
         obj = apply(T_c2o, camera_xyz)
-        n_obj = None if normals_camera is None else normals_camera @ T_c2o[:3, :3].T
+        n_obj = None if normals_camera is None else apply(T_c2o, normals_camera, rotate_only=True)
     if T_c2r is not None:
         rob = apply(T_c2r, camera_xyz)
-        n_rob = None if normals_camera is None else normals_camera @ T_c2r[:3, :3].T
+        n_rob = None if normals_camera is None else apply(T_c2r, normals_camera, rotate_only=True)
     return LocalizedPoints(tuple(ids), np.asarray(reference_xyz, float), np.asarray(camera_xyz, float),
                            np.asarray(sigma_mm, float), obj, rob, tuple(status), tuple(reasons),
                            None if normals_camera is None else np.asarray(normals_camera, float), n_obj, n_rob,
@@ -228,7 +228,6 @@ class _Posed:
 
     k: int
     T: np.ndarray
-    ref_points: np.ndarray
     ref_cam: np.ndarray
     ref_n: np.ndarray
     sp_rigid: np.ndarray
@@ -236,12 +235,13 @@ class _Posed:
     stack_axis: np.ndarray
 
     @classmethod
-    def make(cls, model, places, k: int, T: np.ndarray, points: SupportPoints) -> _Posed:
+    def make(cls, model, places, k: int, T: np.ndarray, points: SupportPoints, point_normals: np.ndarray) -> _Posed:
+        """``point_normals``: the support points' outward normals, reference frame (:func:`_support_normals`)."""
         T = np.asarray(T, float)
-        R = T[:3, :3]
         ref_k = model.subset(places[k][1])
-        return cls(k, T, ref_k.points, apply(T, ref_k.points), ref_k.normals @ R.T, apply(T, points.xyz),
-                   _support_normals(points, model) @ R.T, R @ np.asarray(model.stack_axis, float))
+        return cls(k, T, apply(T, ref_k.points), apply(T, ref_k.normals, rotate_only=True), apply(T, points.xyz),
+                   apply(T, point_normals, rotate_only=True),
+                   apply(T, np.asarray(model.stack_axis, float), rotate_only=True))
 
     def reference_up(self, o2c) -> np.ndarray:
         """The reference direction registered onto the table's up axis (or the candidate's)."""
@@ -251,8 +251,8 @@ class _Posed:
         return u / np.linalg.norm(u)
 
 
-def _follow(points: SupportPoints, model, pose: _Posed, fit, sp_cam, normals, sigma_post, seen_and_sigma,
-            calibration, table_angle_deg: float, cfg: PipelineConfig, rigid_sigma_mm: float):
+def _follow(points: SupportPoints, point_normals, model, pose: _Posed, fit, sp_cam, normals, sigma_post,
+            seen_and_sigma, calibration, table_angle_deg: float, cfg: PipelineConfig, rigid_sigma_mm: float):
     """The milling paths on the deformed surface (:func:`batloc.engagement.follow_paths`), each
     sample's sigma and status from the same calibration and gates as the support points'."""
     from .engagement import PathField, follow_paths
@@ -275,7 +275,7 @@ def _follow(points: SupportPoints, model, pose: _Posed, fit, sp_cam, normals, si
     field = PathField(
         np.asarray(model.points, float), np.asarray(model.normals, float),
         getattr(model, "surface", None),  # a ReferenceModel keeps its hidden faces for this
-        _support_normals(points, model), pose.T,
+        point_normals, pose.T,
         None if fit is None else fit.deform,
         None if fit is None else (lambda X: fit.fine.deformation.transform(X, return_std=True)[1]),
         np.asarray(sp_cam, float), np.asarray(normals, float), np.asarray(sigma_post, float), verdict, frames,
@@ -283,10 +283,11 @@ def _follow(points: SupportPoints, model, pose: _Posed, fit, sp_cam, normals, si
     return follow_paths(points.ids, points.xyz, points.paths, field, gates)
 
 
-def _decide_on_deformed(pose, fit, coarse, model, places, points, cloud, scan_tree, cfg):
+def _margin_on_deformed(pose, fit, coarse, model, places, points, point_normals, cloud, scan_tree, cfg) -> float:
     """Fit the deformation under the coarse stage's closest rival (in another resting orientation)
     too, and check again where the two differ, on the deformed models: the chosen pose must
-    explain those points better, else the result is ambiguous. Returns (pose, fit, margin).
+    explain those points better, else the result is ambiguous. Returns the pose's margin (0:
+    ambiguous; at most the coarse stage's).
 
     The comparison uses BCPD++'s smooth field only: it follows the stack's swelling (so the
     telling features of the right pose line up) but cannot make the millimetre steps a wrong
@@ -295,7 +296,7 @@ def _decide_on_deformed(pose, fit, coarse, model, places, points, cloud, scan_tr
     from .registration.coarse import asymmetry_scores
 
     k2 = coarse.rival_placement if coarse.rival_placement >= 0 else pose.k
-    rival = _Posed.make(model, places, k2, coarse.rival_transform, points)
+    rival = _Posed.make(model, places, k2, coarse.rival_transform, points, point_normals)
     fit2 = fit_deformation(rival.ref_cam, rival.ref_n, cloud, rival.sp_rigid, rival.pn_cam, rival.stack_axis, cfg,
                            scan_tree)
     sub = max(1, len(model) // 60000)
@@ -306,10 +307,10 @@ def _decide_on_deformed(pose, fit, coarse, model, places, points, cloud, scan_tr
         cfg.coarse)
     log.info("deformed check: chosen %.3f, rival %.3f", sa, sb)
     if not (np.isfinite(sa) and np.isfinite(sb)):
-        return pose, fit, float(coarse.flip_margin)
+        return float(coarse.flip_margin)
     if sb >= sa:  # the rival explains the telling points as well or better: ambiguous
-        return pose, fit, 0.0
-    return pose, fit, float(min(sa - sb, coarse.flip_margin))
+        return 0.0
+    return float(min(sa - sb, coarse.flip_margin))
 
 
 def _placements(model, cfg: PipelineConfig) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -419,7 +420,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     places = _placements(model_ref, cfg)
     coarse = coarse_register(model_ref, cloud, config=cfg.coarse, up_camera=up, placements=places)
     timings["coarse_registration"] = time.perf_counter() - t0
-    pose = _Posed.make(model_ref, places, coarse.placement, coarse.reference_to_camera, points)
+    point_normals = _support_normals(points, model_ref)
+    pose = _Posed.make(model_ref, places, coarse.placement, coarse.reference_to_camera, points, point_normals)
     scan_tree = cKDTree(cloud.points)
 
     # ---- step 3b: non-rigid fit, kept clear of whatever touches the module without being it
@@ -434,8 +436,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         if coarse.rival_transform is not None and coarse.rival_placement != coarse.placement \
                 and flip_margin < cfg.coarse.deformed_check_below:
             # near-symmetric: decide on the deformed models, where the telling features line up
-            pose, fit, flip_margin = _decide_on_deformed(pose, fit, coarse, model_ref, places, points, cloud,
-                                                         scan_tree, cfg)
+            flip_margin = _margin_on_deformed(pose, fit, coarse, model_ref, places, points, point_normals, cloud,
+                                              scan_tree, cfg)
             fine_info["decided_on_deformed"] = True
         dense = pose.ref_cam[:: max(1, len(pose.ref_cam) // 40000)]  # ~1.5 mm apart: enough to tell 3 mm
         contact = find_contact(cloud, fit.deform(dense), cfg.contact, scan_tree)
@@ -503,8 +505,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     if calibration is None or calibration.camera_to_robot is None:
         reasons.append("The calibration has no camera_to_robot: no robot coordinates (camera and object frames only; "
                        "run `batloc calibrate hand-eye`).")
-    paths = _follow(points, model_ref, pose, fit if cfg.stages == "full" else None, sp_cam, normals, sigma_post,
-                    seen_and_sigma, calibration, table_angle_deg, cfg, float(coarse.fit_rmse_mm))
+    paths = _follow(points, point_normals, model_ref, pose, fit if cfg.stages == "full" else None, sp_cam, normals,
+                    sigma_post, seen_and_sigma, calibration, table_angle_deg, cfg, float(coarse.fit_rmse_mm))
     if status == "rejected":
         paths = tuple(p.withheld() for p in paths)
     if status == "partial":
