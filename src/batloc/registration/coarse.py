@@ -28,12 +28,14 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..placement import unit_vector as _unit
+from ..transforms import apply
 from ..types import Cloud
 from .features import FeatureConfig, Features, compute_features, match_features
 from .teaser import Certificate, RotationPrior, TeaserConfig, TeaserResult, teaser_register
@@ -291,10 +293,6 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
     return T
 
 
-def _score_on(tree, ref_pts: np.ndarray, mask: np.ndarray, T: np.ndarray, thr: float) -> tuple[float, float]:
-    return _score(tree, ref_pts[mask], T, thr)
-
-
 def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float = 8.0) -> np.ndarray:
     """Refine ``S`` (4x4, reference to reference) so that ``S P`` lies on ``P`` (point to point)."""
     from scipy.spatial import cKDTree
@@ -374,12 +372,6 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
         return float(good.mean())
 
     return explained(Da, pose_a), explained(Db, pose_b), int(len(Da) + len(Db))
-
-
-def rigid_pose(T: np.ndarray):
-    """``P -> T P`` as a callable (K, 3) -> (K, 3)."""
-    T = np.asarray(T, float)
-    return lambda P: np.asarray(P, float) @ T[:3, :3].T + T[:3, 3]
 
 
 def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None = None,
@@ -470,24 +462,22 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         if cfg.flip_check:
             candidates.extend((f"p{k}:{name}+{fn}", k, hres.transform @ _flip(ax, centre)) for fn, ax in flips(ups[k]))
 
-    first: list[tuple[TeaserResult, np.ndarray]] = []
+    first: dict[int, tuple[TeaserResult, np.ndarray]] = {}  # orientation -> its first run, its correspondences
     for k in range(len(placements)):
         idx = np.flatnonzero(vis_f[k][corr.src_idx])
-        tres_k = teaser_register(src_all[idx], dst_all[idx], tcfg_for(ups[k])) if len(idx) >= 3 else None
-        if tres_k is None:
+        if len(idx) < 3:
             continue
-        first.append((tres_k, idx))
-        add(k, "teaser", tres_k)
+        first[k] = (teaser_register(src_all[idx], dst_all[idx], tcfg_for(ups[k])), idx)
+        add(k, "teaser", first[k][0])
         if not upright:  # one unconstrained search sees every orientation
             break
     if not first:
-        tres0 = teaser_register(src_all, dst_all, tcfg_for(ups[0]))
-        first.append((tres0, np.arange(len(corr))))
-        add(0, "teaser", tres0)
-    tres = max((f[0] for f in first), key=lambda r: (r.valid, r.max_clique_size))
+        first[0] = (teaser_register(src_all, dst_all, tcfg_for(ups[0])), np.arange(len(corr)))
+        add(0, "teaser", first[0][0])
+    tres = max((r for r, _ in first.values()), key=lambda r: (r.valid, r.max_clique_size))
 
     def pre_score(c, thr_=pre_thr):
-        return _score_on(tree, f_ref.points, vis_f[c[1]], c[2], thr_)[0]
+        return _score(tree, f_ref.points[vis_f[c[1]]], c[2], thr_)[0]
 
     # orientations ranked by their best candidate's fit at the tight threshold (at the loose one a
     # box fits upside down as well as upright)
@@ -497,10 +487,9 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     # further hypotheses for the best orientations: TEASER++ again without the previous cliques
     # (a repeated structure, e.g. a stack of identical cells, can make a wrong clique the largest)
     for k in [int(k) for k in np.argsort(-pre_by_k)[: cfg.n_top_placements]]:
-        run = next(((r, ix) for r, ix in first if hyps.get(f"p{k}:teaser") is r), None)
-        if run is None:
+        if k not in first:
             continue
-        prev, idx = run
+        prev, idx = first[k]
         left = np.ones(len(idx), dtype=bool)
         for h in range(1, cfg.n_hypotheses):
             if not prev.valid:
@@ -514,7 +503,6 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
             add(k, f"teaser_{h + 1}", prev)
     t3 = time.perf_counter()
 
-    src_pcd = _to_o3d(f_ref.points, f_ref.normals)
     dst_pcd = _to_o3d(f_scan.points, f_scan.normals)
     if not candidates:
         candidates = [("p0:teaser", 0, tres.transform)]
@@ -533,7 +521,7 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         name, k, T = candidates[i]
         sub = _to_o3d(f_ref.points[vis_f[k]], f_ref.normals[vis_f[k]])
         Tr = _refine(sub, dst_pcd, T, cfg, voxel) if tres.valid else T
-        fit, rmse = _score_on(tree, f_ref.points, vis_f[k], Tr, thr)
+        fit, rmse = _score(tree, f_ref.points[vis_f[k]], Tr, thr)
         scored.append((fit, -i, name, k, Tr, rmse))
     scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
     # The best fit wins; its margin is ``1 - rival / fit`` against the best distinct rival (as
@@ -559,8 +547,8 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         asym_margin = 1.0
         for other in across:
             sa, sb, _ = asymmetry_scores(R_pts[::sub], masks[k_best][::sub], masks[other[3]][::sub],
-                                         np.linalg.inv(T_best) @ other[4], rigid_pose(T_best), rigid_pose(other[4]),
-                                         S, Sn, s_tree, cfg)
+                                         np.linalg.inv(T_best) @ other[4], partial(apply, T_best),
+                                         partial(apply, other[4]), S, Sn, s_tree, cfg)
             log.info("coarse: %s (%.3f) vs %s (%.3f) where they differ", chosen, sa, other[2], sb)
             d = (sa - sb) if np.isfinite(sa) and np.isfinite(sb) else 0.0
             if d < asym_margin:
@@ -574,7 +562,6 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     n_c = len(corr)
     hres = hyps.get(chosen.split("+")[0], tres)
     up_ref = T_best[:3, :3].T @ up_cam if up_cam is not None else ups[k_best]
-    del src_pcd
     return CoarseResult(T_best, bool(tres.valid), n_c, len(hres.inliers),
                         len(hres.inliers) / n_c if n_c else 0.0, hres.max_clique_size,
                         hres.certificate, fit, rmse, margin, rival, chosen, hres, int(k_best),
