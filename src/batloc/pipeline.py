@@ -214,7 +214,8 @@ def _support_normals(points: SupportPoints, ref: Cloud) -> np.ndarray:
     has them (signed to agree with the reference surface), else the nearest reference point's."""
     from scipy.spatial import cKDTree
 
-    near = ref.normals[cKDTree(ref.points).query(points.xyz, k=1)[1]]
+    tree = getattr(ref, "tree", None)  # a ReferenceModel has one built already
+    near = ref.normals[(cKDTree(ref.points) if tree is None else tree).query(points.xyz, k=1)[1]]
     if points.normals is None:
         return near
     n = np.asarray(points.normals, float)
@@ -418,11 +419,12 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     t0 = time.perf_counter()
     up = None if o2c is None else o2c[:3, 2].copy()
     places = _placements(model_ref, cfg)
-    coarse = coarse_register(model_ref, cloud, config=cfg.coarse, up_camera=up, placements=places)
+    scan_tree = cKDTree(cloud.points)
+    coarse = coarse_register(model_ref, cloud, config=cfg.coarse, up_camera=up, placements=places,
+                             scan_tree=scan_tree)
     timings["coarse_registration"] = time.perf_counter() - t0
     point_normals = _support_normals(points, model_ref)
     pose = _Posed.make(model_ref, places, coarse.placement, coarse.reference_to_camera, points, point_normals)
-    scan_tree = cKDTree(cloud.points)
 
     # ---- step 3b: non-rigid fit, kept clear of whatever touches the module without being it
     t0 = time.perf_counter()

@@ -25,6 +25,7 @@ import hashlib
 import logging
 import os
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Literal
 
@@ -119,6 +120,13 @@ class ReferenceModel(Cloud):
     source: str = "found"
     kind: str = "mesh"
     surface: np.ndarray | None = None
+
+    @cached_property
+    def tree(self):
+        """A KD-tree over ``points``, built once per model (the pipeline's lookups share it)."""
+        from scipy.spatial import cKDTree
+
+        return cKDTree(self.points)
 
     def candidate_cloud(self, k: int) -> Cloud:
         """The points seen under resting orientation ``k``."""

@@ -377,7 +377,7 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
 def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None = None,
                     up_camera: np.ndarray | None = None, *,
                     placements: list[tuple[np.ndarray, np.ndarray]] | None = None,
-                    reference_features: Features | None = None) -> CoarseResult:
+                    reference_features: Features | None = None, scan_tree=None) -> CoarseResult:
     """Rigid pose of the reference in the scan: FPFH + TEASER++ (+ resting orientations, flip
     check and ICP).
 
@@ -399,6 +399,8 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     reference_features : Features, optional
         Precomputed :func:`~batloc.registration.features.compute_features` of ``reference``
         with ``config.features`` (saves their time when one reference meets many scans).
+    scan_tree : scipy.spatial.cKDTree, optional
+        A tree over ``scan.points`` already built (the full-resolution check uses it).
 
     Returns
     -------
@@ -423,7 +425,8 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     corr = match_features(f_ref, f_scan, fcfg)
     t2 = time.perf_counter()
     # which feature points each orientation shows (features are on a voxel grid of the reference)
-    nearest = cKDTree(np.asarray(reference.points)).query(f_ref.points, k=1)[1]
+    ref_tree = getattr(reference, "tree", None)  # a ReferenceModel has one built already
+    nearest = (cKDTree(np.asarray(reference.points)) if ref_tree is None else ref_tree).query(f_ref.points, k=1)[1]
     vis_f = [np.asarray(m, bool)[nearest] for _, m in placements]
     ups = [_unit(u, "reference up") for u, _ in placements]
     upright = cfg.restrict_upright and up_camera is not None
@@ -540,7 +543,7 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     if cfg.asymmetry_check and tres.valid and across:
         S = np.asarray(scan.points, float)
         Sn = None if scan.normals is None else np.asarray(scan.normals, float)
-        s_tree = cKDTree(S)
+        s_tree = cKDTree(S) if scan_tree is None else scan_tree
         R_pts = np.asarray(reference.points, float)
         masks = [np.asarray(m, bool) for _, m in placements]
         sub = max(1, len(R_pts) // 60000)
