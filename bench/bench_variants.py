@@ -8,7 +8,7 @@ B), with the fixture mesh given, without it, and with the fixture and the up dir
 ``ok``, errors of the ``ok`` points against truth (robot frame), the worst ``ok`` point, and how
 many ``ok`` points are beyond 2 mm (the number that must be zero).
 
-    .venv/bin/python bench/bench_variants.py [--seeds 3] [--first-seed 100] [--variants NAME,...]
+    .venv/bin/python bench/bench_variants.py [--seeds 3] [--first-seed 100] [--variants NAME,...] [--connector]
 
 Writes bench/results/variants.md and variants.json.
 """
@@ -64,6 +64,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--first-seed", type=int, default=100)
     ap.add_argument("--variants", default="", help="comma-separated names (default: all of VARIANTS)")
+    ap.add_argument("--connector", action="store_true",
+                    help="modules with a sense connector on one end plate (default: the twin's own design, "
+                         "symmetric when the cell count is odd)")
     ap.add_argument("--preset", default="B")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "variants"))
     args = ap.parse_args(argv)
@@ -81,7 +84,7 @@ def main(argv=None) -> int:
     for v in variants:
         kind, over = split_variant(v.overrides())
         for seed in range(args.first_seed, args.first_seed + args.seeds):
-            case = simulate_case(seed, None, SimConfig(calibration_captures=False, **over), kind=kind)
+            case = simulate_case(seed, None, SimConfig(calibration_captures=False, connector=args.connector or None, **over), kind=kind)
             V, F = case.reference_mesh
             ref = build_reference((V, F), cfg.reference, cache_dir=cache)
             hinted = with_reference_up(cfg, true_up(case))
@@ -132,6 +135,7 @@ def report(rows, args) -> str:
     e = np.concatenate([r["errors_ok_mm"] for r in rows if r["errors_ok_mm"]] or [np.zeros(0)])
     lines = [
         "# The real cell's variants (issue 12)\n", machine_header(),
+        f"Modules {'with a sense connector on one end plate' if args.connector else 'as the twin builds them (no connector: an odd cell count looks the same turned over)'}. "
         f"Preset {args.preset}, seeds {args.first_seed}..{args.first_seed + args.seeds - 1} per variant, no "
         "config file; each case run with its fixture mesh given (`--fixture`) and without, with the placement found "
         "(no hint), and once more with the fixture and the up direction given (`--reference-up`). "

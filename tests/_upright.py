@@ -1,7 +1,6 @@
 """The twin's modules stand on their bottom face, reference +z up: what a cell that knows how it
-loads its modules gives as ``--reference-up 0,0,1``. The twin's pouch and prismatic modules are
-nearly symmetric upside down (identical end plates; only busbar and terminal-block steps of a few
-mm tell), so without it the placement search refuses them as ambiguous (tests/test_placement.py)."""
+loads its modules gives as ``--reference-up 0,0,1``. Tests that are not about finding the placement
+give it, so that they test one thing (finding it: tests/test_placement.py)."""
 from __future__ import annotations
 
 from batloc.config import PipelineConfig, get_preset, with_reference_up

@@ -117,21 +117,63 @@ def test_contact_without_fixture_never_gives_a_wrong_ok_point(jaws_case, jaws_re
     assert err[res.points.ok].max() < 2.0
 
 
-def test_without_the_up_direction_a_symmetric_module_is_right_or_refused(jaws_case):
-    """The twin's pouch module is nearly symmetric upside down: the search over resting
-    orientations either finds the right pose or refuses the module as ambiguous, never a wrong
-    pose with coordinates."""
-    case = jaws_case
+def _rotation_error_deg(res, case) -> float:
+    D = np.linalg.inv(case.reference_to_camera) @ res.reference_to_camera
+    return float(np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))))
+
+
+def test_without_the_up_direction_the_placement_is_found():
+    """No hint, CAD in a random frame, jaws in contact: the search over resting orientations
+    finds how the module stands. Its sense connector on one end plate tells it from itself turned
+    over, on the deformed models (the rigid fitness alone chose upside down on such modules)."""
+    case = small_case(7, kind="pouch", stride=4, fixture="jaws", export_frame="random", connector=True)
     cfg = upright(spacing_mm=2.0, up=None)
     ref = build_reference(case.reference_mesh, cfg.reference)
     res = localize(ref, case.points, views=case.views, calibration=case.calibration, fixture=case.fixture_mesh,
                    config=cfg)
     assert res.placement.source == "found"
+    assert res.status in ("ok", "partial"), res.reasons
+    assert _rotation_error_deg(res, case) < 1.0
+    assert abs(res.placement.reference_up @ _true_up(case)) > 0.999
+    err = np.linalg.norm(res.points.robot - case.truth.robot, axis=1)
+    assert res.points.ok.mean() > 0.8 and err[res.points.ok].max() < 2.0
+
+
+def test_horizontal_stack_without_the_up_direction_is_right_or_refused():
+    """A stack lying on its side is nearly the same turned end for end about the vertical (the
+    rigid fitness chose the wrong end on this case): never placed the wrong way round."""
+    case = small_case(100, kind="pouch", stride=4, orientation="horizontal", fixture="base_block",
+                      export_frame="random", connector=True)
+    cfg = upright(spacing_mm=2.0, up=None)
+    ref = build_reference(case.reference_mesh, cfg.reference)
+    res = localize(ref, case.points, views=case.views, calibration=case.calibration, fixture=case.fixture_mesh,
+                   config=cfg)
     if res.status == "rejected":
         assert res.points.robot is None and any("--reference-up" in r for r in res.reasons)
     else:
-        err = np.linalg.norm(res.points.robot - case.truth.robot, axis=1)
-        assert err[res.points.ok].max() < 2.0
+        assert _rotation_error_deg(res, case) < 1.0
+
+
+def test_a_module_that_looks_the_same_turned_over_is_refused_without_the_up_direction():
+    """Without a connector and with an odd number of cells, the twin's pouch module maps onto
+    itself turned over (busbars and terminal blocks included): no geometry tells the two poses
+    apart, so it is refused with a hint, never placed the wrong way up. Given the up direction it
+    is localized."""
+    from batloc.sim import ModuleSpec, SimConfig, simulate_case
+
+    case = simulate_case(5, ModuleSpec.pouch(11, connector=False),
+                         SimConfig(stride=4, calibration_captures=False, export_frame="random", fixture="jaws"))
+    cfg = upright(spacing_mm=2.0, up=None)
+    res = localize(build_reference(case.reference_mesh, cfg.reference), case.points, views=case.views,
+                   calibration=case.calibration, fixture=case.fixture_mesh, config=cfg)
+    assert res.status == "rejected" and res.points.robot is None
+    assert any("--reference-up" in r for r in res.reasons)
+    hinted = upright(spacing_mm=2.0, up=_true_up(case))
+    res = localize(build_reference(case.reference_mesh, hinted.reference), case.points, views=case.views,
+                   calibration=case.calibration, fixture=case.fixture_mesh, config=hinted)
+    assert res.status in ("ok", "partial"), res.reasons
+    err = np.linalg.norm(res.points.robot - case.truth.robot, axis=1)
+    assert err[res.points.ok].max() < 2.0
 
 
 def test_rejected_result_hands_out_no_coordinates(jaws_case, jaws_ref):

@@ -284,34 +284,74 @@ def _follow(points: SupportPoints, point_normals, model, pose: _Posed, fit, sp_c
     return follow_paths(points.ids, points.xyz, points.paths, field, gates)
 
 
-def _margin_on_deformed(pose, fit, coarse, model, places, points, point_normals, cloud, scan_tree, cfg) -> float:
-    """Fit the deformation under the coarse stage's closest rival (in another resting orientation)
-    too, and check again where the two differ, on the deformed models: the chosen pose must
-    explain those points better, else the result is ambiguous. Returns the pose's margin (0:
-    ambiguous; at most the coarse stage's).
+def _decide_on_deformed(pose, fit, coarse, model, places, points, point_normals, cloud, scan_tree, cfg):
+    """Decide between the chosen rigid pose and its close rivals on the deformed models: the rigid
+    fitness cannot, since a swollen stack misplaces the telling features of every rigid pose by
+    millimetres, and those features are a small share of the surface.
+
+    The deformation is fitted under each rival in another resting orientation (upside down, end
+    for end) whose coarse margin is below ``coarse.deformed_check_below`` (at most
+    ``coarse.max_deformed_rivals`` of them), and every two poses are compared where they differ
+    (:func:`~batloc.registration.coarse.asymmetry_scores`, differences of at least
+    ``coarse.deformed_telling_mm``): a pose wins a pair when it explains more of its own telling
+    points by at least ``coarse.deformed_min_margin``. The pose that wins
+    every pair is kept, with the smallest of its wins as its margin; when none does (a module
+    that looks the same turned over: no telling points, or fractions within noise) the result is
+    ambiguous (margin 0). On a module with telling features the right pose explains nearly all of
+    its own and a wrong one few (measured 0.5-1.0 apart on the twin's variants). Rivals in the
+    chosen orientation (a turn about the up axis) keep the coarse stage's fitness margin, which
+    caps the result's: deciding those on the deformed models too resolved horizontal stacks end
+    for end, but their fits then gave ``ok`` points 2.2-3.4 mm off (bench/results/variants.md),
+    so they stay refused until that is understood.
 
     The comparison uses BCPD++'s smooth field only: it follows the stack's swelling (so the
     telling features of the right pose line up) but cannot make the millimetre steps a wrong
-    pose needs (the along-stack step could: it shifts each cross-section on its own)."""
+    pose needs (the along-stack step could: it shifts each cross-section on its own).
+
+    Returns
+    -------
+    margin : float
+    pose : _Posed
+    fit : DeformationFit
+    winner : str
+        ``"chosen"``, or the name of the rival that won (``pose``/``fit`` are then its).
+    """
     from .deformation import fit_deformation
     from .registration.coarse import asymmetry_scores
 
-    k2 = coarse.rival_placement if coarse.rival_placement >= 0 else pose.k
-    rival = _Posed.make(model, places, k2, coarse.rival_transform, points, point_normals)
-    fit2 = fit_deformation(rival.ref_cam, rival.ref_n, cloud, rival.sp_rigid, rival.pn_cam, rival.stack_axis, cfg,
-                           scan_tree)
+    c = cfg.coarse
+    close = [r for r in coarse.rivals if r.placement != pose.k and r.margin < c.deformed_check_below]
+    if not close:
+        return float(coarse.flip_margin), pose, fit, "chosen"
+    close = close[: c.max_deformed_rivals]
+    # rivals in the chosen orientation (a turn about the up axis) keep the coarse stage's margin
+    same = min((r.margin for r in coarse.rivals if r.placement == pose.k), default=1.0)
+    cands = [("chosen", pose, fit)]
+    for r in close:
+        p = _Posed.make(model, places, r.placement, r.transform, points, point_normals)
+        cands.append((r.name, p, fit_deformation(p.ref_cam, p.ref_n, cloud, p.sp_rigid, p.pn_cam, p.stack_axis,
+                                                 cfg, scan_tree)))
     sub = max(1, len(model) // 60000)
-    sa, sb, _ = asymmetry_scores(
-        np.asarray(model.points)[::sub], places[pose.k][1][::sub], places[k2][1][::sub],
-        np.linalg.inv(pose.T) @ rival.T, lambda P: fit.fine.deformation.transform(apply(pose.T, P)),
-        lambda P: fit2.fine.deformation.transform(apply(rival.T, P)), cloud.points, cloud.normals, scan_tree,
-        cfg.coarse)
-    log.info("deformed check: chosen %.3f, rival %.3f", sa, sb)
-    if not (np.isfinite(sa) and np.isfinite(sb)):
-        return float(coarse.flip_margin)
-    if sb >= sa:  # the rival explains the telling points as well or better: ambiguous
-        return 0.0
-    return float(min(sa - sb, coarse.flip_margin))
+    ref = np.asarray(model.points)[::sub]
+    n = len(cands)
+    wins = np.full((n, n), np.inf)  # wins[i, j]: how much better i explains its telling points than j
+    for i in range(n):
+        for j in range(i + 1, n):
+            (_, pi, fi), (_, pj, fj) = cands[i], cands[j]
+            si, sj, nt = asymmetry_scores(
+                ref, places[pi.k][1][::sub], places[pj.k][1][::sub], np.linalg.inv(pi.T) @ pj.T,
+                lambda P, f=fi, q=pi: f.fine.deformation.transform(apply(q.T, P)),
+                lambda P, f=fj, q=pj: f.fine.deformation.transform(apply(q.T, P)),
+                cloud.points, cloud.normals, scan_tree, c, min_mm=c.deformed_telling_mm)
+            log.info("deformed check: %s %.3f vs %s %.3f (%d telling points)", cands[i][0], si, cands[j][0], sj, nt)
+            d = si - sj if np.isfinite(si) and np.isfinite(sj) else 0.0
+            wins[i, j], wins[j, i] = d, -d
+    best = wins.min(axis=1)
+    w = int(np.argmax(best))
+    if best[w] < c.deformed_min_margin:
+        return 0.0, pose, fit, "chosen"
+    name, p, f = cands[w]
+    return float(min(best[w], same)), p, f, name
 
 
 def _placements(model, cfg: PipelineConfig) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -435,12 +475,11 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         on_stage("fine_registration")
         fit = fit_deformation(pose.ref_cam, pose.ref_n, cloud, pose.sp_rigid, pose.pn_cam, pose.stack_axis, cfg,
                               scan_tree)
-        if coarse.rival_transform is not None and coarse.rival_placement != coarse.placement \
-                and flip_margin < cfg.coarse.deformed_check_below:
+        if coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
             # near-symmetric: decide on the deformed models, where the telling features line up
-            flip_margin = _margin_on_deformed(pose, fit, coarse, model_ref, places, points, point_normals, cloud,
-                                              scan_tree, cfg)
-            fine_info["decided_on_deformed"] = True
+            flip_margin, pose, fit, winner = _decide_on_deformed(pose, fit, coarse, model_ref, places, points,
+                                                                 point_normals, cloud, scan_tree, cfg)
+            fine_info["decided_on_deformed"] = winner
         dense = pose.ref_cam[:: max(1, len(pose.ref_cam) // 40000)]  # ~1.5 mm apart: enough to tell 3 mm
         contact = find_contact(cloud, fit.deform(dense), cfg.contact, scan_tree)
         if contact.n_regions:

@@ -19,8 +19,8 @@ log = logging.getLogger(__name__)
 #: Colours (RGB in [0, 1]) of the simulated module's part kinds.
 PART_COLORS = {
     "cell": (0.55, 0.62, 0.72), "end_plate_bottom": (0.35, 0.36, 0.40), "end_plate_top": (0.35, 0.36, 0.40),
-    "terminal": (0.85, 0.55, 0.25), "busbar": (0.80, 0.45, 0.15), "strap": (0.70, 0.70, 0.66),
-    "housing": (0.62, 0.66, 0.60),
+    "connector": (0.15, 0.15, 0.17), "terminal": (0.85, 0.55, 0.25), "busbar": (0.80, 0.45, 0.15),
+    "strap": (0.70, 0.70, 0.66), "housing": (0.62, 0.66, 0.60),
 }
 _LIGHT = np.array([0.4, -0.5, 0.77])
 

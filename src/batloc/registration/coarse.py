@@ -42,7 +42,7 @@ from .teaser import Certificate, RotationPrior, TeaserConfig, TeaserResult, teas
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CoarseConfig", "CoarseResult", "coarse_register"]
+__all__ = ["CoarseConfig", "CoarseResult", "Rival", "coarse_register"]
 
 
 class CoarseConfig(BaseModel):
@@ -91,6 +91,14 @@ class CoarseConfig(BaseModel):
         When the chosen pose's margin is below this, the pipeline fits the deformation under both
         it and its rival and checks again on the deformed models (a swollen stack misplaces the
         telling features of both rigid poses by millimetres).
+    deformed_telling_mm : float
+        On the deformed models, the smallest difference (mm) between the two poses' surfaces
+        that tells them apart (smaller ones, chamfers and gaps, are within what BCPD++ bends).
+    deformed_min_margin : float
+        The deformed check decides only when the two poses' fractions of explained telling
+        points differ by at least this; closer is ambiguous (margin 0).
+    max_deformed_rivals : int
+        Rivals (closest first) that the deformed check fits the deformation under.
     asymmetry_mm : float
         A reference point belongs to the difference between two poses when, under one, it lies
         farther than this from the other's surface.
@@ -116,6 +124,9 @@ class CoarseConfig(BaseModel):
     max_refined: int = Field(3, ge=1)
     asymmetry_check: bool = True
     deformed_check_below: float = Field(0.15, ge=0.0, le=1.0)
+    deformed_telling_mm: float = Field(2.5, gt=0.0)
+    deformed_min_margin: float = Field(0.3, ge=0.0, le=1.0)
+    max_deformed_rivals: int = Field(2, ge=1)
     asymmetry_mm: float = Field(1.5, gt=0.0)
     asymmetry_fit_mm: float = Field(0.7, gt=0.0)
     asymmetry_radius_mm: float = Field(3.0, gt=0.0)
@@ -134,6 +145,29 @@ class CoarseConfig(BaseModel):
             raise ValueError("coarse.teaser.rotation_prior is set by the coarse stage from the resting orientations; "
                              "give reference.placement.reference_up instead")
         return self
+
+
+@dataclass(frozen=True)
+class Rival:
+    """A distinct pose the coarse stage scored against the chosen one.
+
+    Attributes
+    ----------
+    transform : ndarray, shape (4, 4)
+        Its rigid pose, ``p_camera = T @ p_reference`` (mm).
+    placement : int
+        Its resting orientation.
+    name : str
+        Its candidate name (as :attr:`CoarseResult.chosen`).
+    margin : float
+        How much better the chosen pose fits: ``1 - fitness / chosen fitness``, and, for a rival
+        in another resting orientation, at most the asymmetry check's difference.
+    """
+
+    transform: np.ndarray
+    placement: int
+    name: str
+    margin: float
 
 
 @dataclass(frozen=True)
@@ -178,11 +212,9 @@ class CoarseResult:
         How much better the chosen pose explains the scan than its closest rival in another
         resting orientation, on the points where the two differ (difference of explained
         fractions, 0 when the rival explains them as well or better; NaN when not checked).
-    rival_transform : ndarray, shape (4, 4) or None
-        That closest distinct rival pose (None when there was none), for a finer check after the
-        non-rigid fit.
-    rival_placement : int
-        Its resting orientation (-1 when none).
+    rivals : tuple of Rival
+        Every distinct rival pose that was refined and scored, closest first (smallest
+        ``margin``), for a finer check after the non-rigid fit.
     teaser : TeaserResult
         The TEASER++ result of the chosen hypothesis (its inliers index the correspondences
         given to that run).
@@ -207,8 +239,7 @@ class CoarseResult:
     reference_up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     placement_fitness: tuple = ()
     asymmetry_margin: float = float("nan")
-    rival_transform: np.ndarray | None = None
-    rival_placement: int = -1
+    rivals: tuple[Rival, ...] = ()
     timings: dict = field(default_factory=dict)
 
 
@@ -315,8 +346,8 @@ def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float =
 
 
 def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: np.ndarray, pose_a, pose_b,
-                     scan_pts: np.ndarray, scan_normals: np.ndarray | None, scan_tree, cfg: CoarseConfig
-                     ) -> tuple[float, float, int]:
+                     scan_pts: np.ndarray, scan_normals: np.ndarray | None, scan_tree, cfg: CoarseConfig,
+                     min_mm: float | None = None) -> tuple[float, float, int]:
     """How well each of two poses explains the scan where the two poses differ.
 
     ``S = T_a^-1 T_b`` maps the reference onto itself up to the module's asymmetric features (a
@@ -340,6 +371,8 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
         The scan (camera frame) and its normals (or None: plain distance).
     scan_tree : cKDTree over ``scan_pts``
     cfg : CoarseConfig
+    min_mm : float, optional
+        Smallest difference (mm) that counts as telling; default ``cfg.asymmetry_mm``.
 
     Returns
     -------
@@ -354,8 +387,9 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
     S = _self_icp(ref[:: max(1, len(ref) // 20000)], S)
     d_b, _ = tree.query(ref @ S[:3, :3].T + S[:3, 3], k=1)           # q whose image S q is off the surface
     d_a, _ = cKDTree(ref @ S[:3, :3].T + S[:3, 3]).query(ref, k=1)  # p that no S q covers
-    Da = ref[(d_a > cfg.asymmetry_mm) & vis_a]
-    Db = ref[(d_b > cfg.asymmetry_mm) & vis_b]
+    lim = cfg.asymmetry_mm if min_mm is None else float(min_mm)
+    Da = ref[(d_a > lim) & vis_a]
+    Db = ref[(d_b > lim) & vis_b]
 
     def explained(P, pose):
         if len(P) < 20:
@@ -527,6 +561,7 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         fit, rmse = _score(tree, f_ref.points[vis_f[k]], Tr, thr)
         scored.append((fit, -i, name, k, Tr, rmse))
     scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
+    log.debug("coarse: refined %s", [(c[2], round(c[0], 3)) for c in scored])
     # The best fit wins; its margin is ``1 - rival / fit`` against the best distinct rival (as
     # tuned on Table 2: a flip about the up axis moves terminals and busbars by a module's width,
     # which the fitness sees). Across resting orientations (upside down, end for end) the
@@ -534,13 +569,14 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     # there must also lose the full-resolution check on the points where the two poses differ:
     # if it does not, the pose is ambiguous (margin 0); if it does, the smaller margin counts.
     fit, _, chosen, k_best, T_best, rmse = scored[0]
-    rivals = [c for c in scored[1:] if _distinct(T_best, c[4], cfg, voxel)]
+    rivals: list = []  # distinct from the chosen pose and from each other (ICP may join two)
+    for c in scored[1:]:
+        if all(_distinct(T, c[4], cfg, voxel) for T in [T_best] + [r[4] for r in rivals]):
+            rivals.append(c)
     rival = max((c[0] for c in rivals), default=float("nan"))
-    margin = 1.0 if not np.isfinite(rival) else (0.0 if fit <= 0 else max(0.0, 1.0 - rival / fit))
+    margins = [0.0 if fit <= 0 else max(0.0, 1.0 - c[0] / fit) for c in rivals]
     asym_margin = float("nan")
-    rival_pose, rival_k = (rivals[0][4], int(rivals[0][3])) if rivals else (None, -1)
-    across = [c for c in rivals if c[3] != k_best]
-    if cfg.asymmetry_check and tres.valid and across:
+    if cfg.asymmetry_check and tres.valid and any(c[3] != k_best for c in rivals):
         S = np.asarray(scan.points, float)
         Sn = None if scan.normals is None else np.asarray(scan.normals, float)
         s_tree = cKDTree(S) if scan_tree is None else scan_tree
@@ -548,15 +584,19 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         masks = [np.asarray(m, bool) for _, m in placements]
         sub = max(1, len(R_pts) // 60000)
         asym_margin = 1.0
-        for other in across:
+        for i, other in enumerate(rivals):
+            if other[3] == k_best:
+                continue
             sa, sb, _ = asymmetry_scores(R_pts[::sub], masks[k_best][::sub], masks[other[3]][::sub],
                                          np.linalg.inv(T_best) @ other[4], partial(apply, T_best),
                                          partial(apply, other[4]), S, Sn, s_tree, cfg)
             log.info("coarse: %s (%.3f) vs %s (%.3f) where they differ", chosen, sa, other[2], sb)
-            d = (sa - sb) if np.isfinite(sa) and np.isfinite(sb) else 0.0
-            if d < asym_margin:
-                asym_margin, rival_pose, rival_k = max(0.0, d), other[4], int(other[3])
-        margin = float(min(margin, asym_margin))
+            d = max(0.0, sa - sb) if np.isfinite(sa) and np.isfinite(sb) else 0.0
+            margins[i] = min(margins[i], d)
+            asym_margin = min(asym_margin, d)
+    margin = float(min(margins, default=1.0))
+    order = np.argsort(margins, kind="stable")
+    rival_list = tuple(Rival(rivals[i][4], int(rivals[i][3]), rivals[i][2], float(margins[i])) for i in order)
     if chosen != "p0:teaser":
         log.info("coarse: candidate %s fits best (%.3f)", chosen, fit)
     t4 = time.perf_counter()
@@ -569,4 +609,4 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
                         len(hres.inliers) / n_c if n_c else 0.0, hres.max_clique_size,
                         hres.certificate, fit, rmse, margin, rival, chosen, hres, int(k_best),
                         up_ref / np.linalg.norm(up_ref), tuple(float(v) for v in pre_by_k), asym_margin,
-                        rival_pose, rival_k, timings)
+                        rival_list, timings)

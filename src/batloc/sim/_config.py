@@ -73,6 +73,11 @@ class ModuleSpec(BaseModel):
     holder_thickness_mm: float = Field(8.0, gt=0)  # the holder's top and bottom plates (along y)
     cell_protrusion_mm: float = Field(1.0, ge=0)   # cell ends stand this far out of the holder
     tolerance_scale: float = Field(1.0, ge=0, le=1)  # stack tolerance = SimConfig's x this (rigid rows: 0.2)
+    # a sense-line connector (BMS) on the top end plate, off centre, as real modules have: it tells
+    # the two ends apart. Without it (default) a module of an odd number of cells looks the same
+    # turned over (refused without --reference-up)
+    connector: bool = False
+    connector_size_mm: tuple[float, float, float] = (40.0, 22.0, 12.0)  # along x, y, z
 
     @model_validator(mode="after")
     def _cells_fit(self) -> ModuleSpec:
@@ -177,6 +182,7 @@ class SimConfig(BaseModel):
     export_offset_mm: float = Field(500.0, ge=0)     # random export frame: origin up to this far away
     orientation: Literal["vertical", "horizontal"] = "vertical"  # horizontal: lies on its -y side face
     fixture: Literal["posts", "none", "base_block", "jaws", "pallet_jaws"] = "posts"
+    connector: bool | None = None  # the module's ModuleSpec.connector, where given (None: the module's own)
     block_margin_mm: tuple[float, float] = (10.0, 30.0)   # base block beyond the module, each side
     block_height_mm: tuple[float, float] = (15.0, 40.0)
     jaw_thickness_mm: tuple[float, float] = (15.0, 25.0)  # along the gripping direction

@@ -100,7 +100,7 @@ class Deformation:
         D[:, 1] = by * v * phi * (1 - u * u)
         D[:, 2] = self.z_shift(P[:, 2])
         D[kinds == "end_plate_bottom"] = 0.0
-        top = kinds == "end_plate_top"
+        top = (kinds == "end_plate_top") | (kinds == "connector")  # the connector rides on the top plate
         D[top] = 0.0
         D[top, 2] = self.stack_length_change_mm
         return D

@@ -9,7 +9,7 @@ import numpy as np
 from ._config import ModuleSpec
 from ._mesh import MeshBuilder, Part
 
-__all__ = ["ModuleGeometry", "Points", "finish"]
+__all__ = ["ModuleGeometry", "Points", "add_connector", "finish"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,19 @@ class Points:
 
     def add(self, pid: str, xyz, normal, path: str, part: int) -> None:
         self.rows.append((pid, tuple(map(float, xyz)), tuple(map(float, normal)), path, part))
+
+
+def add_connector(mb: MeshBuilder, spec: ModuleSpec, z_top: float) -> None:
+    """The sense-line connector on the top end plate's outer face (``z_top``), off centre towards
+    +x and +y (clear of the support points there); it moves with the top end plate."""
+    if not spec.connector:
+        return
+    from ._mesh import chamfered_box
+
+    sx, sy, sz = spec.connector_size_mm
+    x0, y0 = 0.35 * spec.cell_width_mm / 2, 0.1 * spec.cell_height_mm / 2
+    mb.add("connector", "connector", chamfered_box((x0, y0, z_top), (x0 + sx, y0 + sy, z_top + sz), 0.0,
+                                                        spec.mesh_step_mm))
 
 
 def finish(spec: ModuleSpec, mb: MeshBuilder, pts: Points, cell_z: np.ndarray, **rigid) -> ModuleGeometry:

@@ -258,6 +258,8 @@ def simulate_case(seed: int = 0, module: ModuleSpec | None = None, config: SimCo
     tm = {}
     t0 = time.perf_counter()
     spec = module or ModuleSpec.draw(rng(_MODULE), kind, n_cells)
+    if cfg.connector is not None and cfg.connector != spec.connector:
+        spec = spec.model_copy(update={"connector": cfg.connector})
     geo = build_module(spec)
     kinds = geo.part_kinds
     deformation = draw_deformation(spec, geo.cell_z, cfg, rng(_DEFORM), geo)
