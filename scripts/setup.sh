@@ -22,8 +22,8 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[test,cad,serve]"  # cad: the STEP/IGES tests; serve: the service tests
-.venv/bin/python -c "import open3d, cv2, igraph, OCP, fastapi, asyncua; import batloc"
+.venv/bin/python -m pip install -q -e ".[test,cad,serve,campaign]"  # cad: the STEP/IGES tests; serve: the service tests; campaign: Dask
+.venv/bin/python -c "import open3d, cv2, igraph, OCP, fastapi, asyncua, distributed; import batloc"
 # the operator page's browser test: Debian's chromium (Playwright's own browser download does not
 # work offline); where it cannot be installed setup says so and the browser test fails naming it
 if [ "$(uname -s)" = "Linux" ] && [ ! -x /usr/bin/chromium ]; then

@@ -22,7 +22,8 @@ app = typer.Typer(
 )
 
 #: Command modules; each defines ``register(app)``.
-_COMMAND_MODULES = ("demo", "simulate", "reference", "merge", "calibrate", "localize", "bcpd", "serve", "acquire")
+_COMMAND_MODULES = ("demo", "simulate", "reference", "merge", "calibrate", "localize", "bcpd", "serve", "acquire",
+                    "campaign")
 
 
 def _version(value: bool):

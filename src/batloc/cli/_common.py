@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from rich.console import Console
+from typer.core import TyperCommand
 
 
 def console(quiet: bool = False) -> Console:
@@ -22,3 +23,20 @@ def progress_line(con: Console, text: str) -> None:
 
 def stdout_console() -> Console:
     return Console()
+
+
+class OneLineUsage(TyperCommand):
+    """A command whose usage errors (missing or invalid options) are one ``batloc: error:`` line and
+    exit 2, like every other bad input, instead of Click's usage box."""
+
+    def parse_args(self, ctx, args):
+        try:  # typer >= 0.20 vendors Click
+            from typer._click.exceptions import UsageError
+        except ImportError:
+            from click.exceptions import UsageError
+        try:
+            return super().parse_args(ctx, args)
+        except UsageError as e:
+            from ..errors import InputError
+
+            raise InputError(None, f"{e.format_message().rstrip('.')} (see batloc {ctx.info_name} --help)") from None
