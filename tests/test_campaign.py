@@ -1,7 +1,7 @@
 """Fault campaigns on Dask (issue 16): cases drawn from (seed, index), records streamed one a line,
 a campaign killed and resumed (nothing lost, nothing repeated), a worker killed mid-case retried.
 
-The campaigns are tiny (2-4 cases, ``small`` camera stride, preset A) and use campaign seeds whose
+The campaigns (marked slow) are tiny (3-4 cases, ``small`` camera stride, preset A) and use campaign seeds whose
 first cases are all of one module type with the CAD in its canonical frame, so the workers share
 one cached reference.
 """
@@ -102,6 +102,7 @@ def test_read_records_drops_a_truncated_last_line(tmp_path):
 
 
 # --------------------------------------------------------------------------- (b) a tiny campaign
+@pytest.mark.slow  # a Dask cluster and real (small) cases: 7-25 s
 def test_tiny_campaign_streams_one_record_a_case(tmp_path, cache):
     out = tmp_path / "c.jsonl"
     seen = []
@@ -135,6 +136,7 @@ def test_tiny_campaign_streams_one_record_a_case(tmp_path, cache):
 
 
 # --------------------------------------------------------------------------- (c) kill and resume
+@pytest.mark.slow  # a Dask cluster and real (small) cases: 7-25 s
 def test_killed_campaign_resumes_without_loss_or_repeat(tmp_path, cache):
     out = tmp_path / "c.jsonl"
     n = 4
@@ -178,6 +180,7 @@ def _flaky_case(spec, *, marker: str, raises: int, dies: int, **kw):
     return run_case(spec, **kw)
 
 
+@pytest.mark.slow  # a Dask cluster and real (small) cases: 7-25 s
 def test_worker_killed_mid_case_is_retried_and_a_raising_case_is_an_error_record(tmp_path, cache):
     import cloudpickle
 
