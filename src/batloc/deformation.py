@@ -139,7 +139,8 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
             info.update(stack_max_shift_mm=float(np.max(np.abs(stack.shift))),
                         stack_correspondences=int(stack.n_correspondences))
         if cfg.lateral.enabled:
-            lat = remove_sideways_sliding(points_rigid, sp, point_normals_cam, stack_axis_cam, ref_cam[sub], moved)
+            lat = remove_sideways_sliding(points_rigid, sp, point_normals_cam, stack_axis_cam, ref_cam[sub], moved,
+                                          ref_normals_cam[sub], cfg.lateral)
             sp = lat.points
             info["max_sideways_removed_mm"] = float(lat.removed_mm.max()) if len(lat.removed_mm) else 0.0
 

@@ -16,13 +16,29 @@ the component along the lateral part of the surface normal is kept::
     p' = T p + (d . a) a + (d_lat . n_lat) n_lat,   n_lat = n - (n . a) a
 
 so a side face keeps its bulge, a face across the stack keeps none, an oblique one in between.
+
+With the model's normals given, two more rules of the same physics (both measured on a stack
+lying on its side, where the twin's ``ok`` points were 2.3-2.7 mm off before):
+
+- **The rigid part does not take up the bulge.** Where the cameras see the module bulge on one
+  side only (a stack on its side: the top face bulges up, the bottom rests on the table unseen),
+  a plain Kabsch fit shifts the whole module up by a share of that bulge, and every flat side
+  face inherits the shift in its own plane (1.5 mm on a housing side plate). ``T`` is refined on
+  the components that must be rigid: each model point's lateral displacement less its component
+  along the face's lateral normal.
+- **A cross-section moves along the stack as one plane.** A flat side face has nothing that pins
+  it along the stack, and the smooth field shears it (1.2-2.4 mm on the twin). Each support
+  point therefore takes the along-stack displacement of its cross-section: faces across the stack
+  (cell faces, grooves, end plates) gather in levels; at each, a plane (a cross-section may tilt)
+  is fitted to their along-stack displacements; between two levels the two planes are
+  interpolated linearly (a cell's thickness changes evenly).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 from ..transforms import kabsch
 
@@ -35,6 +51,15 @@ class LateralConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     enabled: bool = True
+    rigid_without_bulge: bool = Field(True, description="fit the rigid part on in-face motion only")
+    cross_section_axial: bool = Field(
+        True, description="give each support point the along-stack displacement of its cross-section "
+        "(measured where faces across the stack show it), not its own")
+    band_mm: float = Field(2.5, gt=0.0, description="faces across the stack closer than this along it form one level")
+    min_points: int = Field(20, ge=1, description="faces-across points a cross-section needs to be used")
+    slope_ridge_mm2: float = Field(100.0, ge=0.0, description="damping of a cross-section's tilt (mm^2 per point)")
+    across_cos: float = Field(0.7, gt=0.0, le=1.0, description="a model point faces across the stack when "
+                              "|n . a| exceeds this")
 
 
 @dataclass(frozen=True)
@@ -53,8 +78,85 @@ class LateralResult:
     rigid: np.ndarray
 
 
-def remove_sideways_sliding(points_before, points_after, normals, axis, model_before, model_after
-                            ) -> LateralResult:
+def _rigid_without_bulge(T0: np.ndarray, X: np.ndarray, Y: np.ndarray, N: np.ndarray, a: np.ndarray,
+                         iterations: int = 3) -> np.ndarray:
+    """Refine the rigid ``T0`` (X -> Y, (M, 3) rows matching) on the lateral, in-face components
+    of the residuals only (unit ``a``: the stack axis; ``N``: X's normals, sign free)."""
+    N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    T = T0.copy()
+    for _ in range(iterations):
+        Xt = X @ T[:3, :3].T + T[:3, 3]
+        c = Xt.mean(axis=0)
+        Xc = Xt - c
+        n = N @ T[:3, :3].T
+        m = n - np.outer(n @ a, a)
+        mn = np.linalg.norm(m, axis=1)
+        m = np.where((mn > 0.3)[:, None], m / np.maximum(mn, 1e-12)[:, None], 0.0)  # faces across: no bulge
+        Q = np.eye(3)[None] - np.outer(a, a)[None] - np.einsum("ij,ik->ijk", m, m)
+        d = Y - Xt
+        K = np.zeros((len(X), 3, 3))  # [Xc]_x: residual Q (d + [Xc]_x w - t), unknowns (w, t)
+        K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -Xc[:, 2], Xc[:, 1], -Xc[:, 0]
+        K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = Xc[:, 2], -Xc[:, 1], Xc[:, 0]
+        A = np.concatenate([K, -np.broadcast_to(np.eye(3), K.shape)], axis=2)
+        QA = Q @ A
+        H = np.einsum("mki,mkj->ij", QA, QA) + 1e-6 * len(X) * np.eye(6)
+        g = np.einsum("mki,mk->i", QA, np.einsum("mij,mj->mi", Q, d))
+        theta = -np.linalg.solve(H, g)
+        w, t = theta[:3], theta[3:]
+        from scipy.spatial.transform import Rotation
+
+        R = Rotation.from_rotvec(w).as_matrix()
+        D = np.eye(4)
+        D[:3, :3] = R
+        D[:3, 3] = c - R @ c + t
+        T = D @ T
+    return T
+
+
+def _cross_section_axial(Q, M, d_model, across, a, cfg: LateralConfig):
+    """Along-stack displacement of each query point's cross-section.
+
+    The faces-across model points ``M[across]`` gather in levels along the stack (the cell
+    faces, the grooves, the end plates: runs without a gap wider than ``cfg.band_mm``). At each
+    level with ``cfg.min_points`` points, their along-stack displacements ``d_model`` get a plane
+    ``c0 + c . x_lat`` (least squares, tilt ridge-damped): a cross-section stays plane. A query
+    between two levels takes the two planes at its lateral position, interpolated linearly along
+    the stack (a cell's thickness changes evenly); beyond the outermost level, that level's
+    plane. NaN where no level qualifies."""
+    idx = np.flatnonzero(across)
+    out = np.full(len(Q), np.nan)
+    if len(idx) < cfg.min_points:
+        return out
+    sm = M[idx] @ a
+    order = np.argsort(sm)
+    idx, sm = idx[order], sm[order]
+    cuts = np.flatnonzero(np.diff(sm) > cfg.band_mm) + 1
+    levels = [(float(np.median(sm[g])), idx[g]) for g in np.split(np.arange(len(idx)), cuts)
+              if len(g) >= cfg.min_points]
+    if not levels:
+        return out
+    s_lev = np.array([s0 for s0, _ in levels])
+
+    def plane_at(k: int, q: np.ndarray) -> float:
+        X = M[levels[k][1]] - q
+        X = X - np.outer(X @ a, a)  # lateral offsets from the query
+        A = np.c_[np.ones(len(X)), X]
+        H = A.T @ A + np.diag([0.0, 1.0, 1.0, 1.0]) * cfg.slope_ridge_mm2 * len(X)
+        return float(np.linalg.solve(H, A.T @ d_model[levels[k][1]])[0])
+
+    for i, q in enumerate(Q):
+        sq = float(q @ a)
+        k = int(np.searchsorted(s_lev, sq))
+        if k == 0 or k == len(levels):
+            out[i] = plane_at(min(k, len(levels) - 1), q)
+            continue
+        w = (sq - s_lev[k - 1]) / (s_lev[k] - s_lev[k - 1])
+        out[i] = (1 - w) * plane_at(k - 1, q) + w * plane_at(k, q)
+    return out
+
+
+def remove_sideways_sliding(points_before, points_after, normals, axis, model_before, model_after,
+                            model_normals=None, config: LateralConfig | None = None) -> LateralResult:
     """Keep only the axial and the face-normal lateral part of each point's non-rigid displacement.
 
     Parameters
@@ -82,12 +184,27 @@ def remove_sideways_sliding(points_before, points_after, normals, axis, model_be
     n = np.asarray(normals, float).reshape(-1, 3)
     n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     T = kabsch(model_before, model_after)
+    cfg0 = config if config is not None else LateralConfig()
+    if model_normals is not None and cfg0.rigid_without_bulge:
+        T = _rigid_without_bulge(T, np.asarray(model_before, float), np.asarray(model_after, float),
+                                 np.asarray(model_normals, float), a)
     base = P0 @ T[:3, :3].T + T[:3, 3]
     n = n @ T[:3, :3].T  # the normals turn with the rigid part
     d = P1 - base
     da = d @ a
+    cfg = config if config is not None else LateralConfig()
+    if model_normals is not None and cfg.cross_section_axial:
+        M0 = np.asarray(model_before, float)
+        Mb = M0 @ T[:3, :3].T + T[:3, 3]
+        Mn = np.asarray(model_normals, float) @ T[:3, :3].T
+        Mn = Mn / np.maximum(np.linalg.norm(Mn, axis=1, keepdims=True), 1e-12)
+        across = np.abs(Mn @ a) > cfg.across_cos
+        cs = _cross_section_axial(base, Mb, (np.asarray(model_after, float) - Mb) @ a, across, a, cfg)
+        da_out = np.where(np.isfinite(cs), cs, da)
+    else:
+        da_out = da
     d_lat = d - np.outer(da, a)
     n_lat = n - np.outer(n @ a, a)
     keep = np.einsum("ij,ij->i", d_lat, n_lat)[:, None] * n_lat
-    out = base + np.outer(da, a) + keep
+    out = base + np.outer(da_out, a) + keep
     return LateralResult(out, np.linalg.norm(d_lat - keep, axis=1), T)
