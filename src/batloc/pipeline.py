@@ -320,12 +320,14 @@ def _decide_on_deformed(pose, fit, coarse, model, places, points, point_normals,
     from .registration.coarse import asymmetry_scores
 
     c = cfg.coarse
-    close = [r for r in coarse.rivals if r.placement != pose.k and r.margin < c.deformed_check_below]
+    every = c.deformed_rivals == "all"
+    close = [r for r in coarse.rivals if (every or r.placement != pose.k) and r.margin < c.deformed_check_below]
     if not close:
         return float(coarse.flip_margin), pose, fit, "chosen"
     close = close[: c.max_deformed_rivals]
-    # rivals in the chosen orientation (a turn about the up axis) keep the coarse stage's margin
-    same = min((r.margin for r in coarse.rivals if r.placement == pose.k), default=1.0)
+    # unless told otherwise, rivals in the chosen orientation (a turn about the up axis) keep the
+    # coarse stage's margin
+    same = 1.0 if every else min((r.margin for r in coarse.rivals if r.placement == pose.k), default=1.0)
     cands = [("chosen", pose, fit)]
     for r in close:
         p = _Posed.make(model, places, r.placement, r.transform, points, point_normals)

@@ -99,6 +99,9 @@ class CoarseConfig(BaseModel):
         points differ by at least this; closer is ambiguous (margin 0).
     max_deformed_rivals : int
         Rivals (closest first) that the deformed check fits the deformation under.
+    deformed_rivals : {"other_orientations", "all"}
+        Which rivals the deformed check decides: those in another resting orientation (upside
+        down, end for end), or also those in the chosen one (a turn about the up axis).
     asymmetry_mm : float
         A reference point belongs to the difference between two poses when, under one, it lies
         farther than this from the other's surface.
@@ -127,6 +130,7 @@ class CoarseConfig(BaseModel):
     deformed_telling_mm: float = Field(2.5, gt=0.0)
     deformed_min_margin: float = Field(0.3, ge=0.0, le=1.0)
     max_deformed_rivals: int = Field(2, ge=1)
+    deformed_rivals: Literal["other_orientations", "all"] = "other_orientations"
     asymmetry_mm: float = Field(1.5, gt=0.0)
     asymmetry_fit_mm: float = Field(0.7, gt=0.0)
     asymmetry_radius_mm: float = Field(3.0, gt=0.0)
