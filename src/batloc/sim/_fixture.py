@@ -7,7 +7,8 @@ contact, or both; the clear posts are :func:`._scene.clamp_mesh`.
 - Jaws, vertical stack: two boxes touching the +-x side faces of the bottom end plate (the part
   that does not move), covering 40-80 % of its depth and 40-90 % of its thickness from below.
 - Jaws, horizontal stack: two boxes touching the outer faces of the two end plates (the top one
-  where the stack growth has moved it), over 40-80 % of their width, up from the resting face.
+  where the stack growth has moved it), over 40-80 % of their width, up from the resting face
+  (on the top plate, no higher than 2 mm below its connector, where it has one).
 - Pallet and jaws: the jaws stand on the block, whose margin along the jaws is widened to hold them.
 
 All sizes are drawn once per seed (:func:`draw_fixture`), whatever the variant, so two variants
@@ -54,7 +55,7 @@ def _extent(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fixture_parts(config: SimConfig, draw: FixtureDraw, stand: Stand, V_stand: np.ndarray,
-                  bottom_plate: np.ndarray, top_plate: np.ndarray) -> MeshBuilder:
+                  bottom_plate: np.ndarray, top_plate: np.ndarray, keep_clear: np.ndarray | None = None) -> MeshBuilder:
     """The block and/or jaws (stand frame) of ``config.fixture`` around the deformed module.
 
     Parameters
@@ -64,6 +65,9 @@ def fixture_parts(config: SimConfig, draw: FixtureDraw, stand: Stand, V_stand: n
     stand : Stand
     V_stand : ndarray, shape (n, 3), the deformed module's vertices in the stand frame
     bottom_plate, top_plate : ndarray, shape (k, 3), the deformed end plates' vertices, stand frame
+    keep_clear : ndarray, shape (j, 3), optional
+        Vertices of what a jaw must not clamp over (the connector on the top end plate, stand
+        frame): a jaw on that plate stops 2 mm below it.
 
     Returns
     -------
@@ -95,6 +99,8 @@ def fixture_parts(config: SimConfig, draw: FixtureDraw, stand: Stand, V_stand: n
         for k, (lo, hi, y0, y1) in enumerate(plates):
             xc, dx = (lo[0] + hi[0]) / 2, draw.jaw_width_fraction * (hi[0] - lo[0]) / 2
             z1 = z0 + draw.jaw_height_fraction * (hi[2] - lo[2])
+            if k == 1 and keep_clear is not None and len(keep_clear):
+                z1 = min(z1, float(keep_clear[:, 2].min()) - 2.0)
             mb.add(f"jaw_{k}", "jaw", box((xc - dx, y0, z0), (xc + dx, y1, z1)))
     return mb
 
@@ -122,6 +128,6 @@ def build_fixture(spec: ModuleSpec, config: SimConfig, draw: FixtureDraw, stand:
         mesh = clamp_mesh(spec, config, stand_to_object, stand)
         return mesh, np.zeros(len(mesh[1]), np.int32), ("posts",)
     mb = fixture_parts(config, draw, stand, V_stand, V_stand[vertex_kinds == "end_plate_bottom"],
-                       V_stand[vertex_kinds == "end_plate_top"])
+                       V_stand[vertex_kinds == "end_plate_top"], V_stand[vertex_kinds == "connector"])
     V, F, ids, _ = mb.build()
     return (transform_points(stand_to_object, V), F), ids, tuple(p.name for p in mb.parts)
