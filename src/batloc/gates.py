@@ -77,6 +77,7 @@ class GateInputs:
     fixture_hidden: np.ndarray | None = None
     contact_fraction: float = 0.0
     stack_periodicity: float = float("nan")
+    rival_about_up: bool = False  # the closest rival is the pose turned about the up axis (same resting face)
 
 
 @dataclass(frozen=True)
@@ -127,10 +128,14 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
         gate("certified", q.certified, True, bool(q.certified),
              "The rigid rotation was not certified optimal.")
     if q.flip_margin is not None:
+        head = (f"The rigid pose is ambiguous: the module turned 180 degrees (its rival pose) fits almost as well "
+                f"(margin {q.flip_margin:.3f} < {cfg.min_flip_margin})")
         gate("flip_margin", q.flip_margin, cfg.min_flip_margin, q.flip_margin >= cfg.min_flip_margin,
-             f"The rigid pose is ambiguous: the module turned 180 degrees (its rival pose) fits almost as well (margin "
-             f"{q.flip_margin:.3f} < {cfg.min_flip_margin}); if you know which way it stands, give "
-             "--reference-up X,Y,Z (the reference direction that points up).")
+             head + ("; the rival turns it about the up axis on the same resting face (its two ends look alike), "
+                     "which --reference-up does not resolve: load it so that a feature that tells the ends apart "
+                     "faces the cameras, or stand it on an end." if q.rival_about_up else
+                     "; if you know which way it stands, give --reference-up X,Y,Z (the reference direction that "
+                     "points up)."))
     gate("rigid_rmse_mm", q.rigid_rmse_mm, cfg.max_rigid_rmse_mm, q.rigid_rmse_mm <= cfg.max_rigid_rmse_mm,
          f"The rigid pose does not fit the scan (RMS {q.rigid_rmse_mm:.2f} mm > {cfg.max_rigid_rmse_mm} mm).")
     if q.fit_residual_mm is not None:

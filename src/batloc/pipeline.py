@@ -536,6 +536,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         scan_explained=fq["scan_explained"], displacement_mm=disp, lateral_displacement_mm=lateral,
         sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=hidden_pts,
         contact_fraction=contact.fraction, stack_periodicity=float(model_ref.stack_periodicity),
+        rival_about_up=bool(coarse.rivals) and fine_info.get("decided_on_deformed", "chosen") == "chosen"
+        and coarse.rivals[0].placement == coarse.placement,
     )
     report = evaluate_gates(gq, cfg.gates)
     timings["total"] = time.perf_counter() - t_start
