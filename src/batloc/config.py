@@ -29,21 +29,31 @@ __all__ = ["PipelineConfig", "PRESETS", "get_preset", "resolve_config", "load_co
 
 
 class PipelineConfig(BaseModel):
-    """Everything :func:`batloc.localize` can be told, by stage."""
+    """Everything :func:`batloc.localize` can be told, by stage.
+
+    Each field's meaning and unit is its ``Field(description=...)``, recursively
+    (``tests/test_config_docs.py`` checks that every field has one).
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     name: str | None = Field(None, description="preset name this configuration started from")
-    stages: Literal["rigid", "full"] = "full"
-    reference: ReferenceConfig = ReferenceConfig()
-    preprocess: PreprocessConfig = PreprocessConfig()
-    coarse: CoarseConfig = CoarseConfig()
-    fine: FineConfig = FineConfig()
-    stack: StackConfig = StackConfig()
-    lateral: LateralConfig = LateralConfig()
-    contact: ContactConfig = ContactConfig()
-    uncertainty: UncertaintyConfig = UncertaintyConfig()
-    gates: GateConfig = GateConfig()
+    stages: Literal["rigid", "full"] = Field("full", description="rigid: stop after the coarse pose (support "
+                                             "points moved rigidly); full: add the non-rigid fit and its "
+                                             "corrections")
+    reference: ReferenceConfig = Field(ReferenceConfig(), description="step 1: reference cloud from the CAD mesh "
+                                       "or a good scan, and the module's placement")
+    preprocess: PreprocessConfig = Field(PreprocessConfig(), description="step 2: per-view filters and the merge "
+                                         "of the turntable views")
+    coarse: CoarseConfig = Field(CoarseConfig(), description="step 3a: rigid pose (FPFH, TEASER++, ICP, "
+                                 "symmetry checks)")
+    fine: FineConfig = Field(FineConfig(), description="step 3b: non-rigid fit (BCPD++)")
+    stack: StackConfig = Field(StackConfig(), description="step 3c: along-stack refinement")
+    lateral: LateralConfig = Field(LateralConfig(), description="step 3c: sideways-sliding correction")
+    contact: ContactConfig = Field(ContactConfig(), description="a given fixture and undeclared contact regions")
+    uncertainty: UncertaintyConfig = Field(UncertaintyConfig(), description="per-point sigma calibrated on the "
+                                           "twin")
+    gates: GateConfig = Field(GateConfig(), description="thresholds of the module gates and per-point checks")
 
 
 def _presets() -> dict[str, PipelineConfig]:

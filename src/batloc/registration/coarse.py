@@ -46,92 +46,67 @@ __all__ = ["CoarseConfig", "CoarseResult", "Rival", "coarse_register"]
 
 
 class CoarseConfig(BaseModel):
-    """Settings of :func:`coarse_register` (lengths in mm).
+    """Settings of :func:`coarse_register`: FPFH matching, TEASER++ hypotheses, ICP, and the
+    symmetry checks that choose between a pose and its upside-down / end-for-end rivals.
 
-    Attributes
-    ----------
-    features : FeatureConfig
-        Downsampling, normals, FPFH and matching.
-    noise_bound_factor : float
-        TEASER++ noise bound in voxels (two different samplings of one surface point lie up to
-        about a voxel apart).
-    teaser : TeaserConfig
-        Solver settings; its ``noise_bound`` and ``rotation_prior`` are replaced by this stage.
-    restrict_upright : bool
-        With ``up_camera`` given: search yaw about the up axis plus a small tilt only.
-    max_tilt_deg : float
-        Tilt allowed in the upright search.
-    refine : {"point_to_plane", "point_to_point", "none"}
-        ICP refinement of each candidate pose.
-    refine_distance_factor : float
-        ICP correspondence distance, in voxels.
-    refine_iterations : int
-    flip_check : bool
-        Score the symmetric rivals and keep the best candidate.
-    fit_threshold_factor : float
-        Distance (voxels) within which a reference point counts as fitted.
-    n_top_placements : int
-        Resting orientations that get the further hypotheses.
-    n_hypotheses : int
-        TEASER++ runs: after the first, each run drops the previous max clique, so that a
-        wrong clique made by a repeated structure (identical cells) cannot hide the right one.
-    max_refined : int
-        Candidates refined by ICP: the best pre-scored one (pre-score: fitness at the ICP
-        distance) and the next best at distinct poses (so its flip rival is scored too).
-    rival_min_angle_deg, rival_min_shift_factor : float
-        A candidate counts as a rival of the chosen pose only when it ended more than this
-        angle or this many voxels away from it (several hypotheses may converge to one pose).
-    asymmetry_check : bool
-        Check the best pose against each distinct rival in another resting orientation on the
-        full-resolution reference points where the two poses differ (:func:`asymmetry_scores`):
-        a battery module is nearly symmetric (upside down, end for end), and only small features
-        (busbars, terminal blocks, a few mm deep) tell; at the coarse voxel the fitness cannot
-        see them. A rival that is not clearly worse there makes the pose ambiguous.
-    deformed_check_below : float
-        When the chosen pose's margin is below this, the pipeline fits the deformation under both
-        it and its rival and checks again on the deformed models (a swollen stack misplaces the
-        telling features of both rigid poses by millimetres).
-    deformed_telling_mm : float
-        On the deformed models, the smallest difference (mm) between the two poses' surfaces
-        that tells them apart (smaller ones, chamfers and gaps, are within what BCPD++ bends).
-    deformed_min_margin : float
-        The deformed check decides only when the two poses' fractions of explained telling
-        points differ by at least this; closer is ambiguous (margin 0).
-    max_deformed_rivals : int
-        Rivals (closest first) that the deformed check fits the deformation under.
-    asymmetry_mm : float
-        A reference point belongs to the difference between two poses when, under one, it lies
-        farther than this from the other's surface.
-    asymmetry_fit_mm, asymmetry_radius_mm : float
-        Such a point is explained by the scan when a scan point lies within ``asymmetry_radius_mm``
-        and within ``asymmetry_fit_mm`` of it along the scan normal.
+    Each field's meaning and unit is its ``Field(description=...)`` (``CoarseConfig.model_fields``);
+    lengths are in mm, or in voxels of ``features.voxel_mm`` where the name ends in ``_factor``.
+    ``teaser.noise_bound`` and ``teaser.rotation_prior`` are set by this stage, and a value
+    given for them is refused.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    features: FeatureConfig = FeatureConfig()
-    noise_bound_factor: float = Field(1.0, gt=0.0)
-    teaser: TeaserConfig = TeaserConfig(clique="exact", clique_time_limit_s=0.25)
-    restrict_upright: bool = True
-    max_tilt_deg: float = Field(10.0, ge=0.0, le=90.0)
-    refine: Literal["point_to_plane", "point_to_point", "none"] = "point_to_plane"
-    refine_distance_factor: float = Field(2.0, gt=0.0)
-    refine_iterations: int = Field(20, ge=1)
-    flip_check: bool = True
-    fit_threshold_factor: float = Field(0.5, gt=0.0)
-    n_top_placements: int = Field(3, ge=1)
-    n_hypotheses: int = Field(3, ge=1)
-    max_refined: int = Field(3, ge=1)
-    asymmetry_check: bool = True
-    deformed_check_below: float = Field(0.15, ge=0.0, le=1.0)
-    deformed_telling_mm: float = Field(2.5, gt=0.0)
-    deformed_min_margin: float = Field(0.3, ge=0.0, le=1.0)
-    max_deformed_rivals: int = Field(2, ge=1)
-    asymmetry_mm: float = Field(1.5, gt=0.0)
-    asymmetry_fit_mm: float = Field(0.7, gt=0.0)
-    asymmetry_radius_mm: float = Field(3.0, gt=0.0)
-    rival_min_angle_deg: float = Field(5.0, gt=0.0)
-    rival_min_shift_factor: float = Field(2.0, gt=0.0)
+    features: FeatureConfig = Field(FeatureConfig(), description="downsampling, normals, FPFH and matching")
+    noise_bound_factor: float = Field(1.0, gt=0.0, description="TEASER++ noise bound (voxels): two samplings "
+                                      "of one surface point lie up to about a voxel apart")
+    teaser: TeaserConfig = Field(TeaserConfig(clique="exact", clique_time_limit_s=0.25),
+                                 description="TEASER++ solver settings; its noise_bound and rotation_prior "
+                                 "are set by this stage (a value given for them is refused)")
+    restrict_upright: bool = Field(True, description="with the up direction known: search yaw about the up "
+                                   "axis plus a small tilt only")
+    max_tilt_deg: float = Field(10.0, ge=0.0, le=90.0, description="tilt allowed in the upright search (degrees)")
+    refine: Literal["point_to_plane", "point_to_point", "none"] = Field(
+        "point_to_plane", description="ICP refinement of each candidate pose")
+    refine_distance_factor: float = Field(2.0, gt=0.0, description="ICP correspondence distance (voxels)")
+    refine_iterations: int = Field(20, ge=1, description="ICP iterations per candidate (count)")
+    flip_check: bool = Field(True, description="score the symmetric rivals and keep the best candidate")
+    fit_threshold_factor: float = Field(0.5, gt=0.0, description="distance within which a reference point "
+                                        "counts as fitted (voxels)")
+    n_top_placements: int = Field(3, ge=1, description="resting orientations that get the further hypotheses "
+                                  "(count)")
+    n_hypotheses: int = Field(3, ge=1, description="TEASER++ runs (count): after the first, each drops the "
+                              "previous max clique, so that a wrong clique made by a repeated structure "
+                              "(identical cells) cannot hide the right one")
+    max_refined: int = Field(3, ge=1, description="candidates refined by ICP (count): the best pre-scored one "
+                             "(fitness at the ICP distance) and the next best at distinct poses, so that its "
+                             "flip rival is scored too")
+    asymmetry_check: bool = Field(True, description="check the best pose against each distinct rival in another "
+                                  "resting orientation on the full-resolution reference points where the two "
+                                  "poses differ (asymmetry_scores): only small features (busbars, terminal "
+                                  "blocks) tell a nearly symmetric module's ends apart; a rival not clearly "
+                                  "worse there makes the pose ambiguous")
+    deformed_check_below: float = Field(0.15, ge=0.0, le=1.0, description="chosen pose's margin (fraction) below "
+                                        "which the pipeline fits the deformation under it and its rival and "
+                                        "checks again on the deformed models")
+    deformed_telling_mm: float = Field(2.5, gt=0.0, description="on the deformed models, the smallest "
+                                       "difference between the two poses' surfaces that tells them apart (mm); "
+                                       "smaller ones are within what BCPD++ bends")
+    deformed_min_margin: float = Field(0.3, ge=0.0, le=1.0, description="least difference between the two "
+                                       "poses' fractions of explained telling points for the deformed check "
+                                       "to decide (fraction); closer is ambiguous (margin 0)")
+    max_deformed_rivals: int = Field(2, ge=1, description="rivals (closest first) that the deformed check fits "
+                                     "the deformation under (count)")
+    asymmetry_mm: float = Field(1.5, gt=0.0, description="a reference point belongs to the difference between "
+                                "two poses when, under one, it lies farther than this from the other's surface "
+                                "(mm)")
+    asymmetry_fit_mm: float = Field(0.7, gt=0.0, description="such a point is explained by the scan when a scan "
+                                    "point lies within this of it along the scan normal (mm)")
+    asymmetry_radius_mm: float = Field(3.0, gt=0.0, description="... and within this radius of it (mm)")
+    rival_min_angle_deg: float = Field(5.0, gt=0.0, description="a candidate is a rival of the chosen pose only "
+                                       "when it ended more than this angle away (degrees) ...")
+    rival_min_shift_factor: float = Field(2.0, gt=0.0, description="... or more than this shift away (voxels); "
+                                          "several hypotheses may converge to one pose")
 
     @model_validator(mode="after")
     def _teaser_fields_this_stage_sets(self):

@@ -26,44 +26,31 @@ __all__ = ["FeatureConfig", "Features", "Correspondences", "compute_features", "
 
 
 class FeatureConfig(BaseModel):
-    """Settings of :func:`compute_features` and :func:`match_features` (lengths in mm).
+    """Settings of :func:`compute_features` and :func:`match_features`.
 
-    Attributes
-    ----------
-    voxel_mm : float
-        Voxel size of the downsampling.
-    normal_radius_factor : float
-        Normal estimation radius, in voxels.
-    feature_radius_factor : float
-        FPFH support radius, in voxels (large enough to see terminals and busbars).
-    max_nn_normal, max_nn_feature : int
-        Neighbour caps of the normal and FPFH searches.
-    orient : {"centroid", "camera", "keep"}
-        Normal orientation: away from the centroid, toward the camera origin, or as estimated.
-    mutual : bool
-        Keep only pairs that are each other's nearest neighbours (within ``top_k``).
-    top_k : int
-        Candidates per source point.
-    max_correspondences : int
-        Cap; the pairs with the smallest feature distance are kept.
-    knn_eps : float
-        Approximate KD-tree search (``cKDTree.query(eps=...)``): a returned neighbour is within
-        ``1 + knn_eps`` times the true nearest distance. 0 = exact. The default 1 was 2-3x
-        faster than exact on the twin's FPFH (33-D) with the same correspondence counts.
+    Each field's meaning and unit is its ``Field(description=...)``; lengths are in mm, or in
+    voxels of ``voxel_mm`` where the name ends in ``_factor``.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    voxel_mm: float = Field(8.0, gt=0.0)
-    normal_radius_factor: float = Field(2.5, gt=0.0)
-    feature_radius_factor: float = Field(5.0, gt=0.0)
-    max_nn_normal: int = Field(30, ge=3)
-    max_nn_feature: int = Field(40, ge=3)
-    orient: Literal["centroid", "camera", "keep"] = "centroid"
-    mutual: bool = True
-    top_k: int = Field(1, ge=1)
-    max_correspondences: int = Field(1500, ge=3)
-    knn_eps: float = Field(1.0, ge=0.0)
+    voxel_mm: float = Field(8.0, gt=0.0, description="voxel size of the downsampling (mm)")
+    normal_radius_factor: float = Field(2.5, gt=0.0, description="normal estimation radius (voxels)")
+    feature_radius_factor: float = Field(5.0, gt=0.0, description="FPFH support radius (voxels), large enough "
+                                         "to see terminals and busbars")
+    max_nn_normal: int = Field(30, ge=3, description="neighbour cap of the normal search (count)")
+    max_nn_feature: int = Field(40, ge=3, description="neighbour cap of the FPFH search (count)")
+    orient: Literal["centroid", "camera", "keep"] = Field(
+        "centroid", description="normal orientation: away from the centroid, toward the camera origin, or as "
+        "estimated")
+    mutual: bool = Field(True, description="keep only pairs that are each other's nearest neighbours (within "
+                         "top_k)")
+    top_k: int = Field(1, ge=1, description="candidates per source point (count)")
+    max_correspondences: int = Field(1500, ge=3, description="cap on the pairs kept, smallest feature distance "
+                                     "first (count)")
+    knn_eps: float = Field(1.0, ge=0.0, description="approximate KD-tree search (fraction): a returned neighbour "
+                           "is within 1 + knn_eps times the true nearest distance; 0: exact (the default 1 was "
+                           "2-3x faster than exact on the twin's FPFH with the same correspondence counts)")
 
 
 @dataclass(frozen=True)

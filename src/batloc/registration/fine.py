@@ -40,24 +40,25 @@ DEFAULT_FINE_BCPD = BCPDConfig(
 
 
 class FineConfig(BaseModel):
-    """Fine-stage settings.
+    """Fine-stage settings (BCPD++ of the reference onto the scan).
 
-    ``n_points``: points kept of the reference and of the scan for the registration;
-    ``voxel_mm``: voxel size for the density-equalising downsampling (0: plain random);
-    ``coverage_radius_mm``: a deformed reference point counts as covered when a scan point
-    lies this close; ``bcpd``: the registration's own parameters.
+    Each field's meaning and unit is its ``Field(description=...)``; lengths are in mm.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    n_points: int = Field(6500, ge=10)
-    n_scan_points: int | None = Field(None, ge=10, description="scan points kept (None: n_points)")
-    voxel_mm: float = Field(4.0, ge=0.0)
-    coverage_radius_mm: float = Field(2.0, gt=0.0)
+    n_points: int = Field(6500, ge=10, description="reference points kept for the registration, and scan points "
+                          "unless n_scan_points is given (count)")
+    n_scan_points: int | None = Field(None, ge=10, description="scan points kept (count; None: n_points)")
+    voxel_mm: float = Field(4.0, ge=0.0, description="voxel size of the density-equalising downsampling (mm; "
+                            "0: plain random)")
+    coverage_radius_mm: float = Field(2.0, gt=0.0, description="a deformed reference point counts as covered "
+                                      "when a scan point lies this close (mm)")
     use_normals: bool = Field(True, description="weigh normal agreement in the matching")
-    normal_k: int = Field(16, ge=3, description="neighbours for normals estimated by PCA")
-    seed: int = 0
-    bcpd: BCPDConfig = DEFAULT_FINE_BCPD
+    normal_k: int = Field(16, ge=3, description="neighbours for normals estimated by PCA (count)")
+    seed: int = Field(0, description="seed of the random subsampling")
+    bcpd: BCPDConfig = Field(DEFAULT_FINE_BCPD, description="the registration's own parameters (lengths in "
+                             "normalised units)")
 
 
 @dataclass(frozen=True)

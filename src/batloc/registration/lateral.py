@@ -22,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 from ..transforms import kabsch
 
@@ -30,11 +30,15 @@ __all__ = ["LateralConfig", "LateralResult", "remove_sideways_sliding"]
 
 
 class LateralConfig(BaseModel):
-    """Settings of the sideways-sliding correction."""
+    """Settings of the sideways-sliding correction.
+
+    Each field's meaning and unit is its ``Field(description=...)``.
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    enabled: bool = True
+    enabled: bool = Field(True, description="remove the sideways sliding (across the stack axis) that the "
+                          "non-rigid fit leaves at the support points")
 
 
 @dataclass(frozen=True)

@@ -44,35 +44,37 @@ log = logging.getLogger(__name__)
 class StackConfig(BaseModel):
     """Settings of the along-stack refinement (mm).
 
-    Knot spacing, curvature and Huber scale were chosen on 30 cached fault-campaign cases (draw
-    seed 2026; median worst point 1.12 mm against 1.75 without the step); the held-out campaign
+    Each field's meaning and unit is its ``Field(description=...)``. Knot spacing, curvature
+    and Huber scale were chosen on 30 cached fault-campaign cases (draw seed 2026; median worst
+    point 1.12 mm against 1.75 without the step); the held-out campaign
     (bench/results/fault_campaign_heldout.md) checks them on cases not used for the choice.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    enabled: bool = True
-    knot_spacing_mm: float = Field(5.0, gt=0.0, description="spacing of the shift's knots along the stack")
-    max_distance_mm: float = Field(4.0, gt=0.0, description="correspondences farther apart are ignored")
-    neighbours: int = Field(8, ge=1, description="scan neighbours searched for one whose normal agrees")
-    min_normal_agreement: float = Field(0.8, ge=0.0, le=1.0, description="n_model . n_scan at least")
+    enabled: bool = Field(True, description="refine the non-rigid fit along the stack axis")
+    knot_spacing_mm: float = Field(5.0, gt=0.0, description="spacing of the shift's knots along the stack (mm)")
+    max_distance_mm: float = Field(4.0, gt=0.0, description="correspondences farther apart are ignored (mm)")
+    neighbours: int = Field(8, ge=1, description="scan neighbours searched for one whose normal agrees (count)")
+    min_normal_agreement: float = Field(0.8, ge=0.0, le=1.0, description="n_model . n_scan at least (cosine)")
     signed_normals: bool = Field(True, description="normals are oriented (the reference's outward, the "
                                  "scan's toward the camera): a cell's top face never matches the next "
                                  "cell's bottom face across a groove. False: sign free")
-    min_axis_normal: float = Field(0.25, ge=0.0, le=1.0, description="|n . axis| at least (faces across "
-                                   "the axis say nothing about it)")
-    huber_mm: float = Field(0.2, gt=0.0, description="residuals beyond this are down-weighted")
-    noise_mm: float = Field(0.3, gt=0.0, description="sigma_n: residual scale of one correspondence")
-    curvature_mm: float = Field(0.05, gt=0.0, description="sigma_c: allowed second difference per knot")
-    prior_mm: float = Field(4.0, gt=0.0, description="sigma_p: prior on the shift (the BCPD estimate's error)")
+    min_axis_normal: float = Field(0.25, ge=0.0, le=1.0, description="|n . axis| at least (cosine): faces "
+                                   "across the axis say nothing about it")
+    huber_mm: float = Field(0.2, gt=0.0, description="residuals beyond this are down-weighted (mm)")
+    noise_mm: float = Field(0.3, gt=0.0, description="sigma_n: residual scale of one correspondence (mm)")
+    curvature_mm: float = Field(0.05, gt=0.0, description="sigma_c: allowed second difference per knot (mm)")
+    prior_mm: float = Field(4.0, gt=0.0, description="sigma_p: prior on the shift, the BCPD estimate's error (mm)")
     info_cap: float = Field(50.0, gt=0.0, description="correspondences are not independent: at most this "
-                            "many count per knot in the posterior")
-    misfit_window: int = Field(2, ge=0, description="knots each side pooled for the misfit")
+                            "many count per knot in the posterior (count)")
+    misfit_window: int = Field(2, ge=0, description="knots each side pooled for the misfit (count)")
     misfit_leverage: float = Field(0.1, ge=0.0, description="weight of the distance (in the section, over "
-                                   "the data's RMS spread) from the faces that fixed the shift (0: none)")
-    iterations: int = Field(8, ge=1)
-    max_model_points: int = Field(60000, ge=100, description="model points used (random subset above)")
-    seed: int = 0
+                                   "the data's RMS spread: a ratio) from the faces that fixed the shift (0: none)")
+    iterations: int = Field(8, ge=1, description="match-and-solve rounds at most; stops sooner once no knot "
+                            "moves 0.01 mm (count)")
+    max_model_points: int = Field(60000, ge=100, description="model points used, a random subset above (count)")
+    seed: int = Field(0, description="seed of that random subset")
 
 
 @dataclass(frozen=True)

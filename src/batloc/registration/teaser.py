@@ -49,9 +49,12 @@ class RotationPrior(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    axis_src: tuple[float, float, float] = (0.0, 0.0, 1.0)
-    axis_dst: tuple[float, float, float] = (0.0, 0.0, 1.0)
-    max_angle_deg: float = Field(5.0, ge=0.0, le=180.0)
+    axis_src: tuple[float, float, float] = Field((0.0, 0.0, 1.0), description="the model's up axis, source "
+                                                 "frame (unit vector; normalised on input)")
+    axis_dst: tuple[float, float, float] = Field((0.0, 0.0, 1.0), description="the table's up axis seen in the "
+                                                 "destination frame (unit vector; normalised on input)")
+    max_angle_deg: float = Field(5.0, ge=0.0, le=180.0, description="largest angle between R @ axis_src and "
+                                 "axis_dst (degrees)")
 
     @field_validator("axis_src", "axis_dst")
     @classmethod
@@ -65,54 +68,39 @@ class RotationPrior(BaseModel):
 class TeaserConfig(BaseModel):
     """Settings of :func:`teaser_register` (defaults are those of the paper / TEASER++).
 
-    Attributes
-    ----------
-    noise_bound : float
-        Bound on an inlier correspondence's error ``|dst - (s R src + t)|``, in the data's
-        units (mm for batloc clouds).
-    cbar2 : float
-        TLS truncation (squared, in units of the bound).
-    estimate_scaling : bool
-        False: known scale 1. True: estimate the scale by adaptive voting over all pairs.
-    clique : {"exact", "heuristic"}
-        Maximum clique solver: exact branch and bound, or the k-core pruned greedy heuristic.
-    clique_time_limit_s : float
-        Wall-clock bound on the clique search (the best clique so far is used past it).
-    rotation_tim_graph : {"chain", "complete"}
-        Which TIMs of the clique go to the rotation solver: a ring through the clique
-        (K TIMs, upstream's default) or every pair (K(K-1)/2).
-    rotation_gnc_factor, rotation_max_iterations, rotation_cost_threshold :
-        GNC-TLS schedule.
-    certify : bool
-        Run the optimality certifier on the rotation (adds time: one 4(K+1) eigenproblem per
-        iteration, K = rotation TIMs, so keep it for cliques up to a few hundred).
-    certify_max_iterations : int
-        Douglas-Rachford iterations of the certifier.
-    certify_tolerance : float
-        Relative suboptimality at or below which the rotation counts as certified.
-    certify_max_tims : int
-        Above this many rotation TIMs the certifier is not run (its matrices are 4(K+1)
-        square); the certificate then says ``certified=False``, ``suboptimality=inf``.
-    rotation_prior : RotationPrior or None
-        Restrict the rotation (upright search); None: all of SO(3).
+    Each field's meaning and unit is its ``Field(description=...)``; lengths are in the data's
+    units (mm for batloc clouds).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    noise_bound: float = Field(1.0, gt=0.0)
-    cbar2: float = Field(1.0, gt=0.0)
-    estimate_scaling: bool = False
-    clique: Literal["exact", "heuristic"] = "exact"
-    clique_time_limit_s: float = Field(10.0, gt=0.0)
-    rotation_tim_graph: Literal["chain", "complete"] = "chain"
-    rotation_gnc_factor: float = Field(1.4, gt=1.0)
-    rotation_max_iterations: int = Field(100, ge=1)
-    rotation_cost_threshold: float = Field(1e-6, ge=0.0)
-    certify: bool = False
-    certify_max_iterations: int = Field(200, ge=1)
-    certify_tolerance: float = Field(1e-3, ge=0.0)
-    certify_max_tims: int = Field(300, ge=1)
-    rotation_prior: RotationPrior | None = None
+    noise_bound: float = Field(1.0, gt=0.0, description="bound on an inlier correspondence's error "
+                               "|dst - (s R src + t)| (data units: mm for batloc clouds)")
+    cbar2: float = Field(1.0, gt=0.0, description="TLS truncation (squared, in units of the noise bound)")
+    estimate_scaling: bool = Field(False, description="False: known scale 1; True: estimate the scale by "
+                                   "adaptive voting over all pairs")
+    clique: Literal["exact", "heuristic"] = Field(
+        "exact", description="maximum clique solver: exact branch and bound, or the k-core pruned greedy heuristic")
+    clique_time_limit_s: float = Field(10.0, gt=0.0, description="wall-clock bound on the clique search (s); "
+                                       "the best clique so far is used past it")
+    rotation_tim_graph: Literal["chain", "complete"] = Field(
+        "chain", description="TIMs of the clique given to the rotation solver: a ring through the clique "
+        "(K TIMs, upstream's default) or every pair (K(K-1)/2)")
+    rotation_gnc_factor: float = Field(1.4, gt=1.0, description="GNC-TLS: factor the surrogate's mu grows by "
+                                       "per iteration (ratio)")
+    rotation_max_iterations: int = Field(100, ge=1, description="GNC-TLS iterations at most (count)")
+    rotation_cost_threshold: float = Field(1e-6, ge=0.0, description="GNC-TLS stops when the cost changes by "
+                                           "less than this (squared data units)")
+    certify: bool = Field(False, description="run the optimality certifier on the rotation (adds one 4(K+1) "
+                          "eigenproblem per iteration, K = rotation TIMs: keep it for cliques up to a few hundred)")
+    certify_max_iterations: int = Field(200, ge=1, description="Douglas-Rachford iterations of the certifier "
+                                        "(count)")
+    certify_tolerance: float = Field(1e-3, ge=0.0, description="relative suboptimality at or below which the "
+                                     "rotation counts as certified (fraction)")
+    certify_max_tims: int = Field(300, ge=1, description="above this many rotation TIMs (count) the certifier "
+                                  "is not run (its matrices are 4(K+1) square): certified=False, suboptimality=inf")
+    rotation_prior: RotationPrior | None = Field(None, description="restrict the rotation (upright search); "
+                                                 "None: all of SO(3)")
 
 
 _EMPTY = np.zeros(0, dtype=np.int64)
