@@ -34,25 +34,25 @@ class ContactConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     fixture_margin_mm: float = Field(2.0, gt=0, description="scan points this close to the given fixture are "
-                                     "the fixture's")
-    hidden_contact_mm: float = Field(4.0, gt=0, description="reference points this close to the given fixture "
+                                     "the fixture's (mm)")
+    hidden_contact_mm: float = Field(4.0, gt=0, description="reference points this close to the given fixture (mm) "
                                      "(after the rigid pose, which a swollen stack leaves a few mm off at its ends) "
                                      "are in contact with it: expected unseen")
     detect: bool = Field(True, description="look for scan regions touching the model that it does not explain")
     unexplained_mm: float = Field(3.0, gt=0, description="a scan point farther than this from the fitted model is "
-                                  "unexplained")
+                                  "unexplained (mm)")
     touch_mm: float = Field(6.0, gt=0, description="an unexplained region touches the model when some of its "
-                            "points are this close to it")
-    min_region_points: int = Field(40, ge=1, description="fewest scan points of a contact region")
-    min_region_fraction: float = Field(0.003, ge=0, description="... and at least this fraction of the scan")
-    cluster_mm: float = Field(4.0, gt=0, description="DBSCAN radius that groups unexplained points into regions")
-    dilate_mm: float = Field(4.0, ge=0, description="scan points this close to a contact region are left out of "
+                            "points are this close to it (mm)")
+    min_region_points: int = Field(40, ge=1, description="fewest scan points of a contact region (count)")
+    min_region_fraction: float = Field(0.003, ge=0, description="... and at least this fraction of the scan (fraction)")
+    cluster_mm: float = Field(4.0, gt=0, description="DBSCAN radius that groups unexplained points into regions (mm)")
+    dilate_mm: float = Field(4.0, ge=0, description="scan points this close to a contact region (mm) are left out of "
                              "the non-rigid fit too (where the clamp meets the module)")
-    sigma_mm: float = Field(1.0, ge=0, description="uncertainty added to a support point at a contact region, "
+    sigma_mm: float = Field(1.0, ge=0, description="uncertainty added to a support point at a contact region (mm), "
                             "falling linearly to 0 at sigma_radius_mm")
-    sigma_radius_mm: float = Field(15.0, gt=0, description="reach of the contact term")
+    sigma_radius_mm: float = Field(15.0, gt=0, description="reach of the contact term (mm)")
     max_fraction: float = Field(0.35, gt=0, le=1, description="a module whose contact regions exceed this "
-                                "fraction of the scan is rejected: that is not a clamp, it is something the "
+                                "fraction of the scan (fraction) is rejected: that is not a clamp, it is something the "
                                 "reference does not have")
 
 

@@ -29,31 +29,35 @@ class GateConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    min_rigid_inliers: int = Field(12, description="fewest TEASER++ inliers (max-clique survivors) accepted")
-    min_rigid_inlier_ratio: float = Field(0.0, description="fewest inliers / correspondences accepted")
+    min_rigid_inliers: int = Field(12, description="fewest TEASER++ inliers (max-clique survivors) accepted (count)")
+    min_rigid_inlier_ratio: float = Field(0.0, description="fewest inliers / correspondences accepted (fraction)")
     require_certificate: bool = Field(False, description="refuse a rigid pose the certifier did not certify")
-    min_flip_margin: float = Field(0.05, description="least margin between the best pose and its flipped rival")
+    min_flip_margin: float = Field(0.05, description="least margin between the best pose and its flipped rival "
+                                   "(fraction)")
     max_rigid_rmse_mm: float = Field(6.0, description="largest RMS distance of the rigidly placed reference to "
-                                     "the scan")
-    max_fit_residual_mm: float = Field(0.8, description="largest median distance of the fitted model to the scan")
-    min_coverage: float = Field(0.80, description="least fraction of the fitted model with a scan point nearby")
-    min_scan_explained: float = Field(0.85, description="least fraction of scan points near the fitted model")
-    near_mm: float = Field(2.0, description="distance that counts as 'nearby' for coverage and explanation")
-    max_displacement_mm: float = Field(25.0, description="largest physically plausible support-point displacement")
-    max_lateral_displacement_mm: float = Field(6.0, description="largest displacement across the stack axis: "
+                                     "the scan (mm)")
+    max_fit_residual_mm: float = Field(0.8, description="largest median distance of the fitted model to the scan (mm)")
+    min_coverage: float = Field(0.80, description="least fraction of the fitted model with a scan point nearby "
+                                "(fraction)")
+    min_scan_explained: float = Field(0.85, description="least fraction of scan points near the fitted model "
+                                      "(fraction)")
+    near_mm: float = Field(2.0, description="distance that counts as 'nearby' for coverage and explanation (mm)")
+    max_displacement_mm: float = Field(25.0, description="largest physically plausible support-point displacement (mm)")
+    max_lateral_displacement_mm: float = Field(6.0, description="largest displacement across the stack axis (mm): "
                                                "cells swell in thickness and bulge a few mm, they do not widen")
-    max_sigma_mm: float = Field(0.7, description="largest accepted support-point uncertainty (1 sigma): "
+    max_sigma_mm: float = Field(0.7, description="largest accepted support-point uncertainty (mm, 1 sigma): "
                                 "2 mm milling tolerance / 2.8, so the tolerance holds 95 % of such a point's errors")
-    seen_radius_mm: float = Field(3.0, description="a support point needs scan points within this radius...")
-    min_seen_points: int = Field(3, description="...at least this many, else it lies where the scan saw nothing")
+    seen_radius_mm: float = Field(3.0, description="a support point needs scan points within this radius (mm)...")
+    min_seen_points: int = Field(3, description="...at least this many (count), else it lies where the scan saw "
+                                 "nothing")
     max_point_offset_mm: float = Field(5.0, description="support points farther than this from the reference "
-                                       "surface are refused as bad input")
-    min_stack_periodicity: float = Field(0.5, description="least repetition score of the stack axis found from "
-                                         "the reference (twin CAD: 0.76-1.05; a sparse or noisy scanned reference "
-                                         "can fall below): a wrong axis would steer the along-stack step wrong; "
-                                         "give reference.placement.stack_axis instead")
+                                       "surface are refused as bad input (mm)")
+    min_stack_periodicity: float = Field(0.5, description="least repetition score (dimensionless) of the stack "
+                                         "axis found from the reference (twin CAD: 0.76-1.05; a sparse or noisy "
+                                         "scanned reference can fall below): a wrong axis would steer the "
+                                         "along-stack step wrong; give reference.placement.stack_axis instead")
     max_contact_fraction: float = Field(0.35, description="largest fraction of the scan in contact regions "
-                                        "(touching the module, not explained by it) accepted")
+                                        "(touching the module, not explained by it) accepted (fraction)")
 
 
 @dataclass(frozen=True)

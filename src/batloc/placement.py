@@ -37,13 +37,13 @@ class PlacementConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     reference_up: tuple[float, float, float] | None = Field(
-        None, description="the reference direction that points up on the table (object +z); None: search "
+        None, description="the reference direction that points up on the table (object +z; unit vector); None: search "
         "the reference's resting orientations")
     stack_axis: tuple[float, float, float] | None = Field(
-        None, description="the reference direction of the cell stack; None: found from the geometry")
-    max_candidates: int = Field(8, ge=1, description="resting orientations searched, most probable first")
+        None, description="the reference direction of the cell stack (unit vector); None: found from the geometry")
+    max_candidates: int = Field(8, ge=1, description="resting orientations searched, most probable first (count)")
     min_probability: float = Field(0.005, ge=0, le=1, description="resting orientations less probable "
-                                   "than this are not searched")
+                                   "than this are not searched (probability)")
 
 
 @dataclass(frozen=True)

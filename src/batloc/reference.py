@@ -58,24 +58,24 @@ class ReferenceConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    spacing_mm: float = Field(1.0, gt=0, description="point spacing of the sampled reference")
+    spacing_mm: float = Field(1.0, gt=0, description="point spacing of the sampled reference (mm)")
     sampling: Literal["voxel", "poisson"] = Field(
         "voxel", description="voxel: area-weighted samples thinned to one per voxel of spacing_mm (fast); "
         "poisson: Open3D's Poisson-disk sampling (slower)")
-    oversample: float = Field(3.0, ge=1, description="random samples per spacing_mm^2 of area before thinning")
+    oversample: float = Field(3.0, ge=1, description="random samples per spacing_mm^2 of area before thinning (count)")
     seed: int = Field(0, description="sampling seed (the reference is deterministic)")
-    n_views: int = Field(8, ge=0, description="turntable views around the module")
-    distance_mm: float = Field(700.0, gt=0, description="camera distance from the module centre")
-    elevation_deg: float = Field(30.0, ge=-90, le=90, description="camera elevation above the horizontal")
+    n_views: int = Field(8, ge=0, description="turntable views around the module (count)")
+    distance_mm: float = Field(700.0, gt=0, description="camera distance from the module centre (mm)")
+    elevation_deg: float = Field(30.0, ge=-90, le=90, description="camera elevation above the horizontal (degrees)")
     top_view: bool = Field(True, description="add a viewpoint straight above the module")
     visibility: Literal["hpr", "raycast"] = Field(
         "raycast", description="raycast: exact ray casting against the mesh (4x faster than hpr, which "
         "matters with one visibility pass per resting orientation); hpr: hidden point removal (Katz et al. "
         "2007) on the samples (a reference without a mesh always uses it)")
-    hpr_radius_factor: float = Field(1000.0, gt=0, description="Katz spherical-flip radius, x the cloud diameter "
+    hpr_radius_factor: float = Field(1000.0, gt=0, description="Katz spherical-flip radius (x the cloud diameter) "
                                      "(1000: precision 0.99, recall 0.96 against ray casting on the twin)")
     max_incidence_deg: float = Field(85.0, gt=0, le=90, description="drop points seen only at grazing "
-                                     "angles above this (a camera gets no return there)")
+                                     "angles above this (degrees): a camera gets no return there")
     placement: PlacementConfig = Field(default_factory=PlacementConfig,
                                        description="resting orientations searched, or the up/stack axes given")
     preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig,

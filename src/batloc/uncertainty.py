@@ -61,9 +61,9 @@ class UncertaintyConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    posterior_scale: float = Field(1.0, ge=0, description="k_post: multiplies BCPD's posterior std")
-    floor_mm: float = Field(0.0, ge=0, description="error floor of every point")
-    visibility_mm: float = Field(0.18, ge=0, description="term that grows as fewer scan points see the point")
+    posterior_scale: float = Field(1.0, ge=0, description="k_post: multiplies BCPD's posterior std (factor)")
+    floor_mm: float = Field(0.0, ge=0, description="error floor of every point (mm)")
+    visibility_mm: float = Field(0.18, ge=0, description="term that grows as fewer scan points see the point (mm)")
 
 
 def calibrated_sigma(sigma_post: np.ndarray, n_seen: np.ndarray, cfg: UncertaintyConfig) -> np.ndarray:

@@ -21,37 +21,37 @@ class PreprocessConfig(BaseModel):
 
     # coarse segmentation (object frame)
     crop_radius_mm: float = Field(200.0, gt=0, description="crop cylinder radius about the turntable axis "
-                                  "(the twin's largest modules reach ~181 mm off the axis)")
-    crop_z_max_mm: float = Field(500.0, gt=0, description="crop height above the table top (the twin's "
+                                  "(mm; the twin's largest modules reach ~181 mm off the axis)")
+    crop_z_max_mm: float = Field(500.0, gt=0, description="crop height above the table top (mm; the twin's "
                                  "tallest modules reach ~390 mm)")
-    table_margin_mm: float = Field(1.5, ge=0, description="points this close to the table plane are table")
+    table_margin_mm: float = Field(1.5, ge=0, description="points this close to the table plane are table (mm)")
     refine_table: bool = Field(True, description="refit the table plane to the points within table_band_mm")
-    table_band_mm: float = Field(4.0, gt=0, description="band about z = 0 used to refit the table plane")
+    table_band_mm: float = Field(4.0, gt=0, description="band about z = 0 used to refit the table plane (mm)")
     # order of the per-view filters
     order: Literal["downsample_first", "filter_first"] = Field(
         "downsample_first",
         description="downsample_first: crop, voxel, outlier removal + normals (fast); filter_first: crop, "
         "outlier removal + normals on the full-resolution points, then voxel (slow, for comparison)")
-    voxel_mm: float = Field(1.0, gt=0, description="per-view voxel size (points and normals averaged per voxel)")
+    voxel_mm: float = Field(1.0, gt=0, description="per-view voxel size (mm; points and normals averaged per voxel)")
     # statistical outlier removal and normals (one neighbour search)
-    sor_neighbors: int = Field(10, ge=2, le=64, description="k of the k-NN mean distance")
+    sor_neighbors: int = Field(10, ge=2, le=64, description="k of the k-NN mean distance (count)")
     sor_std_ratio: float = Field(2.0, gt=0, description="remove points whose k-NN mean distance exceeds "
-                                 "mean + sor_std_ratio * std")
+                                 "mean + sor_std_ratio * std (standard deviations)")
     max_view_angle_deg: float = Field(
         90.0, gt=0, le=90, description="remove points whose normal is more than this from the line of sight "
-        "(flying-pixel veils at depth edges); 90 disables")
+        "(degrees; flying-pixel veils at depth edges); 90 disables")
     neighbor_cell_factor: float = Field(2.5, gt=0, description="neighbour search cell = factor x the larger of "
-                                        "voxel_mm and the view's median point spacing")
+                                        "voxel_mm and the view's median point spacing (ratio)")
     # merging
-    merge_voxel_mm: float = Field(1.0, gt=0, description="voxel size that homogenises the merged density")
-    dbscan_voxel_mm: float = Field(3.0, gt=0, description="DBSCAN runs on voxel centroids of this size; "
+    merge_voxel_mm: float = Field(1.0, gt=0, description="voxel size that homogenises the merged density (mm)")
+    dbscan_voxel_mm: float = Field(3.0, gt=0, description="DBSCAN runs on voxel centroids of this size (mm); "
                                    "labels are carried back to every point")
-    dbscan_eps_mm: float = Field(6.0, gt=0, description="DBSCAN neighbourhood radius")
-    dbscan_min_points: int = Field(4, ge=1, description="DBSCAN core point threshold (neighbours within eps)")
+    dbscan_eps_mm: float = Field(6.0, gt=0, description="DBSCAN neighbourhood radius (mm)")
+    dbscan_min_points: int = Field(4, ge=1, description="DBSCAN core point threshold (count of neighbours within eps)")
     keep_min_fraction: float = Field(
         1.0, gt=0, le=1.0,
         description="keep the largest cluster and every cluster at least this fraction of its size "
-        "(1.0: the largest only)")
+        "(fraction; 1.0: the largest only)")
 
     @model_validator(mode="after")
     def _check(self):

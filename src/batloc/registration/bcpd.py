@@ -57,47 +57,55 @@ class BCPDConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    omega: float = Field(0.0, ge=0.0, lt=1.0, description="outlier probability [-w]")
-    lmbd: float = Field(2.0, gt=0.0, description="lambda: deformation rigidity [-l]")
-    beta: float = Field(2.0, gt=0.0, description="kernel width [-b]")
-    gamma: float = Field(1.0, gt=0.0, description="scales the initial sigma [-g]")
-    kappa: float = Field(1e20, gt=0.0, description="Dirichlet mixing-coefficient randomness [-k]")
-    tol: float = Field(1e-4, gt=0.0, description="convergence tolerance on sigma [-c]")
-    max_iter: int = Field(500, ge=1, description="maximum loops [-n]")
-    min_iter: int = Field(30, ge=0, description="minimum loops [-N]")
+    omega: float = Field(0.0, ge=0.0, lt=1.0, description="outlier probability (fraction) [-w]")
+    lmbd: float = Field(2.0, gt=0.0, description="lambda: deformation rigidity (dimensionless) [-l]")
+    beta: float = Field(2.0, gt=0.0, description="kernel width (normalised units) [-b]")
+    gamma: float = Field(1.0, gt=0.0, description="scales the initial sigma (factor) [-g]")
+    kappa: float = Field(1e20, gt=0.0, description="Dirichlet mixing-coefficient randomness (dimensionless; "
+                         "1e20: equal mixing) [-k]")
+    tol: float = Field(1e-4, gt=0.0, description="convergence tolerance on sigma (normalised units) [-c]")
+    max_iter: int = Field(500, ge=1, description="maximum loops (count) [-n]")
+    min_iter: int = Field(30, ge=0, description="minimum loops (count) [-N]")
     kernel: Literal["gauss", "imq", "rq"] = Field("gauss", description="kernel [-G]")
     normalize: Literal["e", "x", "y", "n"] = Field(
         "e", description="e: each set by its own stats; x/y: both by the target's/source's; n: none [-u]")
-    nystrom_g: int | None = Field(None, ge=2, description="Nystrom samples for G [-K]")
-    nystrom_p: int | None = Field(None, ge=2, description="Nystrom samples for P [-J]")
+    nystrom_g: int | None = Field(None, ge=2, description="Nystrom samples for G (count; None: dense or "
+                                  "automatic) [-K]")
+    nystrom_p: int | None = Field(None, ge=2, description="Nystrom samples for P (count; None: dense or "
+                                  "automatic) [-J]")
     kdtree: bool = Field(False, description="KD-tree E-step once sigma < kdtree_sigma [-p]")
-    downsample: str | None = Field(None, description="BCPD++ downsampling 'B,5000,0.02' [-D]")
+    downsample: str | None = Field(None, description="BCPD++ downsampling 'B,5000,0.02' (X|Y|B, count, voxel "
+                                   "in normalised units) [-D]")
     seed: int = Field(0, description="random seed for Nystrom and downsampling [-r]")
     # ---- beyond the reference's flags
     transform: Literal["similarity", "rigid", "none"] = Field(
         "similarity", description="global part: s,R,t (reference); R,t with s=1 in data units; none")
     use_covariance: bool = Field(False, description="posterior covariance in the updates [-a]")
     normal_tau: float = Field(
-        0.2, gt=0.0, description="with normals given: matching weight exp((|n_x . n_y| - 1) / tau)")
-    kdtree_sigma: float = Field(0.20, gt=0.0, description="sigma below which the KD-tree takes over [-f]")
-    kdtree_k: int = Field(40, ge=1, description="neighbours per target point in the KD-tree E-step")
-    kdtree_radius: float = Field(7.0, gt=0.0, description="KD-tree search radius, in units of sigma [-d]")
+        0.2, gt=0.0, description="with normals given: matching weight exp((|n_x . n_y| - 1) / tau) (dimensionless)")
+    kdtree_sigma: float = Field(0.20, gt=0.0, description="sigma below which the KD-tree takes over (normalised "
+                                "units) [-f]")
+    kdtree_k: int = Field(40, ge=1, description="neighbours per target point in the KD-tree E-step (count)")
+    kdtree_radius: float = Field(7.0, gt=0.0, description="KD-tree search radius (in units of sigma) [-d]")
     kdtree_stall: int = Field(
         10, ge=1, description="with kdtree and nystrom_p: switch to the KD-tree once sigma (< 0.5) has "
-        "not improved by 1 % in this many Nystrom loops (the Nystrom E-step cannot resolve small sigma)")
+        "not improved by 1 % in this many Nystrom loops (count; the Nystrom E-step cannot resolve small sigma)")
     kdtree_reuse: int = Field(
-        8, ge=1, description="reuse KD-tree neighbour lists up to this many loops (rebuilt sooner "
+        8, ge=1, description="reuse KD-tree neighbour lists up to this many loops (count; rebuilt sooner "
         "when a source point moved more than sigma/2)")
-    dense_max_points: int = Field(3000, ge=2, description="above this M, G defaults to Nystrom")
-    dense_max_pairs: int = Field(16_000_000, ge=1, description="above M*N this, P defaults to Nystrom+KD-tree")
-    auto_nystrom_g: int = Field(300, ge=2, description="Nystrom samples for G chosen automatically")
-    auto_nystrom_p: int = Field(300, ge=2, description="Nystrom samples for P chosen automatically")
-    eig_rel_tol: float = Field(1e-12, gt=0.0, lt=1.0, description="dense G: eigenvalues kept above this * max")
+    dense_max_points: int = Field(3000, ge=2, description="above this M (count of source points), G defaults to "
+                                  "Nystrom")
+    dense_max_pairs: int = Field(16_000_000, ge=1, description="above this M*N (count of point pairs), P "
+                                 "defaults to Nystrom+KD-tree")
+    auto_nystrom_g: int = Field(300, ge=2, description="Nystrom samples for G chosen automatically (count)")
+    auto_nystrom_p: int = Field(300, ge=2, description="Nystrom samples for P chosen automatically (count)")
+    eig_rel_tol: float = Field(1e-12, gt=0.0, lt=1.0, description="dense G: eigenvalues kept above this * max "
+                               "(fraction)")
     threads: int | None = Field(
-        None, ge=1, description="threads for the E-step, the Nystrom affinities and the KD-tree queries "
-        "(None: every core this process may use); the result does not depend on it")
+        None, ge=1, description="threads for the E-step, the Nystrom affinities and the KD-tree queries (count; "
+        "None: every core this process may use); the result does not depend on it")
     blas_threads: int | None = Field(
-        1, ge=1, description="cap on BLAS threads while running (None: leave as is); many small BLAS "
+        1, ge=1, description="cap on BLAS threads while running (count; None: leave as is); many small BLAS "
         "calls on a shared machine are far slower with more than one thread")
 
     @field_validator("downsample")
