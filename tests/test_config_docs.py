@@ -18,6 +18,7 @@ fails until the snapshot is rewritten on purpose::
 """
 from __future__ import annotations
 
+import importlib
 import json
 import re
 import sys
@@ -104,6 +105,18 @@ def test_the_rule_catches_what_it_should():
 
     problems = _problems(config_fields(Bad))
     assert [p.split(" ")[0] for p in problems] == ["plain", "gap_mm", "wait_s", "limit_s"], problems
+
+
+def test_architecture_doc_names_every_config_class():
+    """docs/architecture.md's Configuration section names each config class where it lives."""
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "architecture.md").read_text()
+    section = doc.split("## Configuration", 1)[1].split("\n## ", 1)[0]
+    for module, name in re.findall(r"`([a-z_][a-z_.]*)\.([A-Z]\w+)`", section):
+        mod = importlib.import_module(f"batloc.{module}")
+        assert hasattr(mod, name), f"architecture.md: batloc.{module}.{name} does not exist"
+    named = set(re.findall(r"\b([A-Z]\w+)`", section))
+    missing = {cls.__name__ for _, cls, _, _ in config_fields()} - named
+    assert not missing, f"architecture.md's Configuration section does not name {sorted(missing)}"
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
