@@ -63,8 +63,8 @@ class CoarseConfig(BaseModel):
     teaser: TeaserConfig = Field(TeaserConfig(clique="exact", clique_time_limit_s=0.25),
                                  description="TEASER++ solver settings; its noise_bound and rotation_prior "
                                  "are set by this stage (a value given for them is refused)")
-    restrict_upright: bool = Field(True, description="with the up direction known: search yaw about the up "
-                                   "axis plus a small tilt only")
+    restrict_upright: bool = Field(True, description="with up_camera given (the table's up, from the "
+                                   "calibration): search yaw about it plus a small tilt only")
     max_tilt_deg: float = Field(10.0, ge=0.0, le=90.0, description="tilt allowed in the upright search (degrees)")
     refine: Literal["point_to_plane", "point_to_point", "none"] = Field(
         "point_to_plane", description="ICP refinement of each candidate pose")

@@ -74,7 +74,7 @@ class StackConfig(BaseModel):
     iterations: int = Field(8, ge=1, description="match-and-solve rounds at most; stops sooner once no knot "
                             "moves 0.01 mm (count)")
     max_model_points: int = Field(60000, ge=100, description="model points used, a random subset above (count)")
-    seed: int = Field(0, description="seed of that random subset")
+    seed: int = Field(0, description="seed of the random model-point subset")
 
 
 @dataclass(frozen=True)
