@@ -46,17 +46,23 @@ __all__ = ["LateralConfig", "LateralResult", "remove_sideways_sliding"]
 
 
 class LateralConfig(BaseModel):
-    """Settings of the sideways-sliding correction."""
+    """Settings of the sideways-sliding correction.
+
+    Each field's meaning and unit is its ``Field(description=...)``.
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    enabled: bool = True
+    enabled: bool = Field(True, description="remove the sideways sliding (across the stack axis) that the "
+                          "non-rigid fit leaves at the support points")
     rigid_without_bulge: bool = Field(True, description="fit the rigid part on in-face motion only")
     cross_section_axial: bool = Field(
         True, description="give each support point the along-stack displacement of its cross-section "
         "(measured where faces across the stack show it), not its own")
-    band_mm: float = Field(2.5, gt=0.0, description="faces across the stack closer than this along it form one level")
-    min_points: int = Field(20, ge=1, description="faces-across points a cross-section needs to be used")
+    band_mm: float = Field(2.5, gt=0.0, description="faces across the stack closer than this (mm) along it "
+                           "form one level")
+    min_points: int = Field(20, ge=1, description="faces-across points a cross-section needs to be used "
+                            "(count)")
     slope_ridge_mm2: float = Field(100.0, ge=0.0, description="damping of a cross-section's tilt (mm^2 per point)")
     across_cos: float = Field(0.7, gt=0.0, le=1.0, description="a model point faces across the stack when "
                               "|n . a| exceeds this")
