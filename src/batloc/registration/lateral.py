@@ -17,21 +17,19 @@ the component along the lateral part of the surface normal is kept::
 
 so a side face keeps its bulge, a face across the stack keeps none, an oblique one in between.
 
-With the model's normals given, two more rules of the same physics (both measured on a stack
-lying on its side, where the twin's ``ok`` points were 2.3-2.7 mm off before):
+With the model's normals given, one more rule of the same physics: **a cross-section moves
+along the stack as one plane.** A flat side face has nothing that pins it along the stack, and
+the smooth field shears it (on the twin, a prismatic stack lying on its side: a housing side
+plate 1.2-2.4 mm off along the stack, ``ok`` points 2.7 mm off). Each support point therefore
+takes the along-stack displacement of its cross-section: faces across the stack (cell faces,
+grooves, end plates) gather in levels; at each, a plane (a cross-section may tilt) is fitted to
+their along-stack displacements; between two levels the two planes are interpolated linearly (a
+cell's thickness changes evenly).
 
-- **The rigid part does not take up the bulge.** Where the cameras see the module bulge on one
-  side only (a stack on its side: the top face bulges up, the bottom rests on the table unseen),
-  a plain Kabsch fit shifts the whole module up by a share of that bulge, and every flat side
-  face inherits the shift in its own plane (1.5 mm on a housing side plate). ``T`` is refined on
-  the components that must be rigid: each model point's lateral displacement less its component
-  along the face's lateral normal.
-- **A cross-section moves along the stack as one plane.** A flat side face has nothing that pins
-  it along the stack, and the smooth field shears it (1.2-2.4 mm on the twin). Each support
-  point therefore takes the along-stack displacement of its cross-section: faces across the stack
-  (cell faces, grooves, end plates) gather in levels; at each, a plane (a cross-section may tilt)
-  is fitted to their along-stack displacements; between two levels the two planes are
-  interpolated linearly (a cell's thickness changes evenly).
+(Fitting the rigid part on the in-face motion only, so that a bulge seen on one side cannot
+shift it, was tried too: it removed a 1.5 mm vertical offset of a horizontal stack's side plates
+but moved the along-stack error up by as much, and cost the vertical pouch modules 0.1 mm of
+median error; it is not used.)
 """
 from __future__ import annotations
 
@@ -55,7 +53,6 @@ class LateralConfig(BaseModel):
 
     enabled: bool = Field(True, description="remove the sideways sliding (across the stack axis) that the "
                           "non-rigid fit leaves at the support points")
-    rigid_without_bulge: bool = Field(True, description="fit the rigid part on in-face motion only")
     cross_section_axial: bool = Field(
         True, description="give each support point the along-stack displacement of its cross-section "
         "(measured where faces across the stack show it), not its own")
@@ -82,41 +79,6 @@ class LateralResult:
     points: np.ndarray
     removed_mm: np.ndarray
     rigid: np.ndarray
-
-
-def _rigid_without_bulge(T0: np.ndarray, X: np.ndarray, Y: np.ndarray, N: np.ndarray, a: np.ndarray,
-                         iterations: int = 3) -> np.ndarray:
-    """Refine the rigid ``T0`` (X -> Y, (M, 3) rows matching) on the lateral, in-face components
-    of the residuals only (unit ``a``: the stack axis; ``N``: X's normals, sign free)."""
-    N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
-    T = T0.copy()
-    for _ in range(iterations):
-        Xt = X @ T[:3, :3].T + T[:3, 3]
-        c = Xt.mean(axis=0)
-        Xc = Xt - c
-        n = N @ T[:3, :3].T
-        m = n - np.outer(n @ a, a)
-        mn = np.linalg.norm(m, axis=1)
-        m = np.where((mn > 0.3)[:, None], m / np.maximum(mn, 1e-12)[:, None], 0.0)  # faces across: no bulge
-        Q = np.eye(3)[None] - np.outer(a, a)[None] - np.einsum("ij,ik->ijk", m, m)
-        d = Y - Xt
-        K = np.zeros((len(X), 3, 3))  # [Xc]_x: residual Q (d + [Xc]_x w - t), unknowns (w, t)
-        K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -Xc[:, 2], Xc[:, 1], -Xc[:, 0]
-        K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = Xc[:, 2], -Xc[:, 1], Xc[:, 0]
-        A = np.concatenate([K, -np.broadcast_to(np.eye(3), K.shape)], axis=2)
-        QA = Q @ A
-        H = np.einsum("mki,mkj->ij", QA, QA) + 1e-6 * len(X) * np.eye(6)
-        g = np.einsum("mki,mk->i", QA, np.einsum("mij,mj->mi", Q, d))
-        theta = -np.linalg.solve(H, g)
-        w, t = theta[:3], theta[3:]
-        from scipy.spatial.transform import Rotation
-
-        R = Rotation.from_rotvec(w).as_matrix()
-        D = np.eye(4)
-        D[:3, :3] = R
-        D[:3, 3] = c - R @ c + t
-        T = D @ T
-    return T
 
 
 def _cross_section_axial(Q, M, d_model, across, a, cfg: LateralConfig):
@@ -178,6 +140,10 @@ def remove_sideways_sliding(points_before, points_after, normals, axis, model_be
     model_before, model_after : array_like, shape (M, 3)
         Model points before and after the deformation (rows matching): they define the rigid
         part of the deformation.
+    model_normals : array_like, shape (M, 3), optional
+        Normals at ``model_before`` (sign free). Given, each point's along-stack displacement is
+        its cross-section's (module docstring; ``config.cross_section_axial``).
+    config : LateralConfig, optional
 
     Returns
     -------
@@ -190,10 +156,6 @@ def remove_sideways_sliding(points_before, points_after, normals, axis, model_be
     n = np.asarray(normals, float).reshape(-1, 3)
     n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     T = kabsch(model_before, model_after)
-    cfg0 = config if config is not None else LateralConfig()
-    if model_normals is not None and cfg0.rigid_without_bulge:
-        T = _rigid_without_bulge(T, np.asarray(model_before, float), np.asarray(model_after, float),
-                                 np.asarray(model_normals, float), a)
     base = P0 @ T[:3, :3].T + T[:3, 3]
     n = n @ T[:3, :3].T  # the normals turn with the rigid part
     d = P1 - base
