@@ -294,15 +294,16 @@ def _decide_on_deformed(pose, fit, coarse, model, places, points, point_normals,
     ``coarse.max_deformed_rivals`` of them), and every two poses are compared where they differ
     (:func:`~batloc.registration.coarse.asymmetry_scores`, differences of at least
     ``coarse.deformed_telling_mm``): a pose wins a pair when it explains more of its own telling
-    points by at least ``coarse.deformed_min_margin``. The pose that wins
-    every pair is kept, with the smallest of its wins as its margin; when none does (a module
-    that looks the same turned over: no telling points, or fractions within noise) the result is
-    ambiguous (margin 0). On a module with telling features the right pose explains nearly all of
-    its own and a wrong one few (measured 0.5-1.0 apart on the twin's variants). Rivals in the
-    chosen orientation (a turn about the up axis) keep the coarse stage's fitness margin, which
-    caps the result's: deciding those on the deformed models too resolved horizontal stacks end
-    for end, but their fits then gave ``ok`` points 2.2-3.4 mm off (bench/results/variants.md),
-    so they stay refused until that is understood.
+    points by at least ``coarse.deformed_min_margin``. The pose that wins every pair is kept,
+    with the smallest of its wins as its margin; when none does (a module that looks the same
+    turned over: no telling points, or fractions within noise) the result is ambiguous (margin
+    0). On a module with telling features the right pose explains nearly all of its own and a
+    wrong one few (measured 0.5-1.0 apart on the twin's variants).
+
+    Rivals on the chosen resting face (turned about the up axis) keep the coarse stage's fitness
+    margin, which caps the result's, unless ``coarse.deformed_rivals == "all"``: deciding those
+    too resolved horizontal stacks end for end, but a prismatic stack gripped by jaws then had
+    ``ok`` points 2.7 mm off (its coarse rotation 0.14 degrees off), so it is not the default.
 
     The comparison uses BCPD++'s smooth field only: it follows the stack's swelling (so the
     telling features of the right pose line up) but cannot make the millimetre steps a wrong
