@@ -280,35 +280,22 @@ def test_opcua_whole_job(served, case_files):
     assert np.median(err) < 1.0
 
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-
-
 def test_operator_page_in_headless_browser(served, finished_job, tmp_path):
-    from playwright import sync_api as pw
-
-    assert CHROMIUM.exists(), "scripts/setup.sh installs Debian's chromium for the browser test"
     from PIL import Image
 
+    from _browser import browser_page
+
     url = served["st"].endpoints.http_url
-    with pw.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_FLAGS, timeout=30_000)
-        try:
-            page = browser.new_page(viewport={"width": 1200, "height": 800})
-            errors = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(url + "/", timeout=30_000)
-            page.wait_for_selector(f"tr[data-job='{finished_job['id']}']", timeout=20_000)
-            page.click(f"tr[data-job='{finished_job['id']}']")
-            page.wait_for_function("window.batlocView && window.batlocView.job === "
-                                   f"'{finished_job['id']}' && window.batlocView.rendered > 0", timeout=20_000)
-            n_points = page.evaluate("window.batlocView.points")
-            rows = page.locator("#points tbody tr").count()
-            shot = tmp_path / "page.png"
-            page.locator("#view").screenshot(path=str(shot))
-        finally:
-            browser.close()
+    with browser_page() as (page, errors):
+        page.goto(url + "/", timeout=30_000)
+        page.wait_for_selector(f"tr[data-job='{finished_job['id']}']", timeout=20_000)
+        page.click(f"tr[data-job='{finished_job['id']}']")
+        page.wait_for_function("window.batlocView && window.batlocView.job === "
+                               f"'{finished_job['id']}' && window.batlocView.rendered > 0", timeout=20_000)
+        n_points = page.evaluate("window.batlocView.points")
+        rows = page.locator("#points tbody tr").count()
+        shot = tmp_path / "page.png"
+        page.locator("#view").screenshot(path=str(shot))
     assert not errors, errors
     assert n_points == rows == len(finished_job["response"].json()["points"])
     img = np.asarray(Image.open(shot).convert("RGB"), float)

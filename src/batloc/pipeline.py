@@ -602,5 +602,6 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         placement=placement,
         paths=paths,
         extras={"scan": cloud, "model_deformed": model, "reference_camera": pose.ref_cam, "coarse": coarse,
-                "gate_inputs": gq, "points_estimated": localized, "contact": contact},
+                "gate_inputs": gq, "points_estimated": localized, "contact": contact,
+                "deform": fit.deform if cfg.stages == "full" else None},  # posed reference (camera) -> deformed
     )

@@ -1,9 +1,18 @@
 """The ``--report DIR`` output: a self-contained HTML page and PNG pictures of a result.
 
-``index.html`` holds an interactive 3D view (scan, rigidly placed reference, deformed model,
-support points coloured by displacement with their uncertainty), the timings table and the
-quality gates; with a simulated case, each point's error against the truth. PNGs of the same
-are written for documents (``overview.png``, ``points.png``).
+``index.html`` holds an interactive 3D view, the timings table and the quality gates; with a
+simulated case, each point's error against the truth. PNGs of the same are written for
+documents (``overview.png``, ``points.png``).
+
+What an operator reads at a glance (``docs/pipeline.md``, Outputs):
+
+- the support points coloured by status (:data:`STATUS_COLORS`: ``ok`` green, ``uncertain``
+  orange, ``unseen`` red; in a rejected result the points whose own checks passed are
+  ``withheld``, purple), sized by their sigma;
+- every point that is not ``ok`` ringed in black with its id beside it;
+- the scan (light grey) and the deformed model (coloured by how far the fitted deformation
+  moved it, with its colour bar) drawn first, smaller and lighter, so they never hide a point;
+- the legend in its own strip under the views, clear of the colour bar and the data.
 """
 from __future__ import annotations
 
@@ -15,9 +24,19 @@ import numpy as np
 from .io import atomic_path, write_text_atomic
 from .result import TIMING_KEYS, LocalizationResult
 
-__all__ = ["write_report"]
+__all__ = ["write_report", "overview_figure", "point_classes", "STATUS_COLORS"]
 
 _MAX_DRAW = 30000
+
+#: Colour of each support point's class in the pictures (``withheld``: a rejected result's
+#: points whose own checks passed).
+STATUS_COLORS = {"ok": "#1a9641", "uncertain": "#f28e00", "unseen": "#d7191c", "withheld": "#7b3294"}
+_SCAN_COLOR = "#c3c9d1"
+_MODEL_CMAP = "Blues"
+_RING_COLOR = "#000000"
+_MAX_LABELS = 60  # ids written beside at most this many failing points (the table lists all)
+#: Drawing order: the points that need attention last, on top of their neighbours.
+_DRAW_ORDER = ("withheld", "ok", "uncertain", "unseen")
 
 
 def _sub(P: np.ndarray | None, n: int = _MAX_DRAW) -> np.ndarray:
@@ -25,6 +44,44 @@ def _sub(P: np.ndarray | None, n: int = _MAX_DRAW) -> np.ndarray:
         return np.zeros((0, 3))
     step = max(1, len(P) // n)
     return np.asarray(P)[::step]
+
+
+def point_classes(result: LocalizationResult, withheld: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Each support point's class for the pictures, and which points failed their own checks.
+
+    Parameters
+    ----------
+    result : LocalizationResult
+    withheld : bool
+        The result was rejected (its coordinates withheld from the robot).
+
+    Returns
+    -------
+    classes : ndarray of str, shape (K,)
+        ``ok``, ``uncertain`` or ``unseen``; ``withheld`` for a rejected result's points whose
+        own checks passed.
+    failing : ndarray of bool, shape (K,)
+        The point is not ``ok`` (ringed and labelled in the pictures).
+    """
+    n = len(result.points.ids)
+    status = np.array(result.points.status if result.points.status else ("ok",) * n, dtype=object)
+    failing = status != "ok"
+    classes = status.copy()
+    if withheld:
+        classes[~failing] = "withheld"
+    return classes.astype(str), failing
+
+
+def _model_cloud(result: LocalizationResult, n: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """The deformed model to draw (camera frame, (m, 3)) and how far the fitted deformation moved
+    each of its points (mm, (m,)), or None when the result has no deformation (rigid stages)."""
+    ex = result.extras
+    deform, rigid = ex.get("deform"), ex.get("reference_camera")
+    if deform is not None and rigid is not None and len(rigid):
+        X = _sub(rigid, n)
+        Y = np.asarray(deform(X), float)
+        return Y, np.linalg.norm(Y - X, axis=1)
+    return _sub(ex.get("model_deformed"), n), None
 
 
 def _errors(result: LocalizationResult, truth) -> np.ndarray | None:
@@ -50,33 +107,62 @@ def _display(result: LocalizationResult):
     return (lambda X: np.asarray(X) @ R.T + t), "object"
 
 
-def _figure(result: LocalizationResult, err):
+def _hover(result: LocalizationResult, disp, err, classes) -> list[str]:
+    P = result.points
+    return [f"{pid} ({classes[i]})<br>displacement {disp[i]:.2f} mm<br>sigma {P.sigma_mm[i]:.2f} mm"
+            + ("" if err is None else f"<br>error {err[i]:.2f} mm")
+            + ("".join(f"<br>{html.escape(r)}" for r in P.reasons[i]) if P.reasons else "")
+            for i, pid in enumerate(P.ids)]
+
+
+def _figure(result: LocalizationResult, err, classes, failing):
+    """The interactive 3D view: clouds first (small, light), points by status on top, the
+    failing points ringed with their ids; legend in a strip under the scene, colour bar at the
+    right."""
     import plotly.graph_objects as go
 
     ex = result.extras
     to_disp, frame = _display(result)
     fig = go.Figure()
-    scan = ex.get("scan").points if ex.get("scan") is not None else None
-    for name, P, color, size in (("scan", scan, "#9aa5b1", 1.2),
-                                 ("reference (rigid)", ex.get("reference_camera"), "#f4a261", 1.2),
-                                 ("deformed model", ex.get("model_deformed"), "#2a9d8f", 2.0)):
-        S = to_disp(_sub(P))
-        if len(S):
-            fig.add_trace(go.Scatter3d(x=S[:, 0], y=S[:, 1], z=S[:, 2], mode="markers", name=name,
-                                       marker=dict(size=size, color=color, opacity=0.5)))
+    S = to_disp(_sub(ex["scan"].points if ex.get("scan") is not None else None))
+    if len(S):
+        fig.add_trace(go.Scatter3d(x=S[:, 0], y=S[:, 1], z=S[:, 2], mode="markers", name="scan",
+                                   hoverinfo="skip", marker=dict(size=1, color=_SCAN_COLOR, opacity=0.35)))
+    M, mdisp = _model_cloud(result, _MAX_DRAW // 5)
+    M = to_disp(M)
+    if len(M):
+        marker = dict(size=1, opacity=0.25, color="#7fa7c9")
+        if mdisp is not None:
+            marker.update(color=mdisp, colorscale=_MODEL_CMAP, cmin=0.0,
+                          colorbar=dict(title=dict(text="model moved (mm)", side="right"), x=1.0, xanchor="left",
+                                        y=0.5, len=0.7, thickness=14))
+        fig.add_trace(go.Scatter3d(x=M[:, 0], y=M[:, 1], z=M[:, 2], mode="markers", name="deformed model",
+                                   hoverinfo="skip", marker=marker))
     P = result.points
     disp = np.array([p["displacement_mm"] for p in result.quality.get("per_point", [])]) \
         if result.quality.get("per_point") else np.zeros(len(P.ids))
-    text = [f"{pid}<br>displacement {disp[i]:.2f} mm<br>sigma {P.sigma_mm[i]:.2f} mm"
-            + ("" if err is None else f"<br>error {err[i]:.2f} mm") for i, pid in enumerate(P.ids)]
+    text = np.array(_hover(result, disp, err, classes), dtype=object)
     C = to_disp(P.camera)
-    fig.add_trace(go.Scatter3d(
-        x=C[:, 0], y=C[:, 1], z=C[:, 2], mode="markers", name="support points",
-        text=text, hoverinfo="text",
-        marker=dict(size=4 + 4 * np.clip(P.sigma_mm, 0, 2), color=disp, colorscale="Viridis",
-                    colorbar=dict(title="displacement mm"), line=dict(width=0))))
+    size = 8 + 4 * np.clip(P.sigma_mm, 0, 2)
+    for cls in _DRAW_ORDER:
+        m = classes == cls
+        if m.any():
+            fig.add_trace(go.Scatter3d(
+                x=C[m, 0], y=C[m, 1], z=C[m, 2], mode="markers", name=f"{cls} ({int(m.sum())})",
+                text=list(text[m]), hoverinfo="text",
+                marker=dict(size=size[m], color=STATUS_COLORS[cls], opacity=1.0, line=dict(width=0.5, color="#333333"))))
+    if failing.any():
+        F = C[failing]
+        fig.add_trace(go.Scatter3d(
+            x=F[:, 0], y=F[:, 1], z=F[:, 2], mode="markers+text", name="not ok: ringed, with id",
+            text=[P.ids[i] for i in np.flatnonzero(failing)], textposition="top right",
+            textfont=dict(size=11, color=_RING_COLOR), hoverinfo="skip",
+            marker=dict(size=size[failing] + 8, symbol="circle-open", color=_RING_COLOR, line=dict(width=2))))
     fig.update_layout(scene=dict(aspectmode="data", xaxis_title=f"x {frame} (mm)", yaxis_title=f"y {frame} (mm)",
-                                 zaxis_title=f"z {frame} (mm)"), margin=dict(l=0, r=0, t=30, b=0), height=700,
+                                 zaxis_title=f"z {frame} (mm)"),
+                      margin=dict(l=0, r=70, t=40, b=70), height=720,
+                      legend=dict(orientation="h", x=0.0, xanchor="left", y=0.0, yanchor="top",
+                                  itemsizing="constant", bgcolor="rgba(255,255,255,0.9)"),
                       title=f"batloc result: {result.status}, preset {result.preset}")
     return fig, disp
 
@@ -87,45 +173,116 @@ def _table(rows, header) -> str:
     return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def _pngs(out: Path, result: LocalizationResult, disp: np.ndarray, err):
+def _legend_handles(classes, failing, has_model: bool):
+    from matplotlib.lines import Line2D
+
+    h = [Line2D([], [], ls="", marker="o", ms=7, mfc=c, mec="#333333", mew=0.4, label=f"{k} ({int((classes == k).sum())})")
+         for k, c in STATUS_COLORS.items() if (classes == k).any()]
+    if failing.any():
+        h.append(Line2D([], [], ls="", marker="o", ms=11, mfc="none", mec=_RING_COLOR, mew=1.3, label="not ok: ringed, id"))
+    h.append(Line2D([], [], ls="", marker="o", ms=4, mfc=_SCAN_COLOR, mec="none", label="scan"))
+    if has_model:
+        h.append(Line2D([], [], ls="", marker="o", ms=4, mfc="#6baed6", mec="none", label="deformed model"))
+    return h
+
+
+def overview_figure(result: LocalizationResult):
+    """The overview picture (``overview.png``): two 3D views of the scan, the deformed model and
+    the support points by status.
+
+    Draw order is fixed (``computed_zorder`` off): scan, model, points, rings, ids, so a cloud
+    never hides a point. The legend sits in a strip under the views; the colour bar (how far the
+    deformation moved the model, mm) at the right.
+
+    Parameters
+    ----------
+    result : LocalizationResult
+        A rejected one is drawn from its withheld estimates (``extras["points_estimated"]``).
+
+    Returns
+    -------
+    fig : matplotlib.figure.Figure
+    artists : dict
+        ``legend``, ``colorbar`` (None without a deformation), ``axes`` (the two 3D axes),
+        ``points`` (display-frame support points, (K, 3), NaN where unknown), ``classes`` (K,)
+        and ``failing`` (K,) as :func:`point_classes`.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    withheld = result.points.camera is None
+    result = _shown(result)
+    classes, failing = point_classes(result, withheld)
     ex = result.extras
     to_disp, frame = _display(result)
-    fig = plt.figure(figsize=(11, 5))
+    S = to_disp(_sub(ex["scan"].points if ex.get("scan") is not None else None, 8000))
+    M, mdisp = _model_cloud(result, 4000)
+    M = to_disp(M)
+    C = to_disp(result.points.camera)
+    size = 22 + 18 * np.clip(result.points.sigma_mm, 0, 2)
+    fig = plt.figure(figsize=(12, 5.8))
+    axes, model_sc = [], None
     for k, (elev, azim) in enumerate(((25, -60), (25, 120))):
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        S = to_disp(_sub(ex["scan"].points if ex.get("scan") is not None else None, 8000))
+        ax = fig.add_axes((0.01 + 0.43 * k, 0.14, 0.42, 0.78), projection="3d", computed_zorder=False)
         if len(S):
-            ax.scatter(S[:, 0], S[:, 1], S[:, 2], s=0.3, c="#9aa5b1", alpha=0.4)
-        M = to_disp(_sub(ex.get("model_deformed"), 4000))
+            ax.scatter(S[:, 0], S[:, 1], S[:, 2], s=0.3, c=_SCAN_COLOR, alpha=0.35, depthshade=False, zorder=1)
         if len(M):
-            ax.scatter(M[:, 0], M[:, 1], M[:, 2], s=0.5, c="#2a9d8f", alpha=0.5)
-        C = to_disp(result.points.camera)
-        sc = ax.scatter(C[:, 0], C[:, 1], C[:, 2], s=18, c=disp, cmap="viridis")
+            kw = dict(c=mdisp, cmap=_MODEL_CMAP, vmin=0.0) if mdisp is not None else dict(c="#6baed6")
+            model_sc = ax.scatter(M[:, 0], M[:, 1], M[:, 2], s=0.3, alpha=0.35, depthshade=False, zorder=2, **kw)
+        for cls in _DRAW_ORDER:
+            m = classes == cls
+            if m.any():
+                ax.scatter(C[m, 0], C[m, 1], C[m, 2], s=size[m], c=STATUS_COLORS[cls], edgecolors="#333333", linewidths=0.4,
+                           depthshade=False, zorder=3)
+        if failing.any():
+            F = C[failing]
+            ax.scatter(F[:, 0], F[:, 1], F[:, 2], s=size[failing] * 3.5, facecolors="none", edgecolors=_RING_COLOR,
+                       linewidths=1.3, depthshade=False, zorder=4)
+            for i in np.flatnonzero(failing)[:_MAX_LABELS]:
+                ax.text(C[i, 0], C[i, 1], C[i, 2], f"   {result.points.ids[i]}", fontsize=7, color=_RING_COLOR,
+                        zorder=5)
         ax.view_init(elev=elev, azim=azim)
         ax.set_xlabel(f"x {frame}")
         ax.set_ylabel(f"y {frame}")
         ax.set_zlabel(f"z {frame}")
-        ax.set_box_aspect(np.ptp(S, axis=0) if len(S) else (1, 1, 1))
-    fig.colorbar(sc, ax=fig.axes, shrink=0.6, label="displacement (mm)")
-    fig.suptitle(f"scan (grey), deformed model (green), support points — {result.status}")
+        box = S if len(S) else C[np.isfinite(C).all(1)]
+        ax.set_box_aspect(np.maximum(np.ptp(box, axis=0), 1e-3) if len(box) else (1, 1, 1))
+        axes.append(ax)
+    cbar = None
+    if mdisp is not None and model_sc is not None:
+        cbar = fig.colorbar(model_sc, cax=fig.add_axes((0.885, 0.22, 0.014, 0.6)))
+        cbar.set_label("model moved by the deformation (mm)")
+        cbar.solids.set_alpha(1.0)
+    legend = fig.legend(handles=_legend_handles(classes, failing, len(M) > 0), loc="lower center",
+                        bbox_to_anchor=(0.44, 0.01), ncol=8, fontsize=9, frameon=True)
+    state = result.status + (" (coordinates withheld)" if withheld else "")
+    fig.suptitle(f"{state}: support points by status; scan grey, deformed model blue", fontsize=11)
+    return fig, dict(legend=legend, colorbar=cbar, axes=axes, points=C, classes=classes, failing=failing)
+
+
+def _pngs(out: Path, result: LocalizationResult, disp: np.ndarray, err, classes):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, _ = overview_figure(result)
     with atomic_path(out / "overview.png") as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(11, 3.8))
-    x = np.arange(len(result.points.ids))
-    ax.bar(x - 0.2, disp, 0.4, label="displacement (mm)", color="#2a9d8f")
-    ax.errorbar(x + 0.2, err if err is not None else np.zeros_like(disp), yerr=result.points.sigma_mm,
-                fmt="o", color="#e76f51", ms=3, label=("error vs truth ± sigma (mm)" if err is not None
+    P = _shown(result).points
+    x = np.arange(len(P.ids))
+    ax.bar(x - 0.2, disp, 0.4, label="displacement (mm)", color=[STATUS_COLORS[c] for c in classes])
+    ax.errorbar(x + 0.2, err if err is not None else np.zeros_like(disp), yerr=P.sigma_mm,
+                fmt="o", color="#444444", ms=3, label=("error vs truth ± sigma (mm)" if err is not None
                                                         else "sigma (mm)"))
     ax.set_xticks(x[:: max(1, len(x) // 30)])
-    ax.set_xticklabels([result.points.ids[i] for i in x[:: max(1, len(x) // 30)]], rotation=70, fontsize=7)
-    ax.legend()
+    ax.set_xticklabels([P.ids[i] for i in x[:: max(1, len(x) // 30)]], rotation=70, fontsize=7)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, title="bars coloured by status")
     ax.set_ylabel("mm")
     fig.tight_layout()
     with atomic_path(out / "points.png") as tmp:
@@ -158,10 +315,11 @@ def write_report(folder: str | Path, result: LocalizationResult, truth=None) -> 
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     withheld = result.points.camera is None  # a rejected result: the report shows the estimates, marked
-    result = _shown(result)
+    original, result = result, _shown(result)
+    classes, failing = point_classes(result, withheld)
     err = _errors(result, truth)
-    fig, disp = _figure(result, err)
-    _pngs(out, result, disp, err)
+    fig, disp = _figure(result, err, classes, failing)
+    _pngs(out, original, disp, err, classes)
     plot = fig.to_html(full_html=False, include_plotlyjs=True)
     timing_rows = [[k, f"{result.timings_s.get(k, 0.0):.3f}"] for k in TIMING_KEYS]
     gate_rows = [[k, v.get("value"), v.get("limit"), "ok" if v.get("ok") else "TRIPPED"]
