@@ -342,3 +342,71 @@ def test_progress_without_terminal_and_no_robot_warning(case_dir, tmp_path):
     assert "_runner.py" not in p.stderr and "\x1b[" not in p.stderr and "[dim]" not in p.stderr
     pts = json.loads(out.read_text())["points"]
     assert all("camera" in pt and "robot" not in pt for pt in pts if pt["status"] == "ok")
+
+
+@pytest.fixture(scope="module")
+def twin(case_dir):
+    """The case behind ``case_dir`` (the simulator is deterministic) for its true deformation."""
+    from batloc.sim import small_case
+
+    return small_case(seed=2, kind="pouch", stride=6)
+
+
+@pytest.mark.parametrize("frame", ["robot", "camera"])
+def test_deformed_mesh_lies_on_the_twins_deformed_module(case_dir, tmp_path, capsys, replay, twin, frame):
+    """``--deformed-mesh``: the reference mesh's vertices, row for row, carried onto the deformed
+    module, within 2 mm median of the twin's true deformed vertices (and much closer than the
+    rigidly placed mesh); camera frame without camera_to_robot."""
+    from batloc import io
+    from batloc.transforms import apply
+
+    calib = case_dir / "calibration.json"
+    if frame == "camera":
+        calib = tmp_path / "no_robot.json"
+        calib.write_text(json.dumps({"units": "mm", "object_to_camera": twin.object_to_camera.tolist()}))
+    out, mesh = tmp_path / "r.json", tmp_path / "deformed.ply"
+    code, so, err = _run(capsys, *_loc_args(case_dir, out, **{"--calibration": calib}), "--deformed-mesh", mesh)
+    assert code == replay.exit_code, err
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix != ".json" or p == out) == ["deformed.ply", "r.json"]
+    V_ref, F_ref = io.read_mesh(case_dir / "reference.stl")
+    V, F = io.read_mesh(mesh)
+    assert V.shape == V_ref.shape and np.array_equal(F, F_ref)
+    T = twin.reference_to_camera if frame == "camera" else twin.camera_to_robot @ twin.reference_to_camera
+    true = apply(T, twin.deform(V_ref))
+    err_mm = np.linalg.norm(V - true, axis=1)
+    rigid_mm = np.linalg.norm(apply(T, V_ref) - true, axis=1)
+    assert np.median(err_mm) < 2.0, (np.median(err_mm), np.percentile(err_mm, 95))  # 0.93 mm when written
+    assert np.median(err_mm) < 0.5 * np.median(rigid_mm), (np.median(err_mm), np.median(rigid_mm))
+
+
+def test_deformed_mesh_refused_for_a_cloud_reference(case_dir, tmp_path, capsys, replay):
+    from batloc import io
+
+    V, _ = io.read_mesh(case_dir / "reference.stl")
+    cloud_ref = tmp_path / "ref_cloud.ply"
+    io.write_cloud(cloud_ref, V)
+    out = tmp_path / "r.json"
+    for over, extra, word in (({"--reference": cloud_ref}, tmp_path / "d.ply", "point cloud"),
+                              ({}, tmp_path / "d.xyz", "writes a mesh")):
+        code, _, err = _run(capsys, *_loc_args(case_dir, out, **over), "--deformed-mesh", extra)
+        msg = [l for l in err.strip().splitlines() if l.strip()]
+        assert code == 2 and len(msg) == 1 and word in msg[0], err
+        assert not out.exists() and not extra.exists()
+
+
+def test_rejected_result_leaves_an_empty_deformed_mesh(case_dir, tmp_path, capsys, monkeypatch, loc_result):
+    """A rejected result gives the robot no coordinates: the mesh is written empty (no earlier
+    run's mesh left in its place), like --poses gets its header only."""
+    import dataclasses
+
+    import batloc.pipeline
+
+    rejected = dataclasses.replace(loc_result, status="rejected", reasons=("a gate tripped (test)",),
+                                   points=loc_result.points.withheld())
+    monkeypatch.setattr(batloc.pipeline, "localize", lambda *a, on_stage=None, **k: rejected)
+    out, mesh = tmp_path / "r.json", tmp_path / "deformed.ply"
+    mesh.write_text("an earlier run's mesh")
+    code, _, err = _run(capsys, *_loc_args(case_dir, out), "--deformed-mesh", mesh)
+    assert code == 3, err
+    head = mesh.read_text()
+    assert head.startswith("ply\n") and "element vertex 0\n" in head and "element face 0\n" in head

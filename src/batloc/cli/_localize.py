@@ -34,6 +34,9 @@ def register(app: typer.Typer) -> None:
         poses: Optional[Path] = typer.Option(None, "--poses", help="Also write one tool pose per ok point, robot "
                                              "frame (id,x,y,z,qw,qx,qy,qz,sigma_mm,status; docs/engagement.md)."),
         report: Optional[Path] = typer.Option(None, "--report", help="Write an HTML + PNG report into this folder."),
+        deformed_mesh: Optional[Path] = typer.Option(None, "--deformed-mesh", help="Also write the reference mesh "
+                                                     "carried by the fitted deformation (.ply/.stl/.obj), robot frame "
+                                                     "(camera frame without camera_to_robot); a mesh reference only."),
         cache: Optional[Path] = typer.Option(None, "--cache", help="Reference cache folder (default ~/.cache/batloc)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or tables."),
     ):
@@ -45,5 +48,5 @@ def register(app: typer.Typer) -> None:
         code = run_localize(reference=reference, points=points, scan=scan, views=views, calibration=calibration,
                             preset=preset, config=config, stages=None if stages is None else stages.value,
                             table_angle=table_angle, out=out, csv=csv, poses=poses, report=report, cache=cache, quiet=quiet,
-                            fixture=fixture, reference_up=reference_up)
+                            fixture=fixture, reference_up=reference_up, deformed_mesh=deformed_mesh)
         raise typer.Exit(code)

@@ -140,26 +140,44 @@ def check_poses_calibration(poses, calibration) -> None:
                          "(run `batloc calibrate hand-eye`)")
 
 
+def read_mesh_for_deforming(deformed_mesh, reference):
+    """``--deformed-mesh`` carries the reference mesh's vertices: refuse it up front for a point-cloud
+    reference or a non-mesh output suffix. Returns the reference's ``(V, F)``, or None without it."""
+    from .. import io
+    from ..errors import InputError
+
+    if deformed_mesh is None:
+        return None
+    if Path(deformed_mesh).suffix.lower() not in io.MESH_EXTS:
+        raise InputError(deformed_mesh, f"--deformed-mesh writes a mesh: use one of {', '.join(io.MESH_EXTS)}")
+    kind, data = io.read_reference_input(reference)
+    if kind != "mesh":
+        raise InputError(reference, "--deformed-mesh needs a mesh reference (with faces); this is a point cloud, "
+                         "which has no triangles to deform")
+    return data
+
+
 def run_localize(*, reference, points, scan, views, calibration, preset, config, stages, table_angle, out,
-                 csv, report, cache, quiet, fixture=None, reference_up=None, poses=None) -> int:
+                 csv, report, cache, quiet, fixture=None, reference_up=None, poses=None, deformed_mesh=None) -> int:
     """``batloc localize``: a Ctrl-C anywhere leaves no new output and returns 130 with one line."""
     try:
         return _run_localize(reference=reference, points=points, scan=scan, views=views, calibration=calibration,
                              preset=preset, config=config, stages=stages, table_angle=table_angle, out=out, csv=csv,
                              report=report, cache=cache, quiet=quiet, fixture=fixture, reference_up=reference_up,
-                             poses=poses)
+                             poses=poses, deformed_mesh=deformed_mesh)
     except KeyboardInterrupt:  # Typer would turn it into a silent exit 130
         print(INTERRUPTED, file=sys.stderr)
         return 130
 
 
 def _run_localize(*, reference, points, scan, views, calibration, preset, config, stages, table_angle, out,
-                  csv, report, cache, quiet, fixture, reference_up, poses) -> int:
+                  csv, report, cache, quiet, fixture, reference_up, poses, deformed_mesh) -> int:
     from ..config import load_config
     from ..errors import InputError
     from ..io import output_lock
 
     check_poses_calibration(poses, calibration)
+    ref_mesh = read_mesh_for_deforming(deformed_mesh, reference)
     if preset is not None and config is not None:
         raise InputError(config, "give --preset or --config, not both (a config file may say preset = \"A\")")
     cfg = load_config(config, preset)
@@ -181,20 +199,31 @@ def _run_localize(*, reference, points, scan, views, calibration, preset, config
                                                 table_angle_deg=table_angle)
         log.info("kernels ready in %.2f s", t_warm)
         progress_line(con, "writing outputs")
-        n_poses = write_outputs(result, out=out, csv=csv, poses=poses, report=report)
+        mesh = None
+        if ref_mesh is not None:
+            from ..deformed import deformed_mesh as carry
+
+            mesh = carry(result, *ref_mesh, calibration=calib)
+        n_poses = write_outputs(result, out=out, csv=csv, poses=poses, report=report,
+                                deformed_mesh=None if mesh is None else (deformed_mesh, mesh))
     if not quiet:
         so = stdout_console()
         so.print(timings_table(result))
         so.print(status_line(result, out))
         if n_poses is not None:
             so.print(f"{n_poses} tool poses (ok points, robot frame) -> {poses}")
+        if mesh is not None:
+            so.print(f"deformed mesh, {mesh.frame} frame, {len(mesh.vertices)} vertices -> {deformed_mesh}"
+                     + ("" if mesh.deformed else " (rigid stages: placed, not deformed)")
+                     + ("" if len(mesh.vertices) else " (rejected: empty)"))
     return result.exit_code
 
 
-def write_outputs(result, *, out, csv=None, poses=None, report=None) -> int | None:
+def write_outputs(result, *, out, csv=None, poses=None, report=None, deformed_mesh=None) -> int | None:
     """Write a run's outputs as one unit (:func:`batloc.io.write_together`): the CSV, the tool poses,
-    the report folder, then the result JSON, each built aside and moved in only when all are
-    written. Returns the number of tool poses written, or None without ``poses``."""
+    the deformed mesh (``(path, DeformedMesh)``), the report folder, then the result JSON, each
+    built aside and moved in only when all are written. Returns the number of tool poses
+    written, or None without ``poses``."""
     from ..engagement import write_poses_csv
     from ..io import write_together
     from ..result import write_result, write_result_csv
@@ -205,6 +234,10 @@ def write_outputs(result, *, out, csv=None, poses=None, report=None) -> int | No
         items.append((csv, lambda p: write_result_csv(p, result)))
     if poses is not None:
         items.append((poses, lambda p: n_poses.append(write_poses_csv(p, result))))
+    if deformed_mesh is not None:
+        from ..deformed import write_deformed_mesh
+
+        items.append((deformed_mesh[0], lambda p: write_deformed_mesh(p, deformed_mesh[1])))
     if report is not None:
         from ..report import write_report
 
