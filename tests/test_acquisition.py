@@ -225,3 +225,50 @@ def test_view_angle_filter_drops_edge_on_points(case):
     P, N = strict.cloud.points, strict.cloud.normals
     cos = np.einsum("ij,ij->i", N, -P) / np.linalg.norm(P, axis=1)
     assert cos.min() >= np.cos(np.deg2rad(60.0)) - 1e-9
+
+
+def _true_normals(case, points_cam0):
+    """Outward unit normal (K, 3) of the true deformed surface's nearest triangle (camera frame)."""
+    import open3d as o3d
+
+    V, F = case.deformed_mesh
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(apply(case.reference_to_camera, V)),
+                                     o3d.utility.Vector3iVector(F))
+    mesh.compute_triangle_normals()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    tri = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points_cam0, np.float32)))["primitive_ids"]
+    return np.asarray(mesh.triangle_normals)[tri.numpy()]
+
+
+@pytest.mark.parametrize("seed,kind", [(0, "prismatic"), (2, "pouch")])
+def test_merged_scan_normals_point_outward(seed, kind):
+    """A scan merged elsewhere (``--scan``) lost which view saw each point: its normals' signs come
+    from the view centres and a local vote, not from the turntable axis alone, whose sign is wrong
+    on faces that look toward the axis (terminals, steps) and misled the along-stack step into
+    larger sigmas than the same case's views gave (docs/pipeline.md)."""
+    from batloc.sim import small_case
+
+    case = small_case(seed, kind=kind, stride=4)
+    old_rule = PreprocessConfig(scan_orient_margin=2.0, scan_orient_vote_rounds=0)  # away from the axis only
+    inward = {}
+    for name, cfg in (("axis", old_rule), ("views", PreprocessConfig())):
+        res = preprocess_scan(case.scan, case.object_to_camera, cfg)
+        n_true = _true_normals(case, res.cloud.points)
+        inward[name] = float(np.mean(np.einsum("ij,ij->i", res.cloud.normals, n_true) < 0))
+    per_view = merge_views(case.views, case.object_to_camera).cloud
+    inward["per_view"] = float(np.mean(np.einsum("ij,ij->i", per_view.normals, _true_normals(case, per_view.points))
+                                       < 0))
+    assert inward["views"] < 0.03 and inward["views"] < 0.5 * inward["axis"], inward
+    assert inward["views"] < inward["per_view"] + 0.02, inward
+
+
+def test_segmented_scan_keeps_the_module_bottom(case, merged):
+    """A scan merged and segmented elsewhere has no table: the table refit must not take the
+    module's lower walls for one (it cut 2.5 mm off the bottom, and --scan covered less of the
+    module than --views on the same captures)."""
+    cfg = PreprocessConfig()
+    z_scan = apply(np.linalg.inv(case.object_to_camera), preprocess_scan(case.scan, case.object_to_camera).cloud.points)
+    z_views = apply(np.linalg.inv(case.object_to_camera), merged.cloud.points)
+    assert z_scan[:, 2].min() < cfg.table_margin_mm + 1.0, z_scan[:, 2].min()
+    assert abs(z_scan[:, 2].min() - z_views[:, 2].min()) < 0.5, (z_scan[:, 2].min(), z_views[:, 2].min())

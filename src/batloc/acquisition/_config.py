@@ -27,6 +27,9 @@ class PreprocessConfig(BaseModel):
     table_margin_mm: float = Field(1.5, ge=0, description="points this close to the table plane are table")
     refine_table: bool = Field(True, description="refit the table plane to the points within table_band_mm")
     table_band_mm: float = Field(4.0, gt=0, description="band about z = 0 used to refit the table plane")
+    table_max_spread_mm: float = Field(
+        0.75, gt=0, description="the refit keeps z = 0 when the band's points spread more than this about "
+        "their plane (robust sigma): no table there, only the module's lower walls (a segmented scan)")
     # order of the per-view filters
     order: Literal["downsample_first", "filter_first"] = Field(
         "downsample_first",
@@ -42,6 +45,16 @@ class PreprocessConfig(BaseModel):
         "(flying-pixel veils at depth edges); 90 disables")
     neighbor_cell_factor: float = Field(2.5, gt=0, description="neighbour search cell = factor x the larger of "
                                         "voxel_mm and the view's median point spacing")
+    # a scan merged elsewhere (`batloc localize --scan`): orienting its normals outward
+    scan_view_angles_deg: tuple[float, ...] = Field(
+        (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0),
+        description="table angles the merged scan's views were taken at (their camera centres decide the "
+        "normals' sign where one side clearly faces the cameras more)")
+    scan_orient_margin: float = Field(
+        0.5, ge=0, le=2, description="a normal faces the cameras when its best cosine to a view centre beats "
+        "the flipped normal's by this much; otherwise it points away from the turntable axis")
+    scan_orient_vote_k: int = Field(16, ge=2, le=64, description="neighbours in the local vote on the sign")
+    scan_orient_vote_rounds: int = Field(3, ge=0, description="rounds of the local vote (0: none)")
     # merging
     merge_voxel_mm: float = Field(1.0, gt=0, description="voxel size that homogenises the merged density")
     dbscan_voxel_mm: float = Field(3.0, gt=0, description="DBSCAN runs on voxel centroids of this size; "

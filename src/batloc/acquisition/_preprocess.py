@@ -55,8 +55,9 @@ class ViewResult:
 def _fit_table(Q: np.ndarray, cfg: PreprocessConfig) -> tuple[np.ndarray, float, float]:
     """Robust plane ``z = a x + b y + c`` through the points (object frame) near z = 0.
 
-    Returns (a, b, c), the offset c (mm) and the tilt (deg); (0, 0, 0) when too few points or an
-    implausible fit.
+    Returns (a, b, c), the offset c (mm) and the tilt (deg); (0, 0, 0) when too few points, an
+    implausible fit, or no thin layer (robust spread over ``table_max_spread_mm``: the band then
+    holds only the module's lower walls, as in a scan segmented before it came here).
     """
     band = Q[np.abs(Q[:, 2]) < cfg.table_band_mm]
     if len(band) < 50:
@@ -75,6 +76,11 @@ def _fit_table(Q: np.ndarray, cfg: PreprocessConfig) -> tuple[np.ndarray, float,
         mad = 1.4826 * np.median(np.abs(r[keep] - np.median(r[keep])))
         keep = np.abs(r) < max(3.0 * mad, 0.3)
     tilt = float(np.degrees(np.arctan(np.hypot(coef[0], coef[1]))))
+    if mad > cfg.table_max_spread_mm:
+        # no thin layer: the band holds the module's lower walls, not a table (a scan segmented
+        # before it came here); a plane through them would cut the module's bottom off
+        log.info("no table in the band about z = 0 (spread %.2f mm); using the calibrated plane z = 0", mad)
+        return np.zeros(3), 0.0, 0.0
     if tilt > 2.0 or abs(coef[2]) > cfg.table_band_mm:
         log.warning("table plane fit implausible (tilt %.2f deg, offset %.2f mm); using the calibrated "
                     "plane z = 0", tilt, coef[2])
