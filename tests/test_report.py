@@ -138,6 +138,8 @@ def test_overview_legend_clear_of_colour_bar_and_views(case):
         for ax in art["axes"]:
             assert not leg.overlaps(ax.get_window_extent(rend)), "the legend covers a 3D view"
             assert not bar.overlaps(ax.get_window_extent(rend)), "the colour bar covers a 3D view"
+            for lab in (ax.xaxis.label, ax.yaxis.label, ax.zaxis.label):
+                assert not bar.overlaps(lab.get_window_extent(rend)), f"the colour bar covers {lab.get_text()!r}"
         W, H = fig.canvas.get_width_height()
         assert leg.x0 >= 0 and leg.y0 >= 0 and leg.x1 <= W and leg.y1 <= H, "the legend leaves the picture"
         labels = [t.get_text() for t in art["legend"].get_texts()]

@@ -228,7 +228,7 @@ def overview_figure(result: LocalizationResult):
     fig = plt.figure(figsize=(12, 5.8))
     axes, model_sc = [], None
     for k, (elev, azim) in enumerate(((25, -60), (25, 120))):
-        ax = fig.add_axes((0.01 + 0.43 * k, 0.14, 0.42, 0.78), projection="3d", computed_zorder=False)
+        ax = fig.add_axes((0.0 + 0.42 * k, 0.14, 0.41, 0.78), projection="3d", computed_zorder=False)
         if len(S):
             ax.scatter(S[:, 0], S[:, 1], S[:, 2], s=0.3, c=_SCAN_COLOR, alpha=0.35, depthshade=False, zorder=1)
         if len(M):
@@ -255,7 +255,7 @@ def overview_figure(result: LocalizationResult):
         axes.append(ax)
     cbar = None
     if mdisp is not None and model_sc is not None:
-        cbar = fig.colorbar(model_sc, cax=fig.add_axes((0.885, 0.22, 0.014, 0.6)))
+        cbar = fig.colorbar(model_sc, cax=fig.add_axes((0.905, 0.22, 0.014, 0.6)))
         cbar.set_label("model moved by the deformation (mm)")
         cbar.solids.set_alpha(1.0)
     legend = fig.legend(handles=_legend_handles(classes, failing, len(M) > 0), loc="lower center",
