@@ -133,6 +133,15 @@ def test_tiny_campaign_streams_one_record_a_case(tmp_path, cache):
     assert again.n_run == 0 and again.n_resumed == 3 and out.read_bytes() == before and again.tally == s.tally
     with pytest.raises(InputError, match="seed"):  # another campaign's file is never mixed in
         run_campaign(3, SEED + 1, out, workers=2, cache_dir=cache, **FAST)
+    with pytest.raises(InputError, match="placement found"):  # nor one that finds the placement
+        run_campaign(3, SEED, out, workers=2, cache_dir=cache, up_given=False, **FAST)
+
+
+def test_a_case_without_its_up_direction_finds_the_placement(cache):
+    """--find-up: the case is localized as `localize` without --reference-up does; the record says so."""
+    spec = draw_case(SEED, 2)
+    rec = run_case(spec, cache_dir=cache, up_given=False, **FAST)
+    assert rec["up_given"] is False and rec["verdict"] in VERDICTS and rec["verdict"] != "silently_wrong", rec
 
 
 # --------------------------------------------------------------------------- (c) kill and resume

@@ -188,19 +188,22 @@ def _finite(x, nd: int = 4):
     return round(x, nd) if math.isfinite(x) else None
 
 
-def run_case(spec: CaseSpec, *, preset: str = "B", cache_dir: str | Path | None = None, small: bool = False) -> dict:
+def run_case(spec: CaseSpec, *, preset: str = "B", cache_dir: str | Path | None = None, small: bool = False,
+             up_given: bool = True) -> dict:
     """Simulate, localize and score one case.
 
     Parameters
     ----------
     spec : CaseSpec
     preset : str
-        Pipeline preset; the up direction is given (``with_reference_up``), as a cell that knows
-        how it loads its modules.
+        Pipeline preset.
     cache_dir : str or Path, optional
         Reference cache shared by the workers (default :func:`batloc.reference.default_cache_dir`).
     small : bool
         Coarse camera stride (tests): quicker, less accurate.
+    up_given : bool
+        The up direction is given (``with_reference_up``), as a cell that knows how it loads its
+        modules; False: the placement is found (``batloc localize`` without ``--reference-up``).
 
     Returns
     -------
@@ -220,7 +223,7 @@ def run_case(spec: CaseSpec, *, preset: str = "B", cache_dir: str | Path | None 
     from .transforms import make_transform
 
     t0 = time.perf_counter()
-    rec = _base_record(spec, preset, small)
+    rec = _base_record(spec, preset, small, up_given)
     cfg_sim = SimConfig(calibration_captures=False, stride=SMALL_STRIDE if small else STRIDE, n_views=N_VIEWS,
                         swelling_bias=spec.swelling_bias, depth_noise_mm=spec.depth_noise_mm,
                         flying_pixel_fraction=spec.flying_pixel_fraction, orientation=spec.orientation,
@@ -228,7 +231,8 @@ def run_case(spec: CaseSpec, *, preset: str = "B", cache_dir: str | Path | None 
     case = simulate_case(spec.sim_seed, module=_module_spec(spec.module_type), config=cfg_sim)
     t_sim = time.perf_counter()
     cfg = get_preset(preset)
-    cfg = with_reference_up(cfg, np.asarray(case.reference_to_object)[:3, :3].T @ [0.0, 0.0, 1.0])
+    if up_given:
+        cfg = with_reference_up(cfg, np.asarray(case.reference_to_object)[:3, :3].T @ [0.0, 0.0, 1.0])
     if spec.bad_input == "wrong_module":  # the CAD of another module type (its canonical frame)
         other = simulate_case(0, module=_module_spec(spec.wrong_module_type),
                               config=SimConfig(calibration_captures=False, stride=SMALL_STRIDE, n_views=1))
@@ -282,8 +286,9 @@ def run_case(spec: CaseSpec, *, preset: str = "B", cache_dir: str | Path | None 
     return rec
 
 
-def _base_record(spec: CaseSpec, preset: str, small: bool) -> dict:
+def _base_record(spec: CaseSpec, preset: str, small: bool, up_given: bool = True) -> dict:
     return {"schema": SCHEMA, **spec.describe(), "preset": preset.upper(), "small": bool(small),
+            "up_given": bool(up_given),
             "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
@@ -294,9 +299,9 @@ def _timings(t0, t_sim, t_ref, t_end, pipeline: dict) -> dict:
     return {k: round(float(v), 4) for k, v in out.items()}
 
 
-def error_record(spec: CaseSpec, preset: str, small: bool, message: str) -> dict:
+def error_record(spec: CaseSpec, preset: str, small: bool, message: str, up_given: bool = True) -> dict:
     """The record of a case that raised (or whose worker kept dying): verdict ``error``."""
-    rec = _base_record(spec, preset, small)
+    rec = _base_record(spec, preset, small, up_given)
     rec.update(status="error", verdict="error", error=message, reasons=[message])
     rec.pop("worker")
     return rec
@@ -305,8 +310,9 @@ def error_record(spec: CaseSpec, preset: str, small: bool, message: str) -> dict
 def _case_task(seed: int, index: int, options: dict, case_fn: Callable | None) -> dict:
     """What a worker runs: draw case ``index`` of campaign ``seed`` and run it."""
     spec = draw_case(seed, index, bad_fraction=options["bad_fraction"])
+    kw = {} if options.get("up_given", True) else {"up_given": False}  # (a test's case_fn may not take it)
     return (case_fn or run_case)(spec, preset=options["preset"], cache_dir=options["cache_dir"],
-                                 small=options["small"])
+                                 small=options["small"], **kw)
 
 
 def tally(records) -> dict[str, int]:
@@ -392,13 +398,18 @@ class CampaignSummary:
     wall_s: float
 
 
-def _check_compatible(path: Path, records: list[dict], seed: int, preset: str, small: bool) -> None:
+def _check_compatible(path: Path, records: list[dict], seed: int, preset: str, small: bool,
+                      up_given: bool = True) -> None:
+    def words(small_, up_):
+        return f"{' (small)' if small_ else ''}{'' if up_ else ' (placement found)'}"
+
     for r in records:
-        theirs = (r.get("seed"), str(r.get("preset", "")).upper(), bool(r.get("small", False)))
-        if theirs != (seed, preset, small):
+        theirs = (r.get("seed"), str(r.get("preset", "")).upper(), bool(r.get("small", False)),
+                  bool(r.get("up_given", True)))
+        if theirs != (seed, preset, small, up_given):
             raise InputError(path, f"holds a campaign with seed {theirs[0]}, preset {theirs[1]}"
-                             f"{' (small)' if theirs[2] else ''}, not seed {seed}, preset {preset}"
-                             f"{' (small)' if small else ''}: give another output file to start a new one")
+                             f"{words(theirs[2], theirs[3])}, not seed {seed}, preset {preset}"
+                             f"{words(small, up_given)}: give another output file to start a new one")
 
 
 def _append(fh, rec: dict) -> None:
@@ -410,7 +421,7 @@ def _append(fh, rec: dict) -> None:
 def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int | None = None,
                  scheduler: str | None = None, preset: str = "B", on_result: Callable | None = None,
                  small: bool = False, cache_dir: str | Path | None = None, bad_fraction: float = BAD_FRACTION,
-                 retries: int = 1, case_fn: Callable | None = None) -> CampaignSummary:
+                 retries: int = 1, case_fn: Callable | None = None, up_given: bool = True) -> CampaignSummary:
     """Run (or resume) a campaign of ``n_cases`` cases on Dask, one JSON record a line in ``out_path``.
 
     Parameters
@@ -442,6 +453,8 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
         its ``distributed.scheduler.allowed-failures``, 3 by default).
     case_fn : callable, optional
         Replaces :func:`run_case` on the workers (tests); same signature.
+    up_given : bool
+        Give each case's up direction (default), or let the pipeline find the placement.
 
     Returns
     -------
@@ -469,7 +482,7 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
     t0 = time.perf_counter()
     with output_lock(out):
         records = read_records(out, repair=True)
-        _check_compatible(out, records, int(seed), preset, bool(small))
+        _check_compatible(out, records, int(seed), preset, bool(small), bool(up_given))
         done = {int(r["index"]) for r in records}
         todo = [i for i in range(int(n_cases)) if i not in done]
         in_range = [r for r in records if int(r["index"]) < n_cases]
@@ -479,6 +492,7 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
             on_result(None, dict(counts), n_done, int(n_cases))
         if todo:
             options = {"preset": preset, "small": bool(small), "bad_fraction": float(bad_fraction),
+                       "up_given": bool(up_given),
                        "cache_dir": None if cache_dir is None else str(cache_dir)}
             cluster = None if scheduler is not None else local_cluster(workers)
             try:
@@ -491,7 +505,7 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
                         if fut.status == "error":
                             exc = fut.exception()
                             rec = error_record(draw_case(seed, i, bad_fraction=bad_fraction), preset, small,
-                                               f"{type(exc).__name__}: {exc}")
+                                               f"{type(exc).__name__}: {exc}", bool(up_given))
                         elif fut.status == "finished":
                             rec = fut.result()
                         else:  # cancelled: the scheduler is gone; what is written stays, rerun to resume

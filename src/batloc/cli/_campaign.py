@@ -35,6 +35,8 @@ def register(app: typer.Typer) -> None:
         cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Reference cache the workers share "
                                                  "(default $BATLOC_CACHE or ~/.cache/batloc)."),
         small: bool = typer.Option(False, "--small", help="Coarse camera stride: a quick smoke run, not evidence."),
+        find_up: bool = typer.Option(False, "--find-up", help="Do not give the cases' up direction: the pipeline "
+                                     "finds how each module stands (as `localize` without --reference-up)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress on stderr."),
     ):
         """Run N twin cases (variants, deformation, noise, flying pixels, missing views, fixtures, wrong
@@ -82,7 +84,8 @@ def register(app: typer.Typer) -> None:
             bar.start()
         try:
             s = run_campaign(cases, seed, out, workers=workers, scheduler=scheduler, preset=preset,
-                             on_result=on_result, small=small, cache_dir=cache_dir, bad_fraction=bad_fraction)
+                             on_result=on_result, small=small, cache_dir=cache_dir, bad_fraction=bad_fraction,
+                             up_given=not find_up)
         finally:
             if bar is not None:
                 bar.stop()
