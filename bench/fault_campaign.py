@@ -60,11 +60,13 @@ def report(records: list[dict], a, summary, header: str) -> str:
     all_pts = sum(r.get("n_points", 0) for r in good)
     tally = Counter(r["verdict"] for r in records)
     reproduce = (f"`.venv/bin/python bench/fault_campaign.py --cases {a.cases} --preset {a.preset} --seed {a.seed}"
+                 + (" --find-up" if a.find_up else "")
                  + (f" --bad-fraction {a.bad_fraction}" if a.bad_fraction != 0.2 else "")
                  + (f" --out {a.out}" if a.out != DEFAULT_OUT else "") + "`")
     text = ["# Fault campaign\n", header,
             f"- {len(records)} cases, preset {a.preset}, {a.bad_fraction:.0%} drawn with a deliberately wrong input; "
             f"tolerance {TOL_MM} mm on every support point the result calls ok (robot frame)\n",
+            f"- the up direction {'found by the pipeline (no --reference-up)' if a.find_up else 'given (--reference-up)'}\n",
             f"- campaign seed {a.seed}; cases drawn by `batloc.campaign.draw_case(seed, index)`; records: "
             f"`{Path(a.out).with_suffix('.jsonl').name}` (one case a line, docs/campaign.md)\n",
             f"- {summary.n_run} cases run now in {summary.wall_s / 60:.1f} min"
@@ -104,6 +106,9 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=None, help="local Dask workers (default: the cores)")
     ap.add_argument("--scheduler", default=None, help="a running Dask scheduler, tcp://HOST:PORT")
     ap.add_argument("--out", default=DEFAULT_OUT)
+    ap.add_argument("--find-up", action="store_true", help="the cases' up direction not given (placement found)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="write the report from the records in OUT.jsonl as they are (a campaign stopped early)")
     a = ap.parse_args(argv)
     from batloc.campaign import read_records, run_campaign, summary_line
 
@@ -116,9 +121,18 @@ def main(argv=None):
             print(f"{done:5d}/{total} case {rec['index']:4d} {rec['variant']:40s} {rec['bad_input']:17s} -> "
                   f"{rec['verdict']:21s} {'; '.join(rec.get('reasons') or [])[:90]}", flush=True)
 
-    s = run_campaign(a.cases, a.seed, records_path, workers=a.workers, scheduler=a.scheduler, preset=a.preset,
-                     bad_fraction=a.bad_fraction, cache_dir=out.parent / ".cache", on_result=progress)
-    records = sorted((r for r in read_records(records_path) if r["index"] < a.cases), key=lambda r: r["index"])
+    if a.report_only:
+        from collections import Counter as _C
+        from types import SimpleNamespace
+
+        records = sorted(read_records(records_path), key=lambda r: r["index"])
+        s = SimpleNamespace(n_run=0, n_resumed=len(records), wall_s=0.0, tally=dict(_C(r["verdict"] for r in records)))
+        a.cases = len(records)
+    else:
+        s = run_campaign(a.cases, a.seed, records_path, workers=a.workers, scheduler=a.scheduler, preset=a.preset,
+                         bad_fraction=a.bad_fraction, cache_dir=out.parent / ".cache", on_result=progress,
+                         up_given=not a.find_up)
+        records = sorted((r for r in read_records(records_path) if r["index"] < a.cases), key=lambda r: r["index"])
     out.write_text(report(records, a, s, header))
     print(f"{out}: {summary_line(s.tally)}")
 
