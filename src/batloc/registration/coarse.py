@@ -78,6 +78,9 @@ class CoarseConfig(BaseModel):
     n_hypotheses: int = Field(3, ge=1, description="TEASER++ runs (count): after the first, each drops the "
                               "previous max clique, so that a wrong clique made by a repeated structure "
                               "(identical cells) cannot hide the right one")
+    rival_orientation_pre_fraction: float = Field(0.7, ge=0.0, le=1.0, description="the best candidate of every "
+                                                  "other resting orientation whose pre-score reaches this fraction "
+                                                  "of the best is refined and checked as a rival (fraction)")
     max_refined: int = Field(3, ge=1, description="candidates refined by ICP (count): the best pre-scored one "
                              "(fitness at the ICP distance) and the next best at distinct poses, so that its "
                              "flip rival is scored too")
@@ -228,6 +231,15 @@ def _flip(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = centre - R @ centre
     return T
+
+
+def _horizontal_axes(points: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """The two principal axes of ``points`` (M, 3) across ``up`` (unit): (2, 3), the module's own
+    horizontal axes, about which it turns over onto its opposite face."""
+    P = points - points.mean(axis=0)
+    P = P - np.outer(P @ up, up)
+    w, V = np.linalg.eigh(P.T @ P)
+    return V[:, np.argsort(w)[::-1][:2]].T
 
 
 def _distinct(T1: np.ndarray, T2: np.ndarray, cfg: CoarseConfig, voxel: float) -> bool:
@@ -476,6 +488,12 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         candidates.append((f"p{k}:{name}", k, hres.transform))
         if cfg.flip_check:
             candidates.extend((f"p{k}:{name}+{fn}", k, hres.transform @ _flip(ax, centre)) for fn, ax in flips(ups[k]))
+            # the same pose turned upside down, in the opposite resting orientation: its own TEASER++
+            # run may have failed, and then no rival from there would be scored at all
+            j = int(np.argmax([u @ -ups[k] for u in ups]))
+            if upright and j != k and ups[j] @ -ups[k] > 0.95:
+                for fn, o in zip("ab", _horizontal_axes(f_ref.points, ups[k])):  # the module's own axes
+                    candidates.append((f"p{j}:from_p{k}:{name}+turn_{fn}", j, hres.transform @ _flip(o, centre)))
 
     first: dict[int, tuple[TeaserResult, np.ndarray]] = {}  # orientation -> its first run, its correspondences
     for k in range(len(placements)):
@@ -525,12 +543,25 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     pre = sorted(((pre_score(c), i) for i, c in enumerate(candidates)), key=lambda x: (-x[0], x[1]))
     # refine the best candidate and the best ones at poses distinct from those kept (so the
     # flip rival is always refined and scored, not a near-copy of the best)
+    log.debug("coarse: pre-scores %s", [(candidates[i][0], round(sc, 3)) for sc, i in pre[:12]])
     keep = [pre[0][1]]
     for _, i in pre[1:]:
         if len(keep) >= cfg.max_refined:
             break
         if all(_distinct(candidates[i][2], candidates[j][2], cfg, voxel) for j in keep):
             keep.append(i)
+    # and the best candidate of every other resting orientation that pre-scores close to the best
+    # (upside down, end for end): without it a wrong orientation could win with no rival from
+    # another one scored at all, so neither symmetry check ran (a held-out campaign placed a
+    # module upside down so, margin 0.15)
+    best_pre = pre[0][0]
+    seen_k = {candidates[i][1] for i in keep}
+    for sc, i in pre:
+        k = candidates[i][1]
+        if k not in seen_k and sc >= cfg.rival_orientation_pre_fraction * best_pre:
+            seen_k.add(k)
+            if all(_distinct(candidates[i][2], candidates[j][2], cfg, voxel) for j in keep):
+                keep.append(i)
     scored = []
     for i in keep:
         name, k, T = candidates[i]
@@ -570,6 +601,8 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
                                          partial(apply, other[4]), S, Sn, s_tree, cfg)
             log.info("coarse: %s (%.3f) vs %s (%.3f) where they differ", chosen, sa, other[2], sb)
             d = max(0.0, sa - sb) if np.isfinite(sa) and np.isfinite(sb) else 0.0
+            if d < cfg.deformed_min_margin:  # inconclusive rigidly: ambiguous unless the deformed check decides
+                d = 0.0
             margins[i] = min(margins[i], d)
             asym_margin = min(asym_margin, d)
     margin = float(min(margins, default=1.0))
