@@ -98,7 +98,7 @@ class CoarseConfig(BaseModel):
     deformed_min_margin: float = Field(0.3, ge=0.0, le=1.0, description="least difference between the two "
                                        "poses' fractions of explained telling points for the deformed check "
                                        "to decide (fraction); closer is ambiguous (margin 0)")
-    max_deformed_rivals: int = Field(2, ge=1, description="rivals (closest first) that the deformed check fits "
+    max_deformed_rivals: int = Field(3, ge=1, description="rivals (closest first) that the deformed check fits "
                                      "the deformation under (count)")
     deformed_rivals: Literal["other_orientations", "all"] = Field(
         "other_orientations", description="which rivals the deformed check decides: those in another resting "
@@ -554,14 +554,17 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     # (upside down, end for end): without it a wrong orientation could win with no rival from
     # another one scored at all, so neither symmetry check ran (a held-out campaign placed a
     # module upside down so, margin 0.15)
+    # (two distinct ones each: turned over about either horizontal axis, only one has the right yaw)
     best_pre = pre[0][0]
-    seen_k = {candidates[i][1] for i in keep}
+    k_top = candidates[pre[0][1]][1]
+    per_k: dict[int, int] = {}
     for sc, i in pre:
         k = candidates[i][1]
-        if k not in seen_k and sc >= cfg.rival_orientation_pre_fraction * best_pre:
-            seen_k.add(k)
-            if all(_distinct(candidates[i][2], candidates[j][2], cfg, voxel) for j in keep):
-                keep.append(i)
+        if k == k_top or per_k.get(k, 0) >= 2 or sc < cfg.rival_orientation_pre_fraction * best_pre:
+            continue
+        if all(_distinct(candidates[i][2], candidates[j][2], cfg, voxel) for j in keep):
+            keep.append(i)
+            per_k[k] = per_k.get(k, 0) + 1
     scored = []
     for i in keep:
         name, k, T = candidates[i]
