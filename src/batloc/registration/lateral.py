@@ -104,23 +104,23 @@ def _cross_section_axial(Q, M, d_model, across, a, cfg: LateralConfig):
     if not levels:
         return out
     s_lev = np.array([s0 for s0, _ in levels])
-
-    def plane_at(k: int, q: np.ndarray) -> float:
-        X = M[levels[k][1]] - q
-        X = X - np.outer(X @ a, a)  # lateral offsets from the query
-        A = np.c_[np.ones(len(X)), X]
-        H = A.T @ A + np.diag([0.0, 1.0, 1.0, 1.0]) * cfg.slope_ridge_mm2 * len(X)
-        return float(np.linalg.solve(H, A.T @ d_model[levels[k][1]])[0])
-
-    for i, q in enumerate(Q):
-        sq = float(q @ a)
-        k = int(np.searchsorted(s_lev, sq))
-        if k == 0 or k == len(levels):
-            out[i] = plane_at(min(k, len(levels) - 1), q)
-            continue
-        w = (sq - s_lev[k - 1]) / (s_lev[k] - s_lev[k - 1])
-        out[i] = (1 - w) * plane_at(k - 1, q) + w * plane_at(k, q)
-    return out
+    # one plane per level, fitted once about the level's centroid (the ridge damps the tilt only,
+    # so the plane does not depend on that origin), evaluated at every query: V[level, query]
+    lat = np.eye(3) - np.outer(a, a)
+    V = np.empty((len(levels), len(Q)))
+    for k, (_, g) in enumerate(levels):
+        c = M[g].mean(axis=0)
+        A = np.c_[np.ones(len(g)), (M[g] - c) @ lat]
+        H = A.T @ A + np.diag([0.0, 1.0, 1.0, 1.0]) * cfg.slope_ridge_mm2 * len(g)
+        coef = np.linalg.solve(H, A.T @ d_model[g])
+        V[k] = coef[0] + ((Q - c) @ lat) @ coef[1:]
+    sq = Q @ a
+    k = np.searchsorted(s_lev, sq)
+    cols = np.arange(len(Q))
+    lo, hi = np.clip(k - 1, 0, len(levels) - 1), np.clip(k, 0, len(levels) - 1)
+    span = s_lev[hi] - s_lev[lo]
+    w = np.where(span > 0, (sq - s_lev[lo]) / np.where(span > 0, span, 1.0), 0.0)  # beyond the ends: that level
+    return (1 - w) * V[lo, cols] + w * V[hi, cols]
 
 
 def remove_sideways_sliding(points_before, points_after, normals, axis, model_before, model_after,
