@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._config import ModuleSpec
-from ._geometry import ModuleGeometry, Points, add_connector, finish
+from ._geometry import ModuleGeometry, Points, connector_mesh, finish
 from ._mesh import MeshBuilder, chamfered_box, cylinder_y
 
 __all__ = ["build_cylindrical"]
@@ -62,10 +62,7 @@ def build_cylindrical(spec: ModuleSpec) -> ModuleGeometry:
         path = f"cut_strip_r{i:02d}"
         for k, x in enumerate(0.5 * (xs[:-1] + xs[1:])):
             pts.add(f"{path}_{k:02d}", (x, H2 + bt, z), (0, 1, 0), path, sid)
-    if s.connector:
-        anchor.append((np.nan,) * 3)
-        row.append(-1)
-        col.append(-1)
-    add_connector(mb, s, zt + Tp)
+    if (conn := connector_mesh(s, zt + Tp)) is not None:
+        add("connector", "connector", conn)
     return finish(s, mb, pts, cell_z, part_anchor=np.array(anchor, float), part_row=np.array(row, np.int64),
                   part_col=np.array(col, np.int64), column_x=xs)

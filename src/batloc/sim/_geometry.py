@@ -9,7 +9,7 @@ import numpy as np
 from ._config import ModuleSpec
 from ._mesh import MeshBuilder, Part
 
-__all__ = ["ModuleGeometry", "Points", "add_connector", "finish"]
+__all__ = ["ModuleGeometry", "Points", "connector_mesh", "finish"]
 
 
 @dataclass(frozen=True)
@@ -68,17 +68,17 @@ class Points:
         self.rows.append((pid, tuple(map(float, xyz)), tuple(map(float, normal)), path, part))
 
 
-def add_connector(mb: MeshBuilder, spec: ModuleSpec, z_top: float) -> None:
+def connector_mesh(spec: ModuleSpec, z_top: float):
     """The sense-line connector on the top end plate's outer face (``z_top``), off centre towards
-    +x and +y (clear of the support points there); it moves with the top end plate."""
+    +x and +y (clear of the support points there), as a mesh for part kind ``connector`` (it moves
+    with the top end plate); None when ``spec.connector`` is off."""
     if not spec.connector:
-        return
+        return None
     from ._mesh import chamfered_box
 
     sx, sy, sz = spec.connector_size_mm
     x0, y0 = 0.35 * spec.cell_width_mm / 2, 0.1 * spec.cell_height_mm / 2
-    mb.add("connector", "connector", chamfered_box((x0, y0, z_top), (x0 + sx, y0 + sy, z_top + sz), 0.0,
-                                                        spec.mesh_step_mm))
+    return chamfered_box((x0, y0, z_top), (x0 + sx, y0 + sy, z_top + sz), 0.0, spec.mesh_step_mm)
 
 
 def finish(spec: ModuleSpec, mb: MeshBuilder, pts: Points, cell_z: np.ndarray, **rigid) -> ModuleGeometry:

@@ -11,7 +11,7 @@ import numpy as np
 
 from ._config import ModuleSpec
 from ._cylindrical import build_cylindrical
-from ._geometry import ModuleGeometry, Points, add_connector, finish
+from ._geometry import ModuleGeometry, Points, connector_mesh, finish
 from ._mesh import MeshBuilder, chamfered_box
 
 __all__ = ["ModuleGeometry", "build_module"]
@@ -108,5 +108,6 @@ def build_module(spec: ModuleSpec) -> ModuleGeometry:
         for j, x in enumerate(np.arange(-W2 + 10.0, W2 - 9.99, 10.0)):
             pts.add(f"mill_top_{j:02d}", (x, -H2 / 2, zt + Tp), (0, 0, 1), "mill_top_plate", top)
 
-    add_connector(mb, s, zt + Tp)
+    if (conn := connector_mesh(s, zt + Tp)) is not None:
+        mb.add("connector", "connector", conn)
     return finish(s, mb, pts, cell_z)
