@@ -310,9 +310,8 @@ def error_record(spec: CaseSpec, preset: str, small: bool, message: str, up_give
 def _case_task(seed: int, index: int, options: dict, case_fn: Callable | None) -> dict:
     """What a worker runs: draw case ``index`` of campaign ``seed`` and run it."""
     spec = draw_case(seed, index, bad_fraction=options["bad_fraction"])
-    kw = {} if options.get("up_given", True) else {"up_given": False}  # (a test's case_fn may not take it)
     return (case_fn or run_case)(spec, preset=options["preset"], cache_dir=options["cache_dir"],
-                                 small=options["small"], **kw)
+                                 small=options["small"], up_given=options["up_given"])
 
 
 def tally(records) -> dict[str, int]:
