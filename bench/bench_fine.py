@@ -121,7 +121,7 @@ def pose_of(d: dict, mode: str) -> np.ndarray:
 def run(d: dict, cfg: FineConfig, T: np.ndarray) -> dict:
     ref_cam, sp, refn = apply(T, d["ref"]), apply(T, d["sp"]), d["refn"] @ T[:3, :3].T
     t0 = time.perf_counter()
-    r = fine_register(ref_cam, d["scan"], sp, cfg, reference_normals=refn, scan_normals=d["scann"])
+    r = fine_register(ref_cam, d["scan"], sp, cfg, reference_normals=refn, scan_normals=d["scann"]).fine
     wall = time.perf_counter() - t0
     e = np.linalg.norm(r.query_deformed - d["truth"], axis=1)
     return dict(med=float(np.median(e)), p95=float(np.percentile(e, 95)), max=float(e.max()), time=wall,

@@ -81,7 +81,7 @@ def main():
     from batloc.registration.stack import refine_along_stack
 
     fine = fine_register(apply(T, ref.points), scan.points, apply(T, case.points.xyz), cfg.fine,
-                         reference_normals=ref.normals @ T[:3, :3].T, scan_normals=scan.normals)
+                         reference_normals=ref.normals @ T[:3, :3].T, scan_normals=scan.normals).fine
     axis = T[:3, :3] @ np.array([0.0, 0.0, 1.0])
     tree = cKDTree(scan.points)
     rows_s = []

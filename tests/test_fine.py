@@ -1,11 +1,15 @@
-"""Fine stage: fine_register on a synthetic box module whose stack grew along z."""
+"""Fine stage: fine_register (the deform stage) on a synthetic box module whose stack grew along z."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from batloc.errors import InputError
+from batloc.registration.deform import DeformationFit, fit_deformation
 from batloc.registration.fine import FineConfig, FineResult, fine_register
+from batloc.registration.lateral import LateralConfig
+from batloc.registration.stack import StackConfig
+from batloc.types import Cloud
 
 
 def _box_surface(rng, n, size=(60.0, 40.0, 100.0)):
@@ -38,8 +42,11 @@ def test_fine_register_follows_stack_growth(rng):
     ref = _box_surface(rng, 6000)
     scan = _grow(_box_surface(rng, 20000)) + rng.normal(scale=0.1, size=(20000, 3))
     query = _box_surface(rng, 30)
-    res = fine_register(ref, scan, query, FineConfig(n_points=1000))
-    assert isinstance(res, FineResult)
+    fit = fine_register(ref, scan, query, FineConfig(n_points=1000))
+    assert isinstance(fit, DeformationFit) and isinstance(fit.fine, FineResult)
+    assert fit.stack is None and fit.lateral is None  # no stack axis: BCPD++ alone
+    res = fit.fine
+    np.testing.assert_array_equal(fit.points, res.query_deformed)
     assert res.query_deformed.shape == (30, 3) and res.query_sigma_mm.shape == (30,)
     before = np.linalg.norm(query - _grow(query), axis=1)
     err = np.linalg.norm(res.query_deformed - _grow(query), axis=1)
@@ -52,6 +59,39 @@ def test_fine_register_follows_stack_growth(rng):
     # the same deformation for any other points (e.g. the full-density model for display)
     np.testing.assert_allclose(res.deformation.transform(query), res.query_deformed, atol=1e-8)
     assert res.deformation.transform(ref).shape == ref.shape
+
+
+def _box_normals(p, size=(60.0, 40.0, 100.0)):
+    """Outward normals of _box_surface's points (the face the point is nearest to)."""
+    half = np.array(size) / 2
+    c = p - [0.0, 0.0, size[2] / 2]
+    k = np.argmax(np.abs(c) / half, axis=1)
+    n = np.zeros_like(p)
+    n[np.arange(len(p)), k] = np.sign(c[np.arange(len(p)), k])
+    return n
+
+
+def test_fine_register_with_the_stack_axis_runs_the_corrections_as_localize_does(rng):
+    """Given the stack axis, fine_register is the deform stage localize runs: BCPD++, along the
+    stack, sideways; the same numbers as fit_deformation with the pipeline's settings."""
+    ref = _box_surface(rng, 6000)
+    scan = _grow(_box_surface(rng, 20000)) + rng.normal(scale=0.1, size=(20000, 3))
+    query = _box_surface(rng, 30)
+    rn, qn, sn = _box_normals(ref), _box_normals(query), _box_normals(scan / [1.0, 1.0, 1.06])
+    axis = np.array([0.0, 0.0, 1.0])
+    cfg = FineConfig(n_points=1000)
+    fit = fine_register(ref, scan, query, cfg, reference_normals=rn, scan_normals=sn, query_normals=qn,
+                        stack_axis=axis)
+    assert fit.stack is not None and fit.lateral is not None
+    assert fit.info["stack_correspondences"] > 100 and "max_sideways_removed_mm" in fit.info
+    same = fit_deformation(ref, rn, Cloud(scan, sn), query, qn, axis, fine=cfg, stack=StackConfig(),
+                           lateral=LateralConfig())
+    np.testing.assert_array_equal(fit.points, same.points)
+    np.testing.assert_array_equal(fit.sigma_posterior_mm, same.sigma_posterior_mm)
+    err = np.linalg.norm(fit.points - _grow(query), axis=1)
+    err_bcpd = np.linalg.norm(fit.fine.query_deformed - _grow(query), axis=1)
+    assert np.median(err) < 0.5 and np.median(err) <= np.median(err_bcpd) + 0.1
+    assert np.all(fit.sigma_posterior_mm >= fit.fine.query_sigma_mm)  # the stack step's std and misfit added
 
 
 def test_fine_register_rejects_bad_arrays(rng):

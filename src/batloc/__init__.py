@@ -31,7 +31,7 @@ _LAZY = {
     "PlacementConfig": "batloc.placement",
     "resting_candidates": "batloc.placement",
     "find_stack_axis": "batloc.placement",
-    "fit_deformation": "batloc.deformation",
+    "fit_deformation": "batloc.registration.deform",
     "tool_quaternions": "batloc.engagement",
     "write_poses_csv": "batloc.engagement",
     "fit_uncertainty": "batloc.uncertainty",

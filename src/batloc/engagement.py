@@ -212,7 +212,7 @@ class PathField:
 
     def carry(self, P_ref: np.ndarray, N_ref: np.ndarray):
         """Camera-frame positions, normals and posterior std of reference-frame points, by the field alone."""
-        from .deformation import deformed_normals
+        from .registration.deform import deformed_normals
         from .transforms import apply
 
         T = np.asarray(self.reference_to_camera, float)

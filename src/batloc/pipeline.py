@@ -317,8 +317,8 @@ def _decide_on_deformed(pose, fit, coarse, model, places, points, point_normals,
     winner : str
         ``"chosen"``, or the name of the rival that won (``pose``/``fit`` are then its).
     """
-    from .deformation import fit_deformation
     from .registration.coarse import asymmetry_scores
+    from .registration.deform import fit_deformation
 
     c = cfg.coarse
     every = c.deformed_rivals == "all"
@@ -333,7 +333,8 @@ def _decide_on_deformed(pose, fit, coarse, model, places, points, point_normals,
     for r in close:
         p = _Posed.make(model, places, r.placement, r.transform, points, point_normals)
         cands.append((r.name, p, fit_deformation(p.ref_cam, p.ref_n, cloud, p.sp_rigid, p.pn_cam, p.stack_axis,
-                                                 cfg, scan_tree)))
+                                                 fine=cfg.fine, stack=cfg.stack, lateral=cfg.lateral,
+                                                 scan_tree=scan_tree)))
     sub = max(1, len(model) // 60000)
     ref = np.asarray(model.points)[::sub]
     n = len(cands)
@@ -426,10 +427,10 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         points_near_mesh,
         view_centres,
     )
-    from .deformation import fit_deformation
     from .placement import Placement
     from .reference import as_reference_model
     from .registration.coarse import coarse_register
+    from .registration.deform import fit_deformation
 
     cfg = resolve_config(config)
     if sum(x is not None for x in (scan, views, merged)) != 1:
@@ -476,8 +477,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     flip_margin = float(coarse.flip_margin)
     if cfg.stages == "full":
         on_stage("fine_registration")
-        fit = fit_deformation(pose.ref_cam, pose.ref_n, cloud, pose.sp_rigid, pose.pn_cam, pose.stack_axis, cfg,
-                              scan_tree)
+        fit = fit_deformation(pose.ref_cam, pose.ref_n, cloud, pose.sp_rigid, pose.pn_cam, pose.stack_axis,
+                              fine=cfg.fine, stack=cfg.stack, lateral=cfg.lateral, scan_tree=scan_tree)
         if coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
             # near-symmetric: decide on the deformed models, where the telling features line up
             flip_margin, pose, fit, winner = _decide_on_deformed(pose, fit, coarse, model_ref, places, points,
@@ -487,8 +488,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         contact = find_contact(cloud, fit.deform(dense), cfg.contact, scan_tree)
         if contact.n_regions:
             kept = cloud.subset(~contact.removed)
-            fit = fit_deformation(pose.ref_cam, pose.ref_n, kept, pose.sp_rigid, pose.pn_cam, pose.stack_axis, cfg,
-                                  cKDTree(kept.points))
+            fit = fit_deformation(pose.ref_cam, pose.ref_n, kept, pose.sp_rigid, pose.pn_cam, pose.stack_axis,
+                                  fine=cfg.fine, stack=cfg.stack, lateral=cfg.lateral, scan_tree=cKDTree(kept.points))
     T = pose.T
     stack_axis = pose.stack_axis
     sp_rigid = pose.sp_rigid

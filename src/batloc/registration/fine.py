@@ -1,135 +1,30 @@
 """The pipeline's fine stage: non-rigid registration of the posed reference onto the scan.
 
-``fine_register`` downsamples the reference (already moved into the camera frame by the
-coarse rigid pose) and the scan to about ``n_points`` each, registers them with BCPD, and
-carries the support points along with the deformation by BCPD++'s Gaussian-process
-interpolation, each with a posterior standard deviation in mm. The registration never runs
-at full density.
+``fine_register`` runs the deform stage (:func:`batloc.registration.deform.fit_deformation`),
+the same one :func:`batloc.pipeline.localize` runs: BCPD++ (the reference, already moved into
+the camera frame by the coarse rigid pose, and the scan downsampled to about ``n_points`` each;
+the support points carried along by the Gaussian-process interpolation, each with a posterior
+standard deviation in mm), then, given the stack axis, the along-stack and sideways corrections.
+The registration never runs at full density. ``FineConfig``, ``FineResult`` and
+``DEFAULT_FINE_BCPD`` live in the private ``_fine`` (BCPD++ alone) and are public here.
 """
 from __future__ import annotations
 
-import logging
-import time
-from dataclasses import dataclass, field
-
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from ..errors import InputError
-from ._downsample import downsample_indices
-from ._gp import DisplacementField
-from .bcpd import BCPDConfig, bcpd
-
-log = logging.getLogger(__name__)
+from ..types import Cloud
+from ._fine import DEFAULT_FINE_BCPD, FineConfig, FineResult, _pca_normals, _points
+from .deform import DeformationFit, fit_deformation
+from .lateral import LateralConfig
+from .stack import StackConfig
 
 __all__ = ["FineConfig", "FineResult", "fine_register", "DEFAULT_FINE_BCPD"]
 
-#: BCPD settings of the fine stage (mm data; lengths in the config are normalised units).
-#: Tuned on the digital twin (bench/bench_fine.py): joint normalisation by the scan's spread,
-#: rigid global part (s = 1: the coarse stage fixed the scale), a stiff smooth prior
-#: (beta = 8 normalised units; 16 was tuned on pouch modules, 8 is as good there and better on
-#: prismatic ones: P95 1.77 -> 1.60 mm, worst point 2.63 -> 2.17 mm on twin seeds 600-602,
-#: while 4 or 32 are worse), Nystrom for G and for P while
-#: sigma is large, then the KD-tree; normal agreement in the matching.
-DEFAULT_FINE_BCPD = BCPDConfig(
-    omega=0.05, lmbd=20.0, beta=8.0, gamma=10.0, tol=1e-5, max_iter=300, min_iter=30,
-    normalize="x", transform="rigid", nystrom_g=150, nystrom_p=100, kdtree=True,
-    kdtree_sigma=0.3, kdtree_k=24, normal_tau=0.1,
-)
 
-
-class FineConfig(BaseModel):
-    """Fine-stage settings (BCPD++ of the reference onto the scan).
-
-    Each field's meaning and unit is its ``Field(description=...)``; lengths are in mm.
-    """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    n_points: int = Field(6500, ge=10, description="reference points kept for the registration, and scan points "
-                          "unless n_scan_points is given (count)")
-    n_scan_points: int | None = Field(None, ge=10, description="scan points kept (count; None: n_points)")
-    voxel_mm: float = Field(4.0, ge=0.0, description="voxel size of the density-equalising downsampling (mm; "
-                            "0: plain random)")
-    coverage_radius_mm: float = Field(2.0, gt=0.0, description="a deformed reference point counts as covered "
-                                      "when a scan point lies this close (mm)")
-    use_normals: bool = Field(True, description="weigh normal agreement in the matching")
-    normal_k: int = Field(16, ge=3, description="neighbours for normals estimated by PCA (count)")
-    seed: int = Field(0, description="seed of the random subsampling")
-    bcpd: BCPDConfig = Field(DEFAULT_FINE_BCPD, description="the registration's own parameters (lengths in "
-                             "normalised units)")
-
-
-@dataclass(frozen=True)
-class FineResult:
-    """Result of :func:`fine_register` (camera frame, mm).
-
-    Attributes
-    ----------
-    query_deformed : ndarray (K, 3)  support points after the deformation
-    query_sigma_mm : ndarray (K,)    their posterior std per coordinate, mm
-    source_deformed : ndarray (M', 3) the downsampled reference, deformed
-    source_index : ndarray (M',)      its rows in the input reference
-    residual_mm : float               median distance of deformed source points to the scan
-    coverage : float                  fraction of deformed source points within
-                                      ``coverage_radius_mm`` of the scan
-    n_iter : int                      BCPD loops
-    s, R, t : the similarity part found by BCPD (s = 1 under ``transform="rigid"``)
-    deformation : DisplacementField   the deformation of any camera-frame point of the posed
-                                      reference: ``deformation.transform(P)`` (K, 3), e.g. the
-                                      full-density reference for display (~0.1 s per 100k points)
-    timings : dict                    seconds: downsample, bcpd, quality, total (+ BCPD's own)
-    """
-
-    query_deformed: np.ndarray
-    query_sigma_mm: np.ndarray
-    source_deformed: np.ndarray
-    source_index: np.ndarray
-    residual_mm: float
-    coverage: float
-    n_iter: int
-    s: float
-    R: np.ndarray
-    t: np.ndarray
-    deformation: DisplacementField
-    timings: dict = field(default_factory=dict)
-
-
-def _pca_normals(sub: np.ndarray, cloud: np.ndarray, tree: cKDTree | None, k: int) -> np.ndarray:
-    """Unit normals (n, 3) of the points ``sub`` from the PCA of their ``k`` nearest neighbours
-    in ``cloud`` (sign arbitrary)."""
-    if tree is None:
-        tree = cKDTree(cloud)
-    k = min(k, len(cloud))
-    _, idx = tree.query(sub, k=k)
-    nb = cloud[idx] - cloud[idx].mean(axis=1, keepdims=True)
-    C = np.einsum("nki,nkj->nij", nb, nb)
-    _, vec = np.linalg.eigh(C)
-    return vec[:, :, 0]
-
-
-def _normals_for(idx: np.ndarray, pts: np.ndarray, normals, k: int, tree: cKDTree | None = None
-                 ) -> np.ndarray:
-    if normals is not None:
-        n = np.asarray(normals, dtype=float)
-        if n.shape == pts.shape and np.all(np.isfinite(n[idx])):
-            return n[idx]
-        log.warning("fine: normals of shape %s do not fit the points %s; estimating them", n.shape, pts.shape)
-    return _pca_normals(pts[idx], pts, tree, k)
-
-
-def _points(a, name: str) -> np.ndarray:
-    a = np.asarray(a, dtype=float)
-    if a.ndim != 2 or a.shape[1] != 3 or len(a) == 0:
-        raise InputError(None, f"{name} must have shape (n, 3), got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise InputError(None, f"{name} contains NaN or inf; drop those rows first")
-    return a
-
-
-def fine_register(reference, scan, query, config: FineConfig | None = None, *,
-                  reference_normals=None, scan_normals=None) -> FineResult:
+def fine_register(reference, scan, query, config: FineConfig | None = None, *, reference_normals=None,
+                  scan_normals=None, query_normals=None, stack_axis=None, stack: StackConfig | None = None,
+                  lateral: LateralConfig | None = None) -> DeformationFit:
     """Deform the posed reference onto the scan and carry the support points along.
 
     Parameters
@@ -142,40 +37,52 @@ def fine_register(reference, scan, query, config: FineConfig | None = None, *,
         Support points in the camera frame after the coarse pose, mm.
     config : FineConfig, optional
     reference_normals, scan_normals : array_like (M, 3) / (N, 3), optional
-        Surface normals (sign free); with ``config.use_normals`` the missing ones are estimated
-        by PCA over ``normal_k`` neighbours, at the downsampled points only.
+        Surface normals (the reference's outward, the scan's toward the camera); with
+        ``config.use_normals`` the missing ones are estimated by PCA over ``normal_k``
+        neighbours, at the downsampled points only.
+    query_normals : array_like, shape (K, 3), optional
+        The support points' outward normals (default: the nearest reference point's, or PCA's).
+    stack_axis : array_like, shape (3,), optional
+        The stack axis, camera frame: given (with ``reference_normals``), the along-stack and
+        sideways corrections run as in :func:`batloc.localize`; without it, BCPD++ alone.
+    stack, lateral : StackConfig, LateralConfig, optional
+        The corrections' settings (default: their defaults, as every preset has them).
 
     Returns
     -------
-    FineResult
+    DeformationFit
+        ``points``, ``sigma_posterior_mm``, ``normals`` (corrected where the corrections ran),
+        ``model``; ``fine`` is BCPD++'s own :class:`FineResult` (``deformation``, ``n_iter``,
+        ``residual_mm``, ``coverage``, ``timings``).
+
+    Examples
+    --------
+    A box 60 x 40 x 100 mm whose stack grew 6 % along z:
+
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> ref = rng.uniform(-0.5, 0.5, (3000, 3)) * [60.0, 40.0, 100.0]
+    >>> ref[:, 0] = np.sign(ref[:, 0]) * 30.0  # two faces of the box
+    >>> scan = ref * [1.0, 1.0, 1.06]
+    >>> fit = fine_register(ref, scan, ref[:5], FineConfig(n_points=500))
+    >>> fit.points.shape, fit.sigma_posterior_mm.shape
+    ((5, 3), (5,))
+    >>> bool(np.median(np.linalg.norm(fit.points - scan[:5], axis=1)) < 1.5)
+    True
     """
     cfg = config or FineConfig()
-    t0 = time.perf_counter()
     ref = _points(reference, "reference")
     scn = _points(scan, "scan")
     qry = _points(query, "query") if len(np.asarray(query)) else np.zeros((0, 3))
-    rng = np.random.default_rng(cfg.seed)
-    iy = downsample_indices(ref, cfg.n_points, cfg.voxel_mm, rng)
-    ix = downsample_indices(scn, cfg.n_scan_points or cfg.n_points, cfg.voxel_mm, rng)
-    t1 = time.perf_counter()
-    nx = ny = None
-    scan_tree = cKDTree(scn)
-    if cfg.use_normals:
-        ny = _normals_for(iy, ref, reference_normals, cfg.normal_k)
-        nx = _normals_for(ix, scn, scan_normals, cfg.normal_k, scan_tree)
-    t1b = time.perf_counter()
-    res = bcpd(scn[ix], ref[iy], cfg.bcpd, query=qry, normals_x=nx, normals_y=ny)
-    t2 = time.perf_counter()
-    dist, _ = scan_tree.query(res.y, k=1)
-    residual = float(np.median(dist))
-    coverage = float(np.mean(dist <= cfg.coverage_radius_mm))
-    t3 = time.perf_counter()
-    tim = {"downsample": t1 - t0, "normals": t1b - t1, "bcpd": t2 - t1b, "quality": t3 - t2, "total": t3 - t0}
-    tim.update({f"bcpd_{k}": v for k, v in res.timings.items()})
-    log.info("fine: %d loops, residual %.3f mm, coverage %.3f, %.2f s", res.n_iter, residual,
-             coverage, tim["total"])
-    return FineResult(
-        query_deformed=res.query_y, query_sigma_mm=res.query_std, source_deformed=res.y,
-        source_index=iy, residual_mm=residual, coverage=coverage, n_iter=res.n_iter,
-        s=res.s, R=res.R, t=res.t, deformation=res.deformation, timings=tim,
-    )
+    ref_n = None if reference_normals is None else np.asarray(reference_normals, float)
+    if query_normals is not None:
+        qn = np.asarray(query_normals, float)
+    elif not len(qry):
+        qn = np.zeros((0, 3))
+    elif ref_n is not None and ref_n.shape == ref.shape:
+        qn = ref_n[cKDTree(ref).query(qry, k=1)[1]]
+    else:
+        qn = _pca_normals(qry, ref, None, cfg.normal_k)
+    axis = None if stack_axis is None else np.asarray(stack_axis, float)
+    return fit_deformation(ref, ref_n, Cloud(scn, None if scan_normals is None else np.asarray(scan_normals, float)),
+                           qry, qn, axis, fine=cfg, stack=stack or StackConfig(), lateral=lateral or LateralConfig())

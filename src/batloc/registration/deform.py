@@ -1,0 +1,182 @@
+"""The deform stage: BCPD++, then the along-stack and sideways corrections, then the deformed
+surface's normals at the support points.
+
+:func:`fit_deformation` is what the README's accuracy figures are measured on; both
+:func:`batloc.pipeline.localize` and :func:`batloc.registration.fine.fine_register` run it.
+Each part is usable alone (:func:`batloc.registration._fine.bcpd_plus`,
+:func:`batloc.registration.stack.refine_along_stack`,
+:func:`batloc.registration.lateral.remove_sideways_sliding`). Its inputs are explicit (the
+posed reference points and normals it deforms, the scan it fits), so a caller may pass a
+cropped model or scan.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..types import Cloud
+from ._fine import FineConfig, FineResult, bcpd_plus
+from .lateral import LateralConfig, LateralResult, remove_sideways_sliding
+from .stack import StackConfig, StackResult, refine_along_stack
+
+__all__ = ["DeformationFit", "fit_deformation", "deformed_normals"]
+
+
+@dataclass(frozen=True)
+class DeformationFit:
+    """Result of :func:`fit_deformation` (camera frame, mm); same fields whatever the settings.
+
+    Attributes
+    ----------
+    points : ndarray, shape (K, 3)
+        Support points on the deformed module.
+    normals : ndarray, shape (K, 3)
+        Outward unit normals of the deformed surface there.
+    sigma_posterior_mm : ndarray, shape (K,)
+        The registration's own standard deviation per coordinate (BCPD's posterior, the
+        along-stack step's posterior and misfit combined); before calibration.
+    model : ndarray, shape (M', 3)
+        The downsampled reference, deformed (for the quality measures); its rows in the input
+        reference are ``fine.source_index``.
+    fine : FineResult
+        BCPD++ alone (before the corrections).
+    deform : callable
+        The fitted field (BCPD++ and the along-stack shift) applied to any camera-frame points
+        of the posed reference, (K, 3) -> (K, 3).
+    stack : StackResult or None
+        The along-stack step (None when off, or without normals).
+    lateral : LateralResult or None
+        The sideways step (None when off, or without reference normals).
+    timings_s : dict
+        Seconds: ``bcpd_plus``, ``stack``, ``lateral``, ``normals``.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    sigma_posterior_mm: np.ndarray
+    model: np.ndarray
+    fine: FineResult
+    deform: Callable[[np.ndarray], np.ndarray]
+    stack: StackResult | None = None
+    lateral: LateralResult | None = None
+    timings_s: dict = field(default_factory=dict)
+
+    @property
+    def info(self) -> dict:
+        """What the result's ``quality`` reports of this step: ``fine_iterations``, the stack
+        step's largest shift (mm) and correspondences, the largest sideways component removed (mm)."""
+        out = {"fine_iterations": int(self.fine.n_iter)}
+        if self.stack is not None:
+            out.update(stack_max_shift_mm=float(np.max(np.abs(self.stack.shift))),
+                       stack_correspondences=int(self.stack.n_correspondences))
+        if self.lateral is not None:
+            removed = self.lateral.removed_mm
+            out["max_sideways_removed_mm"] = float(removed.max()) if len(removed) else 0.0
+        return out
+
+
+def deformed_normals(transform, points: np.ndarray, normals: np.ndarray, h_mm: float = 1.0) -> np.ndarray:
+    """Normals carried by a deformation: ``n' ∝ J^-T n`` with the Jacobian ``J`` of ``transform``
+    at each point by central differences.
+
+    Parameters
+    ----------
+    transform : callable
+        (K, 3) -> (K, 3), camera frame, mm.
+    points, normals : ndarray, shape (K, 3)
+        Points before the deformation and their unit normals.
+    h_mm : float
+        Difference step.
+
+    Returns
+    -------
+    ndarray, shape (K, 3)
+        Unit normals after the deformation (the input normal where ``J`` is singular).
+    """
+    P = np.asarray(points, float)
+    K = len(P)
+    if K == 0:
+        return np.zeros((0, 3))
+    offs = np.concatenate([np.eye(3) * h_mm, -np.eye(3) * h_mm])
+    moved = np.asarray(transform((P[:, None, :] + offs[None]).reshape(-1, 3))).reshape(K, 6, 3)
+    J = np.transpose((moved[:, :3] - moved[:, 3:]) / (2 * h_mm), (0, 2, 1))  # J[k, i, j] = d f_i / d x_j
+    out = np.array(normals, float, copy=True)
+    det = np.linalg.det(J)
+    ok = np.abs(det) > 1e-6
+    if ok.any():
+        JinvT = np.transpose(np.linalg.inv(J[ok]), (0, 2, 1))
+        out[ok] = np.einsum("kij,kj->ki", JinvT, out[ok])
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, scan: Cloud, points_rigid: np.ndarray,
+                    point_normals_cam: np.ndarray, stack_axis_cam: np.ndarray | None, *, fine: FineConfig,
+                    stack: StackConfig, lateral: LateralConfig, scan_tree: cKDTree | None = None) -> DeformationFit:
+    """BCPD++ and the corrections, from the rigidly placed reference to the scan.
+
+    Parameters
+    ----------
+    ref_cam : ndarray, shape (M, 3)
+        The reference after the coarse pose (camera frame, mm): the model it deforms.
+    ref_normals_cam : ndarray, shape (M, 3) or None
+        Its outward normals (None: estimated for BCPD++, no corrections).
+    scan : Cloud
+        The scan it fits (camera frame), normals toward the camera.
+    points_rigid : ndarray, shape (K, 3)
+        Support points after the coarse pose.
+    point_normals_cam : ndarray, shape (K, 3)
+        Their CAD normals after the coarse pose (outward).
+    stack_axis_cam : ndarray, shape (3,) or None
+        The stack axis in the camera frame (None: no corrections).
+    fine, stack, lateral : FineConfig, StackConfig, LateralConfig
+        The three steps' settings (a ``PipelineConfig``'s ``fine``, ``stack``, ``lateral``).
+    scan_tree : cKDTree, optional
+        Over ``scan.points``.
+
+    Returns
+    -------
+    DeformationFit
+    """
+    t0 = time.perf_counter()
+    res_fine = bcpd_plus(ref_cam, scan.points, points_rigid, config=fine,
+                         reference_normals=ref_normals_cam, scan_normals=scan.normals)
+    timings = {"bcpd_plus": time.perf_counter() - t0}
+    sp = np.asarray(res_fine.query_deformed)
+    sigma = np.asarray(res_fine.query_sigma_mm)
+    model = np.asarray(res_fine.source_deformed)
+    res_stack = res_lat = None
+    if ref_normals_cam is not None and stack_axis_cam is not None and (stack.enabled or lateral.enabled):
+        tree = scan_tree if scan_tree is not None else cKDTree(scan.points)
+        # a model subset before and after the deformation, for the two corrections
+        m = len(ref_cam)
+        sub = np.sort(np.random.default_rng(stack.seed).choice(m, stack.max_model_points, replace=False)) \
+            if m > stack.max_model_points else np.arange(m)
+        moved = res_fine.deformation.transform(ref_cam[sub])
+        if stack.enabled and scan.normals is not None:
+            t0 = time.perf_counter()
+            res_stack = refine_along_stack(moved, ref_normals_cam[sub], scan.points, scan.normals, stack_axis_cam,
+                                           sp, stack, tree)
+            sp = res_stack.apply(sp)
+            model = res_stack.apply(model)
+            moved = res_stack.apply(moved)
+            sigma = np.sqrt(sigma ** 2 + res_stack.query_std ** 2 + res_stack.query_misfit ** 2)
+            timings["stack"] = time.perf_counter() - t0
+        if lateral.enabled:
+            t0 = time.perf_counter()
+            res_lat = remove_sideways_sliding(points_rigid, sp, point_normals_cam, stack_axis_cam, ref_cam[sub], moved,
+                                              ref_normals_cam[sub], lateral)
+            sp = res_lat.points
+            timings["lateral"] = time.perf_counter() - t0
+
+    def field_map(X):
+        Y = res_fine.deformation.transform(X)
+        return res_stack.apply(Y) if res_stack is not None else Y
+
+    t0 = time.perf_counter()
+    normals = deformed_normals(field_map, points_rigid, point_normals_cam)
+    timings["normals"] = time.perf_counter() - t0
+    return DeformationFit(sp, normals, sigma, model, res_fine, field_map, res_stack, res_lat, timings)
