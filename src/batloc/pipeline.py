@@ -17,8 +17,10 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .config import PipelineConfig, resolve_config
 from .errors import InputError
@@ -26,7 +28,11 @@ from .gates import GateInputs, evaluate_gates
 from .result import LocalizationResult, LocalizedPoints
 from .transforms import apply, make_transform, rot_z
 from .types import Calibration, Cloud, SupportPoints
-from .uncertainty import calibrated_sigma
+
+if TYPE_CHECKING:
+    from .contact import ContactRegions
+    from .registration.decide import PosedReference
+    from .registration.deform import DeformationFit
 
 log = logging.getLogger(__name__)
 
@@ -167,55 +173,11 @@ def check_points_on_reference(points: SupportPoints, reference, max_offset_mm: f
                          f"surface (limit {max_offset_mm} mm): wrong reference, frame or units?")
 
 
-def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates, *, model_expected: np.ndarray | None = None,
-                scan_counted: np.ndarray | None = None) -> dict:
-    """How well a fitted model (M, 3) explains a scan, independent of the scan's density.
-
-    ``fit_residual_mm``: median point-to-plane distance of model points to their nearest scan
-    point (plain distance where the scan has no normals); ``coverage``: fraction of model points
-    with a scan point within ``near`` (point-to-plane) and not farther than the sampling allows;
-    ``scan_explained``: the same, from the scan to the model; ``seen_radius_mm``: the radius the
-    unseen-region gate uses (``gates.seen_radius_mm``, widened to 2.5 scan spacings for sparse scans).
-    ``model_expected`` (bool (M,)): the model points a camera can see (not hidden by a fixture),
-    the only ones coverage counts; ``scan_counted`` (bool (N,)): the scan points that should be
-    on the module (not the fixture's, not contact regions), the only ones ``scan_explained`` counts.
-    """
-    from scipy.spatial import cKDTree
-
-    S = scan.points
-    sub = S[:: max(1, len(S) // 5000)]
-    scan_spacing = float(np.median(scan_tree.query(sub, k=2)[0][:, 1]))
-    model_tree = cKDTree(model)
-    model_spacing = float(np.median(model_tree.query(model[:: max(1, len(model) // 5000)], k=2)[0][:, 1]))
-    near = gates.near_mm
-    d, j = scan_tree.query(model, k=1)
-    if scan.normals is not None:
-        r = np.abs(np.einsum("ij,ij->i", model - S[j], scan.normals[j]))
-    else:
-        r = d
-    lateral_ok = d <= max(near, 2.0 * scan_spacing)
-    covered = (r <= near) & lateral_ok
-    exp = np.ones(len(model), bool) if model_expected is None else np.asarray(model_expected, bool)
-    coverage = float(np.mean(covered[exp])) if exp.any() else 0.0
-    cnt = np.flatnonzero(np.ones(len(S), bool) if scan_counted is None else np.asarray(scan_counted, bool))
-    qi = cnt[:: max(1, len(cnt) // 20000)]
-    q = S[qi]
-    nq = None if scan.normals is None else scan.normals[qi]
-    d2, k = model_tree.query(q, k=1)
-    r2 = d2 if nq is None else np.abs(np.einsum("ij,ij->i", q - model[k], nq))
-    explained = float(np.mean((r2 <= near) & (d2 <= max(near, 2.0 * model_spacing)))) if len(q) else 0.0
-    return {"fit_residual_mm": float(np.median(r[exp] if exp.any() else r)), "coverage": coverage,
-            "scan_explained": explained, "scan_spacing_mm": scan_spacing, "model_spacing_mm": model_spacing,
-            "seen_radius_mm": max(gates.seen_radius_mm, 2.5 * scan_spacing)}
-
-
-def _support_normals(points: SupportPoints, ref: Cloud) -> np.ndarray:
+def _support_normals(points: SupportPoints, ref) -> np.ndarray:
     """Outward unit normals of the support points (reference frame): the points file's where it
-    has them (signed to agree with the reference surface), else the nearest reference point's."""
-    from scipy.spatial import cKDTree
-
-    tree = getattr(ref, "tree", None)  # a ReferenceModel has one built already
-    near = ref.normals[(cKDTree(ref.points) if tree is None else tree).query(points.xyz, k=1)[1]]
+    has them (signed to agree with the reference surface), else the nearest point's of ``ref``
+    (a :class:`~batloc.reference.ReferenceModel`, whose KD-tree is built once)."""
+    near = ref.normals[ref.tree.query(points.xyz, k=1)[1]]
     if points.normals is None:
         return near
     n = np.asarray(points.normals, float)
@@ -223,37 +185,8 @@ def _support_normals(points: SupportPoints, ref: Cloud) -> np.ndarray:
     return np.where((np.einsum("ij,ij->i", n, near) < 0)[:, None], -n, n)
 
 
-@dataclass(frozen=True)
-class _Posed:
-    """The reference and the support points under one rigid pose (camera frame)."""
-
-    k: int
-    T: np.ndarray
-    ref_cam: np.ndarray
-    ref_n: np.ndarray
-    sp_rigid: np.ndarray
-    pn_cam: np.ndarray
-    stack_axis: np.ndarray
-
-    @classmethod
-    def make(cls, model, places, k: int, T: np.ndarray, points: SupportPoints, point_normals: np.ndarray) -> _Posed:
-        """``point_normals``: the support points' outward normals, reference frame (:func:`_support_normals`)."""
-        T = np.asarray(T, float)
-        ref_k = model.subset(places[k][1])
-        return cls(k, T, apply(T, ref_k.points), apply(T, ref_k.normals, rotate_only=True), apply(T, points.xyz),
-                   apply(T, point_normals, rotate_only=True),
-                   apply(T, np.asarray(model.stack_axis, float), rotate_only=True))
-
-    def reference_up(self, o2c) -> np.ndarray:
-        """The reference direction registered onto the table's up axis (or the candidate's)."""
-        if o2c is None:
-            return np.asarray(self.T[:3, :3].T @ np.array([0.0, -1.0, 0.0]))
-        u = self.T[:3, :3].T @ np.asarray(o2c, float)[:3, 2]
-        return u / np.linalg.norm(u)
-
-
-def _follow(points: SupportPoints, point_normals, model, pose: _Posed, fit, sp_cam, normals, sigma_post,
-            seen_and_sigma, calibration, table_angle_deg: float, cfg: PipelineConfig, rigid_sigma_mm: float):
+def _follow(points: SupportPoints, point_normals, model, fitted: _Fitted, seen_and_sigma, calibration,
+            table_angle_deg: float, cfg: PipelineConfig, rigid_sigma_mm: float):
     """The milling paths on the deformed surface (:func:`batloc.engagement.follow_paths`), each
     sample's sigma and status from the same calibration and gates as the support points'."""
     from .engagement import PathField, follow_paths
@@ -261,6 +194,7 @@ def _follow(points: SupportPoints, point_normals, model, pose: _Posed, fit, sp_c
     if not points.paths or not any(points.paths):
         return ()
     gates = cfg.gates
+    fit = fitted.fit
 
     def verdict(X, _n, s_post):
         n_seen, s, _ = seen_and_sigma(X, s_post)
@@ -274,88 +208,13 @@ def _follow(points: SupportPoints, point_normals, model, pose: _Posed, fit, sp_c
                 "normal_robot": loc.normal_robot}
 
     field = PathField(
-        np.asarray(model.points, float), np.asarray(model.normals, float),
-        getattr(model, "surface", None),  # a ReferenceModel keeps its hidden faces for this
-        point_normals, pose.T,
+        np.asarray(model.points, float), np.asarray(model.normals, float), model.surface,
+        point_normals, fitted.pose.T_ref_to_cam,
         None if fit is None else fit.deform,
         None if fit is None else (lambda X: fit.fine.deformation.transform(X, return_std=True)[1]),
-        np.asarray(sp_cam, float), np.asarray(normals, float), np.asarray(sigma_post, float), verdict, frames,
-        rigid_sigma_mm)
+        np.asarray(fitted.points_cam, float), np.asarray(fitted.normals_cam, float),
+        np.asarray(fitted.sigma_post, float), verdict, frames, rigid_sigma_mm)
     return follow_paths(points.ids, points.xyz, points.paths, field, gates)
-
-
-def _decide_on_deformed(pose, fit, coarse, model, places, points, point_normals, cloud, scan_tree, cfg):
-    """Decide between the chosen rigid pose and its close rivals on the deformed models: the rigid
-    fitness cannot, since a swollen stack misplaces the telling features of every rigid pose by
-    millimetres, and those features are a small share of the surface.
-
-    The deformation is fitted under each rival in another resting orientation (upside down, end
-    for end) whose coarse margin is below ``coarse.deformed_check_below`` (at most
-    ``coarse.max_deformed_rivals`` of them), and every two poses are compared where they differ
-    (:func:`~batloc.registration.coarse.asymmetry_scores`, differences of at least
-    ``coarse.deformed_telling_mm``): a pose wins a pair when it explains more of its own telling
-    points by at least ``coarse.deformed_min_margin``. The pose that wins every pair is kept,
-    with the smallest of its wins as its margin; when none does (a module that looks the same
-    turned over: no telling points, or fractions within noise) the result is ambiguous (margin
-    0). On a module with telling features the right pose explains nearly all of its own and a
-    wrong one few (measured 0.5-1.0 apart on the twin's variants).
-
-    Rivals on the chosen resting face (turned about the up axis) keep the coarse stage's fitness
-    margin, which caps the result's, unless ``coarse.deformed_rivals == "all"``: deciding those
-    too resolved horizontal stacks end for end, but a prismatic stack gripped by jaws then had
-    ``ok`` points 2.7 mm off (its coarse rotation 0.14 degrees off), so it is not the default.
-
-    The comparison uses BCPD++'s smooth field only: it follows the stack's swelling (so the
-    telling features of the right pose line up) but cannot make the millimetre steps a wrong
-    pose needs (the along-stack step could: it shifts each cross-section on its own).
-
-    Returns
-    -------
-    margin : float
-    pose : _Posed
-    fit : DeformationFit
-    winner : str
-        ``"chosen"``, or the name of the rival that won (``pose``/``fit`` are then its).
-    """
-    from .registration.coarse import asymmetry_scores
-    from .registration.deform import fit_deformation
-
-    c = cfg.coarse
-    every = c.deformed_rivals == "all"
-    close = [r for r in coarse.rivals if (every or r.placement != pose.k) and r.margin < c.deformed_check_below]
-    if not close:
-        return float(coarse.flip_margin), pose, fit, "chosen"
-    close = close[: c.max_deformed_rivals]
-    # unless told otherwise, rivals in the chosen orientation (a turn about the up axis) keep the
-    # coarse stage's margin
-    same = 1.0 if every else min((r.margin for r in coarse.rivals if r.placement == pose.k), default=1.0)
-    cands = [("chosen", pose, fit)]
-    for r in close:
-        p = _Posed.make(model, places, r.placement, r.transform, points, point_normals)
-        cands.append((r.name, p, fit_deformation(p.ref_cam, p.ref_n, cloud, p.sp_rigid, p.pn_cam, p.stack_axis,
-                                                 fine=cfg.fine, stack=cfg.stack, lateral=cfg.lateral,
-                                                 scan_tree=scan_tree)))
-    sub = max(1, len(model) // 60000)
-    ref = np.asarray(model.points)[::sub]
-    n = len(cands)
-    wins = np.full((n, n), np.inf)  # wins[i, j]: how much better i explains its telling points than j
-    for i in range(n):
-        for j in range(i + 1, n):
-            (_, pi, fi), (_, pj, fj) = cands[i], cands[j]
-            si, sj, nt = asymmetry_scores(
-                ref, places[pi.k][1][::sub], places[pj.k][1][::sub], np.linalg.inv(pi.T) @ pj.T,
-                lambda P, f=fi, q=pi: f.fine.deformation.transform(apply(q.T, P)),
-                lambda P, f=fj, q=pj: f.fine.deformation.transform(apply(q.T, P)),
-                cloud.points, cloud.normals, scan_tree, c, min_mm=c.deformed_telling_mm)
-            log.info("deformed check: %s %.3f vs %s %.3f (%d telling points)", cands[i][0], si, cands[j][0], sj, nt)
-            d = si - sj if np.isfinite(si) and np.isfinite(sj) else 0.0
-            wins[i, j], wins[j, i] = d, -d
-    best = wins.min(axis=1)
-    w = int(np.argmax(best))
-    if best[w] < c.deformed_min_margin:
-        return 0.0, pose, fit, "chosen"
-    name, p, f = cands[w]
-    return float(min(best[w], same)), p, f, name
 
 
 def _placements(model, cfg: PipelineConfig) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -366,6 +225,171 @@ def _placements(model, cfg: PipelineConfig) -> list[tuple[np.ndarray, np.ndarray
 
         return [(unit_vector(given, "reference_up"), np.ones(len(model), bool))]
     return [(c.up, model.visible[k]) for k, c in enumerate(model.candidates)]
+
+
+def _checked_reference(reference, points: SupportPoints, scan, views, merged, calibration, fixture,
+                       cfg: PipelineConfig):
+    """Step 1 in ``localize`` (the reference as a ``ReferenceModel``) and the input checks: one
+    scan source, support points on the reference surface, a fixture only with a turntable."""
+    from .reference import as_reference_model
+
+    if sum(x is not None for x in (scan, views, merged)) != 1:
+        raise InputError(None, "give exactly one of a scan, a views folder or merged views")
+    model_ref = as_reference_model(reference, cfg.reference)
+    check_points_on_reference(points, model_ref, cfg.gates.max_point_offset_mm)
+    if fixture is not None and (calibration is None or calibration.object_to_camera is None):
+        raise InputError(None, "a fixture is given in the object frame: the calibration needs object_to_camera "
+                         "(run `batloc calibrate turntable`)")
+    return model_ref
+
+
+@dataclass(frozen=True)
+class _Scene:
+    """Step 2's output as ``localize`` uses it: the scan to register (camera frame at table angle
+    0, the fixture's points removed) and its KD-tree, the turntable calibration, the view angles
+    (degrees), the fixture mesh in the camera frame, the stage timings (s, filled in as the
+    stages run) and the point counts."""
+
+    cloud: Cloud
+    tree: cKDTree
+    T_obj_to_cam: np.ndarray | None
+    view_angles_deg: list
+    fixture_cam: tuple | None
+    n_on_fixture: int
+    timings: dict
+    counts: dict
+
+
+def _acquire_scene(scan, views, merged, calibration, fixture, cfg: PipelineConfig, on_stage) -> _Scene:
+    """Step 2 (:func:`acquire`), then the fixture's points out of the scan."""
+    from .contact import fixture_in_camera, points_near_mesh
+
+    views = None if views is None else list(views)
+    cloud, timings, counts = acquire(scan, views, calibration, cfg, on_stage, merged=merged)
+    if views is not None:
+        angles = [float(a) for a, _ in views]
+    else:  # a merged scan: the turntable's usual 8 views, 45 degrees apart
+        angles = list(getattr(merged, "view_angles_deg", None) or np.arange(8) * 45.0)
+    fix_cam, n_on_fixture = None, 0
+    if fixture is not None:
+        fix_cam = fixture_in_camera(fixture[0], fixture[1], calibration.object_to_camera)
+        on_fix = points_near_mesh(cloud.points, fix_cam, cfg.contact.fixture_margin_mm)
+        n_on_fixture = int(on_fix.sum())
+        cloud = cloud.subset(~on_fix)
+    if len(cloud) < 100:
+        raise InputError(None, f"only {len(cloud)} scan points survived preprocessing: nothing to register "
+                         "(check the crop volume and the calibration)")
+    T_obj_to_cam = None if calibration is None else calibration.object_to_camera
+    return _Scene(cloud, cKDTree(cloud.points), T_obj_to_cam, angles, fix_cam, n_on_fixture, timings, counts)
+
+
+@dataclass(frozen=True)
+class _Fitted:
+    """Steps 3b-3c as ``localize`` uses them (camera frame, mm): the pose kept, its deform stage
+    (None for ``stages = "rigid"``), the support points, their normals and posterior sigma
+    (K,), the fitted model and which of its points a camera can see, what the fixture hides
+    (model points, support points), the contact regions, the flip margin and the rival that won
+    on the deformed models (None when not decided there)."""
+
+    pose: PosedReference
+    fit: DeformationFit | None
+    points_cam: np.ndarray
+    normals_cam: np.ndarray
+    sigma_post: np.ndarray
+    model: np.ndarray
+    model_expected: np.ndarray
+    hidden_model: np.ndarray
+    hidden_pts: np.ndarray
+    contact: ContactRegions
+    flip_margin: float
+    decided: str | None
+
+
+def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoints, point_normals, scene: _Scene,
+            cfg: PipelineConfig, on_stage) -> _Fitted:
+    """Steps 3b, 3c: the deform stage under the coarse pose; a near-symmetric pose decided on the
+    deformed models; kept clear of whatever touches the module without being it (contact
+    regions found, then a refit without them); what the fixture hides under the pose kept."""
+    from .contact import ContactRegions, find_contact, hidden_by_mesh, view_centres
+    from .registration.decide import decide_on_deformed
+
+    contact = ContactRegions.none(len(scene.cloud))
+    flip_margin, decided, fit = float(coarse.flip_margin), None, None
+    if cfg.stages == "full":
+        on_stage("fine_registration")
+        fit = pose.fit(scene.cloud, cfg, scene.tree)
+        if coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
+            # near-symmetric: decide on the deformed models, where the telling features line up
+            flip_margin, pose, fit, decided = decide_on_deformed(pose, fit, coarse, model_ref, places, points,
+                                                                 point_normals, scene.cloud, scene.tree, cfg)
+        dense = pose.ref_cam[:: max(1, len(pose.ref_cam) // 40000)]  # ~1.5 mm apart: enough to tell 3 mm
+        contact = find_contact(scene.cloud, fit.deform(dense), cfg.contact, scene.tree)
+        if contact.n_regions:
+            kept = scene.cloud.subset(~contact.removed)
+            fit = pose.fit(kept, cfg, cKDTree(kept.points))
+    hidden_model = np.zeros(len(pose.ref_cam), bool)
+    hidden_pts = np.zeros(len(points), bool)
+    if scene.fixture_cam is not None:
+        eyes = view_centres(scene.T_obj_to_cam, scene.view_angles_deg)
+        hidden_model = hidden_by_mesh(pose.ref_cam, pose.ref_normals_cam, eyes, scene.fixture_cam,
+                                      cfg.contact.hidden_contact_mm)
+        hidden_pts = hidden_by_mesh(pose.points_cam, pose.point_normals_cam, eyes, scene.fixture_cam,
+                                    cfg.contact.hidden_contact_mm)
+    if fit is not None:
+        return _Fitted(pose, fit, fit.points, fit.normals, fit.sigma_posterior_mm, fit.model,
+                       ~hidden_model[fit.fine.source_index], hidden_model, hidden_pts, contact, flip_margin, decided)
+    return _Fitted(pose, None, pose.points_cam, pose.point_normals_cam, np.full(len(points), float(coarse.fit_rmse_mm)),
+                   pose.ref_cam, ~hidden_model, hidden_model, hidden_pts, contact, flip_margin, decided)
+
+
+def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model_ref, cfg: PipelineConfig):
+    """Quality measures, each point's sigma and the gates: (Quality, GateInputs, GateReport,
+    SeenSigma)."""
+    from .quality import Quality, SeenSigma, fit_quality
+
+    contact, pose = fitted.contact, fitted.pose
+    counted = ~contact.removed
+    fq = fit_quality(fitted.model, scene.cloud, scene.tree, cfg.gates, model_expected=fitted.model_expected,
+                     scan_counted=counted)
+    seen_tree = scene.tree if not contact.removed.any() else cKDTree(scene.cloud.points[counted])
+    seen_and_sigma = SeenSigma(seen_tree, fq["seen_radius_mm"], cfg.stages == "rigid", contact, cfg)
+    seen, sigma, c_dist = seen_and_sigma(fitted.points_cam, fitted.sigma_post)
+    dvec = fitted.points_cam - pose.points_cam
+    disp = np.linalg.norm(dvec, axis=1)
+    axis = pose.stack_axis_cam
+    lateral = np.linalg.norm(dvec - np.outer(dvec @ axis, axis), axis=1)
+    cert = coarse.certificate
+    gq = GateInputs(
+        rigid_valid=bool(coarse.valid), rigid_inliers=int(coarse.n_inliers),
+        rigid_inlier_ratio=float(coarse.inlier_ratio),
+        certified=None if cert is None else bool(cert.certified), flip_margin=fitted.flip_margin,
+        rigid_rmse_mm=float(coarse.fit_rmse_mm), fit_residual_mm=fq["fit_residual_mm"], coverage=fq["coverage"],
+        scan_explained=fq["scan_explained"], displacement_mm=disp, lateral_displacement_mm=lateral,
+        sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=fitted.hidden_pts,
+        contact_fraction=contact.fraction, stack_periodicity=float(model_ref.stack_periodicity),
+        rival_about_up=bool(coarse.rivals) and (fitted.decided or "chosen") == "chosen"
+        and coarse.rivals[0].placement == coarse.placement,
+    )
+    report = evaluate_gates(gq, cfg.gates)
+    quality = Quality.of(coarse, gq, report, fq, placement=pose.placement, scan_points=len(scene.cloud),
+                         scan_points_on_fixture=scene.n_on_fixture, contact=contact,
+                         hidden_model=fitted.hidden_model, sigma_post=fitted.sigma_post, contact_distance_mm=c_dist,
+                         acquisition=scene.counts, decided_on_deformed=fitted.decided,
+                         deformation=None if fitted.fit is None else fitted.fit.info)
+    return quality, gq, report, seen_and_sigma
+
+
+def _reasons(report, calibration, n_points: int) -> tuple[str, ...]:
+    """The module-level reasons: the tripped gates', no robot frame, how many points are not ok."""
+    reasons = list(report.reasons)
+    if calibration is None or calibration.camera_to_robot is None:
+        reasons.append("The calibration has no camera_to_robot: no robot coordinates (camera and object frames only; "
+                       "run `batloc calibrate hand-eye`).")
+    if report.status == "partial":
+        n_bad = sum(s != "ok" for s in report.point_status)
+        reasons.append(f"{n_bad} of {n_points} support points are not ok (uncertain or unseen): mill only the "
+                       "ok ones; re-scan or check the rest.")
+    return tuple(reasons)
 
 
 def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = None, views=None,
@@ -416,198 +440,45 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         Inputs that cannot be right: support points off the reference surface, views without a
         turntable calibration, a fixture without one, a scan with nothing left to register.
     """
-    from scipy.spatial import cKDTree
-
-    from .contact import (
-        ContactRegions,
-        contact_sigma,
-        find_contact,
-        fixture_in_camera,
-        hidden_by_mesh,
-        points_near_mesh,
-        view_centres,
-    )
     from .placement import Placement
-    from .reference import as_reference_model
     from .registration.coarse import coarse_register
-    from .registration.deform import fit_deformation
+    from .registration.decide import PosedReference
 
     cfg = resolve_config(config)
-    if sum(x is not None for x in (scan, views, merged)) != 1:
-        raise InputError(None, "give exactly one of a scan, a views folder or merged views")
-    model_ref = as_reference_model(reference, cfg.reference)
-    check_points_on_reference(points, model_ref, cfg.gates.max_point_offset_mm)
-    o2c = None if calibration is None else calibration.object_to_camera
-    if fixture is not None and o2c is None:
-        raise InputError(None, "a fixture is given in the object frame: the calibration needs object_to_camera "
-                         "(run `batloc calibrate turntable`)")
+    model_ref = _checked_reference(reference, points, scan, views, merged, calibration, fixture, cfg)  # step 1
     t_start = time.perf_counter()
-    views = None if views is None else list(views)
-    cloud, timings, counts = acquire(scan, views, calibration, cfg, on_stage, merged=merged)
-    if views is not None:
-        angles = [float(a) for a, _ in views]
-    else:  # a merged scan: the turntable's usual 8 views, 45 degrees apart
-        angles = list(getattr(merged, "view_angles_deg", None) or np.arange(8) * 45.0)
-    fix_cam, n_on_fixture = None, 0
-    if fixture is not None:
-        fix_cam = fixture_in_camera(fixture[0], fixture[1], o2c)
-        on_fix = points_near_mesh(cloud.points, fix_cam, cfg.contact.fixture_margin_mm)
-        n_on_fixture = int(on_fix.sum())
-        cloud = cloud.subset(~on_fix)
-    if len(cloud) < 100:
-        raise InputError(None, f"only {len(cloud)} scan points survived preprocessing: nothing to register "
-                         "(check the crop volume and the calibration)")
-
-    # ---- step 3a: rigid pose under each resting orientation
-    on_stage("coarse_registration")
+    scene = _acquire_scene(scan, views, merged, calibration, fixture, cfg, on_stage)  # step 2
+    T_obj_to_cam = scene.T_obj_to_cam
+    on_stage("coarse_registration")  # step 3a: rigid pose under each resting orientation
     t0 = time.perf_counter()
-    up = None if o2c is None else o2c[:3, 2].copy()
     places = _placements(model_ref, cfg)
-    scan_tree = cKDTree(cloud.points)
-    coarse = coarse_register(model_ref, cloud, config=cfg.coarse, up_camera=up, placements=places,
-                             scan_tree=scan_tree)
-    timings["coarse_registration"] = time.perf_counter() - t0
+    coarse = coarse_register(model_ref, scene.cloud, config=cfg.coarse, placements=places, scan_tree=scene.tree,
+                             up_camera=None if T_obj_to_cam is None else T_obj_to_cam[:3, 2].copy())
+    scene.timings["coarse_registration"] = time.perf_counter() - t0
     point_normals = _support_normals(points, model_ref)
-    pose = _Posed.make(model_ref, places, coarse.placement, coarse.reference_to_camera, points, point_normals)
-
-    # ---- step 3b: non-rigid fit, kept clear of whatever touches the module without being it
-    t0 = time.perf_counter()
-    contact = ContactRegions.none(len(cloud))
-    fine_info: dict = {}
-    flip_margin = float(coarse.flip_margin)
-    if cfg.stages == "full":
-        on_stage("fine_registration")
-        fit = fit_deformation(pose.ref_cam, pose.ref_n, cloud, pose.sp_rigid, pose.pn_cam, pose.stack_axis,
-                              fine=cfg.fine, stack=cfg.stack, lateral=cfg.lateral, scan_tree=scan_tree)
-        if coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
-            # near-symmetric: decide on the deformed models, where the telling features line up
-            flip_margin, pose, fit, winner = _decide_on_deformed(pose, fit, coarse, model_ref, places, points,
-                                                                 point_normals, cloud, scan_tree, cfg)
-            fine_info["decided_on_deformed"] = winner
-        dense = pose.ref_cam[:: max(1, len(pose.ref_cam) // 40000)]  # ~1.5 mm apart: enough to tell 3 mm
-        contact = find_contact(cloud, fit.deform(dense), cfg.contact, scan_tree)
-        if contact.n_regions:
-            kept = cloud.subset(~contact.removed)
-            fit = fit_deformation(pose.ref_cam, pose.ref_n, kept, pose.sp_rigid, pose.pn_cam, pose.stack_axis,
-                                  fine=cfg.fine, stack=cfg.stack, lateral=cfg.lateral, scan_tree=cKDTree(kept.points))
-    T = pose.T
-    stack_axis = pose.stack_axis
-    sp_rigid = pose.sp_rigid
-    placement = Placement(pose.reference_up(o2c), np.asarray(model_ref.stack_axis, float),
+    pose = PosedReference.make(model_ref, places, coarse.placement, coarse.reference_to_camera, points, point_normals)
+    t0 = time.perf_counter()  # steps 3b, 3c: deform (and decide a near-symmetric pose on the deformed models)
+    fitted = _deform(pose, coarse, model_ref, places, points, point_normals, scene, cfg, on_stage)
+    scene.timings["fine_registration"] = time.perf_counter() - t0
+    quality, gq, report, seen_and_sigma = _assess(points, fitted, coarse, scene, model_ref, cfg)  # sigma, gates
+    scene.timings["total"] = time.perf_counter() - t_start
+    localized = to_frames(points.ids, points.xyz, fitted.points_cam, gq.sigma_mm, calibration,  # step 4
+                          table_angle_deg, normals_camera=fitted.normals_cam, status=report.point_status,
+                          reasons=report.point_reasons, paths=points.paths)
+    paths = _follow(points, point_normals, model_ref, fitted, seen_and_sigma, calibration, table_angle_deg, cfg,
+                    float(coarse.fit_rmse_mm))
+    rejected = report.status == "rejected"
+    placement = Placement(fitted.pose.reference_up(T_obj_to_cam), np.asarray(model_ref.stack_axis, float),
                           "given" if cfg.reference.placement.reference_up is not None else "found",
-                          pose.k, model_ref.stack_periodicity)
-    hidden_model = np.zeros(len(pose.ref_cam), bool)
-    hidden_pts = np.zeros(len(points), bool)
-    if fix_cam is not None:
-        eyes = view_centres(o2c, angles)
-        hidden_model = hidden_by_mesh(pose.ref_cam, pose.ref_n, eyes, fix_cam, cfg.contact.hidden_contact_mm)
-        hidden_pts = hidden_by_mesh(sp_rigid, pose.pn_cam, eyes, fix_cam, cfg.contact.hidden_contact_mm)
-    if cfg.stages == "full":
-        sp_cam, normals, sigma_post, model = fit.points, fit.normals, fit.sigma_posterior_mm, fit.model
-        model_expected = ~hidden_model[fit.fine.source_index]
-        fine_info.update(fit.info)
-    else:
-        sp_cam, normals, model = sp_rigid, pose.pn_cam, pose.ref_cam
-        model_expected = ~hidden_model
-        sigma_post = np.full(len(points), float(coarse.fit_rmse_mm))
-    timings["fine_registration"] = time.perf_counter() - t0
-
-    # ---- quality measures, uncertainty, verdicts
-    counted = ~contact.removed
-    fq = fit_quality(model, cloud, scan_tree, cfg.gates, model_expected=model_expected, scan_counted=counted)
-    seen_tree = scan_tree if not contact.removed.any() else cKDTree(cloud.points[counted])
-
-    def seen_and_sigma(X, s_post):
-        """Scan points within the seen radius of each camera-frame point, and its reported sigma."""
-        n_seen = np.array([len(ix) for ix in seen_tree.query_ball_point(X, fq["seen_radius_mm"])], int)
-        # rigid only: no deformation model, the rigid fit's RMS is the honest error bar
-        s = s_post if cfg.stages == "rigid" else calibrated_sigma(s_post, n_seen, cfg.uncertainty)
-        c_term, c_d = contact_sigma(X, contact, cfg.contact)
-        return n_seen, np.sqrt(s ** 2 + c_term ** 2), c_d
-
-    seen, sigma, c_dist = seen_and_sigma(sp_cam, sigma_post)
-    dvec = sp_cam - sp_rigid
-    disp = np.linalg.norm(dvec, axis=1)
-    lateral = np.linalg.norm(dvec - np.outer(dvec @ stack_axis, stack_axis), axis=1)
-    cert = coarse.certificate
-    gq = GateInputs(
-        rigid_valid=bool(coarse.valid), rigid_inliers=int(coarse.n_inliers),
-        rigid_inlier_ratio=float(coarse.inlier_ratio),
-        certified=None if cert is None else bool(cert.certified), flip_margin=flip_margin,
-        rigid_rmse_mm=float(coarse.fit_rmse_mm), fit_residual_mm=fq["fit_residual_mm"], coverage=fq["coverage"],
-        scan_explained=fq["scan_explained"], displacement_mm=disp, lateral_displacement_mm=lateral,
-        sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=hidden_pts,
-        contact_fraction=contact.fraction, stack_periodicity=float(model_ref.stack_periodicity),
-        rival_about_up=bool(coarse.rivals) and fine_info.get("decided_on_deformed", "chosen") == "chosen"
-        and coarse.rivals[0].placement == coarse.placement,
-    )
-    report = evaluate_gates(gq, cfg.gates)
-    timings["total"] = time.perf_counter() - t_start
-
-    localized = to_frames(points.ids, points.xyz, sp_cam, sigma, calibration, table_angle_deg,
-                          normals_camera=normals, status=report.point_status, reasons=report.point_reasons,
-                          paths=points.paths)
-    status = report.status
-    reasons = list(report.reasons)
-    if calibration is None or calibration.camera_to_robot is None:
-        reasons.append("The calibration has no camera_to_robot: no robot coordinates (camera and object frames only; "
-                       "run `batloc calibrate hand-eye`).")
-    paths = _follow(points, point_normals, model_ref, pose, fit if cfg.stages == "full" else None, sp_cam, normals,
-                    sigma_post, seen_and_sigma, calibration, table_angle_deg, cfg, float(coarse.fit_rmse_mm))
-    if status == "rejected":
-        paths = tuple(p.withheld() for p in paths)
-    if status == "partial":
-        n_bad = sum(s != "ok" for s in report.point_status)
-        reasons.append(f"{n_bad} of {len(points)} support points are not ok (uncertain or unseen): mill only the "
-                       "ok ones; re-scan or check the rest.")
-    quality = {
-        "rigid_inliers": gq.rigid_inliers,
-        "rigid_inlier_ratio": gq.rigid_inlier_ratio,
-        "rigid_correspondences": int(coarse.n_correspondences),
-        "max_clique_size": int(coarse.max_clique_size),
-        "certified": gq.certified,
-        "flip_margin": gq.flip_margin,
-        "placement_candidate": int(pose.k),
-        "placement_fitness": list(coarse.placement_fitness),
-        "coarse_chosen": coarse.chosen,
-        "rigid_rmse_mm": gq.rigid_rmse_mm,
-        "fit_residual_mm": fq["fit_residual_mm"],
-        "coverage": fq["coverage"],
-        "scan_explained": fq["scan_explained"],
-        "scan_points": int(len(cloud)),
-        "scan_points_on_fixture": n_on_fixture,
-        "contact_regions": int(contact.n_regions),
-        "contact_fraction": float(contact.fraction),
-        "model_points_hidden_by_fixture": int(hidden_model.sum()),
-        "rigid_flip_margin": float(coarse.flip_margin),
-        "scan_spacing_mm": fq["scan_spacing_mm"],
-        "seen_radius_mm": fq["seen_radius_mm"],
-        "max_displacement_mm": float(disp.max()) if len(disp) else 0.0,
-        "max_lateral_displacement_mm": float(lateral.max()) if len(lateral) else 0.0,
-        "max_sigma_mm": float(np.max(sigma)) if len(sigma) else 0.0,
-        "points_ok": int(sum(s == "ok" for s in report.point_status)),
-        "per_point": [{"id": pid, "displacement_mm": float(disp[i]), "seen_points": int(seen[i]),
-                       "sigma_posterior_mm": float(sigma_post[i]),
-                       "contact_distance_mm": float(c_dist[i]) if np.isfinite(c_dist[i]) else None,
-                       "hidden_by_fixture": bool(hidden_pts[i])}
-                      for i, pid in enumerate(points.ids)],
-        "gates": report.checks,
-        "acquisition": counts,
-        **fine_info,
-    }
+                          fitted.pose.placement, model_ref.stack_periodicity)
     return LocalizationResult(
-        status=status,
-        reasons=tuple(reasons),
-        preset=cfg.name,
-        points=localized if status != "rejected" else localized.withheld(),
-        reference_to_camera=T,
-        quality=quality,
-        timings_s=timings,
-        parameters=cfg.model_dump(mode="json"),
-        table_angle_deg=float(table_angle_deg),
-        placement=placement,
-        paths=paths,
-        extras={"scan": cloud, "model_deformed": model, "reference_camera": pose.ref_cam, "coarse": coarse,
-                "gate_inputs": gq, "points_estimated": localized, "contact": contact,
-                "deform": fit.deform if cfg.stages == "full" else None},  # posed reference (camera) -> deformed
+        status=report.status, reasons=_reasons(report, calibration, len(points)), preset=cfg.name,
+        points=localized.withheld() if rejected else localized,
+        reference_to_camera=fitted.pose.T_ref_to_cam, quality=quality.to_dict(), timings_s=scene.timings,
+        parameters=cfg.model_dump(mode="json"), table_angle_deg=float(table_angle_deg), placement=placement,
+        paths=tuple(p.withheld() for p in paths) if rejected else paths,
+        extras={"scan": scene.cloud, "model_deformed": fitted.model, "reference_camera": fitted.pose.ref_cam,
+                "coarse": coarse, "gate_inputs": gq, "points_estimated": localized, "contact": fitted.contact,
+                "deform": None if fitted.fit is None else fitted.fit.deform,  # posed reference (camera) -> deformed
+                "deformation_fit": fitted.fit, "quality": quality},
     )

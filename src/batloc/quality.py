@@ -1,0 +1,203 @@
+"""How well a fit explains the scan, each point's reported sigma, and the result's ``quality``.
+
+:func:`fit_quality` measures a fitted model against the scan; :class:`SeenSigma` counts the
+scan points near a camera-frame point and gives its calibrated sigma (the support points' and
+the milling paths' alike); :class:`Quality` is the typed ``quality`` record of a result, and
+``Quality.to_dict()`` is the result JSON's ``quality`` object (``SPEC.md``, schema
+``batloc.localization/2``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .contact import ContactRegions, contact_sigma
+from .types import Cloud
+from .uncertainty import calibrated_sigma
+
+__all__ = ["fit_quality", "SeenSigma", "Quality"]
+
+
+def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates, *, model_expected: np.ndarray | None = None,
+                scan_counted: np.ndarray | None = None) -> dict:
+    """How well a fitted model (M, 3) explains a scan, independent of the scan's density.
+
+    ``fit_residual_mm``: median point-to-plane distance of model points to their nearest scan
+    point (plain distance where the scan has no normals); ``coverage``: fraction of model points
+    with a scan point within ``near`` (point-to-plane) and not farther than the sampling allows;
+    ``scan_explained``: the same, from the scan to the model; ``seen_radius_mm``: the radius the
+    unseen-region gate uses (``gates.seen_radius_mm``, widened to 2.5 scan spacings for sparse scans).
+    ``model_expected`` (bool (M,)): the model points a camera can see (not hidden by a fixture),
+    the only ones coverage counts; ``scan_counted`` (bool (N,)): the scan points that should be
+    on the module (not the fixture's, not contact regions), the only ones ``scan_explained`` counts.
+    """
+    S = scan.points
+    sub = S[:: max(1, len(S) // 5000)]
+    scan_spacing = float(np.median(scan_tree.query(sub, k=2)[0][:, 1]))
+    model_tree = cKDTree(model)
+    model_spacing = float(np.median(model_tree.query(model[:: max(1, len(model) // 5000)], k=2)[0][:, 1]))
+    near = gates.near_mm
+    d, j = scan_tree.query(model, k=1)
+    if scan.normals is not None:
+        r = np.abs(np.einsum("ij,ij->i", model - S[j], scan.normals[j]))
+    else:
+        r = d
+    lateral_ok = d <= max(near, 2.0 * scan_spacing)
+    covered = (r <= near) & lateral_ok
+    exp = np.ones(len(model), bool) if model_expected is None else np.asarray(model_expected, bool)
+    coverage = float(np.mean(covered[exp])) if exp.any() else 0.0
+    cnt = np.flatnonzero(np.ones(len(S), bool) if scan_counted is None else np.asarray(scan_counted, bool))
+    qi = cnt[:: max(1, len(cnt) // 20000)]
+    q = S[qi]
+    nq = None if scan.normals is None else scan.normals[qi]
+    d2, k = model_tree.query(q, k=1)
+    r2 = d2 if nq is None else np.abs(np.einsum("ij,ij->i", q - model[k], nq))
+    explained = float(np.mean((r2 <= near) & (d2 <= max(near, 2.0 * model_spacing)))) if len(q) else 0.0
+    return {"fit_residual_mm": float(np.median(r[exp] if exp.any() else r)), "coverage": coverage,
+            "scan_explained": explained, "scan_spacing_mm": scan_spacing, "model_spacing_mm": model_spacing,
+            "seen_radius_mm": max(gates.seen_radius_mm, 2.5 * scan_spacing)}
+
+
+@dataclass(frozen=True)
+class SeenSigma:
+    """Scan points within the seen radius of camera-frame points, and the sigma to report there.
+
+    Attributes
+    ----------
+    seen_tree : cKDTree
+        Over the scan points that count (contact regions left out).
+    seen_radius_mm : float
+    rigid : bool
+        Rigid stages only: no deformation model, the rigid fit's RMS is the honest error bar
+        (the posterior sigma is reported as it is).
+    contact : ContactRegions
+    config : PipelineConfig
+        ``uncertainty`` and ``contact``.
+    """
+
+    seen_tree: cKDTree
+    seen_radius_mm: float
+    rigid: bool
+    contact: ContactRegions
+    config: object
+
+    def __call__(self, X: np.ndarray, s_post: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For points ``X`` (K, 3) with posterior sigma ``s_post`` (K,) (mm): the scan points seen
+        near each (int (K,)), the reported sigma (mm, (K,)) and the distance to the nearest
+        contact region (mm, (K,), inf where none)."""
+        n_seen = np.array([len(ix) for ix in self.seen_tree.query_ball_point(X, self.seen_radius_mm)], int)
+        s = s_post if self.rigid else calibrated_sigma(s_post, n_seen, self.config.uncertainty)
+        c_term, c_d = contact_sigma(X, self.contact, self.config.contact)
+        return n_seen, np.sqrt(s ** 2 + c_term ** 2), c_d
+
+
+@dataclass(frozen=True)
+class Quality:
+    """A result's quality record: gate inputs, fit measures and per-gate checks (mm, fractions).
+
+    Field names are the JSON keys, in the JSON's order; :meth:`to_dict` gives the result's
+    ``quality`` object. The last five are present only when their step ran (None: left out).
+
+    Attributes
+    ----------
+    per_point : tuple of dict
+        Per support point: ``id``, ``displacement_mm``, ``seen_points``, ``sigma_posterior_mm``,
+        ``contact_distance_mm`` (None when there is no contact region), ``hidden_by_fixture``.
+    gates : dict
+        Every gate's value, limit and outcome (:attr:`batloc.gates.GateReport.checks`).
+    acquisition : dict
+        Point counts per acquisition stage, its part timings.
+
+    Examples
+    --------
+    >>> q = Quality(rigid_inliers=40, rigid_inlier_ratio=0.5, rigid_correspondences=80, max_clique_size=40,
+    ...             certified=True, flip_margin=0.3, placement_candidate=0, placement_fitness=(0.9,),
+    ...             coarse_chosen="teaser", rigid_rmse_mm=0.4, fit_residual_mm=0.2, coverage=0.95,
+    ...             scan_explained=0.9, scan_points=20000, scan_points_on_fixture=0, contact_regions=0,
+    ...             contact_fraction=0.0, model_points_hidden_by_fixture=0, rigid_flip_margin=0.3,
+    ...             scan_spacing_mm=1.0, seen_radius_mm=3.0, max_displacement_mm=1.2,
+    ...             max_lateral_displacement_mm=0.3, max_sigma_mm=0.5, points_ok=1, per_point=(), gates={},
+    ...             acquisition={}, fine_iterations=42)
+    >>> d = q.to_dict()
+    >>> d["placement_fitness"], d["fine_iterations"], "stack_correspondences" in d
+    ([0.9], 42, False)
+    """
+
+    rigid_inliers: int
+    rigid_inlier_ratio: float
+    rigid_correspondences: int
+    max_clique_size: int
+    certified: bool | None
+    flip_margin: float
+    placement_candidate: int
+    placement_fitness: tuple
+    coarse_chosen: str
+    rigid_rmse_mm: float
+    fit_residual_mm: float
+    coverage: float
+    scan_explained: float
+    scan_points: int
+    scan_points_on_fixture: int
+    contact_regions: int
+    contact_fraction: float
+    model_points_hidden_by_fixture: int
+    rigid_flip_margin: float
+    scan_spacing_mm: float
+    seen_radius_mm: float
+    max_displacement_mm: float
+    max_lateral_displacement_mm: float
+    max_sigma_mm: float
+    points_ok: int
+    per_point: tuple
+    gates: dict
+    acquisition: dict
+    decided_on_deformed: str | None = None
+    fine_iterations: int | None = None
+    stack_max_shift_mm: float | None = None
+    stack_correspondences: int | None = None
+    max_sideways_removed_mm: float | None = None
+
+    _OPTIONAL = ("decided_on_deformed", "fine_iterations", "stack_max_shift_mm", "stack_correspondences",
+                 "max_sideways_removed_mm")
+
+    def to_dict(self) -> dict:
+        """The result JSON's ``quality`` object (optional keys only where their step ran)."""
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["placement_fitness"] = list(self.placement_fitness)
+        d["per_point"] = [dict(p) for p in self.per_point]
+        return {k: v for k, v in d.items() if k not in self._OPTIONAL or v is not None}
+
+    @classmethod
+    def of(cls, coarse, gate_inputs, report, fit: dict, *, placement: int, scan_points: int,
+           scan_points_on_fixture: int, contact: ContactRegions, hidden_model: np.ndarray, sigma_post: np.ndarray,
+           contact_distance_mm: np.ndarray, acquisition: dict, decided_on_deformed: str | None = None,
+           deformation: dict | None = None) -> Quality:
+        """From the coarse result, the gate inputs and report, :func:`fit_quality`'s ``fit`` and
+        the rest of a run (``deformation``: :attr:`DeformationFit.info`, None for rigid stages)."""
+        g = gate_inputs
+        disp, lateral, sigma, seen = (g.displacement_mm, g.lateral_displacement_mm, g.sigma_mm, g.seen_points)
+        hidden_pts = g.fixture_hidden
+        per_point = tuple({"id": pid, "displacement_mm": float(disp[i]), "seen_points": int(seen[i]),
+                           "sigma_posterior_mm": float(sigma_post[i]),
+                           "contact_distance_mm": float(contact_distance_mm[i])
+                           if np.isfinite(contact_distance_mm[i]) else None,
+                           "hidden_by_fixture": bool(hidden_pts[i])}
+                          for i, pid in enumerate(g.ids))
+        return cls(
+            rigid_inliers=g.rigid_inliers, rigid_inlier_ratio=g.rigid_inlier_ratio,
+            rigid_correspondences=int(coarse.n_correspondences), max_clique_size=int(coarse.max_clique_size),
+            certified=g.certified, flip_margin=g.flip_margin, placement_candidate=int(placement),
+            placement_fitness=tuple(coarse.placement_fitness), coarse_chosen=coarse.chosen,
+            rigid_rmse_mm=g.rigid_rmse_mm, fit_residual_mm=fit["fit_residual_mm"], coverage=fit["coverage"],
+            scan_explained=fit["scan_explained"], scan_points=int(scan_points),
+            scan_points_on_fixture=scan_points_on_fixture, contact_regions=int(contact.n_regions),
+            contact_fraction=float(contact.fraction), model_points_hidden_by_fixture=int(hidden_model.sum()),
+            rigid_flip_margin=float(coarse.flip_margin), scan_spacing_mm=fit["scan_spacing_mm"],
+            seen_radius_mm=fit["seen_radius_mm"],
+            max_displacement_mm=float(disp.max()) if len(disp) else 0.0,
+            max_lateral_displacement_mm=float(lateral.max()) if len(lateral) else 0.0,
+            max_sigma_mm=float(np.max(sigma)) if len(sigma) else 0.0,
+            points_ok=int(sum(s == "ok" for s in report.point_status)), per_point=per_point, gates=report.checks,
+            acquisition=acquisition, decided_on_deformed=decided_on_deformed, **(deformation or {}))

@@ -1,0 +1,144 @@
+"""Which rigid pose to keep when rivals come close: decided on the deformed models.
+
+:func:`decide_on_deformed` runs after the deform stage under the coarse stage's chosen pose
+(:class:`PosedReference`: the reference and the support points under one rigid pose) and fits
+the deformation under each close rival too; :func:`batloc.pipeline.localize` keeps the winner.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..transforms import apply
+from ..types import Cloud, SupportPoints
+from .coarse import asymmetry_scores
+from .deform import DeformationFit, fit_deformation
+
+log = logging.getLogger(__name__)
+
+__all__ = ["PosedReference", "decide_on_deformed"]
+
+
+@dataclass(frozen=True)
+class PosedReference:
+    """The reference and the support points under one rigid pose (camera frame, mm).
+
+    Attributes
+    ----------
+    placement : int
+        The resting orientation (index into the model's candidates, or 0 when the up is given).
+    T_ref_to_cam : ndarray, shape (4, 4)
+        The rigid pose, reference -> camera.
+    ref_cam, ref_normals_cam : ndarray, shape (M, 3)
+        The reference points seen under that orientation, and their outward normals.
+    points_cam, point_normals_cam : ndarray, shape (K, 3)
+        The support points and their outward normals, rigidly posed.
+    stack_axis_cam : ndarray, shape (3,)
+        The model's stack axis.
+    """
+
+    placement: int
+    T_ref_to_cam: np.ndarray
+    ref_cam: np.ndarray
+    ref_normals_cam: np.ndarray
+    points_cam: np.ndarray
+    point_normals_cam: np.ndarray
+    stack_axis_cam: np.ndarray
+
+    @classmethod
+    def make(cls, model, places, k: int, T_ref_to_cam: np.ndarray, points: SupportPoints,
+             point_normals: np.ndarray) -> PosedReference:
+        """``point_normals``: the support points' outward normals, reference frame
+        (:func:`batloc.pipeline._support_normals`); ``places``: (up, visible mask) per orientation."""
+        T = np.asarray(T_ref_to_cam, float)
+        ref_k = model.subset(places[k][1])
+        return cls(k, T, apply(T, ref_k.points), apply(T, ref_k.normals, rotate_only=True), apply(T, points.xyz),
+                   apply(T, point_normals, rotate_only=True),
+                   apply(T, np.asarray(model.stack_axis, float), rotate_only=True))
+
+    def reference_up(self, T_obj_to_cam) -> np.ndarray:
+        """The reference direction registered onto the table's up axis (or the candidate's)."""
+        if T_obj_to_cam is None:
+            return np.asarray(self.T_ref_to_cam[:3, :3].T @ np.array([0.0, -1.0, 0.0]))
+        u = self.T_ref_to_cam[:3, :3].T @ np.asarray(T_obj_to_cam, float)[:3, 2]
+        return u / np.linalg.norm(u)
+
+    def fit(self, scan: Cloud, cfg, scan_tree=None) -> DeformationFit:
+        """The deform stage (:func:`~batloc.registration.deform.fit_deformation`) from this pose
+        onto ``scan`` with ``cfg``'s (a ``PipelineConfig``) ``fine``, ``stack`` and ``lateral``."""
+        return fit_deformation(self.ref_cam, self.ref_normals_cam, scan, self.points_cam, self.point_normals_cam,
+                               self.stack_axis_cam, fine=cfg.fine, stack=cfg.stack, lateral=cfg.lateral,
+                               scan_tree=scan_tree)
+
+
+def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model, places, points: SupportPoints,
+                       point_normals: np.ndarray, cloud: Cloud, scan_tree, cfg):
+    """Decide between the chosen rigid pose and its close rivals on the deformed models: the rigid
+    fitness cannot, since a swollen stack misplaces the telling features of every rigid pose by
+    millimetres, and those features are a small share of the surface.
+
+    The deformation is fitted under each rival in another resting orientation (upside down, end
+    for end) whose coarse margin is below ``coarse.deformed_check_below`` (at most
+    ``coarse.max_deformed_rivals`` of them), and every two poses are compared where they differ
+    (:func:`~batloc.registration.coarse.asymmetry_scores`, differences of at least
+    ``coarse.deformed_telling_mm``): a pose wins a pair when it explains more of its own telling
+    points by at least ``coarse.deformed_min_margin``. The pose that wins every pair is kept,
+    with the smallest of its wins as its margin; when none does (a module that looks the same
+    turned over: no telling points, or fractions within noise) the result is ambiguous (margin
+    0). On a module with telling features the right pose explains nearly all of its own and a
+    wrong one few (measured 0.5-1.0 apart on the twin's variants).
+
+    Rivals on the chosen resting face (turned about the up axis) keep the coarse stage's fitness
+    margin, which caps the result's, unless ``coarse.deformed_rivals == "all"``: deciding those
+    too resolved horizontal stacks end for end, but a prismatic stack gripped by jaws then had
+    ``ok`` points 2.7 mm off (its coarse rotation 0.14 degrees off), so it is not the default.
+
+    The comparison uses BCPD++'s smooth field only: it follows the stack's swelling (so the
+    telling features of the right pose line up) but cannot make the millimetre steps a wrong
+    pose needs (the along-stack step could: it shifts each cross-section on its own).
+
+    Returns
+    -------
+    margin : float
+    pose : PosedReference
+    fit : DeformationFit
+    winner : str
+        ``"chosen"``, or the name of the rival that won (``pose``/``fit`` are then its).
+    """
+    c = cfg.coarse
+    every = c.deformed_rivals == "all"
+    close = [r for r in coarse.rivals if (every or r.placement != pose.placement) and r.margin < c.deformed_check_below]
+    if not close:
+        return float(coarse.flip_margin), pose, fit, "chosen"
+    close = close[: c.max_deformed_rivals]
+    # unless told otherwise, rivals in the chosen orientation (a turn about the up axis) keep the
+    # coarse stage's margin
+    same = 1.0 if every else min((r.margin for r in coarse.rivals if r.placement == pose.placement), default=1.0)
+    cands = [("chosen", pose, fit)]
+    for r in close:
+        p = PosedReference.make(model, places, r.placement, r.transform, points, point_normals)
+        cands.append((r.name, p, p.fit(cloud, cfg, scan_tree)))
+    sub = max(1, len(model) // 60000)
+    ref = np.asarray(model.points)[::sub]
+    n = len(cands)
+    wins = np.full((n, n), np.inf)  # wins[i, j]: how much better i explains its telling points than j
+    for i in range(n):
+        for j in range(i + 1, n):
+            (_, pi, fi), (_, pj, fj) = cands[i], cands[j]
+            si, sj, nt = asymmetry_scores(
+                ref, places[pi.placement][1][::sub], places[pj.placement][1][::sub],
+                np.linalg.inv(pi.T_ref_to_cam) @ pj.T_ref_to_cam,
+                lambda P, f=fi, q=pi: f.fine.deformation.transform(apply(q.T_ref_to_cam, P)),
+                lambda P, f=fj, q=pj: f.fine.deformation.transform(apply(q.T_ref_to_cam, P)),
+                cloud.points, cloud.normals, scan_tree, c, min_mm=c.deformed_telling_mm)
+            log.info("deformed check: %s %.3f vs %s %.3f (%d telling points)", cands[i][0], si, cands[j][0], sj, nt)
+            d = si - sj if np.isfinite(si) and np.isfinite(sj) else 0.0
+            wins[i, j], wins[j, i] = d, -d
+    best = wins.min(axis=1)
+    w = int(np.argmax(best))
+    if best[w] < c.deformed_min_margin:
+        return 0.0, pose, fit, "chosen"
+    name, p, f = cands[w]
+    return float(min(best[w], same)), p, f, name
