@@ -77,6 +77,15 @@ PRESETS: dict[str, PipelineConfig] = _presets()
 
 
 def get_preset(name: str) -> PipelineConfig:
+    """The preset ``name`` (``A``, ``B`` or ``C``, any case); :class:`InputError` for another name.
+
+    Examples
+    --------
+    >>> get_preset("b").fine.n_points, get_preset("C").fine.n_points
+    (10000, 14000)
+    >>> get_preset("A").stack == get_preset("C").stack  # only the fine stage's size differs
+    True
+    """
     try:
         return PRESETS[name.upper()]
     except KeyError:
@@ -130,7 +139,13 @@ def resolve_config(config: PipelineConfig | str | None) -> PipelineConfig:
 
 def with_reference_up(config: PipelineConfig, up) -> PipelineConfig:
     """``config`` with the reference direction that points up on the table given (what
-    ``batloc localize --reference-up`` sets): the placement is then not searched."""
+    ``batloc localize --reference-up`` sets): the placement is then not searched.
+
+    Examples
+    --------
+    >>> with_reference_up(get_preset("B"), [0, 0, 1]).reference.placement.reference_up
+    (0.0, 0.0, 1.0)
+    """
     up = None if up is None else tuple(float(x) for x in up)
     placement = config.reference.placement.model_copy(update={"reference_up": up})
     return config.model_copy(update={"reference": config.reference.model_copy(update={"placement": placement})})

@@ -30,7 +30,13 @@ __all__ = [
 
 
 def make_transform(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:
-    """Build a 4x4 homogeneous matrix from a 3x3 rotation ``R`` and a 3-vector ``t``."""
+    """Build a 4x4 homogeneous matrix from a 3x3 rotation ``R`` and a 3-vector ``t`` (mm).
+
+    Examples
+    --------
+    >>> make_transform(t=[1.0, 2.0, 3.0])[:3, 3]
+    array([1., 2., 3.])
+    """
     T = np.eye(4)
     if R is not None:
         T[:3, :3] = R
@@ -40,7 +46,13 @@ def make_transform(R: np.ndarray | None = None, t: np.ndarray | None = None) -> 
 
 
 def rot_z(angle_deg: float) -> np.ndarray:
-    """4x4 rotation about +z by ``angle_deg`` degrees (right-hand rule)."""
+    """4x4 rotation about +z by ``angle_deg`` degrees (right-hand rule).
+
+    Examples
+    --------
+    >>> np.round(apply(rot_z(90.0), np.array([[1.0, 0.0, 0.0]])), 12) + 0.0
+    array([[0., 1., 0.]])
+    """
     a = np.deg2rad(angle_deg)
     c, s = np.cos(a), np.sin(a)
     T = np.eye(4)
@@ -122,6 +134,14 @@ def kabsch(model: np.ndarray, measured: np.ndarray, weights: np.ndarray | None =
     -------
     ndarray, shape (4, 4)
         ``T`` with ``measured ≈ T @ model`` (model frame -> measured frame).
+
+    Examples
+    --------
+    >>> P = np.random.default_rng(0).normal(size=(20, 3)) * 50.0
+    >>> T_model_to_measured = make_transform(rot_z(30.0)[:3, :3], [10.0, -5.0, 600.0])
+    >>> T = kabsch(P, apply(T_model_to_measured, P))
+    >>> bool(np.allclose(T, T_model_to_measured))
+    True
     """
     P = np.asarray(model, dtype=float)
     Q = np.asarray(measured, dtype=float)
@@ -177,6 +197,19 @@ class Transform:
         Homogeneous matrix, mm: ``p_target = matrix @ p_source``.
     source, target : str
         Frame names (``reference``, ``camera``, ``object``, ``robot``, ...).
+
+    Examples
+    --------
+    Composing checks the frames: ``T_b_to_c @ T_a_to_b`` is ``T_a_to_c``.
+
+    >>> T_ref_to_cam = Transform(make_transform(t=[0.0, 0.0, 600.0]), "reference", "camera")
+    >>> T_cam_to_robot = Transform(rot_z(90.0), "camera", "robot")
+    >>> (T_cam_to_robot @ T_ref_to_cam).name
+    'reference_to_robot'
+    >>> T_ref_to_cam @ T_cam_to_robot
+    Traceback (most recent call last):
+    ...
+    ValueError: cannot compose reference_to_camera after camera_to_robot: frames 'robot' and 'reference' differ
     """
 
     matrix: np.ndarray = field(repr=False)

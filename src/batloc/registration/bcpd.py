@@ -334,6 +334,17 @@ def bcpd(X, Y, config: BCPDConfig | None = None, query=None, *, normals_x=None, 
     ------
     InputError
         For arrays of the wrong shape or with NaN/inf.
+
+    Examples
+    --------
+    A grid shifted by 0.5 and stretched by 10 % along x, recovered:
+
+    >>> import numpy as np
+    >>> g = np.stack(np.meshgrid(*[np.linspace(-1.0, 1.0, 6)] * 3), -1).reshape(-1, 3)
+    >>> X = g * [1.1, 1.0, 1.0] + 0.5
+    >>> res = bcpd(X, g, BCPDConfig(max_iter=200))
+    >>> bool(np.abs(res.y - X).max() < 0.05)
+    True
     """
     cfg = config or BCPDConfig()
     if cfg.blas_threads is None:

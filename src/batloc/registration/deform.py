@@ -96,6 +96,14 @@ def deformed_normals(transform, points: np.ndarray, normals: np.ndarray, h_mm: f
     -------
     ndarray, shape (K, 3)
         Unit normals after the deformation (the input normal where ``J`` is singular).
+
+    Examples
+    --------
+    A face tilted 45 degrees, stretched twice along z, tilts toward the xy plane:
+
+    >>> n = deformed_normals(lambda X: X * [1.0, 1.0, 2.0], np.zeros((1, 3)), np.array([[0.0, 1.0, 1.0]]) / 2 ** 0.5)
+    >>> np.round(n, 3) + 0.0
+    array([[0.   , 0.894, 0.447]])
     """
     P = np.asarray(points, float)
     K = len(P)
