@@ -100,9 +100,13 @@ class CoarseConfig(BaseModel):
                                        "to decide (fraction); closer is ambiguous (margin 0)")
     max_deformed_rivals: int = Field(3, ge=1, description="rivals (closest first) that the deformed check fits "
                                      "the deformation under (count)")
-    deformed_rivals: Literal["other_orientations", "all"] = Field(
-        "other_orientations", description="which rivals the deformed check decides: those in another resting "
-        "orientation (upside down, end for end), or also those on the chosen face (turned about the up axis)")
+    deformed_rivals: Literal["other_orientations", "turned", "all"] = Field(
+        "turned", description="which rivals the deformed check decides: those in another resting "
+        "orientation (upside down, end for end); also those on the chosen face turned at least "
+        "deformed_min_turn_deg about the up axis (turned); or every rival (all)")
+    deformed_min_turn_deg: float = Field(90.0, ge=0.0, le=180.0, description="with deformed_rivals = turned, the "
+                                         "least rotation between the chosen pose and a rival on its face for the "
+                                         "deformed check to decide between them (degrees)")
     asymmetry_mm: float = Field(1.5, gt=0.0, description="a reference point belongs to the difference between "
                                 "two poses when, under one, it lies farther than this from the other's surface "
                                 "(mm)")

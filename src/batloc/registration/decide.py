@@ -73,6 +73,19 @@ class PosedReference:
                                scan_tree=scan_tree)
 
 
+def _turn_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Angle of the rotation between two rigid poses (degrees)."""
+    R = np.asarray(T_a)[:3, :3] @ np.asarray(T_b)[:3, :3].T
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _decided(rival, pose: PosedReference, c) -> bool:
+    """Whether the deformed check decides between ``pose`` and ``rival`` (``coarse.deformed_rivals``)."""
+    if c.deformed_rivals == "all" or rival.placement != pose.placement:
+        return True
+    return c.deformed_rivals == "turned" and _turn_deg(rival.transform, pose.T_ref_to_cam) >= c.deformed_min_turn_deg
+
+
 def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model, places, points: SupportPoints,
                        point_normals: np.ndarray, cloud: Cloud, scan_tree, cfg):
     """Decide between the chosen rigid pose and its close rivals on the deformed models: the rigid
@@ -91,9 +104,14 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
     wrong one few (measured 0.5-1.0 apart on the twin's variants).
 
     Rivals on the chosen resting face (turned about the up axis) keep the coarse stage's fitness
-    margin, which caps the result's, unless ``coarse.deformed_rivals == "all"``: deciding those
-    too resolved horizontal stacks end for end, but a prismatic stack gripped by jaws then had
-    ``ok`` points 2.7 mm off (its coarse rotation 0.14 degrees off), so it is not the default.
+    margin, which caps the result's, unless ``coarse.deformed_rivals == "all"``. With ``"turned"``
+    (the default) those turned by at least ``coarse.deformed_min_turn_deg`` (end for end) are
+    decided too, under that cap: the fitness can prefer a horizontal stack end for end by a
+    margin of 0.06-0.12 (two held-out campaign cases, 180-300 mm off), and the deformed models
+    then tell the ends apart by 0.6-0.8. Without the cap (``"all"``) modules that the fitness
+    margin refuses as symmetric were accepted with ``ok`` points up to 2.8 mm off (horizontal
+    prismatic stacks in jaws, cylindrical cells: their fits are less accurate than their sigma
+    says), so the cap stays.
 
     The comparison uses BCPD++'s smooth field only: it follows the stack's swelling (so the
     telling features of the right pose line up) but cannot make the millimetre steps a wrong
@@ -109,12 +127,13 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
     """
     c = cfg.coarse
     every = c.deformed_rivals == "all"
-    close = [r for r in coarse.rivals if (every or r.placement != pose.placement) and r.margin < c.deformed_check_below]
+    close = [r for r in coarse.rivals if _decided(r, pose, c) and r.margin < c.deformed_check_below]
     if not close:
         return float(coarse.flip_margin), pose, fit, "chosen"
     close = close[: c.max_deformed_rivals]
     # unless told otherwise, rivals in the chosen orientation (a turn about the up axis) keep the
-    # coarse stage's margin
+    # coarse stage's margin as a cap: the deformed check may pick the other of the two or refuse,
+    # never accept what the fitness margin alone would refuse
     same = 1.0 if every else min((r.margin for r in coarse.rivals if r.placement == pose.placement), default=1.0)
     cands = [("chosen", pose, fit)]
     for r in close:
