@@ -145,3 +145,22 @@ def test_narrower_module_of_the_same_kind_rejected(pouch):
     res = localize(ref, other.points, views=pouch.views, calibration=pouch.calibration, config=CFG)
     assert res.status == "rejected"
     assert "max_lateral_displacement_mm" in _tripped(res), res.quality["gates"]
+
+
+def test_a_slide_of_the_whole_module_across_the_stack_is_rejected(good):
+    q = good.extras["gate_inputs"]
+    assert 0.0 <= q.lateral_shift_mm < GateConfig().max_lateral_shift_mm  # measured on the good case
+    rep = evaluate_gates(dataclasses.replace(q, lateral_shift_mm=3.1), GateConfig())
+    assert not rep.ok and not rep.checks["max_lateral_shift_mm"]["ok"]
+    assert any("whole module 3.1 mm across the stack axis" in r for r in rep.reasons)
+
+
+@pytest.mark.slow
+def test_two_adjacent_views_missing_never_give_a_slid_module_ok_points():
+    # held-out campaign case 4242/37 (then 89 ok points 3 mm off, sigma 0.3 mm); the gate was chosen on it
+    from batloc.campaign import draw_case, run_case
+
+    rec = run_case(draw_case(4242, 37), up_given=True)
+    assert len(rec["dropped_views"]) == 2
+    assert rec["verdict"] != "silently_wrong"
+    assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0

@@ -45,6 +45,11 @@ class GateConfig(BaseModel):
     max_displacement_mm: float = Field(25.0, description="largest physically plausible support-point displacement (mm)")
     max_lateral_displacement_mm: float = Field(6.0, description="largest displacement across the stack axis (mm): "
                                                "cells swell in thickness and bulge a few mm, they do not widen")
+    max_lateral_shift_mm: float = Field(2.0, description="largest mean motion of the whole deformed model across "
+                                        "the stack axis, from the rigid pose (mm): swelling and bulging average "
+                                        "out across the stack, a slide of the whole module does not (two "
+                                        "adjacent views missing: BCPD++ slid a module 3.1 mm along an end face "
+                                        "that no view saw, its sigma 0.3 mm)")
     max_sigma_mm: float = Field(0.7, description="largest accepted support-point uncertainty (mm, 1 sigma): "
                                 "2 mm milling tolerance / 2.8, so the tolerance holds 95 % of such a point's errors")
     seen_radius_mm: float = Field(3.0, description="a support point needs scan points within this radius (mm)...")
@@ -82,6 +87,7 @@ class GateInputs:
     contact_fraction: float = 0.0
     stack_periodicity: float = float("nan")
     rival_about_up: bool = False  # the closest rival is the pose turned about the up axis (same resting face)
+    lateral_shift_mm: float = 0.0  # the deformation's mean motion of the whole model across the stack axis
 
 
 @dataclass(frozen=True)
@@ -168,6 +174,11 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
     per_point_max("max_lateral_displacement_mm", q.lateral_displacement_mm, cfg.max_lateral_displacement_mm,
                   f"moved more than {cfg.max_lateral_displacement_mm} mm across the stack axis: the module is "
                   "wider or narrower than the reference (another module type?).")
+    gate("max_lateral_shift_mm", q.lateral_shift_mm, cfg.max_lateral_shift_mm,
+         q.lateral_shift_mm <= cfg.max_lateral_shift_mm,
+         f"The non-rigid fit moved the whole module {q.lateral_shift_mm:.1f} mm across the stack axis from the rigid "
+         f"pose (> {cfg.max_lateral_shift_mm} mm): the scan does not pin it there (a face no view saw? missing "
+         "views); re-scan with every view.")
     if np.isfinite(q.stack_periodicity):  # NaN: the axis was given
         gate("stack_periodicity", q.stack_periodicity, cfg.min_stack_periodicity,
              q.stack_periodicity >= cfg.min_stack_periodicity,

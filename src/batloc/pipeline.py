@@ -358,6 +358,10 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
     disp = np.linalg.norm(dvec, axis=1)
     axis = pose.stack_axis_cam
     lateral = np.linalg.norm(dvec - np.outer(dvec @ axis, axis), axis=1)
+    shift = 0.0
+    if fitted.fit is not None:  # the whole model's mean motion across the stack axis
+        mvec = (fitted.model - pose.ref_cam[fitted.fit.fine.source_index]).mean(axis=0)
+        shift = float(np.linalg.norm(mvec - (mvec @ axis) * axis))
     cert = coarse.certificate
     gq = GateInputs(
         rigid_valid=bool(coarse.valid), rigid_inliers=int(coarse.n_inliers),
@@ -367,7 +371,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
         scan_explained=fq["scan_explained"], displacement_mm=disp, lateral_displacement_mm=lateral,
         sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=fitted.hidden_pts,
         contact_fraction=contact.fraction, stack_periodicity=float(model_ref.stack_periodicity),
-        rival_about_up=bool(coarse.rivals) and (fitted.decided or "chosen") == "chosen"
+        lateral_shift_mm=shift, rival_about_up=bool(coarse.rivals) and (fitted.decided or "chosen") == "chosen"
         and coarse.rivals[0].placement == coarse.placement,
     )
     report = evaluate_gates(gq, cfg.gates)
