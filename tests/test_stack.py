@@ -108,3 +108,19 @@ def test_misfit_flags_sections_that_do_not_move_as_one(scene):
     assert np.all(consistent.query_misfit < 0.25)
     assert np.all(split.query_misfit > 0.5)
     assert np.all(split.query_misfit > 2 * consistent.query_misfit)
+
+
+def test_a_short_region_fewer_knots_than_the_misfit_window(scene):
+    """A focus region (``--only``) can span fewer knots than the misfit's pooling window: it failed
+    with an IndexError (``np.convolve(..., "same")`` returned the window's length)."""
+    model, normals, scan, scan_n, _, _ = scene
+    cfg = StackConfig()
+    z_lo, z_hi = 3 * PITCH - 2.0, 3 * PITCH + 2.5  # 4.5 mm of stack: cell 3's bottom face
+    keep = (model[:, 2] > z_lo) & (model[:, 2] < z_hi)
+    keep_s = (scan[:, 2] > z_lo - 5) & (scan[:, 2] < z_hi + 5)
+    q = np.array([[30.0, 0.0, 3 * PITCH]])
+    whole = refine_along_stack(model, normals, scan, scan_n, [0, 0, 1], q, cfg)
+    res = refine_along_stack(model[keep], normals[keep], scan[keep_s], scan_n[keep_s], [0, 0, 1], q, cfg)
+    assert len(res.knots_s) < 2 * cfg.misfit_window + 1 and res.n_correspondences > 100
+    assert np.all(np.isfinite(res.query_misfit)) and np.all(np.isfinite(res.query_std))
+    assert abs(res.query_shift[0] - whole.query_shift[0]) < 0.3

@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from .acquisition import PreprocessConfig
 from .contact import ContactConfig
 from .errors import InputError
+from .focus import FocusConfig
 from .gates import GateConfig
 from .reference import ReferenceConfig
 from .registration.coarse import CoarseConfig
@@ -54,6 +55,8 @@ class PipelineConfig(BaseModel):
     uncertainty: UncertaintyConfig = Field(UncertaintyConfig(), description="per-point sigma calibrated on the "
                                            "twin")
     gates: GateConfig = Field(GateConfig(), description="thresholds of the module gates and per-point checks")
+    focus: FocusConfig = Field(FocusConfig(), description="--only: the selected support points, and the region "
+                               "around them that the fine stage registers")
 
 
 def _presets() -> dict[str, PipelineConfig]:

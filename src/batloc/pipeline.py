@@ -16,12 +16,13 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .config import PipelineConfig, resolve_config
 from .errors import InputError
+from .focus import focus_region, focused_config, select_points
 from .gates import GateInputs, evaluate_gates
 from .result import LocalizationResult, LocalizedPoints
 from .transforms import apply, make_transform, rot_z
@@ -322,10 +323,9 @@ def _decide_on_deformed(pose, fit, coarse, model, places, points, point_normals,
 
     c = cfg.coarse
     every = c.deformed_rivals == "all"
-    close = [r for r in coarse.rivals if (every or r.placement != pose.k) and r.margin < c.deformed_check_below]
+    close = coarse.deformed_check_rivals(c)
     if not close:
         return float(coarse.flip_margin), pose, fit, "chosen"
-    close = close[: c.max_deformed_rivals]
     # unless told otherwise, rivals in the chosen orientation (a turn about the up axis) keep the
     # coarse stage's margin
     same = 1.0 if every else min((r.margin for r in coarse.rivals if r.placement == pose.k), default=1.0)
@@ -432,6 +432,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     from .registration.coarse import coarse_register
 
     cfg = resolve_config(config)
+    if cfg.focus.only is not None:  # --only: the selected points alone (batloc.focus)
+        points = select_points(points, cfg.focus.only)[0]
     if sum(x is not None for x in (scan, views, merged)) != 1:
         raise InputError(None, "give exactly one of a scan, a views folder or merged views")
     model_ref = as_reference_model(reference, cfg.reference)
@@ -474,9 +476,18 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     contact = ContactRegions.none(len(cloud))
     fine_info: dict = {}
     flip_margin = float(coarse.flip_margin)
+    fcfg = cfg  # the fine stage's config: cfg, or the focus region's (--only)
+    if cfg.stages == "full" and cfg.focus.only is not None and \
+            flip_margin < cfg.coarse.deformed_check_below and coarse.deformed_check_rivals(cfg.coarse):
+        fine_info["focus"] = {"region": "whole module: the placement is decided on the deformed models"}
+    elif cfg.stages == "full" and cfg.focus.only is not None:
+        region = focus_region(pose.ref_cam, cloud, pose.sp_rigid, points.paths, cfg.focus.margin_mm)
+        pose = replace(pose, ref_cam=pose.ref_cam[region.model], ref_n=pose.ref_n[region.model])
+        cloud, fcfg, fine_info["focus"] = cloud.subset(region.scan), focused_config(cfg, region), region.info()
+        scan_tree = cKDTree(cloud.points)
     if cfg.stages == "full":
         on_stage("fine_registration")
-        fit = fit_deformation(pose.ref_cam, pose.ref_n, cloud, pose.sp_rigid, pose.pn_cam, pose.stack_axis, cfg,
+        fit = fit_deformation(pose.ref_cam, pose.ref_n, cloud, pose.sp_rigid, pose.pn_cam, pose.stack_axis, fcfg,
                               scan_tree)
         if coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
             # near-symmetric: decide on the deformed models, where the telling features line up
@@ -487,7 +498,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         contact = find_contact(cloud, fit.deform(dense), cfg.contact, scan_tree)
         if contact.n_regions:
             kept = cloud.subset(~contact.removed)
-            fit = fit_deformation(pose.ref_cam, pose.ref_n, kept, pose.sp_rigid, pose.pn_cam, pose.stack_axis, cfg,
+            fit = fit_deformation(pose.ref_cam, pose.ref_n, kept, pose.sp_rigid, pose.pn_cam, pose.stack_axis, fcfg,
                                   cKDTree(kept.points))
     T = pose.T
     stack_axis = pose.stack_axis

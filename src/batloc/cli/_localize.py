@@ -29,6 +29,9 @@ def register(app: typer.Typer) -> None:
         config: Optional[Path] = typer.Option(None, "--config", help="TOML file overriding any parameter."),
         stages: Optional[Stages] = typer.Option(None, "--stages", help="rigid: coarse only; full: coarse + non-rigid."),
         table_angle: float = typer.Option(0.0, "--table-angle", help="Table angle (deg) for the robot frame."),
+        only: Optional[str] = typer.Option(None, "--only", help="IDS_OR_PATHS: register finely only around these "
+                                           "support points (comma-separated ids; path:NAME for a milling path; "
+                                           "id:NAME for an id that starts with 'path:'); only they are in the result."),
         out: Path = typer.Option(..., "--out", help="Result JSON."),
         csv: Optional[Path] = typer.Option(None, "--csv", help="Also write the points as CSV."),
         poses: Optional[Path] = typer.Option(None, "--poses", help="Also write one tool pose per ok point, robot "
@@ -48,5 +51,5 @@ def register(app: typer.Typer) -> None:
         code = run_localize(reference=reference, points=points, scan=scan, views=views, calibration=calibration,
                             preset=preset, config=config, stages=None if stages is None else stages.value,
                             table_angle=table_angle, out=out, csv=csv, poses=poses, report=report, cache=cache, quiet=quiet,
-                            fixture=fixture, reference_up=reference_up, deformed_mesh=deformed_mesh)
+                            fixture=fixture, reference_up=reference_up, deformed_mesh=deformed_mesh, only=only)
         raise typer.Exit(code)

@@ -87,6 +87,10 @@ def load_inputs(reference: Path, points: Path, scan: Path | None, views: Path | 
         raise InputError(None, "give exactly one of --scan or --views")
     calib = io.read_calibration(calibration) if calibration is not None else None
     sp = io.read_points(points)
+    if cfg.focus.only is not None:  # names not in the file: exit 2 now, before any work
+        from ..focus import select_points
+
+        select_points(sp, cfg.focus.only, points)
     scan_cloud = io.read_cloud(scan) if scan is not None else None
     viewset = io.read_views(views) if views is not None else None
     if viewset is not None and (calib is None or calib.object_to_camera is None):
@@ -158,20 +162,21 @@ def read_mesh_for_deforming(deformed_mesh, reference):
 
 
 def run_localize(*, reference, points, scan, views, calibration, preset, config, stages, table_angle, out,
-                 csv, report, cache, quiet, fixture=None, reference_up=None, poses=None, deformed_mesh=None) -> int:
+                 csv, report, cache, quiet, fixture=None, reference_up=None, poses=None, deformed_mesh=None,
+                 only=None) -> int:
     """``batloc localize``: a Ctrl-C anywhere leaves no new output and returns 130 with one line."""
     try:
         return _run_localize(reference=reference, points=points, scan=scan, views=views, calibration=calibration,
                              preset=preset, config=config, stages=stages, table_angle=table_angle, out=out, csv=csv,
                              report=report, cache=cache, quiet=quiet, fixture=fixture, reference_up=reference_up,
-                             poses=poses, deformed_mesh=deformed_mesh)
+                             poses=poses, deformed_mesh=deformed_mesh, only=only)
     except KeyboardInterrupt:  # Typer would turn it into a silent exit 130
         print(INTERRUPTED, file=sys.stderr)
         return 130
 
 
 def _run_localize(*, reference, points, scan, views, calibration, preset, config, stages, table_angle, out,
-                  csv, report, cache, quiet, fixture, reference_up, poses, deformed_mesh) -> int:
+                  csv, report, cache, quiet, fixture, reference_up, poses, deformed_mesh, only=None) -> int:
     from ..config import load_config
     from ..errors import InputError
     from ..io import output_lock
@@ -183,6 +188,10 @@ def _run_localize(*, reference, points, scan, views, calibration, preset, config
     cfg = load_config(config, preset)
     if stages is not None:
         cfg = cfg.model_copy(update={"stages": stages})
+    if only is not None:
+        from ..focus import parse_selection
+
+        cfg = cfg.model_copy(update={"focus": cfg.focus.model_copy(update={"only": parse_selection(only)})})
     up = parse_vector(reference_up, "--reference-up")
     if up is not None:
         from ..config import with_reference_up

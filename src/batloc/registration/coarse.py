@@ -223,6 +223,15 @@ class CoarseResult:
     rivals: tuple[Rival, ...] = ()
     timings: dict = field(default_factory=dict)
 
+    def deformed_check_rivals(self, config: CoarseConfig) -> list[Rival]:
+        """The rivals that the check on the deformed models fits the deformation under (closest
+        first): those below ``config.deformed_check_below``, in another resting orientation unless
+        ``config.deformed_rivals == "all"``; at most ``config.max_deformed_rivals``."""
+        every = config.deformed_rivals == "all"
+        close = [r for r in self.rivals if (every or r.placement != self.placement)
+                 and r.margin < config.deformed_check_below]
+        return close[: config.max_deformed_rivals]
+
 
 def _flip(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
     """4x4 rotation by 180 degrees about ``axis`` through ``centre`` (reference frame)."""

@@ -171,7 +171,8 @@ def _misfit(last, P, a, knots, delta, kp, fp, B, cfg):
     for kk, ww in ((kp[sel], 1 - fp[sel]), (kp[sel] + 1, fp[sel])):
         for j, v in enumerate(vals):
             np.add.at(sums[j], kk, w * ww * v)
-    sums = np.array([np.convolve(row, win, "same") for row in sums])
+    w0 = cfg.misfit_window  # "full" then centred: "same" would return the window's length when B is shorter
+    sums = np.array([np.convolve(row, win)[w0:w0 + B] for row in sums])
     den = sums[0]
     have = den > 0
     if not have.any():

@@ -1,0 +1,271 @@
+"""Focus on the operation at hand: register finely only where the selected support points are.
+
+The robot mills one operation at a time (a few welds at one end, one busbar cut). ``--only``
+names the support points that operation needs; the coarse stage (TEASER++ over the whole
+module) and the placement decision stay whole-module, so a focus never changes whether the
+module is accepted on its rigid pose. The fine stage (BCPD++, the along-stack and the sideways
+corrections) then runs on the **focus region** only: the posed reference points, and the scan
+points, within ``margin_mm`` of a selected point or of a selected path's segments (camera frame,
+after the coarse pose). BCPD++ keeps the full run's density there (its point budget scales with
+the region's share of the model) and its normalised lengths are rescaled so that the prior is
+the same in mm as in the full run (the fine stage normalises by the scan's spread, which a crop
+shrinks).
+
+What the corrections need (measured on the twin, bench/results/only.md): the along-stack shift
+is a piecewise-linear function on knots every few mm, fitted from local correspondences, and the
+sideways correction takes each point's along-stack displacement from the cross-section levels
+(cell faces, grooves) around it: both are local, so a margin wide enough to hold the levels on
+either side of a selected point (more than one cell pitch) is all they need; nothing counts
+cells from an end of the stack.
+
+Selection syntax (``parse_selection``): comma-separated names; a bare name or ``id:NAME`` is a
+support point id, ``path:NAME`` a milling path (every point of it, in order). A path is in the
+result's ``paths`` only when the selection holds all of its points; a point picked alone out of
+a path is reported as a point (its path is not followed).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .errors import InputError
+from .types import Cloud, SupportPoints
+
+__all__ = ["FocusConfig", "Selection", "parse_selection", "select_points", "FocusRegion", "focus_region",
+           "focused_config"]
+
+PATH_PREFIX = "path:"
+ID_PREFIX = "id:"
+
+
+class FocusConfig(BaseModel):
+    """Settings of ``--only`` (the focus on the selected support points).
+
+    Each field's meaning and unit is its ``Field(description=...)``.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    only: tuple[str, ...] | None = Field(
+        None, description="the selection: support point ids (bare or 'id:NAME') and milling paths "
+        "('path:NAME'); only these appear in the result and only the region around them is registered "
+        "finely (None: every point, the whole module)")
+    margin_mm: float = Field(40.0, gt=0.0, description="reference and scan points within this distance (mm) "
+                             "of a selected point or a selected path's segment form the region the fine stage "
+                             "registers (bench/bench_only.py measured it: accuracy vs margin)")
+    min_region_points: int = Field(2000, ge=10, description="fewest model points BCPD++ registers in a focus "
+                                   "region, whatever its share of the module (count)")
+
+
+def parse_selection(text: str | None) -> tuple[str, ...] | None:
+    """``"weld_01, path:top_seam"`` -> ``("weld_01", "path:top_seam")`` (None passes through).
+
+    Raises
+    ------
+    InputError
+        An empty selection (``--only ""`` or only commas).
+    """
+    if text is None:
+        return None
+    names = tuple(dict.fromkeys(s.strip() for s in str(text).split(",") if s.strip()))
+    if not names or any(n in (ID_PREFIX, PATH_PREFIX) for n in names):
+        raise InputError(None, f"--only needs support point ids and/or path:NAME, comma-separated (got {text!r})")
+    return names
+
+
+@dataclass(frozen=True)
+class Selection:
+    """A resolved selection.
+
+    Attributes
+    ----------
+    rows : ndarray (K,) of int     the selected rows of the points file, in file order
+    paths : tuple of str           the paths the selection holds whole (their points are in ``rows``)
+    """
+
+    rows: np.ndarray
+    paths: tuple[str, ...] = field(default_factory=tuple)
+
+
+def _resolve(points: SupportPoints, names, source) -> Selection:
+    from .engagement import path_groups
+
+    index = {pid: i for i, pid in enumerate(points.ids)}
+    groups = path_groups(points.paths)
+    picked: set[int] = set()
+    unknown: list[str] = []
+    for name in names:
+        if name.startswith(PATH_PREFIX):
+            rows = groups.get(name[len(PATH_PREFIX):])
+            if rows is None:
+                unknown.append(name)
+            else:
+                picked.update(int(i) for i in rows)
+            continue
+        pid = name[len(ID_PREFIX):] if name.startswith(ID_PREFIX) else name
+        if pid in index:
+            picked.add(index[pid])
+        else:
+            unknown.append(name + (f" (a path: write path:{pid})" if pid in groups else ""))
+    if unknown:
+        known_paths = ", ".join(f"path:{p}" for p in groups) or "none"
+        raise InputError(source, f"--only names no such support point or path: {', '.join(unknown)} "
+                         f"(ids are the file's id column; paths here: {known_paths})")
+    whole = tuple(p for p, rows in groups.items() if picked.issuperset(int(i) for i in rows))
+    return Selection(np.array(sorted(picked), int), whole)
+
+
+def select_points(points: SupportPoints, names, source=None) -> tuple[SupportPoints, Selection]:
+    """The support points a selection names.
+
+    Parameters
+    ----------
+    points : SupportPoints
+        Every point of the points file (reference frame, mm).
+    names : sequence of str
+        As :func:`parse_selection` gives them.
+    source : str or Path, optional
+        The points file, named in the error.
+
+    Returns
+    -------
+    selected : SupportPoints
+        The selected rows in file order; a path's name is kept only where the selection holds the
+        whole path (elsewhere ``''``: the point is reported alone).
+    selection : Selection
+
+    Raises
+    ------
+    InputError
+        Names that are neither an id nor (with ``path:``) a path of the file; one line naming them.
+    """
+    sel = _resolve(points, names, source)
+    r = sel.rows
+    paths = None
+    if points.paths is not None:
+        paths = tuple(points.paths[i] if points.paths[i] in sel.paths else "" for i in r)
+    return SupportPoints(tuple(points.ids[i] for i in r), np.asarray(points.xyz, float)[r],
+                         None if points.normals is None else np.asarray(points.normals, float)[r], paths), sel
+
+
+def _distance_to_segments(X: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Distance (n,) of each point of ``X`` (n, 3) to the nearest of the segments ``A[j] -> B[j]`` (mm)."""
+    d = np.full(len(X), np.inf)
+    for a, b in zip(A, B):
+        ab = b - a
+        L2 = float(ab @ ab)
+        t = np.zeros(len(X)) if L2 == 0 else np.clip((X - a) @ ab / L2, 0.0, 1.0)
+        d = np.minimum(d, np.linalg.norm(X - a - t[:, None] * ab, axis=1))
+    return d
+
+
+def path_segments(xyz: np.ndarray, paths) -> tuple[np.ndarray, np.ndarray]:
+    """Consecutive support-point pairs of every named path: starts (S, 3) and ends (S, 3)."""
+    from .engagement import path_groups
+
+    P = np.asarray(xyz, float)
+    pairs = [(i, j) for rows in path_groups(paths).values() for i, j in zip(rows[:-1], rows[1:])]
+    if not pairs:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    i, j = np.array(pairs).T
+    return P[i], P[j]
+
+
+def near(X: np.ndarray, anchors: np.ndarray, paths, margin_mm: float) -> np.ndarray:
+    """Which points of ``X`` (n, 3) lie within ``margin_mm`` of an anchor (K, 3) or of a segment
+    between consecutive anchors of one path (``paths``: name per anchor, ``''`` for none). bool (n,)."""
+    from scipy.spatial import cKDTree
+
+    X = np.asarray(X, float)
+    A = np.asarray(anchors, float)
+    if len(A) == 0 or len(X) == 0:
+        return np.zeros(len(X), bool)
+    d, _ = cKDTree(A).query(X, k=1, distance_upper_bound=margin_mm * (1 + 1e-9))
+    S0, S1 = path_segments(A, paths)
+    if len(S0):
+        d = np.minimum(d, _distance_to_segments(X, S0, S1))
+    return d <= margin_mm
+
+
+@dataclass(frozen=True)
+class FocusRegion:
+    """The part of the posed reference and of the scan that the fine stage registers.
+
+    Attributes
+    ----------
+    model : ndarray bool (M,)   posed reference points in the region
+    scan : ndarray bool (N,)    scan points in the region
+    margin_mm : float
+    scale_ratio : float         the full scan's spread over the region's (BCPD's normalisation, ratio)
+    """
+
+    model: np.ndarray
+    scan: np.ndarray
+    margin_mm: float
+    scale_ratio: float
+
+    @property
+    def model_fraction(self) -> float:
+        """Share of the model points in the region (0..1)."""
+        return float(self.model.mean()) if len(self.model) else 0.0
+
+    def info(self) -> dict:
+        """What the result's ``quality.focus`` records."""
+        return {"margin_mm": self.margin_mm, "model_points": int(self.model.sum()),
+                "model_points_whole": int(len(self.model)), "scan_points": int(self.scan.sum()),
+                "scan_points_whole": int(len(self.scan)), "scale_ratio": self.scale_ratio}
+
+
+def _spread(P: np.ndarray) -> float:
+    """RMS per-coordinate spread about the mean (mm): what BCPD's ``normalize`` divides by."""
+    return float(np.sqrt(np.mean((P - P.mean(axis=0)) ** 2))) if len(P) else 1.0
+
+
+def focus_region(model_cam: np.ndarray, scan: Cloud, anchors_cam: np.ndarray, paths, margin_mm: float
+                 ) -> FocusRegion:
+    """The focus region around the selected points, after the coarse pose.
+
+    Parameters
+    ----------
+    model_cam : ndarray, shape (M, 3)
+        The posed reference (camera frame, mm).
+    scan : Cloud
+        The merged scan (camera frame, mm), N points.
+    anchors_cam : ndarray, shape (K, 3)
+        The selected support points under the rigid pose (camera frame, mm).
+    paths : sequence of str, length K, or None
+        Path name per anchor (``''``: none); consecutive anchors of a path add their segment.
+    margin_mm : float
+
+    Returns
+    -------
+    FocusRegion
+    """
+    m = near(model_cam, anchors_cam, paths, margin_mm)
+    s = near(scan.points, anchors_cam, paths, margin_mm)
+    if m.sum() < 10 or s.sum() < 10:
+        raise InputError(None, f"the --only region ({margin_mm:g} mm around the selected points) holds "
+                         f"{int(m.sum())} model and {int(s.sum())} scan points: nothing to register finely")
+    return FocusRegion(m, s, float(margin_mm), _spread(scan.points) / _spread(scan.points[s]))
+
+
+def focused_config(cfg, region: FocusRegion):
+    """The pipeline configuration the fine stage runs under in ``region``.
+
+    BCPD++'s point budget scales with the region's share of the model (the full run's density,
+    at least ``focus.min_region_points``), and its lengths in normalised units (kernel width,
+    tolerance, KD-tree switch) are rescaled by ``region.scale_ratio`` and its rigidity by its
+    square, so that the prior means the same in mm as over the whole module.
+    """
+    fine, b = cfg.fine, cfg.fine.bcpd
+    r = region.scale_ratio
+    frac = region.model_fraction
+    n = max(cfg.focus.min_region_points, int(round(fine.n_points * frac)))
+    n_scan = None if fine.n_scan_points is None else max(cfg.focus.min_region_points,
+                                                         int(round(fine.n_scan_points * frac)))
+    bcpd = b.model_copy(update={"beta": b.beta * r, "lmbd": b.lmbd / r ** 2, "tol": b.tol * r,
+                                "kdtree_sigma": b.kdtree_sigma * r})
+    return cfg.model_copy(update={"fine": fine.model_copy(update={"n_points": min(n, fine.n_points),
+                                                                  "n_scan_points": n_scan, "bcpd": bcpd})})

@@ -1,0 +1,102 @@
+"""``--only`` (batloc.focus): the selection, its region, and the fine stage on that region alone."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from batloc.cli import main
+from batloc.errors import InputError
+from batloc.focus import focus_region, focused_config, near, parse_selection, select_points
+from batloc.types import Cloud, SupportPoints
+
+
+def _points():
+    ids = ("a", "b", "p1", "p2", "p3", "q1", "q2", "seam")
+    xyz = np.arange(24, dtype=float).reshape(8, 3)
+    paths = ("", "", "seam", "seam", "seam", "q", "q", "q2")
+    return SupportPoints(ids, xyz, None, paths)
+
+
+def test_parse_selection_splits_strips_and_dedups():
+    assert parse_selection(" a, path:seam ,,a,id:path:x ") == ("a", "path:seam", "id:path:x")
+    assert parse_selection(None) is None
+    for bad in ("", " , ", "path:", "a,id:"):
+        with pytest.raises(InputError):
+            parse_selection(bad)
+
+
+def test_select_ids_and_paths_in_file_order():
+    sp, sel = select_points(_points(), ("path:seam", "b"))
+    assert sp.ids == ("b", "p1", "p2", "p3")
+    assert sp.paths == ("", "seam", "seam", "seam")  # the whole path: followed
+    np.testing.assert_array_equal(sp.xyz, _points().xyz[[1, 2, 3, 4]])
+    assert sel.paths == ("seam",)
+
+
+def test_a_point_alone_out_of_a_path_is_reported_alone():
+    sp, sel = select_points(_points(), ("p2", "q1", "q2"))
+    assert sp.ids == ("p2", "q1", "q2")
+    assert sp.paths == ("", "q", "q")  # seam is not whole: p2 is a point; q is (all its ids are given)
+    assert sel.paths == ("q",)
+
+
+def test_a_name_both_id_and_path_is_unambiguous():
+    # "seam" is an id and a path name: bare (or id:) is the id, path: the path
+    assert select_points(_points(), ("seam",))[0].ids == ("seam",)
+    assert select_points(_points(), ("id:seam",))[0].ids == ("seam",)
+    assert select_points(_points(), ("path:seam",))[0].ids == ("p1", "p2", "p3")
+
+
+def test_unknown_names_one_line_naming_the_file_and_the_names():
+    with pytest.raises(InputError) as e:
+        select_points(_points(), ("a", "nope", "path:nothing", "q"), "pts.csv")
+    msg = str(e.value)
+    assert "pts.csv" in msg and "nope" in msg and "path:nothing" in msg and "\n" not in msg
+    assert "write path:q" in msg  # a bare path name gets the hint
+    assert "'a'" not in msg and ", a," not in msg
+
+
+def test_near_points_and_segments():
+    anchors = np.array([[0.0, 0, 0], [100.0, 0, 0], [0.0, 300, 0]])
+    X = np.array([[50.0, 9.9, 0], [50.0, 10.1, 0], [-10.0, 0, 0], [-10.1, 0, 0], [0, 150, 0], [0, 290, 0]])
+    # path only between the first two anchors: the segment counts, the third anchor alone
+    got = near(X, anchors, ("s", "s", ""), 10.0)
+    np.testing.assert_array_equal(got, [True, False, True, False, False, True])
+    # no paths: points only
+    np.testing.assert_array_equal(near(X, anchors, None, 10.0), [False, False, True, False, False, True])
+
+
+def test_region_and_its_fine_config():
+    from batloc.config import get_preset
+
+    rng = np.random.default_rng(0)
+    model = rng.uniform(-200, 200, (20000, 3))
+    scan = Cloud(model + rng.normal(0, 0.2, model.shape))
+    reg = focus_region(model, scan, np.array([[150.0, 150, 150]]), None, 60.0)
+    d = np.linalg.norm(model - 150.0, axis=1)
+    np.testing.assert_array_equal(reg.model, d <= 60.0)
+    assert 0.0 < reg.model_fraction < 0.05 and reg.scale_ratio > 3
+    cfg = get_preset("B")
+    fc = focused_config(cfg, reg)
+    assert fc.fine.n_points == max(cfg.focus.min_region_points, round(cfg.fine.n_points * reg.model_fraction))
+    # the prior in mm is the full run's: kernel width and tolerance scale with the spread, rigidity with its square
+    assert fc.fine.bcpd.beta == pytest.approx(cfg.fine.bcpd.beta * reg.scale_ratio)
+    assert fc.fine.bcpd.lmbd == pytest.approx(cfg.fine.bcpd.lmbd / reg.scale_ratio ** 2)
+    assert fc.focus == cfg.focus and fc.coarse == cfg.coarse
+    with pytest.raises(InputError):
+        focus_region(model, scan, np.array([[1e4, 0, 0]]), None, 10.0)
+
+
+def test_cli_unknown_only_names_exit_2_one_line(tmp_path, capsys):
+    from batloc.sim import small_case, write_case
+
+    d = write_case(small_case(seed=3, kind="pouch", stride=8), tmp_path / "case")
+    out = tmp_path / "r.json"
+    code = main(["localize", "--quiet", "--reference", str(d / "reference.stl"), "--points", str(d / "points.csv"),
+                 "--scan", str(d / "scan.ply"), "--calibration", str(d / "calibration.json"), "--out", str(out),
+                 "--cache", str(tmp_path / "cache"), "--only", "no_such_weld,path:no_such_path"])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1, err
+    assert "points.csv" in lines[0] and "no_such_weld" in lines[0] and "path:no_such_path" in lines[0]
+    assert not out.exists()
