@@ -1,7 +1,8 @@
 """``--only`` (issue 13, item 3): the fine stage on the selected points' region vs the full run.
 
-For every twin case (variants x seeds, up direction given as a cell that knows how it loads
-its modules does, fixture given, preset B) the pipeline runs once in full and once per
+For every twin case (variants x seeds, modules with a sense connector on one end plate so that
+their ends differ, up direction given as a cell that knows how it loads its modules does,
+fixture given, preset B) the pipeline runs once in full and once per
 selection x margin with ``focus.only`` set (what ``batloc localize --only`` sets). Selections:
 ``end`` (the 4 support points nearest one end of the stack), ``path`` (the milling path whose
 centre is nearest the middle of the stack, ``path:NAME``), ``single`` (the point nearest the
@@ -27,8 +28,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from _env import machine_header, md_table  # noqa: E402
 
-DEFAULT_VARIANTS = ("pouch_vertical_jaws_random", "prismatic_horizontal_jaws_random",
-                    "cylindrical_vertical_jaws_random")
+#: variants the twin accepts with the up direction given (bench/results/variants_connector.md): a
+#: vertical pouch stack in jaws, a vertical prismatic stack on a base block, a horizontal prismatic one
+DEFAULT_VARIANTS = ("pouch_vertical_jaws_random", "prismatic_vertical_base_block_random",
+                    "prismatic_horizontal_jaws_random")
 
 
 def selections(points, stack_axis) -> dict[str, tuple[str, ...]]:
@@ -95,7 +98,8 @@ def main(argv=None) -> int:
     for name in names:
         kind, over = split_variant(variant_by_name(name).overrides())
         for seed in seeds:
-            sim = SimConfig(calibration_captures=False, **({"stride": 8} if args.quick else {}), **over)
+            sim = SimConfig(calibration_captures=False, connector=True, **({"stride": 8} if args.quick else {}),
+                            **over)
             case = simulate_case(seed, None, sim, kind=kind)
             R = np.asarray(case.reference_to_object)[:3, :3]
             cfg = with_reference_up(get_preset(args.preset), tuple(R.T @ np.array([0.0, 0.0, 1.0])))
@@ -133,6 +137,7 @@ def _stats(e) -> str:
 
 
 def summarize(rows) -> list[list]:
+    rows = [r for r in rows if r["full"]["status"] != "rejected"]  # no coordinates to compare
     table = []
     keys = list(dict.fromkeys((r["selection"], r["margin_mm"]) for r in rows))
     for sel, m in keys:

@@ -79,9 +79,10 @@ def test_region_and_its_fine_config():
     cfg = get_preset("B")
     fc = focused_config(cfg, reg)
     assert fc.fine.n_points == max(cfg.focus.min_region_points, round(cfg.fine.n_points * reg.model_fraction))
-    # the prior in mm is the full run's: kernel width and tolerance scale with the spread, rigidity with its square
+    # the kernel is as wide in mm as in the full run: normalised lengths scale with the spread
     assert fc.fine.bcpd.beta == pytest.approx(cfg.fine.bcpd.beta * reg.scale_ratio)
-    assert fc.fine.bcpd.lmbd == pytest.approx(cfg.fine.bcpd.lmbd / reg.scale_ratio ** 2)
+    assert fc.fine.bcpd.tol == pytest.approx(cfg.fine.bcpd.tol * reg.scale_ratio)
+    assert fc.fine.bcpd.lmbd == cfg.fine.bcpd.lmbd
     assert fc.focus == cfg.focus and fc.coarse == cfg.coarse
     with pytest.raises(InputError):
         focus_region(model, scan, np.array([[1e4, 0, 0]]), None, 10.0)
@@ -100,3 +101,44 @@ def test_cli_unknown_only_names_exit_2_one_line(tmp_path, capsys):
     assert code == 2 and len(lines) == 1, err
     assert "points.csv" in lines[0] and "no_such_weld" in lines[0] and "path:no_such_path" in lines[0]
     assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def twin_runs(tmp_path_factory):
+    """A small twin case localized in full and with ``focus.only`` (4 points at one end of the stack)."""
+    from batloc.config import get_preset, with_reference_up
+    from batloc.pipeline import localize
+    from batloc.reference import build_reference
+    from batloc.sim import small_case
+
+    case = small_case(seed=5, kind="pouch", stride=6)
+    R = np.asarray(case.reference_to_object)[:3, :3]
+    cfg = with_reference_up(get_preset("B"), tuple(R.T @ np.array([0.0, 0.0, 1.0])))
+    ref = build_reference(case.reference_mesh, cfg.reference, cache_dir=tmp_path_factory.mktemp("cache"))
+    s = case.points.xyz @ ref.stack_axis
+    only = tuple(case.points.ids[i] for i in np.argsort(s)[:4])
+    kw = dict(views=case.views, calibration=case.calibration, fixture=case.fixture_mesh)
+    full = localize(ref, case.points, config=cfg, **kw)
+    focus = localize(ref, case.points, config=cfg.model_copy(update={"focus": cfg.focus.model_copy(
+        update={"only": only})}), **kw)
+    return case, only, full, focus
+
+
+def test_only_agrees_with_the_full_run_on_a_smaller_model(twin_runs):
+    case, only, full, focus = twin_runs
+    assert full.status != "rejected" and focus.status != "rejected"
+    assert focus.points.ids == tuple(i for i in case.points.ids if i in only)
+    f = focus.quality["focus"]
+    assert f["model_points"] < 0.25 * f["model_points_whole"] and f["scan_points"] < 0.25 * f["scan_points_whole"]
+    assert len(focus.extras["model_deformed"]) < 0.5 * len(full.extras["model_deformed"])  # BCPD's own model
+    rows = [full.points.ids.index(i) for i in focus.points.ids]
+    d = np.linalg.norm(focus.points.robot - full.points.robot[rows], axis=1)
+    # the twin's ok points are within ~1 mm of truth (P95 over the variants, README); the two runs'
+    # estimates of the same points agree to within half of that
+    assert d.max() < 0.5, d
+    truth = {pid: i for i, pid in enumerate(case.points.ids)}
+    err = np.linalg.norm(focus.points.robot - case.truth.robot[[truth[i] for i in focus.points.ids]], axis=1)
+    assert err.max() < 1.0, err
+    # the module-level verdict on the rigid pose is the same: same coarse result and placement
+    np.testing.assert_allclose(focus.reference_to_camera, full.reference_to_camera)
+    assert focus.parameters["focus"]["only"] == list(only)

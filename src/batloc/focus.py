@@ -8,7 +8,7 @@ corrections) then runs on the **focus region** only: the posed reference points,
 points, within ``margin_mm`` of a selected point or of a selected path's segments (camera frame,
 after the coarse pose). BCPD++ keeps the full run's density there (its point budget scales with
 the region's share of the model) and its normalised lengths are rescaled so that the prior is
-the same in mm as in the full run (the fine stage normalises by the scan's spread, which a crop
+as wide in mm as in the full run (the fine stage normalises by the scan's spread, which a crop
 shrinks).
 
 What the corrections need (measured on the twin, bench/results/only.md): the along-stack shift
@@ -34,7 +34,7 @@ from .errors import InputError
 from .types import Cloud, SupportPoints
 
 __all__ = ["FocusConfig", "Selection", "parse_selection", "select_points", "FocusRegion", "focus_region",
-           "focused_config"]
+           "focused_config", "FocusedFit", "start_focus", "focus_fine_stage"]
 
 PATH_PREFIX = "path:"
 ID_PREFIX = "id:"
@@ -57,6 +57,12 @@ class FocusConfig(BaseModel):
                              "registers (bench/bench_only.py measured it: accuracy vs margin)")
     min_region_points: int = Field(2000, ge=10, description="fewest model points BCPD++ registers in a focus "
                                    "region, whatever its share of the module (count)")
+    region_gamma: float = Field(0.1, gt=0.0, description="BCPD++'s initial-sigma factor in the region (the "
+                                "full run's is 10): the region starts from the sparse whole-module fit, so it "
+                                "starts sharp, and it has no global rigid part of its own (factor)")
+    whole_points: int = Field(2000, ge=10, description="model points of the sparse whole-module pass (BCPD++ "
+                              "and both corrections) that places the region along the stack before its fine "
+                              "fit (count)")
 
 
 def parse_selection(text: str | None) -> tuple[str, ...] | None:
@@ -223,8 +229,8 @@ def _spread(P: np.ndarray) -> float:
     return float(np.sqrt(np.mean((P - P.mean(axis=0)) ** 2))) if len(P) else 1.0
 
 
-def focus_region(model_cam: np.ndarray, scan: Cloud, anchors_cam: np.ndarray, paths, margin_mm: float
-                 ) -> FocusRegion:
+def focus_region(model_cam: np.ndarray, scan: Cloud, anchors_cam: np.ndarray, paths, margin_mm: float,
+                 scan_anchors: np.ndarray | None = None) -> FocusRegion:
     """The focus region around the selected points, after the coarse pose.
 
     Parameters
@@ -238,13 +244,16 @@ def focus_region(model_cam: np.ndarray, scan: Cloud, anchors_cam: np.ndarray, pa
     paths : sequence of str, length K, or None
         Path name per anchor (``''``: none); consecutive anchors of a path add their segment.
     margin_mm : float
+    scan_anchors : ndarray, shape (K, 3), optional
+        Where the scan's region is centred (the points' deformed estimates); default
+        ``anchors_cam``.
 
     Returns
     -------
     FocusRegion
     """
     m = near(model_cam, anchors_cam, paths, margin_mm)
-    s = near(scan.points, anchors_cam, paths, margin_mm)
+    s = near(scan.points, anchors_cam if scan_anchors is None else scan_anchors, paths, margin_mm)
     if m.sum() < 10 or s.sum() < 10:
         raise InputError(None, f"the --only region ({margin_mm:g} mm around the selected points) holds "
                          f"{int(m.sum())} model and {int(s.sum())} scan points: nothing to register finely")
@@ -256,8 +265,11 @@ def focused_config(cfg, region: FocusRegion):
 
     BCPD++'s point budget scales with the region's share of the model (the full run's density,
     at least ``focus.min_region_points``), and its lengths in normalised units (kernel width,
-    tolerance, KD-tree switch) are rescaled by ``region.scale_ratio`` and its rigidity by its
-    square, so that the prior means the same in mm as over the whole module.
+    tolerance, KD-tree switch) are rescaled by ``region.scale_ratio``, so that the kernel is as wide
+    in mm as over the whole module. (Rescaling the rigidity ``lmbd`` by the ratio's inverse square
+    too, which keeps the whole prior's energy in mm, was measured and is not used: on the twin's
+    pouch case it moved the selected points 0.05-0.2 mm farther from truth than the kernel width
+    alone; bench/results/only.md.)
     """
     fine, b = cfg.fine, cfg.fine.bcpd
     r = region.scale_ratio
@@ -265,7 +277,125 @@ def focused_config(cfg, region: FocusRegion):
     n = max(cfg.focus.min_region_points, int(round(fine.n_points * frac)))
     n_scan = None if fine.n_scan_points is None else max(cfg.focus.min_region_points,
                                                          int(round(fine.n_scan_points * frac)))
-    bcpd = b.model_copy(update={"beta": b.beta * r, "lmbd": b.lmbd / r ** 2, "tol": b.tol * r,
-                                "kdtree_sigma": b.kdtree_sigma * r})
+    bcpd = b.model_copy(update={"beta": b.beta * r, "tol": b.tol * r, "kdtree_sigma": b.kdtree_sigma * r,
+                                "transform": "none", "gamma": cfg.focus.region_gamma})
     return cfg.model_copy(update={"fine": fine.model_copy(update={"n_points": min(n, fine.n_points),
                                                                   "n_scan_points": n_scan, "bcpd": bcpd})})
+
+
+@dataclass(frozen=True)
+class FocusedFit:
+    """The fine stage under ``--only``: a sparse pass over the whole module, then the region.
+
+    A region in the middle of a stack sees a periodic structure (cells, grooves) displaced by
+    the swelling of every cell between it and the ends; registered alone it can lock onto the
+    wrong cell or lose the accumulated along-stack shift (twin: 9-35 mm off in the middle of a
+    horizontal prismatic stack). So the whole module is first fitted at a low density
+    (``focus.whole_points``, every step of the full run: BCPD++, along-stack, sideways), which
+    fixes the along-stack walk and the whole deformation's rigid part from the ends; the region
+    then starts from that field and is fitted at the full run's density.
+
+    Attributes
+    ----------
+    region : FocusRegion
+    base : DeformationFit     the sparse whole-module fit (camera frame, mm)
+    config : PipelineConfig   the region's (:func:`focused_config`)
+    """
+
+    region: FocusRegion
+    base: object
+    config: object
+
+    def fit(self, ref_cam, ref_normals_cam, scan, points_rigid, point_normals_cam, stack_axis_cam, _cfg=None,
+            scan_tree=None):
+        """Same arguments as :func:`batloc.deformation.fit_deformation` for the region (the posed
+        reference's region rows and the region's scan; ``points_rigid``/``point_normals_cam`` and
+        the config are the base's and the region's: the arguments are accepted and unused), the
+        same result: the region's fit started from the base, its ``deform`` the two composed."""
+        from dataclasses import replace
+
+        from .deformation import fit_deformation
+
+        base = self.base
+        start = base.deform(np.asarray(ref_cam, float))
+        fit = fit_deformation(start, ref_normals_cam, scan, base.points, base.normals, stack_axis_cam, self.config,
+                              scan_tree)
+        info = {**fit.info, "whole_fine_iterations": base.info.get("fine_iterations")}
+        return replace(fit, deform=lambda X: fit.deform(base.deform(X)), info=info)
+
+
+def start_focus(ref_cam, ref_normals_cam, scan: Cloud, points_rigid, point_normals_cam, stack_axis_cam, paths, cfg,
+                scan_tree=None) -> FocusedFit:
+    """The focus region of the selected points and the sparse whole-module fit it starts from.
+
+    Parameters
+    ----------
+    ref_cam, ref_normals_cam : ndarray, shape (M, 3)
+        The posed reference and its outward normals (camera frame, mm).
+    scan : Cloud
+        The whole merged scan (camera frame), N points.
+    points_rigid, point_normals_cam : ndarray, shape (K, 3)
+        The selected support points under the rigid pose and their CAD normals (camera frame).
+    stack_axis_cam : ndarray, shape (3,)
+    paths : sequence of str, length K, or None
+        Path name per selected point (whole paths only, :func:`select_points`).
+    cfg : PipelineConfig
+    scan_tree : cKDTree, optional
+        Over ``scan.points``.
+
+    Returns
+    -------
+    FocusedFit
+        Its ``region.model`` / ``region.scan`` masks select what the fine stage then gets.
+    """
+    from .deformation import fit_deformation
+
+    sparse = cfg.model_copy(update={"fine": cfg.fine.model_copy(
+        update={"n_points": min(cfg.focus.whole_points, cfg.fine.n_points), "n_scan_points": None})})
+    base = fit_deformation(ref_cam, ref_normals_cam, scan, points_rigid, point_normals_cam, stack_axis_cam, sparse,
+                           scan_tree)
+    # the model's region around the points as planned (rigid pose), the scan's around where the
+    # sparse fit put them: the two crops cut the same piece of the deformed module
+    region = focus_region(ref_cam, scan, points_rigid, paths, cfg.focus.margin_mm, scan_anchors=base.points)
+    return FocusedFit(region, base, focused_config(cfg, region))
+
+
+def focus_fine_stage(pose, scan: Cloud, scan_tree, points: SupportPoints, coarse, cfg):
+    """The pipeline's hook: what its fine stage works on under ``--only``.
+
+    Parameters
+    ----------
+    pose : the pipeline's posed reference
+        ``ref_cam``, ``ref_n`` (M, 3), ``sp_rigid``, ``pn_cam`` (K, 3), ``stack_axis`` (3,): camera
+        frame, mm; a dataclass (it is replaced, not changed).
+    scan : Cloud
+        The whole scan (camera frame), N points; ``scan_tree`` over its points.
+    points : SupportPoints
+        The selected points (:func:`select_points`).
+    coarse : CoarseResult
+    cfg : PipelineConfig
+
+    Returns
+    -------
+    pose, scan, scan_tree, fit_fn, info
+        The region's posed reference and scan (and a tree over it) and the fit to run on them
+        (``fit_deformation``'s arguments); ``info`` for ``quality.focus``. Where the placement is
+        decided on the deformed models (the coarse margin is below ``coarse.deformed_check_below``
+        and a rival in another resting orientation is close), that decision needs the whole
+        module: everything is returned unchanged, with ``fit_deformation``.
+    """
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
+    from .deformation import fit_deformation
+
+    if coarse.flip_margin < cfg.coarse.deformed_check_below and coarse.deformed_check_rivals(cfg.coarse):
+        return pose, scan, scan_tree, fit_deformation, {
+            "region": "whole module: the placement is decided on the deformed models"}
+    foc = start_focus(pose.ref_cam, pose.ref_n, scan, pose.sp_rigid, pose.pn_cam, pose.stack_axis, points.paths, cfg,
+                      scan_tree)
+    m = foc.region.model
+    cropped = scan.subset(foc.region.scan)
+    return (replace(pose, ref_cam=pose.ref_cam[m], ref_n=pose.ref_n[m]), cropped, cKDTree(cropped.points), foc.fit,
+            foc.region.info())

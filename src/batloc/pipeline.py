@@ -16,13 +16,13 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from .config import PipelineConfig, resolve_config
 from .errors import InputError
-from .focus import focus_region, focused_config, select_points
+from .focus import focus_fine_stage, select_points
 from .gates import GateInputs, evaluate_gates
 from .result import LocalizationResult, LocalizedPoints
 from .transforms import apply, make_transform, rot_z
@@ -476,19 +476,13 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     contact = ContactRegions.none(len(cloud))
     fine_info: dict = {}
     flip_margin = float(coarse.flip_margin)
-    fcfg = cfg  # the fine stage's config: cfg, or the focus region's (--only)
-    if cfg.stages == "full" and cfg.focus.only is not None and \
-            flip_margin < cfg.coarse.deformed_check_below and coarse.deformed_check_rivals(cfg.coarse):
-        fine_info["focus"] = {"region": "whole module: the placement is decided on the deformed models"}
-    elif cfg.stages == "full" and cfg.focus.only is not None:
-        region = focus_region(pose.ref_cam, cloud, pose.sp_rigid, points.paths, cfg.focus.margin_mm)
-        pose = replace(pose, ref_cam=pose.ref_cam[region.model], ref_n=pose.ref_n[region.model])
-        cloud, fcfg, fine_info["focus"] = cloud.subset(region.scan), focused_config(cfg, region), region.info()
-        scan_tree = cKDTree(cloud.points)
+    fit_fn = fit_deformation
     if cfg.stages == "full":
         on_stage("fine_registration")
-        fit = fit_deformation(pose.ref_cam, pose.ref_n, cloud, pose.sp_rigid, pose.pn_cam, pose.stack_axis, fcfg,
-                              scan_tree)
+        if cfg.focus.only is not None:  # --only: the region's pose, scan and fit from here on (batloc.focus)
+            pose, cloud, scan_tree, fit_fn, fine_info["focus"] = focus_fine_stage(pose, cloud, scan_tree, points,
+                                                                                  coarse, cfg)
+        fit = fit_fn(pose.ref_cam, pose.ref_n, cloud, pose.sp_rigid, pose.pn_cam, pose.stack_axis, cfg, scan_tree)
         if coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
             # near-symmetric: decide on the deformed models, where the telling features line up
             flip_margin, pose, fit, winner = _decide_on_deformed(pose, fit, coarse, model_ref, places, points,
@@ -498,8 +492,8 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         contact = find_contact(cloud, fit.deform(dense), cfg.contact, scan_tree)
         if contact.n_regions:
             kept = cloud.subset(~contact.removed)
-            fit = fit_deformation(pose.ref_cam, pose.ref_n, kept, pose.sp_rigid, pose.pn_cam, pose.stack_axis, fcfg,
-                                  cKDTree(kept.points))
+            fit = fit_fn(pose.ref_cam, pose.ref_n, kept, pose.sp_rigid, pose.pn_cam, pose.stack_axis, cfg,
+                         cKDTree(kept.points))
     T = pose.T
     stack_axis = pose.stack_axis
     sp_rigid = pose.sp_rigid
