@@ -50,14 +50,22 @@ def selections(points, stack_axis) -> dict[str, tuple[str, ...]]:
     return out
 
 
-def run(case, ref, cfg, fixture) -> tuple[dict, object]:
+def run(case, ref, cfg, fixture, repeats: int = 1) -> tuple[dict, object]:
+    """One localization, ``repeats`` times: the first run's result, the fastest run's times (on a
+    shared machine the minimum is the least disturbed)."""
     from batloc.pipeline import localize
 
-    t0 = time.perf_counter()
-    res = localize(ref, case.points, views=case.views, calibration=case.calibration, fixture=fixture, config=cfg)
-    wall = time.perf_counter() - t0
-    return {"status": res.status, "fine_s": res.timings_s["fine_registration"], "total_s": res.timings_s["total"],
-            "wall_s": wall, "focus": res.quality.get("focus")}, res
+    fine, total, wall, cpu, res = [], [], [], [], None
+    for _ in range(max(1, repeats)):
+        t0, c0 = time.perf_counter(), time.process_time()
+        r = localize(ref, case.points, views=case.views, calibration=case.calibration, fixture=fixture, config=cfg)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        fine.append(r.timings_s["fine_registration"])
+        total.append(r.timings_s["total"])
+        res = res or r
+    return {"status": res.status, "fine_s": min(fine), "total_s": min(total), "wall_s": min(wall), "cpu_s": min(cpu),
+            "focus": res.quality.get("focus")}, res
 
 
 def errors(res, case, ids) -> tuple[np.ndarray, np.ndarray]:
@@ -76,6 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--first-seed", type=int, default=700)
     ap.add_argument("--variants", default=",".join(DEFAULT_VARIANTS))
     ap.add_argument("--margins", default="40", help="comma-separated focus.margin_mm values (mm)")
+    ap.add_argument("--repeats", type=int, default=1, help="runs of each configuration; times: the fastest")
     ap.add_argument("--quick", action="store_true", help="one small case, one margin: a smoke run")
     ap.add_argument("--preset", default="B")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "only"))
@@ -105,7 +114,7 @@ def main(argv=None) -> int:
             cfg = with_reference_up(get_preset(args.preset), tuple(R.T @ np.array([0.0, 0.0, 1.0])))
             ref = build_reference(case.reference_mesh, cfg.reference, cache_dir=cache)
             fixture = case.fixture_mesh
-            full, res_full = run(case, ref, cfg, fixture)
+            full, res_full = run(case, ref, cfg, fixture, args.repeats)
             print(f"{name} seed {seed} full: {full['status']} fine {full['fine_s']:.2f} s total "
                   f"{full['total_s']:.2f} s", flush=True)
             for sel_name, only in selections(case.points, ref.stack_axis).items():
@@ -113,7 +122,7 @@ def main(argv=None) -> int:
                 e_full, x_full = errors(res_full, case, ids)
                 for m in margins:
                     c = cfg.model_copy(update={"focus": cfg.focus.model_copy(update={"only": only, "margin_mm": m})})
-                    r, res = run(case, ref, c, fixture)
+                    r, res = run(case, ref, c, fixture, args.repeats)
                     e, x = errors(res, case, ids)
                     d = np.linalg.norm(x - x_full, axis=1)
                     rows.append({"variant": name, "seed": seed, "selection": sel_name, "only": list(only),
@@ -149,19 +158,24 @@ def summarize(rows) -> list[list]:
         fine_o = np.median([r["focus"]["fine_s"] for r in rs])
         tot_f = np.median([r["full"]["total_s"] for r in rs])
         tot_o = np.median([r["focus"]["total_s"] for r in rs])
+        cpu_f = np.median([r["full"].get("cpu_s", np.nan) for r in rs])
+        cpu_o = np.median([r["focus"].get("cpu_s", np.nan) for r in rs])
         share = [r["focus"]["focus"]["model_points"] / r["focus"]["focus"]["model_points_whole"] for r in rs
                  if r["focus"]["focus"] and "model_points" in r["focus"]["focus"]]
         same = sum(a == b for r in rs for a, b in zip(r["status_full"], r["status_focus"]))
+        whole = [r["focus"]["focus"]["whole_pass_s"] for r in rs if (r["focus"]["focus"] or {}).get("whole_pass_s")]
         table.append([sel, f"{m:g}", str(len(rs)), f"{100 * np.median(share):.0f} %" if share else "whole",
                       f"{fine_f:.2f} -> {fine_o:.2f} ({fine_f / fine_o:.1f}x)",
+                      f"{np.median(whole):.2f}" if whole else "-",
                       f"{tot_f:.2f} -> {tot_o:.2f} ({tot_f / tot_o:.1f}x)",
+                      f"{cpu_f:.1f} -> {cpu_o:.1f} ({cpu_f / cpu_o:.1f}x)",
                       _stats(ef), _stats(eo), _stats(dd), f"{same}/{len(ef)}"])
     return table
 
 
 def report(rows, args, argv) -> str:
-    head = ["selection", "margin mm", "runs", "model share", "fine s full -> only (median)",
-            "total s full -> only (median)", "error full: median / P95 / max mm",
+    head = ["selection", "margin mm", "runs", "model share", "fine s full -> only (median)", "of which sparse pass s",
+            "total s full -> only (median)", "CPU s of the call full -> only (median)", "error full: median / P95 / max mm",
             "error --only: median / P95 / max mm", "--only vs full: median / P95 / max mm", "same status"]
     cmd = "PYTHONPATH=src .venv/bin/python bench/bench_only.py " + " ".join(sys.argv[1:] if argv is None else argv)
     return "\n".join([
@@ -172,7 +186,9 @@ def report(rows, args, argv) -> str:
         "module). Each case runs once in full and once per selection and margin with `focus.only` set. Errors: "
         "robot frame, the selected points only, against the twin's truth (every selected point, whatever its "
         "status); `--only vs full`: distance between the two runs' estimates of the same points. Times: the "
-        "pipeline's own `timings_s` (fine = BCPD++ + corrections + contact check; total from the first view). "
+        f"pipeline's own `timings_s`, the fastest of {args.repeats} run(s) (fine = BCPD++ + corrections + contact "
+        "check, under `--only` the sparse whole-module pass included; total from the first view); CPU: the process "
+        "time of the whole `localize` call (all threads; less disturbed by other processes than wall time). "
         "Selections: `end` = 4 points nearest one end of the stack, `path` = the milling path nearest the middle, "
         "`single` = the point nearest the middle.\n",
         md_table(head, summarize(rows)),

@@ -2,29 +2,38 @@
 
 The robot mills one operation at a time (a few welds at one end, one busbar cut). ``--only``
 names the support points that operation needs; the coarse stage (TEASER++ over the whole
-module) and the placement decision stay whole-module, so a focus never changes whether the
-module is accepted on its rigid pose. The fine stage (BCPD++, the along-stack and the sideways
-corrections) then runs on the **focus region** only: the posed reference points, and the scan
-points, within ``margin_mm`` of a selected point or of a selected path's segments (camera frame,
-after the coarse pose). BCPD++ keeps the full run's density there (its point budget scales with
-the region's share of the model) and its normalised lengths are rescaled so that the prior is
-as wide in mm as in the full run (the fine stage normalises by the scan's spread, which a crop
-shrinks).
+module) and the placement decision stay whole-module, so a focus never changes the rigid pose or
+whether the module is accepted on it. The fine stage then runs in two steps
+(:func:`focus_fine_stage`, the pipeline's hook):
 
-What the corrections need (measured on the twin, bench/results/only.md): the along-stack shift
-is a piecewise-linear function on knots every few mm, fitted from local correspondences, and the
-sideways correction takes each point's along-stack displacement from the cross-section levels
-(cell faces, grooves) around it: both are local, so a margin wide enough to hold the levels on
-either side of a selected point (more than one cell pitch) is all they need; nothing counts
-cells from an end of the stack.
+1. a sparse pass over the whole module (``focus.whole_points`` model points, every step of the
+   full run: BCPD++, the along-stack step, the sideways correction). The corrections need the
+   whole stack: the along-stack displacement in the middle of a stack is the sum of every cell's
+   swelling between there and the ends, and the sideways correction takes the whole deformation's
+   rigid part. Registered alone from the rigid pose, a region lost both (twin: a side path along
+   a horizontal prismatic stack came out 20-30 mm off);
+2. the **focus region** at the full run's density, started from the sparse field: the posed
+   reference points within ``margin_mm`` of a selected point or of a selected path's segments,
+   and the scan points within ``margin_mm`` of the sparse pass's estimates (so both crops cut the
+   same piece of the deformed module). BCPD++'s point budget scales with the region's share of
+   the model, its normalised lengths are rescaled so the kernel is as wide in mm as in the full
+   run (the fine stage normalises by the scan's spread, which a crop shrinks), and it has no
+   rigid part of its own and a sharp start (``region_gamma``): a strip of a flat face has nothing
+   that pins it in its plane. The along-stack step and the sideways correction then run on the
+   region (knots every few mm from local correspondences; the cross-section levels around each
+   point).
 
-Selection syntax (``parse_selection``): comma-separated names; a bare name or ``id:NAME`` is a
-support point id, ``path:NAME`` a milling path (every point of it, in order). A path is in the
+The margin was measured (bench/results/only_margins.md), the speed and accuracy against the full
+run too (bench/results/only.md).
+
+Selection syntax (:func:`parse_selection`): comma-separated names; a bare name or ``id:NAME`` is
+a support point id, ``path:NAME`` a milling path (every point of it, in order). A path is in the
 result's ``paths`` only when the selection holds all of its points; a point picked alone out of
 a path is reported as a point (its path is not followed).
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,7 +63,7 @@ class FocusConfig(BaseModel):
         "finely (None: every point, the whole module)")
     margin_mm: float = Field(40.0, gt=0.0, description="reference and scan points within this distance (mm) "
                              "of a selected point or a selected path's segment form the region the fine stage "
-                             "registers (bench/bench_only.py measured it: accuracy vs margin)")
+                             "registers (bench/results/only_margins.md: accuracy vs margin)")
     min_region_points: int = Field(2000, ge=10, description="fewest model points BCPD++ registers in a focus "
                                    "region, whatever its share of the module (count)")
     region_gamma: float = Field(0.1, gt=0.0, description="BCPD++'s initial-sigma factor in the region (the "
@@ -63,6 +72,9 @@ class FocusConfig(BaseModel):
     whole_points: int = Field(2000, ge=10, description="model points of the sparse whole-module pass (BCPD++ "
                               "and both corrections) that places the region along the stack before its fine "
                               "fit (count)")
+    whole_correction_points: int = Field(15000, ge=100, description="model points the sparse pass's along-stack "
+                                         "and sideways corrections use (the full run's stack.max_model_points "
+                                         "is 60000) (count)")
 
 
 def parse_selection(text: str | None) -> tuple[str, ...] | None:
@@ -350,8 +362,11 @@ def start_focus(ref_cam, ref_normals_cam, scan: Cloud, points_rigid, point_norma
     """
     from .deformation import fit_deformation
 
-    sparse = cfg.model_copy(update={"fine": cfg.fine.model_copy(
-        update={"n_points": min(cfg.focus.whole_points, cfg.fine.n_points), "n_scan_points": None})})
+    sparse = cfg.model_copy(update={
+        "fine": cfg.fine.model_copy(update={"n_points": min(cfg.focus.whole_points, cfg.fine.n_points),
+                                            "n_scan_points": None}),
+        "stack": cfg.stack.model_copy(update={"max_model_points": min(cfg.focus.whole_correction_points,
+                                                                      cfg.stack.max_model_points)})})
     base = fit_deformation(ref_cam, ref_normals_cam, scan, points_rigid, point_normals_cam, stack_axis_cam, sparse,
                            scan_tree)
     # the model's region around the points as planned (rigid pose), the scan's around where the
@@ -393,9 +408,11 @@ def focus_fine_stage(pose, scan: Cloud, scan_tree, points: SupportPoints, coarse
     if coarse.flip_margin < cfg.coarse.deformed_check_below and coarse.deformed_check_rivals(cfg.coarse):
         return pose, scan, scan_tree, fit_deformation, {
             "region": "whole module: the placement is decided on the deformed models"}
+    t0 = time.perf_counter()
     foc = start_focus(pose.ref_cam, pose.ref_n, scan, pose.sp_rigid, pose.pn_cam, pose.stack_axis, points.paths, cfg,
                       scan_tree)
     m = foc.region.model
     cropped = scan.subset(foc.region.scan)
+    info = {**foc.region.info(), "whole_pass_s": time.perf_counter() - t0}
     return (replace(pose, ref_cam=pose.ref_cam[m], ref_n=pose.ref_n[m]), cropped, cKDTree(cropped.points), foc.fit,
-            foc.region.info())
+            info)
