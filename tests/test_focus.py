@@ -144,3 +144,30 @@ def test_only_agrees_with_the_full_run_on_a_smaller_model(twin_runs):
     # the module-level verdict on the rigid pose is the same: same coarse result and placement
     np.testing.assert_allclose(focus.reference_to_camera, full.reference_to_camera)
     assert focus.parameters["focus"]["only"] == list(only)
+
+
+def test_a_placement_decided_on_the_deformed_models_keeps_the_whole_module():
+    """The check between resting orientations fits the deformation under each: --only must not
+    change it, so the fine stage keeps the whole module there."""
+    from types import SimpleNamespace
+
+    from batloc.config import get_preset
+    from batloc.deformation import fit_deformation
+    from batloc.focus import focus_fine_stage
+    from batloc.registration.coarse import CoarseConfig, Rival
+
+    cfg = get_preset("B")
+    rival = Rival(np.eye(4), 1, "p1:teaser", 0.05)
+    assert rival.placement != 0 and rival.margin < CoarseConfig().deformed_check_below
+
+    class Coarse(SimpleNamespace):
+        def deformed_check_rivals(self, c):
+            from batloc.registration.coarse import CoarseResult
+
+            return CoarseResult.deformed_check_rivals(self, c)
+
+    coarse = Coarse(flip_margin=0.05, rivals=(rival,), placement=0)
+    pose, scan, tree = object(), Cloud(np.zeros((5, 3))), object()
+    out = focus_fine_stage(pose, scan, tree, _points(), coarse, cfg)
+    assert out[0] is pose and out[1] is scan and out[2] is tree and out[3] is fit_deformation
+    assert "whole module" in out[4]["region"]
