@@ -88,7 +88,12 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="one small case, one margin: a smoke run")
     ap.add_argument("--preset", default="B")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "only"))
+    ap.add_argument("--from-json", default=None, help="rewrite the report from a previous run's JSON (no runs)")
     args = ap.parse_args(argv)
+    if args.from_json:
+        rows = json.loads(Path(args.from_json).read_text())
+        Path(args.out).with_suffix(".md").write_text(report(rows, args, argv))
+        return 0
 
     from batloc.config import get_preset, with_reference_up
     from batloc.focus import select_points
@@ -163,21 +168,29 @@ def summarize(rows) -> list[list]:
         share = [r["focus"]["focus"]["model_points"] / r["focus"]["focus"]["model_points_whole"] for r in rs
                  if r["focus"]["focus"] and "model_points" in r["focus"]["focus"]]
         same = sum(a == b for r in rs for a, b in zip(r["status_full"], r["status_focus"]))
+        ok_f = np.concatenate([np.array(r["err_full_mm"])[np.array(r["status_full"]) == "ok"] for r in rs])
+        ok_o = np.concatenate([np.array(r["err_focus_mm"])[np.array(r["status_focus"]) == "ok"] for r in rs])
         whole = [r["focus"]["focus"]["whole_pass_s"] for r in rs if (r["focus"]["focus"] or {}).get("whole_pass_s")]
         table.append([sel, f"{m:g}", str(len(rs)), f"{100 * np.median(share):.0f} %" if share else "whole",
                       f"{fine_f:.2f} -> {fine_o:.2f} ({fine_f / fine_o:.1f}x)",
                       f"{np.median(whole):.2f}" if whole else "-",
                       f"{tot_f:.2f} -> {tot_o:.2f} ({tot_f / tot_o:.1f}x)",
                       f"{cpu_f:.1f} -> {cpu_o:.1f} ({cpu_f / cpu_o:.1f}x)",
-                      _stats(ef), _stats(eo), _stats(dd), f"{same}/{len(ef)}"])
+                      _stats(ef), _stats(eo), _stats(dd), f"{same}/{len(ef)}",
+                      f"{len(ok_f)}: {ok_f.max():.2f}" if len(ok_f) else "0", f"{len(ok_o)}: {ok_o.max():.2f}" if len(ok_o) else "0"])
     return table
 
 
 def report(rows, args, argv) -> str:
     head = ["selection", "margin mm", "runs", "model share", "fine s full -> only (median)", "of which sparse pass s",
             "total s full -> only (median)", "CPU s of the call full -> only (median)", "error full: median / P95 / max mm",
-            "error --only: median / P95 / max mm", "--only vs full: median / P95 / max mm", "same status"]
-    cmd = "PYTHONPATH=src .venv/bin/python bench/bench_only.py " + " ".join(sys.argv[1:] if argv is None else argv)
+            "error --only: median / P95 / max mm", "--only vs full: median / P95 / max mm", "same status",
+            "ok points full: n: max mm", "ok points --only: n: max mm"]
+    given = list(sys.argv[1:] if argv is None else argv)
+    if "--from-json" in given:  # the run's own command, not the rewrite's
+        i = given.index("--from-json")
+        del given[i:i + 2]
+    cmd = "PYTHONPATH=src .venv/bin/python bench/bench_only.py " + " ".join(given)
     return "\n".join([
         "# `--only`: the fine stage on the selected points' region (issue 13, item 3)\n", machine_header(),
         f"Reproduce: `{cmd}`\n",

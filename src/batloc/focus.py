@@ -72,9 +72,10 @@ class FocusConfig(BaseModel):
     whole_points: int = Field(2000, ge=10, description="model points of the sparse whole-module pass (BCPD++ "
                               "and both corrections) that places the region along the stack before its fine "
                               "fit (count)")
-    whole_correction_points: int = Field(15000, ge=100, description="model points the sparse pass's along-stack "
-                                         "and sideways corrections use (the full run's stack.max_model_points "
-                                         "is 60000) (count)")
+    whole_correction_points: int = Field(60000, ge=100, description="model points the sparse pass's along-stack "
+                                         "and sideways corrections use at most (count; the full run's "
+                                         "stack.max_model_points, 60000: 15000 halved the pass's time but a path "
+                                         "along a horizontal prismatic stack came out 3.5 mm off instead of 1.7)")
 
 
 def parse_selection(text: str | None) -> tuple[str, ...] | None:
@@ -200,10 +201,13 @@ def near(X: np.ndarray, anchors: np.ndarray, paths, margin_mm: float) -> np.ndar
     A = np.asarray(anchors, float)
     if len(A) == 0 or len(X) == 0:
         return np.zeros(len(X), bool)
-    d, _ = cKDTree(A).query(X, k=1, distance_upper_bound=margin_mm * (1 + 1e-9))
     S0, S1 = path_segments(A, paths)
+    # a point within the margin of a segment is within margin + half its length of an end
+    reach = margin_mm + (0.5 * float(np.linalg.norm(S1 - S0, axis=1).max()) if len(S0) else 0.0)
+    d, _ = cKDTree(A).query(X, k=1, distance_upper_bound=reach * (1 + 1e-9))
     if len(S0):
-        d = np.minimum(d, _distance_to_segments(X, S0, S1))
+        cand = np.flatnonzero(np.isfinite(d) & (d > margin_mm))
+        d[cand] = np.minimum(d[cand], _distance_to_segments(X[cand], S0, S1))
     return d <= margin_mm
 
 
