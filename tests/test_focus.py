@@ -171,3 +171,26 @@ def test_a_placement_decided_on_the_deformed_models_keeps_the_whole_module():
     out = focus_fine_stage(pose, scan, tree, _points(), coarse, cfg)
     assert out[0] is pose and out[1] is scan and out[2] is tree and out[3] is fit_deformation
     assert "whole module" in out[4]["region"]
+
+
+@pytest.mark.slow
+def test_cli_only_writes_the_selected_points_and_records_the_selection(tmp_path, capsys):
+    import json
+
+    from batloc.sim import small_case, write_case
+
+    case = small_case(seed=3, kind="pouch", stride=8, connector=True)
+    d = write_case(case, tmp_path / "case")
+    path = next(p for p in case.points.paths if p)
+    lone = next(i for i, p in zip(case.points.ids, case.points.paths) if p != path)
+    (tmp_path / "fast.toml").write_text("[reference]\nspacing_mm = 3.0\n")
+    out = tmp_path / "r.json"
+    code = main(["localize", "--quiet", "--reference", str(d / "reference.stl"), "--points", str(d / "points.csv"),
+                 "--views", str(d / "views"), "--calibration", str(d / "calibration.json"), "--out", str(out),
+                 "--cache", str(tmp_path / "cache"), "--config", str(tmp_path / "fast.toml"), "--stages", "rigid",
+                 "--only", f"{lone}, path:{path}"])
+    assert code in (0, 3, 4), capsys.readouterr().err
+    res = json.loads(out.read_text())
+    want = [i for i, p in zip(case.points.ids, case.points.paths) if p == path or i == lone]
+    assert [p["id"] for p in res["points"]] == want
+    assert res["parameters"]["focus"]["only"] == [lone, f"path:{path}"]
