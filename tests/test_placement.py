@@ -230,22 +230,23 @@ def test_scanned_reference_without_a_clear_stack_axis_is_refused_until_given():
 def test_only_rivals_turned_end_for_end_on_the_chosen_face_are_decided_on_the_deformed_models():
     from types import SimpleNamespace
 
-    from batloc.registration.coarse import CoarseConfig, Rival
-    from batloc.registration.decide import _decided
+    from batloc.registration.coarse import CoarseConfig, CoarseResult, Rival
 
     def pose_about_z(deg):
         T = np.eye(4)
         T[:3, :3] = Rotation.from_euler("z", deg, degrees=True).as_matrix()
         return T
 
-    chosen = SimpleNamespace(placement=0, T_ref_to_cam=pose_about_z(10.0))
     end_for_end = Rival(pose_about_z(190.0), 0, "end_for_end", 0.06)
     nearly_same = Rival(pose_about_z(14.0), 0, "near", 0.06)
     upside_down = Rival(pose_about_z(10.0) @ np.diag([1.0, -1.0, -1.0, 1.0]), 1, "upside_down", 0.06)
+    coarse = SimpleNamespace(placement=0, reference_to_camera=pose_about_z(10.0))
+    decided = CoarseResult.decided_on_deformed
     turned, other, every = (CoarseConfig(deformed_rivals=m) for m in ("turned", "other_orientations", "all"))
-    assert [_decided(r, chosen, turned) for r in (end_for_end, nearly_same, upside_down)] == [True, False, True]
-    assert [_decided(r, chosen, other) for r in (end_for_end, nearly_same, upside_down)] == [False, False, True]
-    assert all(_decided(r, chosen, every) for r in (end_for_end, nearly_same, upside_down))
+    rivals = (end_for_end, nearly_same, upside_down)
+    assert [decided(coarse, r, turned) for r in rivals] == [True, False, True]
+    assert [decided(coarse, r, other) for r in rivals] == [False, False, True]
+    assert all(decided(coarse, r, every) for r in rivals)
 
 
 @pytest.mark.slow

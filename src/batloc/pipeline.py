@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -303,21 +303,34 @@ class _Fitted:
     contact: ContactRegions
     flip_margin: float
     decided: str | None
+    focus: dict | None = None  # --only: the focus region (quality.focus)
 
 
 def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoints, point_normals, scene: _Scene,
-            cfg: PipelineConfig, on_stage) -> _Fitted:
+            cfg: PipelineConfig, on_stage) -> tuple[_Fitted, _Scene]:
     """Steps 3b, 3c: the deform stage under the coarse pose; a near-symmetric pose decided on the
     deformed models; kept clear of whatever touches the module without being it (contact
-    regions found, then a refit without them); what the fixture hides under the pose kept."""
+    regions found, then a refit without them); what the fixture hides under the pose kept.
+    Under ``--only`` (``focus.only``) the fine stage works on the focus region: the pose and the
+    scene returned are the region's (:func:`batloc.focus.focus_fine_stage`)."""
     from .contact import ContactRegions, find_contact, hidden_by_mesh, view_centres
     from .registration.decide import decide_on_deformed
 
     contact = ContactRegions.none(len(scene.cloud))
-    flip_margin, decided, fit = float(coarse.flip_margin), None, None
+    flip_margin, decided, fit, focus = float(coarse.flip_margin), None, None, None
+
+    def fit_on(p, cloud, tree):
+        return p.fit(cloud, cfg, tree)
+
     if cfg.stages == "full":
         on_stage("fine_registration")
-        fit = pose.fit(scene.cloud, cfg, scene.tree)
+        if cfg.focus.only is not None:
+            from .focus import focus_fine_stage
+
+            pose, cloud, tree, fit_on, focus = focus_fine_stage(pose, scene.cloud, scene.tree, points, coarse, cfg)
+            scene = replace(scene, cloud=cloud, tree=tree)
+            contact = ContactRegions.none(len(scene.cloud))
+        fit = fit_on(pose, scene.cloud, scene.tree)
         if coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
             # near-symmetric: decide on the deformed models, where the telling features line up
             flip_margin, pose, fit, decided = decide_on_deformed(pose, fit, coarse, model_ref, places, points,
@@ -326,7 +339,7 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
         contact = find_contact(scene.cloud, fit.deform(dense), cfg.contact, scene.tree)
         if contact.n_regions:
             kept = scene.cloud.subset(~contact.removed)
-            fit = pose.fit(kept, cfg, cKDTree(kept.points))
+            fit = fit_on(pose, kept, cKDTree(kept.points))
     hidden_model = np.zeros(len(pose.ref_cam), bool)
     hidden_pts = np.zeros(len(points), bool)
     if scene.fixture_cam is not None:
@@ -337,9 +350,10 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
                                     cfg.contact.hidden_contact_mm)
     if fit is not None:
         return _Fitted(pose, fit, fit.points, fit.normals, fit.sigma_posterior_mm, fit.model,
-                       ~hidden_model[fit.fine.source_index], hidden_model, hidden_pts, contact, flip_margin, decided)
+                       ~hidden_model[fit.fine.source_index], hidden_model, hidden_pts, contact, flip_margin, decided,
+                       focus), scene
     return _Fitted(pose, None, pose.points_cam, pose.point_normals_cam, np.full(len(points), float(coarse.fit_rmse_mm)),
-                   pose.ref_cam, ~hidden_model, hidden_model, hidden_pts, contact, flip_margin, decided)
+                   pose.ref_cam, ~hidden_model, hidden_model, hidden_pts, contact, flip_margin, decided, focus), scene
 
 
 def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model_ref, cfg: PipelineConfig):
@@ -378,7 +392,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
     quality = Quality.of(coarse, gq, report, fq, placement=pose.placement, scan_points=len(scene.cloud),
                          scan_points_on_fixture=scene.n_on_fixture, contact=contact,
                          hidden_model=fitted.hidden_model, sigma_post=fitted.sigma_post, contact_distance_mm=c_dist,
-                         acquisition=scene.counts, decided_on_deformed=fitted.decided,
+                         acquisition=scene.counts, decided_on_deformed=fitted.decided, focus=fitted.focus,
                          deformation=None if fitted.fit is None else fitted.fit.info)
     return quality, gq, report, seen_and_sigma
 
@@ -449,6 +463,10 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     from .registration.decide import PosedReference
 
     cfg = resolve_config(config)
+    if cfg.focus.only is not None:  # --only: the selected points alone (batloc.focus)
+        from .focus import select_points
+
+        points = select_points(points, cfg.focus.only)[0]
     model_ref = _checked_reference(reference, points, scan, views, merged, calibration, fixture, cfg)  # step 1
     t_start = time.perf_counter()
     scene = _acquire_scene(scan, views, merged, calibration, fixture, cfg, on_stage)  # step 2
@@ -462,7 +480,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     point_normals = _support_normals(points, model_ref)
     pose = PosedReference.make(model_ref, places, coarse.placement, coarse.reference_to_camera, points, point_normals)
     t0 = time.perf_counter()  # steps 3b, 3c: deform (and decide a near-symmetric pose on the deformed models)
-    fitted = _deform(pose, coarse, model_ref, places, points, point_normals, scene, cfg, on_stage)
+    fitted, scene = _deform(pose, coarse, model_ref, places, points, point_normals, scene, cfg, on_stage)
     scene.timings["fine_registration"] = time.perf_counter() - t0
     quality, gq, report, seen_and_sigma = _assess(points, fitted, coarse, scene, model_ref, cfg)  # sigma, gates
     scene.timings["total"] = time.perf_counter() - t_start

@@ -158,9 +158,10 @@ class Quality:
     stack_max_shift_mm: float | None = None
     stack_correspondences: int | None = None
     max_sideways_removed_mm: float | None = None
+    focus: dict | None = None
 
     _OPTIONAL = ("decided_on_deformed", "fine_iterations", "stack_max_shift_mm", "stack_correspondences",
-                 "max_sideways_removed_mm")
+                 "max_sideways_removed_mm", "focus")
 
     def to_dict(self) -> dict:
         """The result JSON's ``quality`` object (optional keys only where their step ran)."""
@@ -173,7 +174,7 @@ class Quality:
     def of(cls, coarse, gate_inputs, report, fit: dict, *, placement: int, scan_points: int,
            scan_points_on_fixture: int, contact: ContactRegions, hidden_model: np.ndarray, sigma_post: np.ndarray,
            contact_distance_mm: np.ndarray, acquisition: dict, decided_on_deformed: str | None = None,
-           deformation: dict | None = None) -> Quality:
+           deformation: dict | None = None, focus: dict | None = None) -> Quality:
         """From the coarse result, the gate inputs and report, :func:`fit_quality`'s ``fit`` and
         the rest of a run (``deformation``: :attr:`DeformationFit.info`, None for rigid stages)."""
         g = gate_inputs
@@ -200,4 +201,4 @@ class Quality:
             max_lateral_displacement_mm=float(lateral.max()) if len(lateral) else 0.0,
             max_sigma_mm=float(np.max(sigma)) if len(sigma) else 0.0,
             points_ok=int(sum(s == "ok" for s in report.point_status)), per_point=per_point, gates=report.checks,
-            acquisition=acquisition, decided_on_deformed=decided_on_deformed, **(deformation or {}))
+            acquisition=acquisition, decided_on_deformed=decided_on_deformed, focus=focus, **(deformation or {}))

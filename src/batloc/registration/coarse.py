@@ -227,6 +227,30 @@ class CoarseResult:
     rivals: tuple[Rival, ...] = ()
     timings: dict = field(default_factory=dict)
 
+    def decided_on_deformed(self, rival: Rival, config: CoarseConfig) -> bool:
+        """Whether the check on the deformed models decides between the chosen pose and ``rival``
+        (``config.deformed_rivals``): one in another resting orientation always; one on the chosen
+        face when turned by at least ``config.deformed_min_turn_deg`` (``"turned"``) or always
+        (``"all"``)."""
+        if config.deformed_rivals == "all" or rival.placement != self.placement:
+            return True
+        return (config.deformed_rivals == "turned"
+                and turn_deg(rival.transform, self.reference_to_camera) >= config.deformed_min_turn_deg)
+
+    def deformed_check_rivals(self, config: CoarseConfig) -> list[Rival]:
+        """The rivals that the check on the deformed models fits the deformation under (closest
+        first): those it decides (:meth:`decided_on_deformed`) below ``config.deformed_check_below``;
+        at most ``config.max_deformed_rivals``."""
+        close = [r for r in self.rivals
+                 if self.decided_on_deformed(r, config) and r.margin < config.deformed_check_below]
+        return close[: config.max_deformed_rivals]
+
+
+def turn_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Angle of the rotation between two rigid poses (4x4 or 3x3; degrees)."""
+    R = np.asarray(T_a)[:3, :3] @ np.asarray(T_b)[:3, :3].T
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
 
 def _flip(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
     """4x4 rotation by 180 degrees about ``axis`` through ``centre`` (reference frame)."""

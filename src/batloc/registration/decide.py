@@ -73,19 +73,6 @@ class PosedReference:
                                scan_tree=scan_tree)
 
 
-def _turn_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
-    """Angle of the rotation between two rigid poses (degrees)."""
-    R = np.asarray(T_a)[:3, :3] @ np.asarray(T_b)[:3, :3].T
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
-def _decided(rival, pose: PosedReference, c) -> bool:
-    """Whether the deformed check decides between ``pose`` and ``rival`` (``coarse.deformed_rivals``)."""
-    if c.deformed_rivals == "all" or rival.placement != pose.placement:
-        return True
-    return c.deformed_rivals == "turned" and _turn_deg(rival.transform, pose.T_ref_to_cam) >= c.deformed_min_turn_deg
-
-
 def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model, places, points: SupportPoints,
                        point_normals: np.ndarray, cloud: Cloud, scan_tree, cfg):
     """Decide between the chosen rigid pose and its close rivals on the deformed models: the rigid
@@ -127,10 +114,9 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
     """
     c = cfg.coarse
     every = c.deformed_rivals == "all"
-    close = [r for r in coarse.rivals if _decided(r, pose, c) and r.margin < c.deformed_check_below]
+    close = coarse.deformed_check_rivals(c)
     if not close:
         return float(coarse.flip_margin), pose, fit, "chosen"
-    close = close[: c.max_deformed_rivals]
     # unless told otherwise, rivals in the chosen orientation (a turn about the up axis) keep the
     # coarse stage's margin as a cap: the deformed check may pick the other of the two or refuse,
     # never accept what the fitness margin alone would refuse
