@@ -184,3 +184,21 @@ def test_column_voting_equals_per_column(rng):
         assert est[d] == pytest.approx(x)
         mask &= ok
     np.testing.assert_array_equal(inl, mask)
+
+
+def test_a_step_budget_stops_the_clique_search_at_the_same_clique_whatever_the_clock():
+    from batloc.registration._maxclique import max_clique
+
+    rng = np.random.default_rng(7)
+    n = 400
+    A = rng.random((n, n)) < 0.5
+    A = np.triu(A, 1)
+    A = A | A.T
+    adj = np.zeros((n, (n + 63) // 64), np.uint64)
+    for i, j in zip(*np.nonzero(A)):
+        adj[i, j >> 6] |= np.uint64(1) << np.uint64(j & 63)
+    full = max_clique(adj, exact=True, time_limit_s=60.0)
+    assert full.optimal and full.steps > 50
+    cut = [max_clique(adj, exact=True, time_limit_s=60.0, max_steps=full.steps // 10) for _ in range(3)]
+    assert all(c.timed_out and not c.optimal and c.steps == full.steps // 10 + 1 for c in cut)
+    assert all(np.array_equal(c.vertices, cut[0].vertices) for c in cut)

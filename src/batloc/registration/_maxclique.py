@@ -37,13 +37,16 @@ class CliqueResult:
     optimal : bool
         True when the clique is proven maximum (exact search completed, or ``K == max_core + 1``).
     timed_out : bool
-        True when the time limit stopped the search.
+        True when the time limit or the step budget stopped the search.
+    steps : int
+        Branch steps the exact search took (0: it did not run).
     """
 
     vertices: np.ndarray
     max_core: int
     optimal: bool
     timed_out: bool
+    steps: int = 0
 
 
 @njit(cache=True)
@@ -198,9 +201,10 @@ def _colour(adj, P, nw, kmin, ordbuf, colbuf, off, U, Q):
 
 
 @njit(cache=True)
-def _exact(adj, core, order, init, deadline):
-    """Exact maximum clique by branch and bound, seeded with the clique ``init``.
-    Returns (clique ids, timed_out)."""
+def _exact(adj, core, order, init, deadline, max_steps):
+    """Exact maximum clique by branch and bound, seeded with the clique ``init``, for at most
+    ``max_steps`` branch steps (0: no bound) and until ``deadline``.
+    Returns (clique ids, stopped, steps)."""
     n, nw = adj.shape
     max_core = 0
     for v in range(n):
@@ -211,7 +215,7 @@ def _exact(adj, core, order, init, deadline):
     best = np.empty(cap_depth, dtype=np.int64)
     best[:best_size] = init
     if best_size >= max_core + 1:
-        return best[:best_size].copy(), False
+        return best[:best_size].copy(), False, 0
     Pst = np.zeros((cap_depth, nw), dtype=np.uint64)
     off = np.zeros(cap_depth + 1, dtype=np.int64)
     length = np.zeros(cap_depth, dtype=np.int64)
@@ -244,6 +248,9 @@ def _exact(adj, core, order, init, deadline):
                 pos[0] = length[0] - 1
                 while depth >= 0:
                     steps += 1
+                    if max_steps > 0 and steps > max_steps:
+                        timed_out = True
+                        break
                     if (steps & 1023) == 0 and _now() > deadline:
                         timed_out = True
                         break
@@ -295,7 +302,7 @@ def _exact(adj, core, order, init, deadline):
                     break
                 alive = _alive_mask(core, best_size, nw)
         done[v >> 6] |= np.uint64(1) << np.uint64(v & 63)
-    return best[:best_size].copy(), timed_out
+    return best[:best_size].copy(), timed_out, steps
 
 
 def core_numbers(adj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -315,7 +322,8 @@ def core_numbers(adj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return _cores(adj)
 
 
-def max_clique(adj: np.ndarray, exact: bool = True, time_limit_s: float = 10.0) -> CliqueResult:
+def max_clique(adj: np.ndarray, exact: bool = True, time_limit_s: float = 10.0,
+               max_steps: int | None = None) -> CliqueResult:
     """Maximum clique of a graph given as an adjacency bitset.
 
     Parameters
@@ -328,6 +336,9 @@ def max_clique(adj: np.ndarray, exact: bool = True, time_limit_s: float = 10.0) 
     time_limit_s : float
         Wall-clock bound on the whole search, seconds; the best clique found so far is
         returned (``timed_out=True``) when it is reached.
+    max_steps : int, optional
+        Bound on the exact search's branch steps (count; None: none). Unlike the wall clock it
+        stops at the same clique whatever the machine's load, so a run is repeatable.
 
     Returns
     -------
@@ -341,10 +352,11 @@ def max_clique(adj: np.ndarray, exact: bool = True, time_limit_s: float = 10.0) 
     max_core = int(core.max())
     clique, timed_out = _greedy(adj, core, order, deadline)
     optimal = len(clique) == max_core + 1
+    steps = 0
     if exact and not optimal and not timed_out:
-        clique, timed_out = _exact(adj, core, order, clique, deadline)
+        clique, timed_out, steps = _exact(adj, core, order, clique, deadline, int(max_steps or 0))
         optimal = not timed_out
-    return CliqueResult(np.sort(clique), max_core, bool(optimal), bool(timed_out))
+    return CliqueResult(np.sort(clique), max_core, bool(optimal), bool(timed_out), int(steps))
 
 
 def is_clique(adj: np.ndarray, vertices: np.ndarray) -> bool:

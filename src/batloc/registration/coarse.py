@@ -60,9 +60,13 @@ class CoarseConfig(BaseModel):
     features: FeatureConfig = Field(FeatureConfig(), description="downsampling, normals, FPFH and matching")
     noise_bound_factor: float = Field(1.0, gt=0.0, description="TEASER++ noise bound (voxels): two samplings "
                                       "of one surface point lie up to about a voxel apart")
-    teaser: TeaserConfig = Field(TeaserConfig(clique="exact", clique_time_limit_s=0.25),
+    teaser: TeaserConfig = Field(TeaserConfig(clique="exact", clique_time_limit_s=5.0, clique_max_steps=200_000),
                                  description="TEASER++ solver settings; its noise_bound and rotation_prior "
-                                 "are set by this stage (a value given for them is refused)")
+                                 "are set by this stage (a value given for them is refused). The clique search "
+                                 "is bounded by steps (200000, about 0.4 s; twin cases need 200-22000), the "
+                                 "wall clock only as a backstop: a 0.25 s clock, which the first search of a "
+                                 "process spends partly loading its compiled code, stopped it early under load "
+                                 "and made the pose depend on the machine's load")
     restrict_upright: bool = Field(True, description="with up_camera given (the table's up, from the "
                                    "calibration): search yaw about it plus a small tilt only")
     max_tilt_deg: float = Field(10.0, ge=0.0, le=90.0, description="tilt allowed in the upright search (degrees)")

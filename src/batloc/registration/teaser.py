@@ -83,6 +83,9 @@ class TeaserConfig(BaseModel):
         "exact", description="maximum clique solver: exact branch and bound, or the k-core pruned greedy heuristic")
     clique_time_limit_s: float = Field(10.0, gt=0.0, description="wall-clock bound on the clique search (s); "
                                        "the best clique so far is used past it")
+    clique_max_steps: int | None = Field(None, ge=1, description="bound on the exact clique search's branch steps "
+                                         "(count; None: none): the best clique so far is used past it. Unlike the "
+                                         "wall clock it gives the same clique whatever the machine's load")
     rotation_tim_graph: Literal["chain", "complete"] = Field(
         "chain", description="TIMs of the clique given to the rotation solver: a ring through the clique "
         "(K TIMs, upstream's default) or every pair (K(K-1)/2)")
@@ -248,13 +251,15 @@ def teaser_register(src: np.ndarray, dst: np.ndarray, config: TeaserConfig | Non
     timings["graph"] = t1 - t0
 
     # -- maximum clique
-    cl = max_clique(adj, exact=cfg.clique == "exact", time_limit_s=cfg.clique_time_limit_s)
+    cl = max_clique(adj, exact=cfg.clique == "exact", time_limit_s=cfg.clique_time_limit_s,
+                    max_steps=cfg.clique_max_steps)
     clique = cl.vertices
     t2 = time.perf_counter()
     timings["max_clique"] = t2 - t1
     if cl.timed_out:
-        log.warning("max clique search stopped at the %.3g s limit (clique of %d, max core %d)",
-                    cfg.clique_time_limit_s, len(clique), cl.max_core)
+        log.info("max clique search stopped after %d steps, %.3g s (limits %s steps, %.3g s; clique of %d, "
+                 "max core %d)", cl.steps, timings["max_clique"], cfg.clique_max_steps, cfg.clique_time_limit_s,
+                 len(clique), cl.max_core)
 
     min_size = 2 if prior is not None else 3
     if len(clique) < min_size:
