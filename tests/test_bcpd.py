@@ -278,3 +278,28 @@ def test_nystrom_sigma2_terms_from_one_product(rng):
     assert num(n, n.pxx.sum()) == pytest.approx(exact, rel=0.02)
     assert n.pxx.shape == (600,) and np.all(n.pxx >= 0)
     assert d.pxx is None
+
+
+def test_high_rank_kernel_cg_matches_direct_solve(rng, monkeypatch, caplog):
+    """A dense imq kernel keeps most of its spectrum: the displacement update then runs by
+    preconditioned CG; it agrees with the direct Cholesky solve to rounding, on 1 or 2 threads."""
+    import logging
+
+    from batloc.registration import bcpd as bcpd_mod
+
+    Y = _sphere(rng, 700)
+    X = (Y * [1.1, 0.95, 1.0] + 0.3 * np.sin(Y[:, [1, 2, 0]] / 5.0)) @ _rot(rng, 20).T + [2.0, -1.0, 0.5]
+    cfg = BCPDConfig(omega=0.1, beta=1.0, lmbd=200, gamma=10, tol=1e-6, kernel="imq", threads=1)
+    with caplog.at_level(logging.DEBUG, logger="batloc.registration.bcpd"):
+        cg = bcpd(X, Y, cfg)
+    assert cg.rank_g >= bcpd_mod.PCG_MIN_RANK
+    n_cg = [int(r.getMessage().split(", ")[1].split()[0]) for r in caplog.records if "G solves" in r.getMessage()]
+    assert n_cg and n_cg[-1] > 0  # CG did run
+    cg2 = bcpd(X, Y, cfg.model_copy(update={"threads": 2}))
+    assert np.array_equal(cg.y, cg2.y)
+    monkeypatch.setattr(bcpd_mod, "PCG_MIN_RANK", 10**9)
+    direct = bcpd(X, Y, cfg)
+    assert direct.n_iter == cg.n_iter
+    scale = np.linalg.norm(np.ptp(X, axis=0))
+    assert np.abs(cg.y - direct.y).max() < 1e-9 * scale
+    np.testing.assert_allclose(cg.point_var, direct.point_var, rtol=1e-5)  # final sigma ~1e-7: var is tiny

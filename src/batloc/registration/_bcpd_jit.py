@@ -75,3 +75,26 @@ def neighbour_estep(X, Yh, idx, logc, lout, inv2s, r2, nx, ny, inv_tau, use_norm
     return nu, nup, PX
 
 
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def weighted_gram_apply(Q, nu, xT, lo, hi):  # pragma: no cover
+    """``(Q[lo:hi]^T (nu[lo:hi] * (Q[lo:hi] @ xT.T))).T`` (D, r) in one pass over the rows of ``Q``
+    (M, r), ``xT`` (D, r): the two products of a conjugate-gradient step read ``Q`` once instead of
+    twice (they are bound by memory, not arithmetic). The row sums are reassociated (SIMD), so
+    they differ from BLAS' by rounding; the result depends only on the inputs and ``lo, hi``."""
+    r = Q.shape[1]
+    D = xT.shape[0]
+    out = np.zeros((D, r))
+    for m in range(lo, hi):
+        w = nu[m]
+        if w == 0.0:
+            continue
+        for d in range(D):
+            t = 0.0
+            for j in range(r):
+                t += Q[m, j] * xT[d, j]
+            t *= w
+            for j in range(r):
+                out[d, j] += Q[m, j] * t
+    return out

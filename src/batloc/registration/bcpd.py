@@ -46,6 +46,11 @@ __all__ = ["BCPDConfig", "BCPDResult", "bcpd"]
 #: the M x r x r Gram matrix of the displacement update is split over threads from
 #: M r^2 / GRAM_WORK_PER_ENTRY >= the E-step's MIN_PARALLEL_WORK (about M r^2 >= 5e7)
 GRAM_WORK_PER_ENTRY = 200
+#: from this rank of G on, the displacement update is solved by preconditioned CG (see _GSolver)
+PCG_MIN_RANK = 400
+PCG_TOL = 1e-12
+PCG_MAX_ITER = 40
+PCG_REFRESH = 10
 
 
 class BCPDConfig(BaseModel):
@@ -236,38 +241,124 @@ def _estep(cfg: BCPDConfig, Xn, yh, st: _State, alpha, vol, nys_p, rng, nrm, nbr
     return estep_dense(Xn, yh, st.sigma2, alpha, cfg.omega, vol, normals=normals, workers=cfg.threads), "dense"
 
 
-def _solve_w(Q, lam, nu, rhs, c, lmbd, workers=None):
-    """``w = c S Q^T rhs`` with ``S = (lmbd diag(1/lam) + c Q^T diag(nu) Q)^-1``.
+class _GSolver:
+    """The displacement update ``w = c S Q^T rhs`` with ``S = (lmbd diag(1/lam) + c Q^T diag(nu) Q)^-1``.
 
-    Solved in the scaled form ``S = L^1/2 (lmbd I + c L^1/2 A L^1/2)^-1 L^1/2`` (well
-    conditioned however small the eigenvalues). Returns ``w`` and the Cholesky factor.
+    Solved in the scaled form ``S = L^1/2 B^-1 L^1/2`` with ``B = lmbd I + c L^1/2 Q^T diag(nu) Q L^1/2``
+    (well conditioned however small the eigenvalues). ``B`` costs ``O(M r^2)`` to form and ``O(r^3)``
+    to factor; for a large rank ``r`` (a dense imq kernel keeps ~2/3 of the spectrum) that is most of
+    a loop, so from ``PCG_MIN_RANK`` on, a loop solves ``B z = b`` by conjugate gradients
+    preconditioned with the Cholesky factor of an earlier loop's ``B`` (each product with ``B`` is
+    ``O(M r D)``): ``B`` changes little from loop to loop, the iteration stops at a relative
+    residual of ``PCG_TOL`` (the rounding level of the direct solve) and the factor is rebuilt
+    when it needs more than ``PCG_REFRESH`` iterations or fails to converge in ``PCG_MAX_ITER``.
+    The posterior ``S`` (needed at the end, and every loop with ``use_covariance``) always comes
+    from an exact factor of the last loop's ``B``.
+
     The ``O(M r^2)`` Gram matrix is summed over fixed row ranges of ``Q``, one thread each
     (single-threaded BLAS inside: OpenBLAS' own threads lose badly on a loaded machine), so
     the result does not depend on ``workers``.
     """
-    r = len(lam)
-    ls = np.sqrt(lam)
-    # lower triangle of c L^1/2 Q^T diag(nu) Q L^1/2 + lmbd I by symmetric rank-k updates
-    sq = np.sqrt(np.maximum(nu, 0.0))
-    if r <= NUMPY_LINALG_MAX and len(Q) <= NUMPY_LINALG_MAX:
-        Qw = Q * sq[:, None]
-        B = c * (Qw.T @ Qw)
-    else:
-        import scipy.linalg.blas
 
-        def gram(lo, hi):
-            return scipy.linalg.blas.dsyrk(c, Q[lo:hi] * sq[lo:hi, None], trans=1, lower=1)
+    def __init__(self, Q, lam, lmbd, workers=None, iterative=True):
+        self.Q, self.lmbd, self.workers = Q, lmbd, workers
+        self.ls = np.sqrt(lam)
+        self.iterative = iterative and len(lam) >= PCG_MIN_RANK
+        self.Qs = np.ascontiguousarray(Q * self.ls) if self.iterative else None  # Q L^1/2, rows contiguous
+        self.cho = None      # Cholesky factor of B at some loop's (nu, c)
+        self.fresh = False   # ... at the last loop's
+        self.stale = False   # the next loop refactors
+        self.uses = 0        # CG solves with the factor
+        self.last = None     # the last loop's (nu, c)
+        self.n_factor = self.n_pcg = 0
 
-        parts = map_ranges(gram, len(Q), len(Q) * r * r // GRAM_WORK_PER_ENTRY, workers)
-        B = parts[0]
-        for p in parts[1:]:
-            B += p
-    B *= ls[:, None]
-    B *= ls[None, :]
-    B[np.diag_indices(r)] += lmbd
-    cho = _cholesky(B)
-    w = c * ls[:, None] * _cho_solve(cho, ls[:, None] * (Q.T @ rhs))
-    return w, cho, ls
+    def _factor(self, nu, c):
+        Q, ls = self.Q, self.ls
+        r = len(ls)
+        # lower triangle of c L^1/2 Q^T diag(nu) Q L^1/2 + lmbd I by symmetric rank-k updates
+        sq = np.sqrt(np.maximum(nu, 0.0))
+        if r <= NUMPY_LINALG_MAX and len(Q) <= NUMPY_LINALG_MAX:
+            Qw = Q * sq[:, None]
+            B = c * (Qw.T @ Qw)
+        else:
+            import scipy.linalg.blas
+
+            def gram(lo, hi):
+                return scipy.linalg.blas.dsyrk(c, Q[lo:hi] * sq[lo:hi, None], trans=1, lower=1)
+
+            parts = map_ranges(gram, len(Q), len(Q) * r * r // GRAM_WORK_PER_ENTRY, self.workers)
+            B = parts[0]
+            for p in parts[1:]:
+                B += p
+        B *= ls[:, None]
+        B *= ls[None, :]
+        B[np.diag_indices(r)] += self.lmbd
+        self.n_factor += 1
+        return _cholesky(B)
+
+    def _pcg(self, nu, c, b):
+        """``B^-1 b`` (r, D) by preconditioned CG from the stored factor; None if it fails."""
+        from ._bcpd_jit import weighted_gram_apply
+
+        nu = np.ascontiguousarray(np.maximum(nu, 0.0))
+        Qs, lmbd, cho = self.Qs, self.lmbd, self.cho
+
+        def apply(x):
+            xT = np.ascontiguousarray(x.T)
+            parts = map_ranges(lambda lo, hi: weighted_gram_apply(Qs, nu, xT, lo, hi), len(Qs), Qs.size,
+                               self.workers)
+            g = parts[0]
+            for q in parts[1:]:
+                g += q
+            return lmbd * x + c * g.T
+
+        x = _cho_solve(cho, b)
+        res = b - apply(x)
+        z = _cho_solve(cho, res)
+        p = z.copy()
+        rz = np.einsum("ij,ij->j", res, z)
+        for it in range(1, PCG_MAX_ITER + 1):
+            active = np.sqrt(np.einsum("ij,ij->j", z, z)) > PCG_TOL * np.sqrt(np.einsum("ij,ij->j", x, x))
+            if not active.any():
+                self.n_pcg += it - 1
+                return x, it - 1
+            Ap = apply(p)
+            pAp = np.einsum("ij,ij->j", p, Ap)
+            alpha = np.where(active & (pAp > 0), rz / np.where(pAp > 0, pAp, 1.0), 0.0)
+            x += alpha * p
+            res -= alpha * Ap
+            z = _cho_solve(cho, res)
+            rz_new = np.einsum("ij,ij->j", res, z)
+            beta = np.where(active & (rz != 0), rz_new / np.where(rz != 0, rz, 1.0), 0.0)
+            p = z + beta * p
+            rz = rz_new
+        return None, PCG_MAX_ITER
+
+    def solve(self, nu, rhs, c):
+        """``w`` (r, D) for this loop's ``nu`` (M,), ``rhs`` (M, D) and ``c = s^2 / sigma^2``."""
+        ls = self.ls
+        b = ls[:, None] * (self.Q.T @ rhs)
+        self.last = (nu, c)
+        if self.iterative and self.cho is not None and not self.stale:
+            z, n_it = self._pcg(nu, c, b)
+            self.uses += 1
+            slow = z is None or n_it > PCG_REFRESH
+            if slow and self.uses == 1:
+                # even the last loop's factor needs many iterations: B now changes too fast for CG to pay
+                self.iterative = False
+            self.stale = slow  # the next loop (if still iterative) refactors
+            if z is not None:
+                self.fresh = False
+                return c * ls[:, None] * z
+        self.cho = self._factor(nu, c)
+        self.fresh, self.stale, self.uses = True, False, 0
+        return c * ls[:, None] * _cho_solve(self.cho, b)
+
+    def posterior_S(self) -> np.ndarray:
+        """``S = L^1/2 B^-1 L^1/2`` (r, r) at the last loop's ``B``."""
+        if not self.fresh:
+            self.cho, self.fresh = self._factor(*self.last), True
+        return _posterior_S(self.cho, self.ls)
 
 
 def _cholesky(B):
@@ -340,6 +431,11 @@ def bcpd(X, Y, config: BCPDConfig | None = None, query=None, *, normals_x=None, 
         return _bcpd(X, Y, cfg, query, normals_x, normals_y)
     from threadpoolctl import threadpool_limits
 
+    if max(len(X), len(Y)) > NUMPY_LINALG_MAX:
+        # scipy.linalg brings its own OpenBLAS: load it now, or the limit below misses it on the
+        # first large call of a process (which then ran multi-threaded BLAS: slower on a shared
+        # machine, and rounded differently from every later call)
+        import scipy.linalg  # noqa: F401
     with threadpool_limits(limits=cfg.blas_threads, user_api="blas"):
         return _bcpd(X, Y, cfg, query, normals_x, normals_y)
 
@@ -434,7 +530,7 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
     sigma_prev = np.sqrt(st.sigma2)
     converged = False
     n_iter = 0
-    cho = ls = None
+    gs = _GSolver(Q, lam, cfg.lmbd, cfg.threads, iterative=not cfg.use_covariance)
     nbrs = _Neighbours()
     best_nys, since_best = np.inf, 0
     for it in range(cfg.max_iter):
@@ -456,12 +552,12 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
         # ---- displacement posterior
         c = st.s ** 2 / st.sigma2
         rhs = ((PX - nu[:, None] * st.t) @ st.R) / st.s - nu[:, None] * Yr  # diag(nu)(T^-1(xhat) - y)
-        w, cho, ls = _solve_w(Q, lam, nu, rhs, c, cfg.lmbd, cfg.threads)
+        w = gs.solve(nu, rhs, c)
         v = Q @ w
         u = Yr + v
         sbar2 = 0.0
         if cfg.use_covariance:
-            S = _posterior_S(cho, ls)
+            S = gs.posterior_S()
             sig2m = np.einsum("ij,ij->i", Q @ S, Q)
             sbar2 = float(nu @ sig2m) / Np
         if not uniform_alpha:
@@ -514,10 +610,10 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
 
     # ---- posterior covariance, interpolation, denormalisation
     t0 = time.perf_counter()
-    if cho is None:  # no loop completed
+    if gs.last is None:  # no loop completed
         S = np.diag(lam) / cfg.lmbd
     else:
-        S = _posterior_S(cho, ls)
+        S = gs.posterior_S()
         if not np.all(np.isfinite(S)):
             S = np.diag(lam) / cfg.lmbd
     full_source = len(y_index) == M
@@ -539,6 +635,7 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
     t_out = sx * st.t + mx - s_out * (st.R @ my)
     tim["interpolate"] = time.perf_counter() - t0
     tim["total"] = time.perf_counter() - t_start
+    log.debug("G solves: %d factorisations, %d CG iterations", gs.n_factor, gs.n_pcg)
     return BCPDResult(
         y=y_out, s=float(s_out), R=st.R.copy(), t=t_out, v=v_all * sy,
         sigma2=float(st.sigma2 * sx * sx), sigma_normalized=float(np.sqrt(st.sigma2)),
