@@ -18,6 +18,14 @@ __all__ = ["gnc_tls_rotation", "rotation_about_axis", "rotation_between"]
 
 @njit(cache=True)
 def _procrustes(A, B, w):
+    """The rotation maximising ``sum_k w_k b_k . R a_k`` (weighted Procrustes on SO(3)).
+
+    Horn's closed form (J. Opt. Soc. Am. A 4(4), 1987): the unit quaternion of ``R`` is the
+    eigenvector of the largest eigenvalue of a symmetric 4 x 4 matrix built from
+    ``H = sum_k w_k a_k b_k^T``; found by cyclic Jacobi rotations. Same optimum as the SVD of
+    ``H`` with the determinant correction, without a LAPACK call per GNC iteration (the call's
+    fixed cost dominated the rotation step for the few TIMs of a small clique).
+    """
     H = np.zeros((3, 3))
     for k in range(A.shape[0]):
         wk = w[k]
@@ -26,12 +34,80 @@ def _procrustes(A, B, w):
         for r in range(3):
             for c in range(3):
                 H[r, c] += wk * A[k, r] * B[k, c]
-    U, S, Vt = np.linalg.svd(H)
-    R = Vt.T @ U.T
-    if np.linalg.det(R) < 0:
-        D = np.eye(3)
-        D[2, 2] = -1.0
-        R = Vt.T @ D @ U.T
+    N = np.empty((4, 4))
+    N[0, 0] = H[0, 0] + H[1, 1] + H[2, 2]
+    N[1, 1] = H[0, 0] - H[1, 1] - H[2, 2]
+    N[2, 2] = -H[0, 0] + H[1, 1] - H[2, 2]
+    N[3, 3] = -H[0, 0] - H[1, 1] + H[2, 2]
+    N[0, 1] = N[1, 0] = H[1, 2] - H[2, 1]
+    N[0, 2] = N[2, 0] = H[2, 0] - H[0, 2]
+    N[0, 3] = N[3, 0] = H[0, 1] - H[1, 0]
+    N[1, 2] = N[2, 1] = H[0, 1] + H[1, 0]
+    N[1, 3] = N[3, 1] = H[2, 0] + H[0, 2]
+    N[2, 3] = N[3, 2] = H[1, 2] + H[2, 1]
+    q = _sym4_top_eigvec(N)
+    return _quat_to_rot(q[0], q[1], q[2], q[3])
+
+
+@njit(cache=True)
+def _sym4_top_eigvec(N):
+    """Unit eigenvector of the largest eigenvalue of the symmetric 4 x 4 ``N`` (cyclic Jacobi)."""
+    V = np.eye(4)
+    for _sweep in range(50):
+        off = 0.0
+        tot = 0.0
+        for p in range(4):
+            tot += N[p, p] * N[p, p]
+            for r in range(p + 1, 4):
+                off += N[p, r] * N[p, r]
+        if off <= 1e-32 * (tot + 2.0 * off) or off == 0.0:
+            break
+        for p in range(3):
+            for r in range(p + 1, 4):
+                apr = N[p, r]
+                if apr == 0.0:
+                    continue
+                theta = (N[r, r] - N[p, p]) / (2.0 * apr)
+                t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / np.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(4):  # columns p, r of N
+                    nkp = N[k, p]
+                    nkr = N[k, r]
+                    N[k, p] = c * nkp - s * nkr
+                    N[k, r] = s * nkp + c * nkr
+                for k in range(4):  # rows p, r
+                    npk = N[p, k]
+                    nrk = N[r, k]
+                    N[p, k] = c * npk - s * nrk
+                    N[r, k] = s * npk + c * nrk
+                for k in range(4):
+                    vkp = V[k, p]
+                    vkr = V[k, r]
+                    V[k, p] = c * vkp - s * vkr
+                    V[k, r] = s * vkp + c * vkr
+    best = 0
+    for p in range(1, 4):
+        if N[p, p] > N[best, best]:
+            best = p
+    q = V[:, best].copy()
+    return q / np.sqrt(np.sum(q * q))
+
+
+@njit(cache=True)
+def _quat_to_rot(w, x, y, z):
+    R = np.empty((3, 3))
+    R[0, 0] = w * w + x * x - y * y - z * z
+    R[0, 1] = 2.0 * (x * y - w * z)
+    R[0, 2] = 2.0 * (x * z + w * y)
+    R[1, 0] = 2.0 * (x * y + w * z)
+    R[1, 1] = w * w - x * x + y * y - z * z
+    R[1, 2] = 2.0 * (y * z - w * x)
+    R[2, 0] = 2.0 * (x * z - w * y)
+    R[2, 1] = 2.0 * (y * z + w * x)
+    R[2, 2] = w * w - x * x - y * y + z * z
     return R
 
 

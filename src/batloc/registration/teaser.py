@@ -19,6 +19,7 @@ solver object to reuse), and clique ids are the correspondences' own 0-based ind
 """
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -178,15 +179,24 @@ def _check_inputs(src, dst) -> tuple[np.ndarray, np.ndarray]:
     if a.ndim != 2 or a.shape[1] != 3 or b.shape != a.shape:
         raise InputError(None, f"correspondences must be two (N, 3) arrays of the same shape, got "
                                f"{a.shape} and {b.shape}")
-    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
         raise InputError(None, "correspondences contain NaN or inf; drop those rows first")
     return np.ascontiguousarray(a), np.ascontiguousarray(b)
+
+
+@functools.lru_cache(maxsize=64)
+def _pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.triu_indices(k, 1)``, kept (read-only): it costs ~12 us per call, as much as the
+    whole rotation step of a small clique."""
+    i, j = np.triu_indices(k, 1)
+    i.flags.writeable = j.flags.writeable = False
+    return i, j
 
 
 def _rotation_tims(clique: np.ndarray, graph: str) -> tuple[np.ndarray, np.ndarray]:
     k = len(clique)
     if graph == "complete" or k <= 3:
-        i, j = np.triu_indices(k, 1)
+        i, j = _pairs(k) if k <= 256 else np.triu_indices(k, 1)
     else:
         i = np.arange(k)
         j = (i + 1) % k
@@ -276,7 +286,10 @@ def teaser_register(src: np.ndarray, dst: np.ndarray, config: TeaserConfig | Non
             R0 = rotation_between(axis[0], axis[1])
             Ry, tim_in, _ = gnc_tls_rotation(A @ R0.T, B, yaw_axis=axis[1], **gnc)
             R = Ry @ R0
-    rot_in = np.unique(np.concatenate([ti[tim_in], tj[tim_in]]))
+    used = np.zeros(n, bool)  # the clique's points in an inlier TIM, sorted (np.unique, faster)
+    used[ti[tim_in]] = True
+    used[tj[tim_in]] = True
+    rot_in = np.flatnonzero(used)
     t3 = time.perf_counter()
     timings["rotation"] = t3 - t2
 
