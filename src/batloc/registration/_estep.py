@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,6 +79,24 @@ def map_ranges(fn, n: int, work: int, workers: int | None):
     if pool is None:
         pool = _POOLS[w] = ThreadPoolExecutor(max_workers=w, thread_name_prefix="batloc-estep")
     return list(pool.map(lambda r: fn(*r), rr))
+
+
+_BLAS_CONTROLLER = None
+
+
+@contextmanager
+def blas_one_thread():
+    """BLAS limited to one thread while our own threads split the work (OpenBLAS' threads on
+    top of ours oversubscribe the cores, far slower on a shared machine). Loads scipy.linalg
+    first so that its own OpenBLAS is limited too; ~10 us once set up."""
+    global _BLAS_CONTROLLER
+    if _BLAS_CONTROLLER is None:
+        import scipy.linalg  # noqa: F401
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS_CONTROLLER = ThreadpoolController()
+    with _BLAS_CONTROLLER.limit(limits=1, user_api="blas"):
+        yield
 
 
 def gauss_affinity(A: np.ndarray, B: np.ndarray, sigma2: float, workers: int | None = None) -> np.ndarray:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._estep import MIN_PARALLEL_WORK, blas_one_thread, map_ranges
 from ._kernels import kernel_diag, kernel_matrix
 
 #: up to this many points the small dense linear algebra of BCPD stays in numpy: importing
@@ -48,13 +49,24 @@ class KernelBasis:
     def k0(self) -> float:
         return kernel_diag(self.beta, self.kind)
 
-    def features(self, P: np.ndarray, chunk: int = 4_000_000) -> np.ndarray:
-        """``Q(P)``, shape (len(P), r); computed in chunks of ``chunk`` kernel entries."""
+    def features(self, P: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
+        """``Q(P)``, shape (len(P), r); computed in blocks of ``chunk`` kernel entries, the rows
+        cut into fixed ranges over all cores (each row's value does not depend on the cut)."""
         P = np.asarray(P, dtype=float)
         out = np.empty((len(P), self.rank))
         step = max(1, chunk // max(1, len(self.points)))
-        for i in range(0, len(P), step):
-            out[i:i + step] = kernel_matrix(P[i:i + step], self.points, self.beta, self.kind) @ self.W
+
+        def part(lo, hi):
+            for i in range(lo, hi, step):
+                j = min(i + step, hi)
+                out[i:j] = kernel_matrix(P[i:j], self.points, self.beta, self.kind) @ self.W
+
+        work = len(P) * len(self.points)
+        if work < MIN_PARALLEL_WORK:
+            part(0, len(P))
+        else:
+            with blas_one_thread():
+                map_ranges(part, len(P), work, None)
         return out
 
 

@@ -127,17 +127,36 @@ def _match(tree: cKDTree, cur: np.ndarray, Pn: np.ndarray, Xn: np.ndarray, cfg: 
     ``max_distance_mm`` whose normal agrees; returns (model rows, scan rows)."""
     if len(cur) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    d, j = tree.query(cur, k=cfg.neighbours, distance_upper_bound=cfg.max_distance_mm)
-    d, j = d.reshape(len(cur), -1), j.reshape(len(cur), -1)
-    found = np.isfinite(d)
-    jc = np.where(found, j, 0)
-    agree = np.einsum("ikd,id->ik", Xn[jc], Pn)
-    if not cfg.signed_normals:
-        agree = np.abs(agree)
-    good = found & (agree >= cfg.min_normal_agreement)
-    first = np.argmax(good, axis=1)               # neighbours come sorted by distance
-    rows = np.flatnonzero(good[np.arange(len(cur)), first])
-    return rows, jc[rows, first[rows]]
+
+    def agrees(jj, rows):
+        a = np.einsum("...d,...d->...", Xn[jj], Pn[rows] if jj.ndim == 1 else Pn[rows][:, None, :])
+        return (a if cfg.signed_normals else np.abs(a)) >= cfg.min_normal_agreement
+
+    # the nearest scan point first (a k=1 query is several times cheaper): where it is in range
+    # and agrees, it is the answer; the k-neighbour search runs only for the other points
+    d1, j1 = tree.query(cur, k=1, distance_upper_bound=cfg.max_distance_mm, workers=-1)
+    found1 = np.isfinite(d1)
+    all_rows = np.arange(len(cur))
+    ok1 = np.zeros(len(cur), bool)
+    ok1[found1] = agrees(j1[found1], all_rows[found1])
+    # without any scan point in range, no neighbour is: only the found ones that disagree remain
+    rest = np.flatnonzero(found1 & ~ok1)
+    if cfg.neighbours > 1 and len(rest):
+        d, j = tree.query(cur[rest], k=cfg.neighbours, distance_upper_bound=cfg.max_distance_mm, workers=-1)
+        d, j = d.reshape(len(rest), -1), j.reshape(len(rest), -1)
+        found = np.isfinite(d)
+        jc = np.where(found, j, 0)
+        good = found & agrees(jc, rest)
+        first = np.argmax(good, axis=1)               # neighbours come sorted by distance
+        hit = good[np.arange(len(rest)), first]
+        rows_k, cols_k = rest[hit], jc[hit, first[hit]]
+    else:
+        rows_k, cols_k = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    rows1 = np.flatnonzero(ok1)
+    rows = np.concatenate([rows1, rows_k])
+    cols = np.concatenate([j1[rows1], cols_k])
+    order = np.argsort(rows, kind="stable")
+    return rows[order], cols[order].astype(np.int64)
 
 
 def _normal_equations(k, f, gi, ri, wi, B):
