@@ -108,3 +108,31 @@ def test_misfit_flags_sections_that_do_not_move_as_one(scene):
     assert np.all(consistent.query_misfit < 0.25)
     assert np.all(split.query_misfit > 0.5)
     assert np.all(split.query_misfit > 2 * consistent.query_misfit)
+
+
+def test_matching_equals_first_agreeing_of_k_neighbours(rng):
+    """_match asks for the nearest scan point first and for k neighbours only where it does not
+    agree: the same correspondences as taking the first agreeing of the k nearest everywhere."""
+    from scipy.spatial import cKDTree
+
+    from batloc.registration.stack import _match
+
+    X = rng.normal(size=(4000, 3)) * 10
+    Xn = rng.normal(size=X.shape)
+    Xn /= np.linalg.norm(Xn, axis=1, keepdims=True)
+    P = X[rng.choice(len(X), 1500)] + rng.normal(size=(1500, 3))
+    Pn = Xn[rng.choice(len(X), 1500)]
+    tree = cKDTree(X)
+    for signed in (True, False):
+        cfg = StackConfig(signed_normals=signed, max_distance_mm=2.5)
+        rows, cols = _match(tree, P, Pn, Xn, cfg)
+        d, j = tree.query(P, k=cfg.neighbours, distance_upper_bound=cfg.max_distance_mm)
+        found = np.isfinite(d)
+        jc = np.where(found, j, 0)
+        agree = np.einsum("ikd,id->ik", Xn[jc], Pn)
+        good = found & ((agree if signed else np.abs(agree)) >= cfg.min_normal_agreement)
+        first = np.argmax(good, axis=1)
+        ref_rows = np.flatnonzero(good[np.arange(len(P)), first])
+        assert 0 < len(ref_rows) < len(P)
+        assert np.array_equal(rows, ref_rows)
+        assert np.array_equal(cols, jc[ref_rows, first[ref_rows]])

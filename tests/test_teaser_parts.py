@@ -184,3 +184,23 @@ def test_column_voting_equals_per_column(rng):
         assert est[d] == pytest.approx(x)
         mask &= ok
     np.testing.assert_array_equal(inl, mask)
+
+
+def test_weighted_procrustes_equals_svd_solution(rng):
+    """The GNC rotation step (Horn's quaternion, Jacobi) gives the SVD's optimum on SO(3),
+    reflections corrected, for noisy and weighted TIMs."""
+    from batloc.registration._gnc import _procrustes
+
+    worst = 0.0
+    for t in range(300):
+        k = int(rng.integers(3, 40))
+        a = rng.normal(size=(k, 3))
+        b = a @ random_rotation(rng).T + rng.normal(size=(k, 3)) * [0.0, 0.01, 0.5, 5.0][t % 4]
+        w = rng.random(k) * (rng.random(k) > 0.3)
+        H = (a * w[:, None]).T @ b
+        U, S, Vt = np.linalg.svd(H)
+        if S[1] < 1e-3 * S[0]:
+            continue  # (near) rank one: the optimum is not unique
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        worst = max(worst, float(np.abs(_procrustes(a, b, w) - Vt.T @ D @ U.T).max()))
+    assert worst < 1e-9
