@@ -39,6 +39,7 @@ BENCHES = {
     "variants": ([], ["--seeds", "1", "--variants", "pouch_vertical_jaws_random,prismatic_horizontal_jaws_random"]),
     "engagement": ([], []),
     "only": ([], ["--quick"]),
+    "campaign_throughput": ([], ["--quick"]),
     "scan_views": ([], ["--seeds", "0"]),
     "bcpd_side_by_side": ([], ["--reps", "1", "--only", "fish2d", "monkey2000 dense gauss"]),
     "bcpd_threads": ([], ["--reps", "1", "--only", "monkey2000 dense gauss"]),
