@@ -164,3 +164,22 @@ def test_two_adjacent_views_missing_never_give_a_slid_module_ok_points():
     assert len(rec["dropped_views"]) == 2
     assert rec["verdict"] != "silently_wrong"
     assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0
+
+
+def test_a_fit_that_breaks_the_steady_growth_along_the_stack_is_rejected(good):
+    q = good.extras["gate_inputs"]
+    assert 0.0 <= q.stack_irregularity_mm < GateConfig().max_stack_irregularity_mm  # measured on the good case
+    rep = evaluate_gates(dataclasses.replace(q, stack_irregularity_mm=8.7), GateConfig())
+    assert not rep.ok and not rep.checks["max_stack_irregularity_mm"]["ok"]
+    assert any("departs 8.7 mm from a steady growth" in r for r in rep.reasons)
+
+
+@pytest.mark.slow
+def test_a_pallet_with_jaws_not_given_never_drags_ok_points_along_the_stack():
+    # held-out campaign case 9191/0 (then 6 ok points 9.6-10.6 mm off, sigma 0.7 mm); the gate was chosen on it
+    from batloc.campaign import draw_case, run_case
+
+    rec = run_case(draw_case(9191, 0), up_given=False)
+    assert rec["fixture"] == "pallet_jaws" and not rec["fixture_given"]
+    assert rec["verdict"] != "silently_wrong"
+    assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0

@@ -359,7 +359,7 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
 def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model_ref, cfg: PipelineConfig):
     """Quality measures, each point's sigma and the gates: (Quality, GateInputs, GateReport,
     SeenSigma)."""
-    from .quality import Quality, SeenSigma, fit_quality
+    from .quality import Quality, SeenSigma, fit_quality, stack_irregularity
 
     contact, pose = fitted.contact, fitted.pose
     counted = ~contact.removed
@@ -372,8 +372,10 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
     disp = np.linalg.norm(dvec, axis=1)
     axis = pose.stack_axis_cam
     lateral = np.linalg.norm(dvec - np.outer(dvec @ axis, axis), axis=1)
-    shift = 0.0
-    if fitted.fit is not None:  # the whole model's mean motion across the stack axis
+    shift = irregular = 0.0
+    if fitted.fit is not None:
+        irregular = stack_irregularity(pose.points_cam, fitted.points_cam, axis)
+        # the whole model's mean motion across the stack axis
         mvec = (fitted.model - pose.ref_cam[fitted.fit.fine.source_index]).mean(axis=0)
         shift = float(np.linalg.norm(mvec - (mvec @ axis) * axis))
     cert = coarse.certificate
@@ -385,7 +387,8 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
         scan_explained=fq["scan_explained"], displacement_mm=disp, lateral_displacement_mm=lateral,
         sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=fitted.hidden_pts,
         contact_fraction=contact.fraction, stack_periodicity=float(model_ref.stack_periodicity),
-        lateral_shift_mm=shift, rival_about_up=bool(coarse.rivals) and (fitted.decided or "chosen") == "chosen"
+        lateral_shift_mm=shift, stack_irregularity_mm=irregular,
+        rival_about_up=bool(coarse.rivals) and (fitted.decided or "chosen") == "chosen"
         and coarse.rivals[0].placement == coarse.placement,
     )
     report = evaluate_gates(gq, cfg.gates)

@@ -17,7 +17,7 @@ from .contact import ContactRegions, contact_sigma
 from .types import Cloud
 from .uncertainty import calibrated_sigma
 
-__all__ = ["fit_quality", "SeenSigma", "Quality"]
+__all__ = ["fit_quality", "stack_irregularity", "SeenSigma", "Quality"]
 
 
 def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates, *, model_expected: np.ndarray | None = None,
@@ -58,6 +58,55 @@ def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates, *, model_expec
     return {"fit_residual_mm": float(np.median(r[exp] if exp.any() else r)), "coverage": coverage,
             "scan_explained": explained, "scan_spacing_mm": scan_spacing, "model_spacing_mm": model_spacing,
             "seen_radius_mm": max(gates.seen_radius_mm, 2.5 * scan_spacing)}
+
+
+def stack_irregularity(points_rigid: np.ndarray, points_fit: np.ndarray, stack_axis: np.ndarray, *,
+                       min_points: int = 4, min_span_mm: float = 20.0) -> float:
+    """How far the fitted motion along the stack departs from a steady growth (mm).
+
+    Cells grow or shrink each by a few per cent, so the support points' displacement along the
+    stack, against their position along it, lies close to a straight line (a uniform growth)
+    with the cell-to-cell tolerance as its scatter. A fit that drags part of the module onto
+    something else (a clamp it took for the module) breaks that line by far more.
+
+    Parameters
+    ----------
+    points_rigid, points_fit : ndarray, shape (K, 3)
+        Support points under the rigid pose and on the deformed module (one frame, mm).
+    stack_axis : ndarray, shape (3,)
+        Unit stack axis in that frame.
+    min_points, min_span_mm : int, float
+        Fewer points, or points spanning less along the stack, give 0 (nothing to compare).
+
+    Returns
+    -------
+    float
+        The largest |residual| of the displacements along the stack from a robust straight line
+        (iteratively reweighted least squares, residuals beyond 1 mm down-weighted), mm.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> s = np.linspace(0.0, 120.0, 9)[:, None] * np.array([[0.0, 0.0, 1.0]])
+    >>> grown = s * 1.1  # a uniform 10 % growth along z
+    >>> round(stack_irregularity(s, grown, np.array([0.0, 0.0, 1.0])), 6)
+    0.0
+    >>> dragged = grown.copy(); dragged[:3, 2] += 9.0  # the three lowest points pulled 9 mm
+    >>> stack_irregularity(s, dragged, np.array([0.0, 0.0, 1.0])) > 5.0
+    True
+    """
+    a = np.asarray(stack_axis, float)
+    pos = np.asarray(points_rigid, float) @ a
+    u = (np.asarray(points_fit, float) - np.asarray(points_rigid, float)) @ a
+    if len(pos) < min_points or np.ptp(pos) < min_span_mm:
+        return 0.0
+    A = np.c_[np.ones_like(pos), pos - pos.mean()]
+    w = np.ones_like(pos)
+    for _ in range(5):
+        coef = np.linalg.lstsq(A * w[:, None], u * w, rcond=None)[0]
+        res = u - A @ coef
+        w = 1.0 / np.maximum(1.0, np.abs(res))
+    return float(np.abs(res).max())
 
 
 @dataclass(frozen=True)
