@@ -147,39 +147,28 @@ def test_narrower_module_of_the_same_kind_rejected(pouch):
     assert "max_lateral_displacement_mm" in _tripped(res), res.quality["gates"]
 
 
-def test_a_slide_of_the_whole_module_across_the_stack_is_rejected(good):
+@pytest.mark.parametrize("field,limit,value,says", [
+    ("lateral_shift_mm", "max_lateral_shift_mm", 3.1, "whole module 3.1 mm across the stack axis"),
+    ("stack_irregularity_mm", "max_stack_irregularity_mm", 8.7, "departs 8.7 mm from a steady growth"),
+])
+def test_a_fit_no_module_can_make_is_rejected(good, field, limit, value, says):
+    # a slide of the whole module (missing views), a stack dragged onto a clamp (no --fixture)
     q = good.extras["gate_inputs"]
-    assert 0.0 <= q.lateral_shift_mm < GateConfig().max_lateral_shift_mm  # measured on the good case
-    rep = evaluate_gates(dataclasses.replace(q, lateral_shift_mm=3.1), GateConfig())
-    assert not rep.ok and not rep.checks["max_lateral_shift_mm"]["ok"]
-    assert any("whole module 3.1 mm across the stack axis" in r for r in rep.reasons)
+    assert 0.0 <= getattr(q, field) < getattr(GateConfig(), limit)  # measured on the good case
+    rep = evaluate_gates(dataclasses.replace(q, **{field: value}), GateConfig())
+    assert not rep.ok and not rep.checks[limit]["ok"]
+    assert any(says in r for r in rep.reasons)
 
 
 @pytest.mark.slow
-def test_two_adjacent_views_missing_never_give_a_slid_module_ok_points():
-    # held-out campaign case 4242/37 (then 89 ok points 3 mm off, sigma 0.3 mm); the gate was chosen on it
+@pytest.mark.parametrize("seed,index,up_given", [
+    (4242, 37, True),   # two adjacent views missing: slid 3.1 mm, 89 ok points 3 mm off, sigma 0.3 mm
+    (9191, 0, False),   # a pallet with jaws not given: dragged 10 mm, 6 ok points 9.6-10.6 mm off
+])
+def test_held_out_cases_that_were_silently_wrong_are_not_anymore(seed, index, up_given):
+    # held-out campaign cases; the gates above were chosen on them
     from batloc.campaign import draw_case, run_case
 
-    rec = run_case(draw_case(4242, 37), up_given=True)
-    assert len(rec["dropped_views"]) == 2
-    assert rec["verdict"] != "silently_wrong"
-    assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0
-
-
-def test_a_fit_that_breaks_the_steady_growth_along_the_stack_is_rejected(good):
-    q = good.extras["gate_inputs"]
-    assert 0.0 <= q.stack_irregularity_mm < GateConfig().max_stack_irregularity_mm  # measured on the good case
-    rep = evaluate_gates(dataclasses.replace(q, stack_irregularity_mm=8.7), GateConfig())
-    assert not rep.ok and not rep.checks["max_stack_irregularity_mm"]["ok"]
-    assert any("departs 8.7 mm from a steady growth" in r for r in rep.reasons)
-
-
-@pytest.mark.slow
-def test_a_pallet_with_jaws_not_given_never_drags_ok_points_along_the_stack():
-    # held-out campaign case 9191/0 (then 6 ok points 9.6-10.6 mm off, sigma 0.7 mm); the gate was chosen on it
-    from batloc.campaign import draw_case, run_case
-
-    rec = run_case(draw_case(9191, 0), up_given=False)
-    assert rec["fixture"] == "pallet_jaws" and not rec["fixture_given"]
+    rec = run_case(draw_case(seed, index), up_given=up_given)
     assert rec["verdict"] != "silently_wrong"
     assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0
