@@ -45,12 +45,13 @@ class GateConfig(BaseModel):
     max_displacement_mm: float = Field(25.0, description="largest physically plausible support-point displacement (mm)")
     max_lateral_displacement_mm: float = Field(6.0, description="largest displacement across the stack axis (mm): "
                                                "cells swell in thickness and bulge a few mm, they do not widen")
-    max_stack_irregularity_mm: float = Field(5.0, description="largest departure of the support points' fitted "
-                                             "motion along the stack from a steady growth (mm, "
-                                             "quality.stack_irregularity): cells grow unevenly by a few per cent "
-                                             "(good twin cases 0.4-3.3 mm); a fit dragged onto a pallet and jaws "
-                                             "not given as --fixture departed 8.7 mm, its points 10 mm off with "
-                                             "sigma 0.7 mm")
+    max_stack_irregularity_mm: float = Field(5.0, description="where undeclared contact regions were found, the "
+                                             "largest departure of the support points' fitted motion along the "
+                                             "stack from a steady growth (mm, quality.stack_irregularity): fits "
+                                             "dragged onto a pallet and jaws not given as --fixture departed 8.1 "
+                                             "and 8.7 mm, their points 10 mm off with sigma 0.7 mm; good cases with "
+                                             "contact 0.6-2.4 mm. Without contact it is not a gate: cells grow "
+                                             "unevenly, a good Table 2 module (17 mm stack change) departs 6.5 mm")
     max_lateral_shift_mm: float = Field(2.0, description="largest mean motion of the whole deformed model across "
                                         "the stack axis, from the rigid pose (mm): swelling and bulging average "
                                         "out across the stack, a slide of the whole module does not (two "
@@ -182,10 +183,10 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
                   f"moved more than {cfg.max_lateral_displacement_mm} mm across the stack axis: the module is "
                   "wider or narrower than the reference (another module type?).")
     gate("max_stack_irregularity_mm", q.stack_irregularity_mm, cfg.max_stack_irregularity_mm,
-         q.stack_irregularity_mm <= cfg.max_stack_irregularity_mm,
+         q.stack_irregularity_mm <= cfg.max_stack_irregularity_mm or q.contact_fraction == 0.0,
          f"The fitted motion along the stack departs {q.stack_irregularity_mm:.1f} mm from a steady growth (> "
-         f"{cfg.max_stack_irregularity_mm} mm): cells do not grow so unevenly; something the module touches pulled "
-         "the fit (give the fixture with --fixture) or the scan misses part of the stack.")
+         f"{cfg.max_stack_irregularity_mm} mm) while something touches the module without being declared: it "
+         "likely pulled the fit; give the fixture with --fixture.")
     gate("max_lateral_shift_mm", q.lateral_shift_mm, cfg.max_lateral_shift_mm,
          q.lateral_shift_mm <= cfg.max_lateral_shift_mm,
          f"The non-rigid fit moved the whole module {q.lateral_shift_mm:.1f} mm across the stack axis from the rigid "
