@@ -160,10 +160,14 @@ def test_a_fit_no_module_can_make_is_rejected(good, field, limit, value, says):
     assert any(says in r for r in rep.reasons)
 
 
-def test_an_uneven_growth_with_nothing_touching_the_module_is_not_refused(good):
-    # a good Table 2 module (17 mm stack change) departs 6.5 mm from a steady growth
-    q = dataclasses.replace(good.extras["gate_inputs"], stack_irregularity_mm=6.5, contact_fraction=0.0)
-    assert evaluate_gates(q, GateConfig()).checks["max_stack_irregularity_mm"]["ok"]
+def test_an_uneven_growth_with_nothing_touching_the_module_has_a_looser_limit(good):
+    # a good Table 2 module (17 mm stack change) departs 6.5 mm from a steady growth; held-out case
+    # 9393/209, registered a cell off with no contact, 7.5 mm
+    q = dataclasses.replace(good.extras["gate_inputs"], contact_fraction=0.0)
+    assert evaluate_gates(dataclasses.replace(q, stack_irregularity_mm=6.5), GateConfig()).checks[
+        "max_stack_irregularity_mm"]["ok"]
+    rep = evaluate_gates(dataclasses.replace(q, stack_irregularity_mm=7.5), GateConfig())
+    assert not rep.ok and any("a cell off" in r for r in rep.reasons)
 
 
 @pytest.mark.slow
@@ -171,6 +175,7 @@ def test_an_uneven_growth_with_nothing_touching_the_module_is_not_refused(good):
     (4242, 37, True),   # two adjacent views missing: slid 3.1 mm, 89 ok points 3 mm off, sigma 0.3 mm
     (9191, 0, False),   # a pallet with jaws not given: dragged 10 mm, 6 ok points 9.6-10.6 mm off
     (6161, 21, False),  # the same kind of case (held out from the choice of that gate): 3 ok points 2.35 mm off
+    (9393, 209, False),  # two views missing, registered a cell off, no contact: ok points 10 mm off
 ])
 def test_held_out_cases_that_were_silently_wrong_are_not_anymore(seed, index, up_given):
     # held-out campaign cases; the gates above were chosen on them

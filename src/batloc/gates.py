@@ -50,8 +50,13 @@ class GateConfig(BaseModel):
                                              "stack from a steady growth (mm, quality.stack_irregularity): fits "
                                              "dragged onto a pallet and jaws not given as --fixture departed 8.1 "
                                              "and 8.7 mm, their points 10 mm off with sigma 0.7 mm; good cases with "
-                                             "contact 0.6-2.4 mm. Without contact it is not a gate: cells grow "
-                                             "unevenly, a good Table 2 module (17 mm stack change) departs 6.5 mm")
+                                             "contact 0.6-2.4 mm. Without contact: max_stack_irregularity_free_mm")
+    max_stack_irregularity_free_mm: float = Field(7.0, description="the same where nothing undeclared touches "
+                                                  "the module (mm): a pouch module with two views missing was "
+                                                  "registered a cell off in its middle, 7.5 mm off the line, points "
+                                                  "10 mm off with sigma 0.6 mm (held-out case 9393/209), while a good "
+                                                  "Table 2 module whose cells grew unevenly departs 6.5 mm: a thin "
+                                                  "margin, a local measure would separate them better")
     max_lateral_shift_mm: float = Field(2.0, description="largest mean motion of the whole deformed model across "
                                         "the stack axis, from the rigid pose (mm): swelling and bulging average "
                                         "out across the stack, a slide of the whole module does not (two "
@@ -182,11 +187,13 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
     per_point_max("max_lateral_displacement_mm", q.lateral_displacement_mm, cfg.max_lateral_displacement_mm,
                   f"moved more than {cfg.max_lateral_displacement_mm} mm across the stack axis: the module is "
                   "wider or narrower than the reference (another module type?).")
-    gate("max_stack_irregularity_mm", q.stack_irregularity_mm, cfg.max_stack_irregularity_mm,
-         q.stack_irregularity_mm <= cfg.max_stack_irregularity_mm or q.contact_fraction == 0.0,
+    touched = q.contact_fraction > 0.0
+    limit = cfg.max_stack_irregularity_mm if touched else cfg.max_stack_irregularity_free_mm
+    gate("max_stack_irregularity_mm", q.stack_irregularity_mm, limit, q.stack_irregularity_mm <= limit,
          f"The fitted motion along the stack departs {q.stack_irregularity_mm:.1f} mm from a steady growth (> "
-         f"{cfg.max_stack_irregularity_mm} mm) while something touches the module without being declared: it "
-         "likely pulled the fit; give the fixture with --fixture.")
+         f"{limit} mm): " + ("something touches the module without being declared and likely pulled the fit; give "
+                              "the fixture with --fixture." if touched else "part of the stack is likely registered "
+                              "a cell off; re-scan with every view."))
     gate("max_lateral_shift_mm", q.lateral_shift_mm, cfg.max_lateral_shift_mm,
          q.lateral_shift_mm <= cfg.max_lateral_shift_mm,
          f"The non-rigid fit moved the whole module {q.lateral_shift_mm:.1f} mm across the stack axis from the rigid "
