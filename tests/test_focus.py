@@ -162,6 +162,7 @@ def test_a_placement_decided_on_the_deformed_models_keeps_the_whole_module():
     class Coarse(SimpleNamespace):
         decided_on_deformed = CoarseResult.decided_on_deformed
         deformed_check_rivals = CoarseResult.deformed_check_rivals
+        needs_deformed_decision = CoarseResult.needs_deformed_decision
 
     class Pose:
         def fit(self, scan, config, tree):

@@ -408,7 +408,7 @@ def focus_fine_stage(pose, scan: Cloud, scan_tree, points: SupportPoints, coarse
     def whole(p, s, t):
         return p.fit(s, cfg, t)
 
-    if coarse.flip_margin < cfg.coarse.deformed_check_below and coarse.deformed_check_rivals(cfg.coarse):
+    if coarse.needs_deformed_decision(cfg.coarse):
         return pose, scan, scan_tree, whole, {"region": "whole module: the placement is decided on the deformed models"}
     t0 = time.perf_counter()
     foc = start_focus(pose.ref_cam, pose.ref_normals_cam, scan, pose.points_cam, pose.point_normals_cam,

@@ -35,7 +35,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..placement import unit_vector as _unit
-from ..transforms import apply
+from ..transforms import apply, rotation_angle_deg, rotation_error_deg
 from ..types import Cloud
 from .features import FeatureConfig, Features, compute_features, match_features
 from .teaser import Certificate, RotationPrior, TeaserConfig, TeaserResult, teaser_register
@@ -239,7 +239,12 @@ class CoarseResult:
         if config.deformed_rivals == "all" or rival.placement != self.placement:
             return True
         return (config.deformed_rivals == "turned"
-                and turn_deg(rival.transform, self.reference_to_camera) >= config.deformed_min_turn_deg)
+                and rotation_error_deg(rival.transform, self.reference_to_camera) >= config.deformed_min_turn_deg)
+
+    def needs_deformed_decision(self, config: CoarseConfig) -> bool:
+        """Whether the placement is decided on the deformed models: the margin is below
+        ``config.deformed_check_below`` and some rival is to be fitted (:meth:`deformed_check_rivals`)."""
+        return self.flip_margin < config.deformed_check_below and bool(self.deformed_check_rivals(config))
 
     def deformed_check_rivals(self, config: CoarseConfig) -> list[Rival]:
         """The rivals that the check on the deformed models fits the deformation under (closest
@@ -248,12 +253,6 @@ class CoarseResult:
         close = [r for r in self.rivals
                  if self.decided_on_deformed(r, config) and r.margin < config.deformed_check_below]
         return close[: config.max_deformed_rivals]
-
-
-def turn_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
-    """Angle of the rotation between two rigid poses (4x4 or 3x3; degrees)."""
-    R = np.asarray(T_a)[:3, :3] @ np.asarray(T_b)[:3, :3].T
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def _flip(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -277,7 +276,7 @@ def _horizontal_axes(points: np.ndarray, up: np.ndarray) -> np.ndarray:
 def _distinct(T1: np.ndarray, T2: np.ndarray, cfg: CoarseConfig, voxel: float) -> bool:
     """True when two poses differ by more than the rival thresholds (angle or shift)."""
     D = np.linalg.inv(T1) @ T2
-    ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
+    ang = rotation_angle_deg(D)
     return bool(ang > cfg.rival_min_angle_deg or np.linalg.norm(D[:3, 3]) > cfg.rival_min_shift_factor * voxel)
 
 
