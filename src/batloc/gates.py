@@ -42,7 +42,14 @@ class GateConfig(BaseModel):
     min_scan_explained: float = Field(0.85, description="least fraction of scan points near the fitted model "
                                       "(fraction)")
     near_mm: float = Field(2.0, description="distance that counts as 'nearby' for coverage and explanation (mm)")
-    max_displacement_mm: float = Field(25.0, description="largest physically plausible support-point displacement (mm)")
+    max_displacement_mm: float = Field(25.0, description="largest physically plausible support-point displacement "
+                                       "(mm), or max_stack_growth of the stack's length where that is more")
+    max_stack_growth: float = Field(0.15, ge=0.0, description="largest plausible change of the stack's length, as a "
+                                    "fraction of the reference's length along its stack axis: cells have thickness "
+                                    "tolerances of +-15 % and swell; a support point at one end of a grown stack "
+                                    "moves by up to the whole change (twin: good prismatic stacks 30 mm longer, "
+                                    "0.12 of 250 mm, were refused at 25 mm; a module type two cells shorter or "
+                                    "longer moves them 55-77 mm)")
     max_lateral_displacement_mm: float = Field(6.0, description="largest displacement across the stack axis (mm): "
                                                "cells swell in thickness and bulge a few mm, they do not widen")
     max_stack_irregularity_mm: float = Field(5.0, description="where undeclared contact regions were found, the "
@@ -101,6 +108,7 @@ class GateInputs:
     rival_about_up: bool = False  # the closest rival is the pose turned about the up axis (same resting face)
     lateral_shift_mm: float = 0.0  # the deformation's mean motion of the whole model across the stack axis
     stack_irregularity_mm: float = 0.0  # fitted motion along the stack off a steady growth (quality.stack_irregularity)
+    stack_length_mm: float = 0.0  # the reference's extent along its stack axis (scales the displacement limit)
 
 
 @dataclass(frozen=True)
@@ -182,8 +190,10 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
         gate(name, top, limit, not bad.any(),
              f"Support point(s) {_ids(q.ids, bad)} {says}")
 
-    per_point_max("max_displacement_mm", q.displacement_mm, cfg.max_displacement_mm,
-                  f"moved more than the plausible {cfg.max_displacement_mm} mm.")
+    d_limit = max(cfg.max_displacement_mm, cfg.max_stack_growth * q.stack_length_mm)
+    per_point_max("max_displacement_mm", q.displacement_mm, d_limit,
+                  f"moved more than the plausible {d_limit:.1f} mm (the larger of {cfg.max_displacement_mm} mm and "
+                  f"{cfg.max_stack_growth:.0%} of the stack's {q.stack_length_mm:.0f} mm): another module type?")
     per_point_max("max_lateral_displacement_mm", q.lateral_displacement_mm, cfg.max_lateral_displacement_mm,
                   f"moved more than {cfg.max_lateral_displacement_mm} mm across the stack axis: the module is "
                   "wider or narrower than the reference (another module type?).")

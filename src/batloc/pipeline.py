@@ -379,15 +379,19 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
         mvec = (fitted.model - pose.ref_cam[fitted.fit.fine.source_index]).mean(axis=0)
         shift = float(np.linalg.norm(mvec - (mvec @ axis) * axis))
     cert = coarse.certificate
+    # the feature matches that support the pose kept (a rival's, when the deformed check chose it)
+    won = next((r for r in coarse.rivals if r.name == fitted.decided), None)
+    n_in = int(coarse.n_inliers if won is None else won.n_inliers)
     gq = GateInputs(
-        rigid_valid=bool(coarse.valid), rigid_inliers=int(coarse.n_inliers),
-        rigid_inlier_ratio=float(coarse.inlier_ratio),
+        rigid_valid=bool(coarse.valid), rigid_inliers=n_in,
+        rigid_inlier_ratio=n_in / coarse.n_correspondences if coarse.n_correspondences else 0.0,
         certified=None if cert is None else bool(cert.certified), flip_margin=fitted.flip_margin,
         rigid_rmse_mm=float(coarse.fit_rmse_mm), fit_residual_mm=fq["fit_residual_mm"], coverage=fq["coverage"],
         scan_explained=fq["scan_explained"], displacement_mm=disp, lateral_displacement_mm=lateral,
         sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=fitted.hidden_pts,
         contact_fraction=contact.fraction, stack_periodicity=float(model_ref.stack_periodicity),
         lateral_shift_mm=shift, stack_irregularity_mm=irregular,
+        stack_length_mm=float(np.ptp(np.asarray(model_ref.points) @ np.asarray(model_ref.stack_axis, float))),
         rival_about_up=bool(coarse.rivals) and (fitted.decided or "chosen") == "chosen"
         and coarse.rivals[0].placement == coarse.placement,
     )

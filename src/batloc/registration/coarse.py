@@ -117,6 +117,11 @@ class CoarseConfig(BaseModel):
     asymmetry_fit_mm: float = Field(0.7, gt=0.0, description="such a point is explained by the scan when a scan "
                                     "point lies within this of it along the scan normal (mm)")
     asymmetry_radius_mm: float = Field(3.0, gt=0.0, description="... and within this radius of it (mm)")
+    inlier_stack_growth: float = Field(0.15, ge=0.0, description="a feature correspondence supports a pose "
+                                       "(CoarseResult.n_inliers) when within the noise bound across the stack axis "
+                                       "and, along it, within the noise bound plus this fraction of its distance "
+                                       "from the stack's middle (a stack 30 mm longer than drawn puts its end "
+                                       "features 15 mm off the rigid pose; cells' tolerance is +-15 %)")
     rival_min_angle_deg: float = Field(5.0, gt=0.0, description="a candidate is a rival of the chosen pose only "
                                        "when it ended more than this angle away (degrees) ...")
     rival_min_shift_factor: float = Field(2.0, gt=0.0, description="... or more than this shift away (voxels); "
@@ -151,12 +156,15 @@ class Rival:
     margin : float
         How much better the chosen pose fits: ``1 - fitness / chosen fitness``, and, for a rival
         in another resting orientation, at most the asymmetry check's difference.
+    n_inliers : int
+        Feature correspondences consistent with this pose (as :attr:`CoarseResult.n_inliers`).
     """
 
     transform: np.ndarray
     placement: int
     name: str
     margin: float
+    n_inliers: int = 0
 
 
 @dataclass(frozen=True)
@@ -172,7 +180,12 @@ class CoarseResult:
     n_correspondences : int
         Putative FPFH correspondences given to TEASER++.
     n_inliers : int
-        TEASER++'s final inliers.
+        Feature correspondences that support the final pose: those within TEASER++'s noise bound
+        of their scan feature once the reference feature is posed (along the stack axis, plus
+        ``inlier_stack_growth`` of the feature's distance from the stack's middle), or, when the pose is a TEASER++
+        run's own (no flip or turn), that run's inliers where they are more. Not the inliers of the
+        run a flipped or turned pose came from (placed upside down, then turned over): those do not
+        support it at all (a correct pose reported 0 inliers so, and was refused).
     inlier_ratio : float
         ``n_inliers / n_correspondences``.
     max_clique_size : int
@@ -618,6 +631,29 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
             rivals.append(c)
     rival = max((c[0] for c in rivals), default=float("nan"))
     margins = [0.0 if fit <= 0 else max(0.0, 1.0 - c[0] / fit) for c in rivals]
+    bound = cfg.noise_bound_factor * voxel
+    axis_ref = getattr(reference, "stack_axis", None)  # a ReferenceModel's
+    if axis_ref is not None:
+        axis_ref = np.asarray(axis_ref, float) / np.linalg.norm(axis_ref)
+        s_all = src_all @ axis_ref
+        s_ref = np.asarray(reference.points) @ axis_ref
+        s_mid = s_all - 0.5 * (s_ref.min() + s_ref.max())  # each feature's distance from the stack's middle
+
+    def consistent(T: np.ndarray, name: str) -> int:
+        """Correspondences that support the pose ``T`` of candidate ``name``: those within the noise
+        bound under it, or, for a TEASER++ pose itself (no flip, no turn), that run's inliers where
+        they are more (a grown stack's end features lie beyond the bound of the refined pose)."""
+        r = apply(T, src_all) - dst_all
+        if axis_ref is None:
+            ok = np.linalg.norm(r, axis=1) <= bound
+        else:  # along the stack, a grown stack's features lie farther off the rigid pose the farther out
+            a = T[:3, :3] @ axis_ref
+            along = r @ a
+            across = np.linalg.norm(r - np.outer(along, a), axis=1)
+            ok = (across <= bound) & (np.abs(along) <= bound + cfg.inlier_stack_growth * np.abs(s_mid))
+        n = int(np.count_nonzero(ok))
+        return max(n, len(hyps[name].inliers)) if name in hyps else n
+
     asym_margin = float("nan")
     if cfg.asymmetry_check and tres.valid and any(c[3] != k_best for c in rivals):
         S = np.asarray(scan.points, float)
@@ -641,7 +677,8 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
             asym_margin = min(asym_margin, d)
     margin = float(min(margins, default=1.0))
     order = np.argsort(margins, kind="stable")
-    rival_list = tuple(Rival(rivals[i][4], int(rivals[i][3]), rivals[i][2], float(margins[i])) for i in order)
+    rival_list = tuple(Rival(rivals[i][4], int(rivals[i][3]), rivals[i][2], float(margins[i]),
+                             consistent(rivals[i][4], rivals[i][2])) for i in order)
     if chosen != "p0:teaser":
         log.info("coarse: candidate %s fits best (%.3f)", chosen, fit)
     t4 = time.perf_counter()
@@ -650,8 +687,8 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     n_c = len(corr)
     hres = hyps.get(chosen.split("+")[0], tres)
     up_ref = T_best[:3, :3].T @ up_cam if up_cam is not None else ups[k_best]
-    return CoarseResult(T_best, bool(tres.valid), n_c, len(hres.inliers),
-                        len(hres.inliers) / n_c if n_c else 0.0, hres.max_clique_size,
+    n_in = consistent(T_best, chosen)
+    return CoarseResult(T_best, bool(tres.valid), n_c, n_in, n_in / n_c if n_c else 0.0, hres.max_clique_size,
                         hres.certificate, fit, rmse, margin, rival, chosen, hres, int(k_best),
                         up_ref / np.linalg.norm(up_ref), tuple(float(v) for v in pre_by_k), asym_margin,
                         rival_list, timings)
