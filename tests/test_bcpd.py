@@ -211,15 +211,15 @@ def test_configs_are_frozen_and_strict(cls, field, bad):
 def test_normals_term(rng):
     """Normals must come in pairs; with them the fit is still right (here: a shifted box
     surface, whose faces meet at right angles)."""
-    from batloc.registration.fine import _pca_normals
+    from batloc.transforms import pca_normals
 
     Y = np.vstack([np.column_stack([rng.uniform(-20, 20, 150), rng.uniform(-20, 20, 150), np.full(150, z)])
                    for z in (-10.0, 10.0)] +
                   [np.column_stack([np.full(150, x), rng.uniform(-20, 20, 150), rng.uniform(-10, 10, 150)])
                    for x in (-20.0, 20.0)])
     X = Y + [0.7, -0.4, 0.9]
-    ny = _pca_normals(Y, Y, None, 12)
-    nx = _pca_normals(X, X, None, 12)
+    ny = pca_normals(Y, Y, None, 12)
+    nx = pca_normals(X, X, None, 12)
     assert np.median(np.abs(ny[:300, 2])) > 0.99  # the z faces' normals are along z
     with pytest.raises(InputError):
         bcpd(X, Y, normals_x=nx)

@@ -6,10 +6,9 @@ import pytest
 
 from batloc.calibration import BoardConfig, detect_board
 from batloc.calibration._board import board_symmetries, fit_pinhole
-from batloc.calibration._se3 import kabsch
 from batloc.errors import InputError
 from batloc.io import Board
-from batloc.transforms import make_transform, rotation_error_deg, translation_error
+from batloc.transforms import kabsch, make_transform, rotation_error_deg, translation_error
 
 from _calib_synth import K_DEFAULT, look_at, render_capture
 

@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from batloc.registration._bits import n_words
-from batloc.registration._gnc import gnc_tls_rotation, rotation_about_axis
+from batloc.registration._gnc import gnc_tls_rotation
 from batloc.registration._maxclique import core_numbers, is_clique, max_clique
 from batloc.registration._voting import adaptive_voting
+from batloc.transforms import rotation_about
 
 from _teaser_synth import random_rotation
 
@@ -124,7 +125,7 @@ def test_gnc_tls_rotation(rng, outlier_rate):
 
 def test_gnc_yaw_only(rng):
     u = np.array([0.0, -0.6, 0.8])
-    R = rotation_about_axis(u, 2.5)
+    R = rotation_about(u, 2.5)
     a = rng.normal(size=(60, 3))
     b = a @ R.T
     b[:30] = rng.normal(size=(30, 3))
@@ -164,7 +165,7 @@ def test_certifier_refuses_a_wrong_rotation_and_bounds_a_hard_case(shared_data):
     from batloc.registration._certify import certify_rotation
 
     v1, v2, nb, cbar2, R_est, theta, traj = _cert_case(shared_data, "certification_small_instances/case_2")
-    R_bad = rotation_about_axis(np.array([0.0, 0.0, 1.0]), 0.5) @ R_est
+    R_bad = rotation_about(np.array([0.0, 0.0, 1.0]), 0.5) @ R_est
     bad = certify_rotation(v1, v2, R_bad, nb, cbar2, max_iterations=100, tolerance=1e-6)
     assert not bad.certified and bad.suboptimality > 0.05
     v1, v2, nb, cbar2, R_est, theta, traj = _cert_case(shared_data, "certification_large_instances/case_2")

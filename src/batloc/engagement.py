@@ -28,17 +28,14 @@ import numpy as np
 
 from .io import write_text_atomic
 from .result import LocalizedPath
+from .transforms import apply, orient, pca_normals, unit
 
 __all__ = ["tool_quaternions", "path_directions", "path_groups", "write_poses_csv", "PathField", "follow_paths",
-           "project_to_surface", "surface_normals",
+           "project_to_surface",
            "POSES_HEADER"]
 
 POSES_HEADER = "id,x,y,z,qw,qx,qy,qz,sigma_mm,status"
 _FALLBACK_COS = np.cos(np.radians(25.0))
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
 
 
 def _matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
@@ -62,13 +59,13 @@ def _matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
         else:
             s = 2.0 * np.sqrt(max(1.0 - m[0, 0] - m[1, 1] + m[2, 2], 1e-300))
             q[k] = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = _unit(q)
+    q = unit(q)
     return np.where(q[:, :1] < 0, -q, q)
 
 
 def tool_frames(normals: np.ndarray, directions: np.ndarray | None = None) -> np.ndarray:
     """Tool rotation matrices (K, 3, 3), columns tool x, y, z in the normals' frame (see the module doc)."""
-    n = _unit(np.asarray(normals, float).reshape(-1, 3))
+    n = unit(np.asarray(normals, float).reshape(-1, 3))
     K = len(n)
     z = -n
     d = np.full((K, 3), np.nan) if directions is None else np.asarray(directions, float).reshape(K, 3)
@@ -80,7 +77,7 @@ def tool_frames(normals: np.ndarray, directions: np.ndarray | None = None) -> np
         ax = np.where((np.abs(z[bad, 0]) < _FALLBACK_COS)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
         zb = z[bad]
         x[bad] = ax - np.einsum("ij,ij->i", ax, zb)[:, None] * zb
-    x = _unit(x)
+    x = unit(x)
     y = np.cross(z, x)
     return np.stack([x, y, z], axis=2)
 
@@ -213,29 +210,16 @@ class PathField:
     def carry(self, P_ref: np.ndarray, N_ref: np.ndarray):
         """Camera-frame positions, normals and posterior std of reference-frame points, by the field alone."""
         from .registration.deform import deformed_normals
-        from .transforms import apply
 
         T = np.asarray(self.reference_to_camera, float)
         X = apply(T, P_ref)
         N = N_ref @ T[:3, :3].T
         if self.deform is None:
-            return X, _unit(N), np.full(len(X), float(self.rigid_sigma_mm))
+            return X, unit(N), np.full(len(X), float(self.rigid_sigma_mm))
         Y = np.asarray(self.deform(X))
         std = np.asarray(self.posterior_std(X)) if self.posterior_std is not None \
             else np.full(len(X), float(self.rigid_sigma_mm))
         return Y, deformed_normals(self.deform, X, N), std
-
-
-def surface_normals(points: np.ndarray, tree=None, k: int = 10) -> np.ndarray:
-    """Unit normals (M, 3) of a sampled surface by PCA over each sample's ``k`` nearest (sign free)."""
-    from scipy.spatial import cKDTree
-
-    P = np.asarray(points, float)
-    tree = tree if tree is not None else cKDTree(P)
-    _, j = tree.query(P, k=min(k, len(P)))
-    Q = P[j] - P[j].mean(axis=1, keepdims=True)
-    _, vec = np.linalg.eigh(np.einsum("mki,mkj->mij", Q, Q))
-    return vec[:, :, 0]
 
 
 def project_to_surface(Q: np.ndarray, points: np.ndarray, normals: np.ndarray, tree=None, k: int = 6,
@@ -279,7 +263,7 @@ def _projection_cloud(field: PathField) -> tuple[np.ndarray, np.ndarray]:
     from scipy.spatial import cKDTree
 
     P = np.asarray(field.reference_points, float)
-    N = _unit(np.asarray(field.reference_normals, float))
+    N = unit(np.asarray(field.reference_normals, float))
     S = None if field.surface is None else np.asarray(field.surface, float)
     if S is None or not len(S):
         return P, N
@@ -288,7 +272,7 @@ def _projection_cloud(field: PathField) -> tuple[np.ndarray, np.ndarray]:
     far = vis.query(S, k=1)[0] > 1.5 * spacing
     if not far.any():
         return P, N
-    return np.vstack([P, S[far]]), np.vstack([N, surface_normals(S)[far]])
+    return np.vstack([P, S[far]]), np.vstack([N, pca_normals(S, S)[far]])
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -369,7 +353,7 @@ def follow_paths(ids, reference_xyz: np.ndarray, paths, field: PathField, gates,
     ref_xyz = np.asarray(reference_xyz, float)
     ids = tuple(ids)
     # the field alone at the support points, to tie each segment's ends to the located points
-    Y0, _, std0 = field.carry(ref_xyz, _unit(np.asarray(field.support_normals, float)))
+    Y0, _, std0 = field.carry(ref_xyz, unit(np.asarray(field.support_normals, float)))
     resid = np.asarray(field.located, float) - Y0
     extra_var = np.maximum(np.asarray(field.located_sigma_post, float) ** 2 - std0 ** 2, 0.0)
 
@@ -424,7 +408,7 @@ def _evaluate(seg, idx, ref_xyz, field: PathField, Rp, Rn, tree, resid, extra_va
     a, b = idx[s], idx[s + 1]
     w = t[:, None]
     outward = (1.0 - w) * field.support_normals[a] + w * field.support_normals[b]
-    Nref = np.where((np.einsum("ij,ij->i", Nref, outward) < 0)[:, None], -Nref, Nref)
+    Nref = orient(Nref, outward)
     cam, nrm, std = field.carry(Rproj, Nref)
     cam = cam + (1.0 - w) * resid[a] + w * resid[b]
     sig_post = np.sqrt(std ** 2 + (1.0 - t) * extra_var[a] + t * extra_var[b])

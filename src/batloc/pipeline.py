@@ -26,7 +26,7 @@ from .config import PipelineConfig, resolve_config
 from .errors import InputError
 from .gates import GateInputs, evaluate_gates
 from .result import LocalizationResult, LocalizedPoints
-from .transforms import apply, make_transform, rot_z
+from .transforms import apply, make_transform, orient, rot_z, unit, unit_vector
 from .types import Calibration, Cloud, SupportPoints
 
 if TYPE_CHECKING:
@@ -180,9 +180,7 @@ def _support_normals(points: SupportPoints, ref) -> np.ndarray:
     near = ref.normals[ref.tree.query(points.xyz, k=1)[1]]
     if points.normals is None:
         return near
-    n = np.asarray(points.normals, float)
-    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    return np.where((np.einsum("ij,ij->i", n, near) < 0)[:, None], -n, n)
+    return orient(unit(points.normals), near)
 
 
 def _follow(points: SupportPoints, point_normals, model, fitted: _Fitted, seen_and_sigma, calibration,
@@ -221,8 +219,6 @@ def _placements(model, cfg: PipelineConfig) -> list[tuple[np.ndarray, np.ndarray
     """The resting orientations to search: the model's, or the configured up direction alone."""
     given = cfg.reference.placement.reference_up
     if given is not None and model.source != "given":  # told at localize time, not when the model was built
-        from .placement import unit_vector
-
         return [(unit_vector(given, "reference_up"), np.ones(len(model), bool))]
     return [(c.up, model.visible[k]) for k, c in enumerate(model.candidates)]
 

@@ -26,9 +26,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from .errors import InputError
+from .transforms import unit, unit_vector
 
 __all__ = ["PlacementConfig", "RestingCandidate", "Placement", "resting_candidates", "find_stack_axis",
-           "unit_vector", "mesh_surface_elements"]
+           "mesh_surface_elements"]
 
 
 class PlacementConfig(BaseModel):
@@ -83,15 +84,6 @@ class Placement:
                 "stack_axis": [float(v) for v in self.stack_axis], "source": self.source}
 
 
-def unit_vector(v, what: str) -> np.ndarray:
-    """``v`` as a unit 3-vector; :class:`InputError` naming ``what`` when it is not one."""
-    a = np.asarray(v, dtype=float).reshape(-1)
-    n = float(np.linalg.norm(a)) if a.size == 3 else 0.0
-    if a.size != 3 or not np.isfinite(n) or n < 1e-9:
-        raise InputError(None, f"{what} must be a non-zero 3-vector, got {v!r}")
-    return a / n
-
-
 def resting_candidates(points: np.ndarray, config: PlacementConfig | None = None) -> tuple[RestingCandidate, ...]:
     """The reference directions that can point up, most probable first.
 
@@ -128,7 +120,7 @@ def resting_candidates(points: np.ndarray, config: PlacementConfig | None = None
         up = np.asarray(T)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
         if p < cfg.min_probability or any(float(up @ c.up) > np.cos(np.radians(5.0)) for c in out):
             continue
-        out.append(RestingCandidate(up / np.linalg.norm(up), float(p)))
+        out.append(RestingCandidate(unit(up), float(p)))
         if len(out) >= cfg.max_candidates:
             break
     if not out:
@@ -233,7 +225,7 @@ def find_stack_axis(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndar
     axes = list(_principal_axes(P))
     if extra_axes is not None:
         for a in np.asarray(extra_axes, float).reshape(-1, 3):
-            a = a / np.linalg.norm(a)
+            a = unit(a)
             if all(abs(float(a @ b)) < np.cos(np.radians(8.0)) for b in axes):
                 axes.append(a)
     best, best_s, scores = axes[0], -np.inf, {}
@@ -255,4 +247,4 @@ def find_stack_axis(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndar
     t = (P - P.mean(axis=0)) @ best
     if abs(t.max()) < abs(t.min()):
         best = -best
-    return best / np.linalg.norm(best), float(best_s), scores
+    return unit(best), float(best_s), scores

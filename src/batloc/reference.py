@@ -37,6 +37,7 @@ from .acquisition import PreprocessConfig, preprocess_scan
 from .errors import InputError
 from .io import MIN_EXTENT_MM, Cloud, atomic_path, read_cloud, read_reference_input, write_cloud
 from .placement import PlacementConfig, RestingCandidate, find_stack_axis, resting_candidates
+from .transforms import grid_keys, unit, unit_vector
 
 log = logging.getLogger(__name__)
 
@@ -139,8 +140,6 @@ def _stack_axis(P: np.ndarray, N: np.ndarray, candidates, config: ReferenceConfi
     mesh (independent of the sampling), else on the samples."""
     given = config.placement.stack_axis
     if given is not None:
-        from .placement import unit_vector
-
         return unit_vector(given, "stack_axis"), float("nan")
     ups = np.array([c.up for c in candidates])
     if mesh is not None:
@@ -277,13 +276,11 @@ def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, config: ReferenceCo
     # the voxel centre
     ijk = np.floor(P / s)
     d2 = np.sum((P - (ijk + 0.5) * s) ** 2, axis=1)
-    ijk = ijk.astype(np.int64)
-    ijk -= ijk.min(axis=0)
-    dims = ijk.max(axis=0) + 1
+    _, keys, dims = grid_keys(ijk.astype(np.int64))
     tn = tri_n[tri]
     dom = np.argmax(np.abs(tn), axis=1)
     facing = 2 * dom + (tn[np.arange(n), dom] > 0)
-    keys = ((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]) * 6 + facing
+    keys = keys * 6 + facing
     if 6.0 * float(np.prod(dims.astype(np.float64))) < 2.0 ** 42:  # by voxel, then distance to its centre
         q = np.minimum((d2 * ((1 << 20) / (0.75 * s * s))).astype(np.int64), (1 << 20) - 1)
         order = np.argsort(keys * (1 << 20) + q)  # one int64 sort: 5x faster than lexsort
@@ -317,9 +314,9 @@ def reference_viewpoints(points: np.ndarray, config: ReferenceConfig = _DEFAULT,
     """
     P = np.asarray(points, dtype=np.float64)
     centre = 0.5 * (P.min(axis=0) + P.max(axis=0))
-    z = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, float) / np.linalg.norm(up)
+    z = np.array([0.0, 0.0, 1.0]) if up is None else unit(up)
     x = np.cross([0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0], z)
-    x /= np.linalg.norm(x)
+    x = unit(x)
     y = np.cross(z, x)
     if up is None:
         x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_path
-from .transforms import apply
+from .transforms import apply, unit
 
 __all__ = ["shaded_face_colors", "draw_mesh", "render_mesh", "render_case"]
 
@@ -37,8 +37,7 @@ def _figure(figsize):
 def shaded_face_colors(V: np.ndarray, F: np.ndarray, base: np.ndarray, light=_LIGHT) -> np.ndarray:
     """Per-face RGB (m, 3): ``base`` (m, 3) or (3,) times a two-sided Lambert term of the face normal."""
     n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    lam = np.abs(n @ (np.asarray(light) / np.linalg.norm(light)))
+    lam = np.abs(unit(n) @ unit(light))
     return np.clip(np.broadcast_to(base, (len(F), 3)) * (0.35 + 0.65 * lam)[:, None], 0, 1)
 
 

@@ -1,10 +1,20 @@
-"""Rigid transforms named by their frames.
+"""The package's geometry helpers: rigid transforms named by their frames, rotations, unit
+vectors and normals, voxel-grid keys. Every module, the simulator included, takes these from
+here rather than writing its own.
 
-A :class:`Transform` maps coordinates in frame ``source`` to frame ``target``:
-``p_target = T.matrix @ p_source`` (4x4 homogeneous, mm). The contract's file
-name ``a_to_b`` is ``Transform(matrix, source="a", target="b")``.
-
-Composition checks frames: ``T_b_to_c @ T_a_to_b`` gives ``a_to_c``.
+- Transforms: a 4x4 homogeneous matrix ``T_a_to_b`` maps coordinates in frame a to frame b
+  (mm): :func:`apply` (points, or directions with ``rotate_only``), :func:`make_transform`,
+  :func:`invert`, :func:`rot_z`, :func:`kabsch`, rigidity checks. A :class:`Transform` carries
+  its frames: ``p_target = T.matrix @ p_source``, the contract's ``a_to_b`` is
+  ``Transform(matrix, source="a", target="b")``, and composition checks them
+  (``T_b_to_c @ T_a_to_b`` gives ``a_to_c``).
+- Rotations: :func:`rotation_about` (axis and angle), :func:`rotation_between` (one direction
+  onto another), :func:`rotation_angle_deg` / :func:`rotation_error_deg` (the angle between
+  two), :func:`project_to_so3`.
+- Directions: :func:`unit` (vectors or rows normalised), :func:`unit_vector` (a checked input
+  direction), :func:`orient` (normals signed to agree with given directions),
+  :func:`pca_normals` (sign-free normals of a sampled surface).
+- Grids: :func:`grid_keys` (one integer key per cell of a voxel or pixel grid).
 """
 from __future__ import annotations
 
@@ -18,6 +28,8 @@ __all__ = [
     "Transform",
     "kabsch",
     "rot_z",
+    "rotation_about",
+    "rotation_between",
     "rotation_angle_deg",
     "rotation_error_deg",
     "translation_error",
@@ -25,7 +37,13 @@ __all__ = [
     "check_rigid",
     "project_to_so3",
     "make_transform",
+    "invert",
     "apply",
+    "unit",
+    "unit_vector",
+    "orient",
+    "pca_normals",
+    "grid_keys",
 ]
 
 
@@ -45,6 +63,25 @@ def make_transform(R: np.ndarray | None = None, t: np.ndarray | None = None) -> 
     return T
 
 
+def invert(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform (or of a stack (..., 4, 4)): ``T_b_to_a`` from ``T_a_to_b``.
+
+    Examples
+    --------
+    >>> T = make_transform(rot_z(30.0)[:3, :3], [10.0, 0.0, 600.0])
+    >>> bool(np.allclose(invert(T) @ T, np.eye(4)))
+    True
+    """
+    T = np.asarray(T, dtype=float)
+    R = T[..., :3, :3]
+    Ri = np.swapaxes(R, -1, -2)
+    out = np.zeros_like(T)
+    out[..., :3, :3] = Ri
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Ri, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def rot_z(angle_deg: float) -> np.ndarray:
     """4x4 rotation about +z by ``angle_deg`` degrees (right-hand rule).
 
@@ -58,6 +95,56 @@ def rot_z(angle_deg: float) -> np.ndarray:
     T = np.eye(4)
     T[:2, :2] = [[c, -s], [s, c]]
     return T
+
+
+def rotation_about(axis, angle_rad) -> np.ndarray:
+    """Rotation about ``axis`` by ``angle_rad`` radians (right-hand rule, Rodrigues' formula).
+
+    Parameters
+    ----------
+    axis : array_like, shape (3,)
+        Any non-zero length (normalised here).
+    angle_rad : float or array_like, shape (K,)
+
+    Returns
+    -------
+    ndarray, shape (3, 3), or (K, 3, 3) for K angles
+
+    Examples
+    --------
+    >>> np.round(rotation_about([0.0, 0.0, 2.0], np.pi / 2), 12) + 0.0
+    array([[ 0., -1.,  0.],
+           [ 1.,  0.,  0.],
+           [ 0.,  0.,  1.]])
+    """
+    k = unit(axis)
+    th = np.asarray(angle_rad, dtype=float)
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    if th.ndim == 0:
+        return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
+    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
+    return np.eye(3) + s * Kx + (1 - c) * Kx @ Kx
+
+
+def rotation_between(a, b) -> np.ndarray:
+    """Smallest rotation (3, 3) taking direction ``a`` onto direction ``b`` (any non-zero lengths).
+
+    Examples
+    --------
+    >>> np.round(rotation_between([1.0, 0.0, 0.0], [0.0, 3.0, 0.0]) @ [1.0, 0.0, 0.0], 12) + 0.0
+    array([0., 1., 0.])
+    """
+    a = unit(a)
+    b = unit(b)
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    s = float(np.linalg.norm(v))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        p = np.eye(3)[np.argmin(np.abs(a))]
+        return rotation_about(np.cross(a, p), np.pi)
+    return rotation_about(v / s, np.arctan2(s, c))
 
 
 def apply(T: np.ndarray, points: np.ndarray, *, rotate_only: bool = False) -> np.ndarray:
@@ -93,6 +180,102 @@ def apply(T: np.ndarray, points: np.ndarray, *, rotate_only: bool = False) -> np
     if not rotate_only:
         out += T[:3, 3]
     return out
+
+
+def unit(v, eps: float = 1e-12) -> np.ndarray:
+    """``v`` divided by its length: a vector (3,), or every row (last axis) of an array.
+
+    A length below ``eps`` divides by ``eps`` instead (a zero row stays zero, no NaN).
+
+    Examples
+    --------
+    >>> unit([0.0, 3.0, 4.0])
+    array([0. , 0.6, 0.8])
+    >>> unit(np.array([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0]]))
+    array([[1., 0., 0.],
+           [0., 0., 0.]])
+    """
+    v = np.asarray(v, dtype=float)
+    n = np.linalg.norm(v) if v.ndim == 1 else np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.maximum(n, eps)
+
+
+def unit_vector(v, what: str) -> np.ndarray:
+    """``v`` as a unit 3-vector; :class:`InputError` naming ``what`` when it is not one (an input
+    direction such as ``reference_up``)."""
+    a = np.asarray(v, dtype=float).reshape(-1)
+    n = float(np.linalg.norm(a)) if a.size == 3 else 0.0
+    if a.size != 3 or not np.isfinite(n) or n < 1e-9:
+        raise InputError(None, f"{what} must be a non-zero 3-vector, got {v!r}")
+    return a / n
+
+
+def orient(normals: np.ndarray, toward: np.ndarray) -> np.ndarray:
+    """``normals`` (N, 3), each row's sign flipped where it points away from ``toward`` (N, 3) or (3,)
+    (negative dot product); a new array.
+
+    Examples
+    --------
+    >>> orient(np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]), np.array([[0.0, 0.0, 5.0], [0.0, 1.0, -1.0]]))
+    array([[ 0.,  0.,  1.],
+           [-0., -0., -1.]])
+    """
+    N = np.asarray(normals, dtype=float)
+    toward = np.broadcast_to(np.asarray(toward, dtype=float), N.shape)
+    return np.where((np.einsum("ij,ij->i", N, toward) < 0)[:, None], -N, N)
+
+
+def pca_normals(query: np.ndarray, cloud: np.ndarray, tree=None, k: int = 10) -> np.ndarray:
+    """Unit normals (n, 3) at the points ``query`` (n, 3) of a sampled surface ``cloud`` (M, 3):
+    the smallest principal axis of each query point's ``k`` nearest cloud points (sign free).
+
+    ``tree`` is a ``scipy.spatial.cKDTree`` of ``cloud`` where the caller has one.
+    """
+    cloud = np.asarray(cloud, dtype=float)
+    if tree is None:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(cloud)
+    _, idx = tree.query(query, k=min(k, len(cloud)))
+    nb = cloud[idx] - cloud[idx].mean(axis=1, keepdims=True)
+    _, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    return vec[:, :, 0]
+
+
+def grid_keys(cells: np.ndarray, pad: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One integer key per cell of a grid in D dimensions (voxels, image bins).
+
+    Parameters
+    ----------
+    cells : ndarray of int, shape (N, D)
+        Each point's cell coordinates (``floor(p / size)``: where the grid is anchored is the
+        caller's choice).
+    pad : int
+        Empty cells kept below and above the occupied ones in every dimension (so that a
+        neighbour's coordinate ``-1`` or ``+1`` still has a key).
+
+    Returns
+    -------
+    cells : ndarray of int64, shape (N, D)
+        The coordinates shifted so that the lowest occupied cell is at ``pad``.
+    keys : ndarray of int64, shape (N,)
+        ``(c0 * dims[1] + c1) * dims[2] + c2`` (row-major); equal keys, same cell.
+    dims : ndarray of int64, shape (D,)
+        The grid's size in cells (occupied extent plus ``2 * pad``).
+
+    Examples
+    --------
+    >>> c, keys, dims = grid_keys(np.floor(np.array([[0.5, 0.5], [1.5, 0.2], [0.7, 0.9]]) / 1.0).astype(int))
+    >>> keys.tolist(), dims.tolist()
+    ([0, 1, 0], [2, 1])
+    """
+    c = np.asarray(cells, dtype=np.int64)
+    c = c - c.min(axis=0) + pad
+    dims = c.max(axis=0) + 1 + pad
+    keys = c[:, 0]
+    for d in range(1, c.shape[1]):
+        keys = keys * dims[d] + c[:, d]
+    return c, keys, dims
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
@@ -244,8 +427,7 @@ class Transform:
         return self.matrix[:3, 3]
 
     def inverse(self) -> Transform:
-        R, t = self.R, self.t
-        return Transform(make_transform(R.T, -R.T @ t), self.target, self.source)
+        return Transform(invert(self.matrix), self.target, self.source)
 
     def __matmul__(self, other: Transform) -> Transform:
         if not isinstance(other, Transform):
@@ -263,7 +445,7 @@ class Transform:
 
     def apply_vectors(self, vectors: np.ndarray) -> np.ndarray:
         """Rotate direction vectors (N, 3) (normals) from ``source`` to ``target``."""
-        return np.asarray(vectors, dtype=float) @ self.R.T
+        return apply(self.matrix, vectors, rotate_only=True)
 
     def error_to(self, other: Transform) -> tuple[float, float]:
         """(rotation error in degrees, translation error in mm) against ``other``."""

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from ..transforms import apply, check_rigid, rot_z
+from ..transforms import apply, check_rigid, grid_keys, orient, rot_z
 from ..types import Cloud, ViewSet
 from ._cluster import module_mask
 from ._config import PreprocessConfig
@@ -203,9 +203,7 @@ def looks_merged(points: np.ndarray, *, bin_rad: float = 0.005, depth_gap_mm: fl
     if len(P) < 10:
         return False
     rng_ = np.linalg.norm(P, axis=1)
-    uv = np.floor(P[:, :2] / P[:, 2:3] / bin_rad).astype(np.int64)
-    uv -= uv.min(axis=0)
-    key = uv[:, 0] * (uv[:, 1].max() + 1) + uv[:, 1]
+    _, key, _ = grid_keys(np.floor(P[:, :2] / P[:, 2:3] / bin_rad).astype(np.int64))
     order = np.lexsort((rng_, key))
     k, r = key[order], rng_[order]
     starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
@@ -251,12 +249,12 @@ def orient_merged_normals(points: np.ndarray, normals: np.ndarray, object_to_cam
     N = np.asarray(normals, dtype=np.float64)
     if object_to_camera is None:
         away = P - P.mean(axis=0)
-        return np.where((np.einsum("ij,ij->i", N, away) < 0)[:, None], -N, N)
+        return orient(N, away)
     T = np.asarray(object_to_camera, dtype=np.float64)
-    q = apply(np.linalg.inv(T), P)
-    away = apply(T, q - [0.0, 0.0, float(np.median(q[:, 2]))], rotate_only=True)
-    N = np.where((np.einsum("ij,ij->i", N, away) < 0)[:, None], -N, N)
     T_co = np.linalg.inv(T)
+    q = apply(T_co, P)
+    away = apply(T, q - [0.0, 0.0, float(np.median(q[:, 2]))], rotate_only=True)
+    N = orient(N, away)
     best_plus = np.full(len(P), -np.inf)
     best_minus = np.full(len(P), -np.inf)
     for a in config.scan_view_angles_deg:  # camera centre of the view at table angle a, angle-0 frame

@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ..transforms import grid_keys
+
 __all__ = ["knn_stats", "estimate_spacing", "grid_index"]
 
 
@@ -167,9 +169,7 @@ def grid_index(points: np.ndarray, cell_mm: float):
     """
     P = np.asarray(points, dtype=np.float64)
     lo = P.min(axis=0)
-    cells = np.floor((P - lo) / cell_mm).astype(np.int64) + 1
-    dims = cells.max(axis=0) + 2
-    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    cells, keys, dims = grid_keys(np.floor((P - lo) / cell_mm).astype(np.int64), pad=1)
     order = np.argsort(keys, kind="stable")
     ukeys, starts = np.unique(keys[order], return_index=True)
     ucells = cells[order[starts]]

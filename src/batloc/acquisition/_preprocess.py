@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from ..transforms import check_rigid
+from ..transforms import check_rigid, unit
 from ..types import Cloud
 from ._config import PreprocessConfig
 from ._fast import cylinder_coords
@@ -131,7 +131,7 @@ def _outliers_and_normals(P: np.ndarray, cfg: PreprocessConfig, origin: np.ndarr
     N[dot < 0] *= -1.0
     bad = ~np.any(N != 0, axis=1)  # fewer than 2 neighbours: face the camera
     if bad.any():
-        N[bad] = to_cam[bad] / np.linalg.norm(to_cam[bad], axis=1, keepdims=True)
+        N[bad] = unit(to_cam[bad])
     if cfg.max_view_angle_deg < 90.0:
         # veil / flying pixels: a "surface" seen edge-on (its normal across the line of sight) is the
         # mixed-pixel streak along the rays at a depth edge; a real surface there gives no return

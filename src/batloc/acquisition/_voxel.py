@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..transforms import grid_keys, unit
+
 __all__ = ["voxel_downsample"]
 
 
@@ -29,10 +31,7 @@ def voxel_downsample(points: np.ndarray, voxel_mm: float, normals: np.ndarray | 
     P = np.asarray(points, dtype=np.float64)
     if len(P) == 0:
         return P.reshape(0, 3), None if normals is None else np.empty((0, 3)), np.empty(0, np.int64)
-    ijk = np.floor(P / voxel_mm).astype(np.int64)
-    ijk -= ijk.min(axis=0)
-    dims = ijk.max(axis=0) + 1
-    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    _, keys, _ = grid_keys(np.floor(P / voxel_mm).astype(np.int64))
     _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
     m = len(counts)
@@ -45,6 +44,5 @@ def voxel_downsample(points: np.ndarray, voxel_mm: float, normals: np.ndarray | 
         N = np.empty((m, 3))
         for d in range(3):
             N[:, d] = np.bincount(inverse, weights=Nn[:, d], minlength=m)
-        norm = np.linalg.norm(N, axis=1, keepdims=True)
-        N /= np.where(norm > 0, norm, 1.0)
+        N = unit(N, eps=1e-300)  # a zero row stays zero
     return C, N, inverse

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..transforms import kabsch
 from ..types import Board
 from ._config import BoardConfig
-from ._se3 import kabsch
 
 log = logging.getLogger(__name__)
 

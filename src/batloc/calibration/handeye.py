@@ -23,13 +23,13 @@ import numpy as np
 
 from ..errors import InputError, RejectedError
 from ..io._checks import check_flange_units
-from ..transforms import make_transform, project_to_so3
+from ..transforms import invert, make_transform, project_to_so3
 from ..types import Board, CaptureSet
 from ._board import BoardDetection, board_symmetries, reorient
 from ._config import HandEyeConfig
 from ._detect_all import detect_all
 from ._lsq import fit_corners
-from ._se3 import invert, matrix_to_rotvec, mean_pose, perturb
+from ._se3 import matrix_to_rotvec, mean_pose, perturb
 
 log = logging.getLogger(__name__)
 

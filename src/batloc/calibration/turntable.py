@@ -23,13 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, RejectedError
-from ..transforms import make_transform
+from ..transforms import invert, make_transform, rotation_about, unit
 from ..types import Board, CaptureSet
 from ._board import BoardDetection, board_symmetries, reorient
 from ._config import TurntableConfig
 from ._detect_all import detect_all
 from ._lsq import fit_corners
-from ._se3 import axis_angle_matrices, invert, matrix_to_rotvec, perturb
+from ._se3 import matrix_to_rotvec, perturb
 
 log = logging.getLogger(__name__)
 
@@ -115,8 +115,7 @@ def _check_angles(angles: np.ndarray, cfg: TurntableConfig, where: Path | None):
 def _up(dets: list[BoardDetection]) -> np.ndarray:
     """The table's upward normal in the camera frame: the board lies flat with its printed
     face (which the camera sees, board z pointing into it) up."""
-    n = -np.mean([d.board_to_camera[:3, 2] for d in dets], axis=0)
-    return n / np.linalg.norm(n)
+    return unit(-np.mean([d.board_to_camera[:3, 2] for d in dets], axis=0))
 
 
 def _turn_deg(Ta: np.ndarray, Tb: np.ndarray, up: np.ndarray) -> float:
@@ -189,7 +188,7 @@ def _initial_axis(dets, angles, where: Path | None) -> tuple[np.ndarray, np.ndar
     if den == 0.0 or not np.linalg.norm(num) > 0:
         raise InputError(where, "no two table angles differ by between 3° and 175°; the axis cannot "
                          "be found from half turns alone: add captures at intermediate angles")
-    a = num / np.linalg.norm(num)
+    a = unit(num)
     c, *_ = np.linalg.lstsq(np.vstack(A), np.concatenate(b), rcond=None)
     # lstsq's minimum-norm solution is the axis point closest to the camera centre
     return a, c
@@ -197,7 +196,7 @@ def _initial_axis(dets, angles, where: Path | None) -> tuple[np.ndarray, np.ndar
 
 def _basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     e1 = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
+    e1 = unit(e1)
     return e1, np.cross(a, e1)
 
 
@@ -206,7 +205,7 @@ def _joint_fit(dets, angles, board: Board, a0, c0, cfg: TurntableConfig):
     Q = board.object_points()
     e1, e2 = _basis(a0)
     # board at angle 0 from the first capture, turned back about the first axis
-    R_back = axis_angle_matrices(a0, np.array([-th[0]]))[0]
+    R_back = rotation_about(a0, np.array([-th[0]]))[0]
     B0 = np.eye(4)
     B0[:3, :3] = R_back @ dets[0].board_to_camera[:3, :3]
     B0[:3, 3] = c0 + R_back @ (dets[0].board_to_camera[:3, 3] - c0)
@@ -216,14 +215,14 @@ def _joint_fit(dets, angles, board: Board, a0, c0, cfg: TurntableConfig):
 
     def unpack(p):
         a = a0 + p[0] * e1 + p[1] * e2
-        a = a / np.linalg.norm(a)
+        a = unit(a)
         c = c0 + p[2] * e1 + p[3] * e2
         return a, c, perturb(B0, p[4:10])
 
     def residuals(p, kk, ii, meas):
         a, c, B = unpack(p)
         X = Q[ii] @ B[:3, :3].T + B[:3, 3] - c
-        R = axis_angle_matrices(a, th)[kk]
+        R = rotation_about(a, th)[kk]
         return (np.einsum("mij,mj->mi", R, X) + c - meas).ravel()
 
     sol, kk, ii, meas = fit_corners(residuals, 10, kk, ii, meas, cfg.board, "turntable")
@@ -250,7 +249,7 @@ def _object_to_camera(a: np.ndarray, c: np.ndarray, B0: np.ndarray, thickness_mm
     o = top - thickness_mm * a
     v = -o  # towards the camera centre
     x = v - (v @ a) * a
-    x /= np.linalg.norm(x)
+    x = unit(x)
     return make_transform(np.column_stack([x, np.cross(a, x), a]), o)
 
 

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..transforms import grid_keys
+
 
 @dataclass(frozen=True)
 class DownsampleSpec:
@@ -55,10 +57,8 @@ def downsample_indices(P: np.ndarray, n: int, voxel: float, rng: np.random.Gener
     if n >= N:
         return np.arange(N)
     if voxel > 0:
-        keys = np.floor((P - P.min(axis=0)) / voxel).astype(np.int64)
-        key = keys[:, 0]
-        for d in range(1, keys.shape[1]):  # one integer per voxel (no overflow below 2^63 cells)
-            key = key * (int(keys[:, d].max()) + 1) + keys[:, d]
+        # one integer per voxel (no overflow below 2^63 cells)
+        _, key, _ = grid_keys(np.floor((P - P.min(axis=0)) / voxel).astype(np.int64))
         _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
         w = 1.0 / counts[inv.ravel()]
         w /= w.sum()

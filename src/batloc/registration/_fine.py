@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
+from ..transforms import pca_normals
 from ._downsample import downsample_indices
 from ._gp import DisplacementField
 from .bcpd import BCPDConfig, bcpd
@@ -97,19 +98,6 @@ class FineResult:
     timings: dict = field(default_factory=dict)
 
 
-def _pca_normals(sub: np.ndarray, cloud: np.ndarray, tree: cKDTree | None, k: int) -> np.ndarray:
-    """Unit normals (n, 3) of the points ``sub`` from the PCA of their ``k`` nearest neighbours
-    in ``cloud`` (sign arbitrary)."""
-    if tree is None:
-        tree = cKDTree(cloud)
-    k = min(k, len(cloud))
-    _, idx = tree.query(sub, k=k)
-    nb = cloud[idx] - cloud[idx].mean(axis=1, keepdims=True)
-    C = np.einsum("nki,nkj->nij", nb, nb)
-    _, vec = np.linalg.eigh(C)
-    return vec[:, :, 0]
-
-
 def _normals_for(idx: np.ndarray, pts: np.ndarray, normals, k: int, tree: cKDTree | None = None
                  ) -> np.ndarray:
     if normals is not None:
@@ -117,7 +105,7 @@ def _normals_for(idx: np.ndarray, pts: np.ndarray, normals, k: int, tree: cKDTre
         if n.shape == pts.shape and np.all(np.isfinite(n[idx])):
             return n[idx]
         log.warning("fine: normals of shape %s do not fit the points %s; estimating them", n.shape, pts.shape)
-    return _pca_normals(pts[idx], pts, tree, k)
+    return pca_normals(pts[idx], pts, tree, k)
 
 
 def _points(a, name: str) -> np.ndarray:

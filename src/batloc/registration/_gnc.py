@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["gnc_tls_rotation", "rotation_about_axis", "rotation_between"]
+__all__ = ["gnc_tls_rotation"]
 
 
 @njit(cache=True)
@@ -175,27 +175,6 @@ def _gnc(A, B, nb2, gnc_factor, max_iter, cost_thr, use_yaw, u):
         prev_cost = cost
         mu *= gnc_factor
     return R, w, r2, it + 1
-
-
-def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Smallest rotation (3, 3) taking unit vector ``a`` onto unit vector ``b``."""
-    a = np.asarray(a, float) / np.linalg.norm(a)
-    b = np.asarray(b, float) / np.linalg.norm(b)
-    v = np.cross(a, b)
-    c = float(np.dot(a, b))
-    s = float(np.linalg.norm(v))
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        p = np.eye(3)[np.argmin(np.abs(a))]
-        axis = np.cross(a, p)
-        return rotation_about_axis(axis / np.linalg.norm(axis), np.pi)
-    return rotation_about_axis(v / s, np.arctan2(s, c))
-
-
-def rotation_about_axis(axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    """Rotation matrix (3, 3) about unit ``axis`` by ``angle_rad`` (right-hand rule)."""
-    return _axis_rot(np.asarray(axis, dtype=np.float64), float(angle_rad))
 
 
 def gnc_tls_rotation(a: np.ndarray, b: np.ndarray, noise_bound: float, cbar2: float = 1.0,

@@ -34,6 +34,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..errors import InputError
+from ..transforms import unit
 from ._downsample import downsample_indices, parse_downsample
 from ._estep import EStats, estep_dense, estep_kdtree, estep_nystrom, knn, map_ranges, n_workers
 from ._gp import DisplacementField, interpolate, posterior_var_from_features
@@ -455,8 +456,7 @@ def _unit_normals(n, name: str, rows: int, D: int) -> np.ndarray:
     n = _as_points(n, name, D)
     if len(n) != rows:
         raise InputError(None, f"{name} has {len(n)} rows, expected {rows}")
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(norm > 0, norm, 1.0)
+    return unit(n, eps=1e-300)  # a zero row stays zero
 
 
 def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:

@@ -34,8 +34,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ..placement import unit_vector as _unit
-from ..transforms import apply, rotation_angle_deg, rotation_error_deg
+from ..transforms import apply, rotation_angle_deg, rotation_error_deg, unit, unit_vector
 from ..types import Cloud
 from .features import FeatureConfig, Features, compute_features, match_features
 from .teaser import Certificate, RotationPrior, TeaserConfig, TeaserResult, teaser_register
@@ -483,9 +482,9 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     ref_tree = getattr(reference, "tree", None)  # a ReferenceModel has one built already
     nearest = (cKDTree(np.asarray(reference.points)) if ref_tree is None else ref_tree).query(f_ref.points, k=1)[1]
     vis_f = [np.asarray(m, bool)[nearest] for _, m in placements]
-    ups = [_unit(u, "reference up") for u, _ in placements]
+    ups = [unit_vector(u, "reference up") for u, _ in placements]
     upright = cfg.restrict_upright and up_camera is not None
-    up_cam = _unit(up_camera, "up_camera") if up_camera is not None else None
+    up_cam = unit_vector(up_camera, "up_camera") if up_camera is not None else None
     src_all = f_ref.points[corr.src_idx]
     dst_all = f_scan.points[corr.dst_idx]
 
@@ -506,7 +505,7 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
             e = np.eye(3)
             others = e[np.argsort(np.abs(e @ up_ref))[:2]]
             others = [o - (o @ up_ref) * up_ref for o in others]
-            axes += [(f"flip_{k}", o / np.linalg.norm(o)) for k, o in zip("ab", others)]
+            axes += [(f"flip_{k}", unit(o)) for k, o in zip("ab", others)]
         return axes
 
     hyps: dict[str, TeaserResult] = {}
@@ -653,5 +652,5 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     return CoarseResult(T_best, bool(tres.valid), n_c, len(hres.inliers),
                         len(hres.inliers) / n_c if n_c else 0.0, hres.max_clique_size,
                         hres.certificate, fit, rmse, margin, rival, chosen, hres, int(k_best),
-                        up_ref / np.linalg.norm(up_ref), tuple(float(v) for v in pre_by_k), asym_margin,
+                        unit(up_ref), tuple(float(v) for v in pre_by_k), asym_margin,
                         rival_list, timings)

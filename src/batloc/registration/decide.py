@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..transforms import apply
+from ..transforms import apply, unit
 from ..types import Cloud, SupportPoints
 from .coarse import asymmetry_scores
 from .deform import DeformationFit, fit_deformation
@@ -62,8 +62,7 @@ class PosedReference:
         """The reference direction registered onto the table's up axis (or the candidate's)."""
         if T_obj_to_cam is None:
             return np.asarray(self.T_ref_to_cam[:3, :3].T @ np.array([0.0, -1.0, 0.0]))
-        u = self.T_ref_to_cam[:3, :3].T @ np.asarray(T_obj_to_cam, float)[:3, 2]
-        return u / np.linalg.norm(u)
+        return unit(self.T_ref_to_cam[:3, :3].T @ np.asarray(T_obj_to_cam, float)[:3, 2])
 
     def fit(self, scan: Cloud, cfg, scan_tree=None) -> DeformationFit:
         """The deform stage (:func:`~batloc.registration.deform.fit_deformation`) from this pose

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..transforms import unit
 from ..types import Cloud
 from ._fine import FineConfig, FineResult, bcpd_plus
 from .lateral import LateralConfig, LateralResult, remove_sideways_sliding
@@ -118,7 +119,7 @@ def deformed_normals(transform, points: np.ndarray, normals: np.ndarray, h_mm: f
     if ok.any():
         JinvT = np.transpose(np.linalg.inv(J[ok]), (0, 2, 1))
         out[ok] = np.einsum("kij,kj->ki", JinvT, out[ok])
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
+    return unit(out)
 
 
 def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, scan: Cloud, points_rigid: np.ndarray,

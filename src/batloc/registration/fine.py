@@ -13,8 +13,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..transforms import pca_normals
 from ..types import Cloud
-from ._fine import DEFAULT_FINE_BCPD, FineConfig, FineResult, _pca_normals, _points
+from ._fine import DEFAULT_FINE_BCPD, FineConfig, FineResult, _points
 from .deform import DeformationFit, fit_deformation
 from .lateral import LateralConfig
 from .stack import StackConfig
@@ -82,7 +83,7 @@ def fine_register(reference, scan, query, config: FineConfig | None = None, *, r
     elif ref_n is not None and ref_n.shape == ref.shape:
         qn = ref_n[cKDTree(ref).query(qry, k=1)[1]]
     else:
-        qn = _pca_normals(qry, ref, None, cfg.normal_k)
+        qn = pca_normals(qry, ref, None, cfg.normal_k)
     axis = None if stack_axis is None else np.asarray(stack_axis, float)
     return fit_deformation(ref, ref_n, Cloud(scn, None if scan_normals is None else np.asarray(scan_normals, float)),
                            qry, qn, axis, fine=cfg, stack=stack or StackConfig(), lateral=lateral or LateralConfig())

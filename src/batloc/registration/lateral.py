@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..transforms import kabsch
+from ..transforms import kabsch, unit
 
 __all__ = ["LateralConfig", "LateralResult", "remove_sideways_sliding"]
 
@@ -149,12 +149,10 @@ def remove_sideways_sliding(points_before, points_after, normals, axis, model_be
     -------
     LateralResult
     """
-    a = np.asarray(axis, float)
-    a = a / np.linalg.norm(a)
+    a = unit(axis)
     P0 = np.asarray(points_before, float).reshape(-1, 3)
     P1 = np.asarray(points_after, float).reshape(-1, 3)
-    n = np.asarray(normals, float).reshape(-1, 3)
-    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    n = unit(np.asarray(normals, float).reshape(-1, 3))
     T = kabsch(model_before, model_after)
     base = P0 @ T[:3, :3].T + T[:3, 3]
     n = n @ T[:3, :3].T  # the normals turn with the rigid part
@@ -164,8 +162,7 @@ def remove_sideways_sliding(points_before, points_after, normals, axis, model_be
     if model_normals is not None and cfg.cross_section_axial:
         M0 = np.asarray(model_before, float)
         Mb = M0 @ T[:3, :3].T + T[:3, 3]
-        Mn = np.asarray(model_normals, float) @ T[:3, :3].T
-        Mn = Mn / np.maximum(np.linalg.norm(Mn, axis=1, keepdims=True), 1e-12)
+        Mn = unit(np.asarray(model_normals, float) @ T[:3, :3].T)
         across = np.abs(Mn @ a) > cfg.across_cos
         cs = _cross_section_axial(base, Mb, (np.asarray(model_after, float) - Mb) @ a, across, a, cfg)
         da_out = np.where(np.isfinite(cs), cs, da)

@@ -36,6 +36,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
+from ..transforms import unit
+
 __all__ = ["StackConfig", "StackResult", "refine_along_stack"]
 
 log = logging.getLogger(__name__)
@@ -230,18 +232,16 @@ def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
     """
     cfg = config or StackConfig()
     t0 = time.perf_counter()
-    a = np.asarray(axis, float)
-    a = a / np.linalg.norm(a)
+    a = unit(axis)
     P = np.asarray(model, float)
     Pn = np.asarray(model_normals, float)
     rng = np.random.default_rng(cfg.seed)
     if len(P) > cfg.max_model_points:
         keep = np.sort(rng.choice(len(P), cfg.max_model_points, replace=False))
         P, Pn = P[keep], Pn[keep]
-    Pn = Pn / np.maximum(np.linalg.norm(Pn, axis=1, keepdims=True), 1e-12)
+    Pn = unit(Pn)
     X = np.asarray(scan, float)
-    Xn = np.asarray(scan_normals, float)
-    Xn = Xn / np.maximum(np.linalg.norm(Xn, axis=1, keepdims=True), 1e-12)
+    Xn = unit(scan_normals)
     Qp = np.asarray(query, float).reshape(-1, 3)
     tree = scan_tree if scan_tree is not None else cKDTree(X)
 

@@ -29,8 +29,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..errors import InputError
+from ..transforms import rotation_between
 from ._certify import Certificate, certify_rotation
-from ._gnc import gnc_tls_rotation, rotation_between
+from ._gnc import gnc_tls_rotation
 from ._maxclique import max_clique
 from ._tims import consistency_graph, graph_from_pairs, pair_scales
 from ._voting import adaptive_voting, adaptive_voting_columns

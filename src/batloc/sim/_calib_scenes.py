@@ -11,12 +11,11 @@ import numpy as np
 
 from ..errors import InputError
 from ..io import Board
-from ..transforms import make_transform, rot_z
+from ..transforms import apply, make_transform, rot_z, rotation_about
 from ._camera import CameraModel, capture, make_scene
 from ._config import SimConfig
-from ._linalg import transform_points
 from ._mesh import chamfered_box
-from ._scene import axis_angle, table_mesh
+from ._scene import table_mesh
 
 __all__ = ["CalibrationScene", "turntable_scene", "handeye_scene", "board_mesh", "board_albedo"]
 
@@ -115,7 +114,7 @@ def _render(cap, scene_meshes_ids: dict, board: Board, border: float, board_to_s
     if near.any():
         R, o = camera_to_scene[:3, :3], camera_to_scene[:3, 3]
         scene_to_board = np.linalg.inv(board_to_scene)
-        o_b = transform_points(scene_to_board, o[None])[0]
+        o_b = apply(scene_to_board, o[None])[0]
         rr, cc = np.nonzero(near)
         u0 = cc * stride + (stride - 1) / 2
         v0 = rr * stride + (stride - 1) / 2
@@ -164,7 +163,7 @@ def _place_on_table(board: Board, border: float, object_to_camera: np.ndarray, c
         r, phi = rng.uniform(40, 90) * (1 - trial / tries), rng.uniform(0, 2 * np.pi)
         t = np.array([r * np.cos(phi), r * np.sin(phi), board.thickness_mm]) - R @ centre_b
         T = make_transform(R, t)
-        if all(_in_view(camera, transform_points(object_to_camera @ rot_z(a) @ T, outline)) for a in angles):
+        if all(_in_view(camera, apply(object_to_camera @ rot_z(a) @ T, outline)) for a in angles):
             return T
     return None
 
@@ -183,7 +182,7 @@ def turntable_scene(object_to_camera: np.ndarray, camera_to_robot: np.ndarray, c
         raise InputError(None, "no checkerboard fits in the camera's view at every table angle; "
                          "simulate without calibration captures or with fewer turntable captures")
     Vb, Fb = board_mesh(board, border)
-    scene = make_scene([table_mesh(config), (transform_points(board_to_object, Vb), Fb)])
+    scene = make_scene([table_mesh(config), (apply(board_to_object, Vb), Fb)])
     ids = {"table": 0, "board": 1}
     camera_to_object = np.linalg.inv(object_to_camera)
     caps, poses = [], []
@@ -206,15 +205,15 @@ def _handeye_pose(board: Board, border: float, camera: CameraModel, camera_to_ob
     centre_b = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
     for _ in range(1000):
         R0 = np.diag([1.0, -1.0, -1.0])  # printed face toward the camera
-        R = axis_angle([*rng.normal(size=2), 0.0], rng.uniform(*config.handeye_tilt_deg)) @ R0 \
+        R = rotation_about([*rng.normal(size=2), 0.0], np.radians(rng.uniform(*config.handeye_tilt_deg))) @ R0 \
             @ rot_z(rng.uniform(-40, 40))[:3, :3]
         d = rng.uniform(*config.handeye_distance_mm)
         uv = rng.uniform([0.25, 0.15], [0.75, 0.65]) * [camera.width, camera.height]
         ray = np.array([(uv[0] - camera.cx) / camera.fx, (uv[1] - camera.cy) / camera.fy, 1.0])
         c = d * ray / np.linalg.norm(ray)
         T = make_transform(R, c - R @ centre_b)
-        corners = transform_points(T, outline)
-        above = transform_points(camera_to_object, corners)[:, 2].min() > config.handeye_clearance_mm
+        corners = apply(T, outline)
+        above = apply(camera_to_object, corners)[:, 2].min() > config.handeye_clearance_mm
         if above and _in_view(camera, corners):
             return T
     raise InputError(None, "could not place the hand-eye board in the camera's view; "
@@ -229,19 +228,19 @@ def handeye_scene(object_to_camera: np.ndarray, camera_to_robot: np.ndarray, cam
     border = config.board_border_mm
     # the board's mount: 60 mm in front of the flange, turned, its centre near the flange axis
     x0, x1, y0, y1 = _board_extent(board, border)
-    R_bf = axis_angle([1, 0, 0], 180.0) @ rot_z(rng.uniform(0, 360))[:3, :3]
+    R_bf = rotation_about([1, 0, 0], np.radians(180.0)) @ rot_z(rng.uniform(0, 360))[:3, :3]
     board_to_flange = make_transform(R_bf, -R_bf @ np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
                                      + [0, 0, 60.0])
     flange_to_board = np.linalg.inv(board_to_flange)
     Vb, Fb = board_mesh(board, border)
     camera_to_object = np.linalg.inv(object_to_camera)
     table_cam = table_mesh(config)
-    table_cam = (transform_points(object_to_camera, table_cam[0]), table_cam[1])
+    table_cam = (apply(object_to_camera, table_cam[0]), table_cam[1])
     caps, poses, flanges = [], [], []
     ids = {"table": 0, "board": 1}
     for _ in range(config.n_handeye_captures):
         b2c = _handeye_pose(board, border, camera, camera_to_object, config, rng)
-        scene = make_scene([table_cam, (transform_points(b2c, Vb), Fb)])
+        scene = make_scene([table_cam, (apply(b2c, Vb), Fb)])
         cap = capture(scene, np.eye(4), camera, config.calib_stride, config, rng)
         rgb = _render(cap, ids, board, border, b2c, camera, config.calib_stride, np.eye(4), rng)
         caps.append((cap.xyz.astype(np.float32), rgb))

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..transforms import apply, unit
 from ._config import SimConfig
-from ._linalg import rotate
 
 __all__ = ["CameraModel", "RawCapture", "capture", "make_scene"]
 
@@ -50,7 +50,7 @@ class CameraModel:
         v = np.arange(0, self.height, stride) + (stride - 1) / 2 + sub[1]
         U, V = np.meshgrid(u, v)
         d = np.stack([(U - self.cx) / self.fx, (V - self.cy) / self.fy, np.ones_like(U)], axis=-1)
-        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+        return unit(d)
 
     def project(self, p_cam: np.ndarray) -> np.ndarray:
         """Full-resolution pixel coordinates (N, 2) of camera-frame points (N, 3)."""
@@ -167,7 +167,7 @@ def capture(scene, camera_to_scene: np.ndarray, camera: CameraModel, stride: int
     """
     d_cam = camera.pixel_rays(stride)
     R, o = camera_to_scene[:3, :3], camera_to_scene[:3, 3]
-    d_scene = rotate(d_cam, R)
+    d_scene = apply(R, d_cam, rotate_only=True)
     hit = cast(scene, o, d_scene)
     hitmask = np.isfinite(hit["t"])
     t = np.where(hitmask, hit["t"], 0.0)

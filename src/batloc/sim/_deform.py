@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..transforms import unit
 from ._config import ModuleSpec, SimConfig
 
 __all__ = ["Deformation", "draw_deformation"]
@@ -128,7 +129,7 @@ class Deformation:
         surface normals are ``normals`` (K, 3): ``J^-T n``, normalized."""
         J = self.jacobian(points, kinds, parts)
         n = np.linalg.solve(np.transpose(J, (0, 2, 1)), np.asarray(normals, float)[..., None])[..., 0]
-        return n / np.linalg.norm(n, axis=1, keepdims=True)
+        return unit(n)
 
 
 def draw_deformation(spec: ModuleSpec, cell_z: np.ndarray, config: SimConfig,

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..transforms import apply
 from ._config import ModuleSpec, SimConfig
-from ._linalg import transform_points
 from ._mesh import MeshBuilder, box
 from ._scene import Stand, clamp_mesh
 
@@ -130,4 +130,4 @@ def build_fixture(spec: ModuleSpec, config: SimConfig, draw: FixtureDraw, stand:
     mb = fixture_parts(config, draw, stand, V_stand, V_stand[vertex_kinds == "end_plate_bottom"],
                        V_stand[vertex_kinds == "end_plate_top"], V_stand[vertex_kinds == "connector"])
     V, F, ids, _ = mb.build()
-    return (transform_points(stand_to_object, V), F), ids, tuple(p.name for p in mb.parts)
+    return (apply(stand_to_object, V), F), ids, tuple(p.name for p in mb.parts)

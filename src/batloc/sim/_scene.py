@@ -13,22 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..transforms import make_transform, rot_z
+from ..transforms import apply, make_transform, rot_z, rotation_about, unit
 from ._config import ModuleSpec, SimConfig
-from ._linalg import transform_points
 from ._mesh import cylinder
 
-__all__ = ["Cell", "Stand", "make_stand", "draw_cell", "working_distance", "table_mesh", "clamp_mesh",
-           "axis_angle"]
-
-
-def axis_angle(axis, angle_deg: float) -> np.ndarray:
-    """3x3 rotation about ``axis`` by ``angle_deg`` (Rodrigues)."""
-    k = np.asarray(axis, float)
-    k = k / np.linalg.norm(k)
-    a = np.radians(angle_deg)
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
+__all__ = ["Cell", "Stand", "make_stand", "draw_cell", "working_distance", "table_mesh", "clamp_mesh"]
 
 
 @dataclass(frozen=True)
@@ -60,7 +49,8 @@ def make_stand(spec: ModuleSpec, config: SimConfig, vertices: np.ndarray, base_m
     if config.orientation == "vertical":
         T = make_transform(np.eye(3), [0.0, 0.0, base_mm]) if base_mm else np.eye(4)
         return Stand(T, float(base_mm), spec.height_mm, "vertical")
-    R = axis_angle([1, 0, 0], 90.0).round(12)  # canonical (x, y, z) -> (x, -z, y): +y up, stack along -y
+    # canonical (x, y, z) -> (x, -z, y): +y up, stack along -y
+    R = rotation_about([1, 0, 0], np.radians(90.0)).round(12)
     y_min, y_max = float(vertices[:, 1].min()), float(vertices[:, 1].max())
     T = make_transform(R, [0.0, spec.height_mm / 2, base_mm - y_min])
     return Stand(T, float(base_mm), y_max - y_min, "horizontal")
@@ -119,13 +109,12 @@ def draw_cell(spec: ModuleSpec, config: SimConfig, rng: np.random.Generator, sta
     e = np.radians(el)
     dist = working_distance(stand.base_mm + stand.height_mm, config, footprint_mm)
     centre = target + dist * np.array([np.cos(e), 0.0, np.sin(e)])
-    z = (target - centre) / np.linalg.norm(target - centre)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
+    z = unit(target - centre)
+    x = unit(np.cross(z, [0.0, 0.0, 1.0]))
     y = np.cross(z, x)
     R_cam_to_obj = np.c_[x, y, z]
     # small mounting error of the optical axis (the centre stays in the object xz plane)
-    tilt = axis_angle(rng.normal(size=3), rng.uniform(0, config.camera_tilt_deg))
+    tilt = rotation_about(rng.normal(size=3), np.radians(rng.uniform(0, config.camera_tilt_deg)))
     R_cam_to_obj = R_cam_to_obj @ tilt
     camera_to_object = make_transform(R_cam_to_obj, centre)
     object_to_camera = np.linalg.inv(camera_to_object)
@@ -160,7 +149,7 @@ def clamp_mesh(spec: ModuleSpec, config: SimConfig, stand_to_object: np.ndarray,
     Vs, Fs, n = [], [], 0
     for sx in (-1, 1):
         for y in ys:
-            c = transform_points(stand_to_object, np.array([[sx * x, y, 0.0]]))[0]
+            c = apply(stand_to_object, np.array([[sx * x, y, 0.0]]))[0]
             V, F = cylinder(c[0], c[1], config.clamp_post_radius_mm, 0.0, h, n=24)
             Vs.append(V)
             Fs.append(F + n)

@@ -12,13 +12,12 @@ from pathlib import Path
 import numpy as np
 
 from .. import io
-from ..transforms import rot_z
+from ..transforms import apply, rot_z, unit
 from ._calib_scenes import CalibrationScene, handeye_scene, turntable_scene
 from ._camera import CameraModel, capture, cast, make_scene
 from ._config import ModuleSpec, SimConfig
 from ._deform import Deformation, draw_deformation
 from ._fixture import build_fixture, draw_fixture, has_block
-from ._linalg import rotate, transform_points
 from ._modules import build_module
 from ._scene import draw_cell, make_stand, table_mesh
 
@@ -42,14 +41,14 @@ def random_rigid(rng: np.random.Generator, max_offset_mm: float) -> np.ndarray:
     """A 4x4 rigid transform: a uniform rotation in SO(3), an offset uniform in a ball of radius
     ``max_offset_mm``."""
     q = rng.normal(size=4)
-    w, x, y, z = q / np.linalg.norm(q)
+    w, x, y, z = unit(q)
     R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
                   [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
                   [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
     d = rng.normal(size=3)
     T = np.eye(4)
     T[:3, :3] = R
-    T[:3, 3] = d / np.linalg.norm(d) * max_offset_mm * rng.random() ** (1 / 3)
+    T[:3, 3] = unit(d) * max_offset_mm * rng.random() ** (1 / 3)
     return T
 
 
@@ -206,8 +205,8 @@ class SimCase:
         parts = self.part_of(points_ref)
         kinds = np.asarray(self.part_kinds)[parts]
         E = self.canonical_to_reference
-        p = transform_points(np.linalg.inv(E), points_ref)
-        return transform_points(E, self.deformation.apply(p, kinds, parts))
+        p = apply(np.linalg.inv(E), points_ref)
+        return apply(E, self.deformation.apply(p, kinds, parts))
 
 
 def _visibility(scene, points_obj: np.ndarray, angles, camera_to_object: np.ndarray,
@@ -221,7 +220,7 @@ def _visibility(scene, points_obj: np.ndarray, angles, camera_to_object: np.ndar
     for j, a in enumerate(angles):
         c2s = rot_z(-a) @ camera_to_object
         o = c2s[:3, 3]
-        p_cam = transform_points(o2c @ rot_z(a), points_obj)
+        p_cam = apply(o2c @ rot_z(a), points_obj)
         d = points_obj - o
         dist = np.linalg.norm(d, axis=1)
         d = d / dist[:, None]
@@ -269,7 +268,7 @@ def simulate_case(seed: int = 0, module: ModuleSpec | None = None, config: SimCo
     nrm_def = deformation.normals(geo.point_xyz, geo.point_normals, pkinds, geo.point_part)
     fdraw = draw_fixture(cfg, rng(_FIXTURE))
     stand = make_stand(spec, cfg, geo.vertices, fdraw.block_height if has_block(cfg) else 0.0)
-    V_stand = transform_points(stand.canonical_to_stand, V_def)
+    V_stand = apply(stand.canonical_to_stand, V_def)
     lo, hi = V_stand.min(axis=0), V_stand.max(axis=0)
     cell = draw_cell(spec, cfg, rng(_CELL), stand, float(np.hypot(*(hi - lo)[:2])))
     m2o, o2c = cell.canonical_to_object, cell.object_to_camera
@@ -282,7 +281,7 @@ def simulate_case(seed: int = 0, module: ModuleSpec | None = None, config: SimCo
     tm["model"] = time.perf_counter() - t0
 
     t1 = time.perf_counter()
-    meshes = [(transform_points(m2o, V_def), geo.triangles), table_mesh(cfg)]
+    meshes = [(apply(m2o, V_def), geo.triangles), table_mesh(cfg)]
     if fixture is not None:
         meshes.append(fixture)
     scene = make_scene(meshes)
@@ -298,22 +297,22 @@ def simulate_case(seed: int = 0, module: ModuleSpec | None = None, config: SimCo
         is_mod.append(mod)
         clean.append(cap.clean[m])
         flying.append(cap.flying[m])
-        merged.append(transform_points(o2c @ rot_z(-a) @ c2o, pts[mod]))
+        merged.append(apply(o2c @ rot_z(-a) @ c2o, pts[mod]))
     scan = io.Cloud(np.concatenate(merged))
     tm["views"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
-    p_obj = transform_points(m2o, pts_def)
+    p_obj = apply(m2o, pts_def)
     vis_views, blocked = _visibility(scene, p_obj, angles, c2o, camera, cfg, 2 if fixture is not None else None)
-    p_cam = transform_points(o2c, p_obj)
-    p_rob = transform_points(cell.camera_to_robot, p_cam)
-    n_obj = rotate(nrm_def, m2o)
-    n_cam = rotate(n_obj, o2c)
+    p_cam = apply(o2c, p_obj)
+    p_rob = apply(cell.camera_to_robot, p_cam)
+    n_obj = apply(m2o, nrm_def, rotate_only=True)
+    n_cam = apply(o2c, n_obj, rotate_only=True)
     from scipy.spatial import cKDTree
 
     support = np.array([len(n) for n in cKDTree(scan.points).query_ball_point(p_cam, SCAN_SUPPORT_RADIUS_MM)])
     truth = Truth(geo.point_ids, p_rob, p_cam, p_obj, vis_views.any(axis=1), vis_views, support,
-                  rotate(n_cam, cell.camera_to_robot), n_cam, n_obj, blocked)
+                  apply(cell.camera_to_robot, n_cam, rotate_only=True), n_cam, n_obj, blocked)
     tm["truth"] = time.perf_counter() - t2
 
     t3 = time.perf_counter()
@@ -324,7 +323,7 @@ def simulate_case(seed: int = 0, module: ModuleSpec | None = None, config: SimCo
     tm["calibration_captures"] = time.perf_counter() - t3
     tm["total"] = time.perf_counter() - t0
 
-    disp = rotate(pts_def - geo.point_xyz, E)  # in the reference frame
+    disp = apply(E, pts_def - geo.point_xyz, rotate_only=True)  # in the reference frame
     variant = {"kind": spec.kind, "orientation": cfg.orientation, "fixture": cfg.fixture if cfg.clamp else "none",
                "export_frame": cfg.export_frame}
     params = {
@@ -361,8 +360,8 @@ def simulate_case(seed: int = 0, module: ModuleSpec | None = None, config: SimCo
                                           "stride": cfg.calib_stride}
     log.info("simulated case seed %d: %s, %d cells, %d scan points in %.2f s", seed, spec.kind, spec.n_cells,
              len(scan), tm["total"])
-    ex = (lambda p: p) if cfg.export_frame == "canonical" else (lambda p: transform_points(E, p))  # noqa: E731
-    normals = geo.point_normals if cfg.export_frame == "canonical" else rotate(geo.point_normals, E)
+    ex = (lambda p: p) if cfg.export_frame == "canonical" else (lambda p: apply(E, p))  # noqa: E731
+    normals = geo.point_normals if cfg.export_frame == "canonical" else apply(E, geo.point_normals, rotate_only=True)
     return SimCase(
         seed=int(seed), config=cfg, module=spec, reference_mesh=(ex(geo.vertices), geo.triangles),
         reference_part_ids=geo.triangle_part, part_names=tuple(p.name for p in geo.parts),
