@@ -213,7 +213,7 @@ class PathField:
 
         T = np.asarray(self.reference_to_camera, float)
         X = apply(T, P_ref)
-        N = N_ref @ T[:3, :3].T
+        N = apply(T, N_ref, rotate_only=True)
         if self.deform is None:
             return X, unit(N), np.full(len(X), float(self.rigid_sigma_mm))
         Y = np.asarray(self.deform(X))

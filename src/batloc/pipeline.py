@@ -110,11 +110,11 @@ def warm_up() -> float:
     P[:300, 2] += 8.0 * (P[:300, 0] > 0)  # a step, so the box has features
     ref = Cloud(P, N)
     T = make_transform(rot_z(20.0)[:3, :3], [5.0, -3.0, 600.0])
-    scan = Cloud(apply(T, P), N @ T[:3, :3].T)
+    scan = Cloud(apply(T, P), apply(T, N, rotate_only=True))
     coarse_register(ref, scan, up_camera=np.array([0.0, 0.0, 1.0]),
                     placements=[(np.array([0.0, 0.0, 1.0]), np.ones(len(ref), bool))])
     fine_register(apply(T, P), scan.points, apply(T, P[:5]), FineConfig(n_points=400),
-                  reference_normals=N @ T[:3, :3].T, scan_normals=scan.normals)
+                  reference_normals=scan.normals, scan_normals=scan.normals)
     return time.perf_counter() - t0
 
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from .io import atomic_path, write_text_atomic
 from .result import TIMING_KEYS, LocalizationResult
+from .transforms import apply, kabsch
 
 __all__ = ["write_report", "overview_figure", "point_classes", "STATUS_COLORS"]
 
@@ -99,12 +100,8 @@ def _display(result: LocalizationResult):
     P = result.points
     if P.object is None or len(P.ids) < 3:
         return (lambda X: X), "camera"
-    A, B = P.camera - P.camera.mean(0), P.object - P.object.mean(0)
-    U, _, Vt = np.linalg.svd(A.T @ B)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = (U @ D @ Vt).T
-    t = P.object.mean(0) - P.camera.mean(0) @ R.T
-    return (lambda X: np.asarray(X) @ R.T + t), "object"
+    T_camera_to_object = kabsch(P.camera, P.object)
+    return (lambda X: apply(T_camera_to_object, X)), "object"
 
 
 def _hover(result: LocalizationResult, disp, err, classes) -> list[str]:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..transforms import kabsch
+from ..transforms import apply, kabsch
 from ..types import Board
 from ._config import BoardConfig
 
@@ -300,7 +300,7 @@ def fit_board_pose(model: np.ndarray, lifted: np.ndarray, cfg: BoardConfig
     for _ in range(4):
         T = kabsch(model[inl], lifted[inl])
         d = np.full(len(model), np.inf)
-        d[valid] = np.linalg.norm(model[valid] @ T[:3, :3].T + T[:3, 3] - lifted[valid], axis=1)
+        d[valid] = np.linalg.norm(apply(T, model[valid]) - lifted[valid], axis=1)
         thr = max(cfg.outlier_floor_mm, cfg.outlier_sigmas * np.median(d[inl]) / 1.54)
         new = valid & (d <= thr)
         if new.sum() < 3 or np.array_equal(new, inl):

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, RejectedError
-from ..transforms import invert, make_transform, rotation_about, unit
+from ..transforms import apply, invert, make_transform, rotation_about, unit
 from ..types import Board, CaptureSet
 from ._board import BoardDetection, board_symmetries, reorient
 from ._config import TurntableConfig
@@ -221,7 +221,7 @@ def _joint_fit(dets, angles, board: Board, a0, c0, cfg: TurntableConfig):
 
     def residuals(p, kk, ii, meas):
         a, c, B = unpack(p)
-        X = Q[ii] @ B[:3, :3].T + B[:3, 3] - c
+        X = apply(B, Q[ii]) - c
         R = rotation_about(a, th)[kk]
         return (np.einsum("mij,mj->mi", R, X) + c - meas).ravel()
 

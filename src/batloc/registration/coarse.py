@@ -289,7 +289,7 @@ def _to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
 
 
 def _score(tree, ref_pts: np.ndarray, T: np.ndarray, thr: float) -> tuple[float, float]:
-    d, _ = tree.query(ref_pts @ T[:3, :3].T + T[:3, 3], k=1, distance_upper_bound=thr)
+    d, _ = tree.query(apply(T, ref_pts), k=1, distance_upper_bound=thr)
     ok = np.isfinite(d)
     fit = float(ok.mean())
     rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("nan")
@@ -318,7 +318,7 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
     T = np.asarray(T, dtype=float).copy()
     max_d = cfg.refine_distance_factor * voxel
     for _ in range(cfg.refine_iterations):
-        P = src @ T[:3, :3].T + T[:3, 3]
+        P = apply(T, src)
         d, j = tree.query(P, k=1, distance_upper_bound=max_d)
         ok = np.isfinite(d)
         if ok.sum() < 6:
@@ -353,7 +353,7 @@ def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float =
     tree = cKDTree(P)
     S = np.asarray(S, float).copy()
     for _ in range(iterations):
-        Q = P @ S[:3, :3].T + S[:3, 3]
+        Q = apply(S, P)
         d, j = tree.query(Q, k=1, distance_upper_bound=max_d)
         ok = np.isfinite(d)
         if ok.sum() < 10:
@@ -405,8 +405,9 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
 
     tree = cKDTree(ref)
     S = _self_icp(ref[:: max(1, len(ref) // 20000)], S)
-    d_b, _ = tree.query(ref @ S[:3, :3].T + S[:3, 3], k=1)           # q whose image S q is off the surface
-    d_a, _ = cKDTree(ref @ S[:3, :3].T + S[:3, 3]).query(ref, k=1)  # p that no S q covers
+    S_ref = apply(S, ref)
+    d_b, _ = tree.query(S_ref, k=1)           # q whose image S q is off the surface
+    d_a, _ = cKDTree(S_ref).query(ref, k=1)  # p that no S q covers
     lim = cfg.asymmetry_mm if min_mm is None else float(min_mm)
     Da = ref[(d_a > lim) & vis_a]
     Db = ref[(d_b > lim) & vis_b]

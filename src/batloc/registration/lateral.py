@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..transforms import kabsch, unit
+from ..transforms import apply, kabsch, unit
 
 __all__ = ["LateralConfig", "LateralResult", "remove_sideways_sliding"]
 
@@ -154,15 +154,15 @@ def remove_sideways_sliding(points_before, points_after, normals, axis, model_be
     P1 = np.asarray(points_after, float).reshape(-1, 3)
     n = unit(np.asarray(normals, float).reshape(-1, 3))
     T = kabsch(model_before, model_after)
-    base = P0 @ T[:3, :3].T + T[:3, 3]
-    n = n @ T[:3, :3].T  # the normals turn with the rigid part
+    base = apply(T, P0)
+    n = apply(T, n, rotate_only=True)  # the normals turn with the rigid part
     d = P1 - base
     da = d @ a
     cfg = config if config is not None else LateralConfig()
     if model_normals is not None and cfg.cross_section_axial:
         M0 = np.asarray(model_before, float)
-        Mb = M0 @ T[:3, :3].T + T[:3, 3]
-        Mn = unit(np.asarray(model_normals, float) @ T[:3, :3].T)
+        Mb = apply(T, M0)
+        Mn = unit(apply(T, model_normals, rotate_only=True))
         across = np.abs(Mn @ a) > cfg.across_cos
         cs = _cross_section_axial(base, Mb, (np.asarray(model_after, float) - Mb) @ a, across, a, cfg)
         da_out = np.where(np.isfinite(cs), cs, da)
