@@ -1,4 +1,4 @@
-"""No import cycles inside batloc, function-level imports included.
+"""No import cycles inside batloc, function-level imports included; no simulator in the core.
 
 The one allowed exception: :class:`batloc.types.ViewSet` and ``CaptureSet`` load their files
 through the readers in :mod:`batloc.io`, which import the types; the types import the readers
@@ -77,3 +77,44 @@ def test_graph_sees_relative_imports():
 
 def test_no_import_cycles():
     assert find_cycle(import_graph()) is None
+
+
+# The modules that may import the digital twin (batloc.sim): the fault campaigns, the CLI's
+# ``simulate`` / ``demo`` (through ``cli._runner``) and the twin camera (``SimCamera``, lazily).
+SIM_USERS = {"batloc.campaign", "batloc.cli._runner", "batloc.cli._simulate", "batloc.acquisition.devices"}
+# Apps that reach the twin only through those (the service's camera choice, the CLI's commands).
+APPS = ("batloc.cli", "batloc.service")
+
+
+def _is_sim(m: str) -> bool:
+    return m == "batloc.sim" or m.startswith("batloc.sim.")
+
+
+def reachable(graph: dict[str, set[str]], start: str) -> set[str]:
+    seen, todo = set(), [start]
+    while todo:
+        for w in graph[todo.pop()] - seen:
+            seen.add(w)
+            todo.append(w)
+    return seen
+
+
+def test_only_the_named_modules_import_the_simulator():
+    g = import_graph()
+    users = {m for m, deps in g.items() if not _is_sim(m) and any(_is_sim(d) for d in deps)}
+    assert users <= SIM_USERS, sorted(users - SIM_USERS)
+
+
+def test_no_simulator_in_the_core():
+    """No stage, type, reader or result module reaches batloc.sim, directly or through others."""
+    g = import_graph()
+    core = [m for m in g if not _is_sim(m) and m not in SIM_USERS
+            and not m.startswith(APPS)]
+    assert "batloc.pipeline" in core and "batloc.transforms" in core
+    bad = {m: sorted(d for d in reachable(g, m) if _is_sim(d)) for m in core}
+    assert not {m: d for m, d in bad.items() if d}
+
+
+def test_the_simulator_check_sees_an_import():
+    g = {"batloc.pipeline": {"batloc.stage"}, "batloc.stage": {"batloc.sim._scene"}, "batloc.sim._scene": set()}
+    assert reachable(g, "batloc.pipeline") == {"batloc.stage", "batloc.sim._scene"}
