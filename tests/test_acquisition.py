@@ -128,6 +128,7 @@ def test_streaming_equals_batch_and_timings(case, merged):
     res = m.finish()
     np.testing.assert_allclose(res.cloud.points, merged.cloud.points)
     assert res.n_views == len(case.views)
+    assert res.view_angles_deg == tuple(float(a) for a, _ in case.views) == merged.view_angles_deg
     t = res.timings_s
     assert t["preprocessing"] > 0 and t["merging"] > 0
     # latency after the last view = its preprocessing + the merge (not the whole acquisition)
@@ -173,6 +174,7 @@ def test_scan_mode_single_capture_and_merged(case):
     d = _true_surface_distance(case, full.cloud.points)
     assert d.mean() < 2 * case.config.depth_noise_mm
     assert full.n_views == 1 and full.n_points["module"] > 0.9 * len(case.scan) * 0.5
+    assert one.view_angles_deg == full.view_angles_deg == ()  # which views a scan came from is not known
 
 
 def test_errors():
@@ -272,3 +274,19 @@ def test_segmented_scan_keeps_the_module_bottom(case, merged):
     z_views = apply(np.linalg.inv(case.object_to_camera), merged.cloud.points)
     assert z_scan[:, 2].min() < cfg.table_margin_mm + 1.0, z_scan[:, 2].min()
     assert abs(z_scan[:, 2].min() - z_views[:, 2].min()) < 0.5, (z_scan[:, 2].min(), z_views[:, 2].min())
+
+
+def test_localize_uses_the_angles_a_merger_merged(case, merged):
+    """``localize(merged=)`` sees the views where the Merger's result says they were taken (the
+    view centres for visibility and contact), not the default eight."""
+    import dataclasses
+
+    from batloc.config import PipelineConfig
+    from batloc.pipeline import _acquire_scene
+
+    def angles(m):
+        return _acquire_scene(None, None, m, case.calibration, None, PipelineConfig(), lambda _: None).view_angles_deg
+
+    assert angles(merged) == [float(a) for a, _ in case.views]
+    assert angles(dataclasses.replace(merged, view_angles_deg=(0.0, 120.0, 240.0))) == [0.0, 120.0, 240.0]
+    assert angles(dataclasses.replace(merged, view_angles_deg=())) == [45.0 * k for k in range(8)]

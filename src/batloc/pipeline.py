@@ -156,7 +156,10 @@ def check_points_on_reference(points: SupportPoints, reference, max_offset_mm: f
     if isinstance(reference, Cloud):
         from scipy.spatial import cKDTree
 
-        surface = getattr(reference, "surface", None)  # a ReferenceModel keeps its hidden faces for this
+        from .reference import ReferenceModel
+
+        # a ReferenceModel keeps its hidden faces for this
+        surface = reference.surface if isinstance(reference, ReferenceModel) else None
         tree = cKDTree(reference.points if surface is None else np.vstack([reference.points, surface]))
         d, _ = tree.query(points.xyz, k=1)
         # a sampled surface has holes up to about two spacings (thin plates, hidden faces)
@@ -264,8 +267,10 @@ def _acquire_scene(scan, views, merged, calibration, fixture, cfg: PipelineConfi
     cloud, timings, counts = acquire(scan, views, calibration, cfg, on_stage, merged=merged)
     if views is not None:
         angles = [float(a) for a, _ in views]
+    elif merged is not None and merged.view_angles_deg:  # a Merger's result: the views it merged
+        angles = list(merged.view_angles_deg)
     else:  # a merged scan: the turntable's usual 8 views, 45 degrees apart
-        angles = list(getattr(merged, "view_angles_deg", None) or np.arange(8) * 45.0)
+        angles = list(np.arange(8) * 45.0)
     fix_cam, n_on_fixture = None, 0
     if fixture is not None:
         fix_cam = fixture_in_camera(fixture[0], fixture[1], calibration.object_to_camera)

@@ -49,6 +49,9 @@ class MergeResult:
         the merging): the latency a turntable cell sees when views are processed as they come.
     n_clusters : int
         DBSCAN clusters found in the merged cloud (the module is the largest).
+    view_angles_deg : tuple of float
+        The table angle of every merged view, in the order they were added; empty for a single
+        scan (:func:`preprocess_scan`: which views a merged scan came from is not known).
     """
 
     cloud: Cloud
@@ -57,6 +60,7 @@ class MergeResult:
     timings_s: dict
     time_left_after_last_view_s: float
     n_clusters: int
+    view_angles_deg: tuple[float, ...] = ()
 
 
 class Merger:
@@ -86,6 +90,7 @@ class Merger:
         self._pts: list[np.ndarray] = []
         self._nrm: list[np.ndarray] = []
         self._views: list[ViewResult] = []
+        self._angles: list[float] = []
         self._t_transform = 0.0
         self._t_last_arrival: float | None = None
         self._finished = False
@@ -123,6 +128,7 @@ class Merger:
         self._nrm.append(apply(T, v.cloud.normals, rotate_only=True))
         self._t_transform += time.perf_counter() - t0
         self._views.append(v)
+        self._angles.append(float(angle_deg))
         return v
 
     def finish(self) -> MergeResult:
@@ -133,7 +139,7 @@ class Merger:
         res = _finish(self._pts, self._nrm, self._views, self._cfg, self._t_transform)
         t_end = time.perf_counter()
         return MergeResult(res.cloud, res.n_views, res.n_points, {**res.timings_s, "warm_up": self._t_warm},
-                           float(t_end - self._t_last_arrival), res.n_clusters)
+                           float(t_end - self._t_last_arrival), res.n_clusters, tuple(self._angles))
 
 
 def _finish(pts, nrm, views: list[ViewResult], cfg: PreprocessConfig, t_transform: float) -> MergeResult:

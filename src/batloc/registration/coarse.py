@@ -466,8 +466,11 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     cfg = config if config is not None else CoarseConfig()
     fcfg = cfg.features
     voxel = fcfg.voxel_mm
+    from ..reference import ReferenceModel
+
+    is_model = isinstance(reference, ReferenceModel)
     if placements is None:
-        if getattr(reference, "visible", None) is not None:  # a ReferenceModel
+        if is_model and reference.visible is not None:
             placements = [(c.up, reference.visible[k]) for k, c in enumerate(reference.candidates)]
         else:
             from ..placement import resting_candidates
@@ -480,8 +483,8 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     corr = match_features(f_ref, f_scan, fcfg)
     t2 = time.perf_counter()
     # which feature points each orientation shows (features are on a voxel grid of the reference)
-    ref_tree = getattr(reference, "tree", None)  # a ReferenceModel has one built already
-    nearest = (cKDTree(np.asarray(reference.points)) if ref_tree is None else ref_tree).query(f_ref.points, k=1)[1]
+    ref_tree = reference.tree if is_model else cKDTree(np.asarray(reference.points))  # a model has one built
+    nearest = ref_tree.query(f_ref.points, k=1)[1]
     vis_f = [np.asarray(m, bool)[nearest] for _, m in placements]
     ups = [unit_vector(u, "reference up") for u, _ in placements]
     upright = cfg.restrict_upright and up_camera is not None

@@ -34,10 +34,14 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import InputError
+
+if TYPE_CHECKING:
+    from ..config import PipelineConfig
 
 log = logging.getLogger(__name__)
 
@@ -301,7 +305,7 @@ class Job:
 
     id: str
     module: str
-    config: object
+    config: PipelineConfig
     calibration: object
     table_angle_deg: float
     created: float
@@ -325,7 +329,7 @@ class Job:
         r = self.result or {}
         return {"id": self.id, "module": self.module, "state": self.state, "status": r.get("status"),
                 "reasons": list(r.get("reasons", [])) + ([self.error] if self.error else []),
-                "preset": getattr(self.config, "name", None),
+                "preset": self.config.name,
                 "views": sorted(self.views) or self.timings.get("angles", []),
                 "created": self.created, "timings_s": {**self.timings.get("service", {}),
                                                        **{k: v for k, v in r.get("timings_s", {}).items()
@@ -650,7 +654,7 @@ class Service:
         Support points come from the result JSON (``camera`` coordinates; a rejected result has
         none, so the page then shows the scan alone)."""
         n = self.limits.scene_points
-        ex = getattr(res, "extras", {}) or {}
+        ex = res.extras
         scan = ex.get("scan")
         model = ex.get("model_deformed")
         pts = []
