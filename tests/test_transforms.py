@@ -8,6 +8,7 @@ from batloc.transforms import (
     Transform,
     check_rigid,
     is_rigid,
+    make_transform,
     project_to_so3,
     rot_z,
     rotation_error_deg,
@@ -76,3 +77,30 @@ def test_project_to_so3(rng):
     Rn = project_to_so3(R + 1e-3 * rng.standard_normal((3, 3)))
     assert is_rigid(np.block([[Rn, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
     assert rotation_error_deg(Rn, R) < 0.2
+
+
+def test_to_frames_follows_the_contract():
+    """Step 4 by the contract's formulas: p_obj = inv(object_to_camera) p_cam; at table angle a the
+    robot meets the module at camera_to_robot @ object_to_camera @ Rz(a) @ p_obj; normals turn alike."""
+    from batloc.pipeline import to_frames
+    from batloc.types import Calibration
+
+    rng = np.random.default_rng(4)
+    o2c = make_transform(Rotation.from_rotvec([2.0, 0.3, -0.1]).as_matrix(), [20.0, -40.0, 700.0])
+    c2r = make_transform(Rotation.from_rotvec([0.2, -0.4, 1.1]).as_matrix(), [400.0, 100.0, 300.0])
+    P = rng.normal(size=(5, 3)) * 50.0 + [0.0, 0.0, 650.0]
+    N = Rotation.random(5, random_state=1).apply([0.0, 0.0, 1.0])
+    out = to_frames(list("abcde"), P, P, np.ones(5), Calibration(c2r, o2c), 30.0, normals_camera=N)
+    p_obj = (np.linalg.inv(o2c) @ np.c_[P, np.ones(5)].T).T[:, :3]
+    np.testing.assert_allclose(out.object, p_obj, atol=1e-9)
+    T = c2r @ o2c @ rot_z(30.0)
+    np.testing.assert_allclose(out.robot, (T @ np.c_[p_obj, np.ones(5)].T).T[:, :3], atol=1e-9)
+    np.testing.assert_allclose(out.normal_robot, N @ (T @ np.linalg.inv(o2c))[:3, :3].T, atol=1e-12)
+    np.testing.assert_allclose(out.normal_object, N @ np.linalg.inv(o2c)[:3, :3].T, atol=1e-12)
+    only_robot = to_frames(list("abcde"), P, P, np.ones(5), Calibration(c2r, None))
+    assert only_robot.object is None
+    np.testing.assert_allclose(only_robot.robot, (c2r @ np.c_[P, np.ones(5)].T).T[:, :3], atol=1e-9)
+    with pytest.raises(InputError, match="table-angle"):
+        to_frames(list("abcde"), P, P, np.ones(5), Calibration(c2r, None), 30.0)
+    none = to_frames(list("abcde"), P, P, np.ones(5), None)
+    assert none.object is None and none.robot is None

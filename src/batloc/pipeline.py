@@ -26,7 +26,7 @@ from .config import PipelineConfig, resolve_config
 from .errors import InputError
 from .gates import GateInputs, evaluate_gates
 from .result import LocalizationResult, LocalizedPoints
-from .transforms import apply, make_transform, orient, rot_z, unit, unit_vector
+from .transforms import Transform, apply, make_transform, orient, rot_z, unit, unit_vector
 from .types import Calibration, Cloud, SupportPoints
 
 if TYPE_CHECKING:
@@ -63,22 +63,22 @@ def acquire(scan: Cloud | None, views, calibration: Calibration | None, config: 
     """
     from .acquisition import Merger, preprocess_scan
 
-    o2c = None if calibration is None else calibration.object_to_camera
+    T_obj_to_cam = None if calibration is None else calibration.object_to_camera
     if merged is not None:
         res = merged
     elif views is not None:
-        if o2c is None:
+        if T_obj_to_cam is None:
             raise InputError(None, "merging views needs object_to_camera in the calibration file "
                              "(run `batloc calibrate turntable`)")
         on_stage("preprocessing")
-        merger = Merger(o2c, config=config.preprocess)
+        merger = Merger(T_obj_to_cam, config=config.preprocess)
         for angle, cloud in views:
             merger.add_view(cloud, angle)
         on_stage("merging")
         res = merger.finish()
     else:
         on_stage("preprocessing")
-        res = preprocess_scan(scan, object_to_camera=o2c, config=config.preprocess)
+        res = preprocess_scan(scan, object_to_camera=T_obj_to_cam, config=config.preprocess)
     t = res.timings_s
     return res.cloud, {"preprocessing": t["preprocessing"], "merging": t["merging"]}, \
         {"n_points": dict(res.n_points), "timings_parts_s": {k: v for k, v in t.items()
@@ -109,11 +109,11 @@ def warm_up() -> float:
     N[np.arange(3000), axis] = np.sign(side)
     P[:300, 2] += 8.0 * (P[:300, 0] > 0)  # a step, so the box has features
     ref = Cloud(P, N)
-    T = make_transform(rot_z(20.0)[:3, :3], [5.0, -3.0, 600.0])
-    scan = Cloud(apply(T, P), apply(T, N, rotate_only=True))
+    T_ref_to_cam = make_transform(rot_z(20.0)[:3, :3], [5.0, -3.0, 600.0])
+    scan = Cloud(apply(T_ref_to_cam, P), apply(T_ref_to_cam, N, rotate_only=True))
     coarse_register(ref, scan, up_camera=np.array([0.0, 0.0, 1.0]),
                     placements=[(np.array([0.0, 0.0, 1.0]), np.ones(len(ref), bool))])
-    fine_register(apply(T, P), scan.points, apply(T, P[:5]), FineConfig(n_points=400),
+    fine_register(apply(T_ref_to_cam, P), scan.points, apply(T_ref_to_cam, P[:5]), FineConfig(n_points=400),
                   reference_normals=scan.normals, scan_normals=scan.normals)
     return time.perf_counter() - t0
 
@@ -123,22 +123,29 @@ def to_frames(ids, reference_xyz, camera_xyz, sigma_mm, calibration: Calibration
               paths=None) -> LocalizedPoints:
     """Step 4: camera-frame support points (and normals) into the object and robot frames (where calibrated)."""
     obj = rob = n_obj = n_rob = None
-    T_c2o = T_c2r = None
+    # camera_xyz: the module as scanned (camera frame, table angle 0); the robot meets it at table_angle_deg
+    T_cam_to_obj = T_scan_to_robot = None
+    T_cam_to_robot = None if calibration is None or calibration.camera_to_robot is None \
+        else Transform(calibration.camera_to_robot, "camera", "robot")
     if calibration is not None and calibration.object_to_camera is not None:
-        o2c = calibration.object_to_camera
-        T_c2o = np.linalg.inv(o2c)
-        if calibration.camera_to_robot is not None:
-            T_c2r = calibration.camera_to_robot @ o2c @ rot_z(table_angle_deg) @ T_c2o
-    elif calibration is not None and calibration.camera_to_robot is not None:
+        T_obj_to_cam = calibration.object_to_camera
+        T_cam_to_obj = Transform(np.linalg.inv(T_obj_to_cam), "camera", "object")
+        if T_cam_to_robot is not None:
+            # the table turned to table_angle_deg: the object frame turned with it, by Rz about the
+            # axis, from where it stood at angle 0 ("table": the frame object_to_camera maps)
+            T_obj_to_table = Transform(rot_z(table_angle_deg), "object", "table")
+            T_table_to_cam = Transform(T_obj_to_cam, "table", "camera")
+            T_scan_to_robot = T_cam_to_robot @ T_table_to_cam @ T_obj_to_table @ T_cam_to_obj
+    elif T_cam_to_robot is not None:
         if table_angle_deg != 0.0:
             raise InputError(None, "--table-angle needs object_to_camera in the calibration file")
-        T_c2r = calibration.camera_to_robot
-    if T_c2o is not None:
-        obj = apply(T_c2o, camera_xyz)
-        n_obj = None if normals_camera is None else apply(T_c2o, normals_camera, rotate_only=True)
-    if T_c2r is not None:
-        rob = apply(T_c2r, camera_xyz)
-        n_rob = None if normals_camera is None else apply(T_c2r, normals_camera, rotate_only=True)
+        T_scan_to_robot = T_cam_to_robot
+    if T_cam_to_obj is not None:
+        obj = T_cam_to_obj.apply(camera_xyz)
+        n_obj = None if normals_camera is None else T_cam_to_obj.apply_vectors(normals_camera)
+    if T_scan_to_robot is not None:
+        rob = T_scan_to_robot.apply(camera_xyz)
+        n_rob = None if normals_camera is None else T_scan_to_robot.apply_vectors(normals_camera)
     return LocalizedPoints(tuple(ids), np.asarray(reference_xyz, float), np.asarray(camera_xyz, float),
                            np.asarray(sigma_mm, float), obj, rob, tuple(status), tuple(reasons),
                            None if normals_camera is None else np.asarray(normals_camera, float), n_obj, n_rob,

@@ -52,11 +52,12 @@ class PosedReference:
              point_normals: np.ndarray) -> PosedReference:
         """``point_normals``: the support points' outward normals, reference frame
         (:func:`batloc.pipeline._support_normals`); ``places``: (up, visible mask) per orientation."""
-        T = np.asarray(T_ref_to_cam, float)
+        T_ref_to_cam = np.asarray(T_ref_to_cam, float)
         ref_k = model.subset(places[k][1])
-        return cls(k, T, apply(T, ref_k.points), apply(T, ref_k.normals, rotate_only=True), apply(T, points.xyz),
-                   apply(T, point_normals, rotate_only=True),
-                   apply(T, np.asarray(model.stack_axis, float), rotate_only=True))
+        return cls(k, T_ref_to_cam, apply(T_ref_to_cam, ref_k.points),
+                   apply(T_ref_to_cam, ref_k.normals, rotate_only=True), apply(T_ref_to_cam, points.xyz),
+                   apply(T_ref_to_cam, point_normals, rotate_only=True),
+                   apply(T_ref_to_cam, np.asarray(model.stack_axis, float), rotate_only=True))
 
     def reference_up(self, T_obj_to_cam) -> np.ndarray:
         """The reference direction registered onto the table's up axis (or the candidate's)."""
