@@ -258,3 +258,34 @@ def test_horizontal_stack_the_fitness_puts_end_for_end_is_decided_on_the_deforme
     assert rec["variant"].startswith("prismatic_horizontal")
     assert rec["verdict"] in ("correct", "partial", "rejected")
     assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0
+
+
+def test_a_placement_the_built_model_would_override_is_refused():
+    """localize uses a built reference model's stack axis and resting candidates: a different
+    stack_axis or reference_up given at localize time would be ignored, so it is refused; the
+    same directions (the stack axis either way along its line), or an up the model did not get,
+    pass."""
+    from batloc.errors import InputError
+    from batloc.pipeline import _check_placement_of_model
+    from batloc.placement import PlacementConfig
+    from batloc.reference import ReferenceConfig, as_reference_model
+    from batloc.types import Cloud
+
+    lo, hi = np.array([-60.0, -40.0, 0.0]), np.array([60.0, 40.0, 150.0])  # points on a box's faces
+    rng = np.random.default_rng(0)
+    i, face, low = np.arange(2000), rng.integers(0, 3, 2000), rng.random(2000) < 0.5
+    P = rng.uniform(lo, hi, (2000, 3))
+    P[i, face] = np.where(low, lo[face], hi[face])
+    N = np.zeros_like(P)
+    N[i, face] = np.where(low, -1.0, 1.0)
+    given = as_reference_model(Cloud(P, N), ReferenceConfig(placement=PlacementConfig(
+        reference_up=(0.0, 0.0, 1.0), stack_axis=(1.0, 0.0, 0.0))))
+    found = as_reference_model(Cloud(P, N), ReferenceConfig(placement=PlacementConfig(stack_axis=(1.0, 0.0, 0.0))))
+    ok = [PlacementConfig(), PlacementConfig(reference_up=(0.0, 0.0, 2.0), stack_axis=(-1.0, 0.0, 0.0))]
+    for placement in ok:
+        _check_placement_of_model(given, placement)
+    _check_placement_of_model(found, PlacementConfig(reference_up=(0.0, 1.0, 0.0)))  # used at localize time
+    with pytest.raises(InputError, match="stack_axis"):
+        _check_placement_of_model(given, PlacementConfig(stack_axis=(0.0, 1.0, 0.0)))
+    with pytest.raises(InputError, match="reference_up"):
+        _check_placement_of_model(given, PlacementConfig(reference_up=(0.0, 0.0, -1.0)))

@@ -225,6 +225,36 @@ def _follow(points: SupportPoints, point_normals, model, fitted: _Fitted, seen_a
     return follow_paths(points.ids, points.xyz, points.paths, field, gates)
 
 
+def _check_placement_of_model(model, placement) -> None:
+    """Refuse a ``placement`` (``cfg.reference.placement``) that a built reference model would
+    silently override: a ``stack_axis`` other than the model's (the stages use the model's axis),
+    or a ``reference_up`` other than the one the model was built with (its resting candidates).
+    A direction the model was not given (``reference_up`` on a model that found its own) is used
+    at localize time, and passes.
+
+    Raises
+    ------
+    InputError
+        Saying which direction differs and what to do.
+    """
+    def differs(a, b, sign_free: bool) -> bool:
+        c = float(np.dot(unit_vector(a, "direction"), unit_vector(b, "direction")))
+        return (abs(c) if sign_free else c) < np.cos(np.radians(0.01))
+
+    def fmt(v) -> str:
+        return ", ".join(f"{float(x):.3f}" for x in v)
+
+    if placement.stack_axis is not None and differs(placement.stack_axis, model.stack_axis, True):
+        raise InputError(None, f"reference.placement.stack_axis ({fmt(placement.stack_axis)}) differs from the "
+                         f"reference model's ({fmt(model.stack_axis)}), which the stages use: build the "
+                         "reference with this stack_axis")
+    if placement.reference_up is not None and model.source == "given" \
+            and differs(placement.reference_up, model.candidates[0].up, False):
+        raise InputError(None, f"reference.placement.reference_up ({fmt(placement.reference_up)}) differs from the "
+                         f"one the reference model was built with ({fmt(model.candidates[0].up)}), which the "
+                         "stages use: build the reference with this reference_up, or without one")
+
+
 def _placements(model, cfg: PipelineConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     """The resting orientations to search: the model's, or the configured up direction alone."""
     given = cfg.reference.placement.reference_up
@@ -242,6 +272,7 @@ def _checked_reference(reference, points: SupportPoints, scan, views, merged, ca
     if sum(x is not None for x in (scan, views, merged)) != 1:
         raise InputError(None, "give exactly one of a scan, a views folder or merged views")
     model_ref = as_reference_model(reference, cfg.reference)
+    _check_placement_of_model(model_ref, cfg.reference.placement)
     check_points_on_reference(points, model_ref, cfg.gates.max_point_offset_mm)
     if fixture is not None and (calibration is None or calibration.object_to_camera is None):
         raise InputError(None, "a fixture is given in the object frame: the calibration needs object_to_camera "
