@@ -45,6 +45,7 @@ BENCHES = {
     "bcpd_threads": ([], ["--reps", "1", "--only", "monkey2000 dense gauss"]),
     "cli_startup": ([], ["--reps", "3"]),
     "service": ([], ["--jobs", "20", "--latency-jobs", "5", "--max-seconds", "300"]),
+    "asymmetry": ([], ["--reps", "1"]),
 }
 #: benchmarks whose script is not bench_NAME.py
 SCRIPTS = {"fault_campaign": "fault_campaign.py", "fault_campaign_heldout": "fault_campaign.py",

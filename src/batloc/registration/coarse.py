@@ -344,13 +344,14 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
     return T
 
 
-def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float = 8.0) -> np.ndarray:
-    """Refine ``S`` (4x4, reference to reference) so that ``S P`` lies on ``P`` (point to point)."""
+def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float = 8.0, tree=None) -> np.ndarray:
+    """Refine ``S`` (4x4, reference to reference) so that ``S P`` lies on ``P`` (point to point);
+    ``tree``: a KD-tree over ``P`` where the caller has one."""
     from scipy.spatial import cKDTree
 
     from ..transforms import kabsch
 
-    tree = cKDTree(P)
+    tree = cKDTree(P) if tree is None else tree
     S = np.asarray(S, float).copy()
     for _ in range(iterations):
         Q = apply(S, P)
@@ -365,9 +366,28 @@ def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float =
     return S
 
 
+@dataclass(frozen=True)
+class ReferenceTrees:
+    """The KD-trees :func:`asymmetry_scores` queries on one reference point set: over all of it,
+    and over the (at most about 20,000) points its self-ICP uses. They depend on the points
+    alone, so a caller scoring several pairs of poses builds them once (:meth:`of`)."""
+
+    tree: object
+    icp_points: np.ndarray
+    icp_tree: object
+
+    @classmethod
+    def of(cls, ref: np.ndarray) -> ReferenceTrees:
+        from scipy.spatial import cKDTree
+
+        sub = ref[:: max(1, len(ref) // 20000)]
+        return cls(cKDTree(ref), sub, cKDTree(sub))
+
+
 def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: np.ndarray, pose_a, pose_b,
                      scan_pts: np.ndarray, scan_normals: np.ndarray | None, scan_tree, cfg: CoarseConfig,
-                     min_mm: float | None = None) -> tuple[float, float, int]:
+                     min_mm: float | None = None, *, ref_trees: ReferenceTrees | None = None
+                     ) -> tuple[float, float, int]:
     """How well each of two poses explains the scan where the two poses differ.
 
     ``S = T_a^-1 T_b`` maps the reference onto itself up to the module's asymmetric features (a
@@ -393,6 +413,9 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
     cfg : CoarseConfig
     min_mm : float, optional
         Smallest difference (mm) that counts as telling; default ``cfg.asymmetry_mm``.
+    ref_trees : ReferenceTrees, optional
+        ``ReferenceTrees.of(ref)``, built once by a caller that scores several pairs on the same
+        ``ref`` (built here otherwise).
 
     Returns
     -------
@@ -403,10 +426,12 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
     """
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(ref)
-    S = _self_icp(ref[:: max(1, len(ref) // 20000)], S)
+    trees = ReferenceTrees.of(ref) if ref_trees is None else ref_trees
+    if trees.tree.n != len(ref):
+        raise ValueError(f"ref_trees were built on {trees.tree.n} points, ref has {len(ref)}")
+    S = _self_icp(trees.icp_points, S, tree=trees.icp_tree)
     S_ref = apply(S, ref)
-    d_b, _ = tree.query(S_ref, k=1)           # q whose image S q is off the surface
+    d_b, _ = trees.tree.query(S_ref, k=1)    # q whose image S q is off the surface
     d_a, _ = cKDTree(S_ref).query(ref, k=1)  # p that no S q covers
     lim = cfg.asymmetry_mm if min_mm is None else float(min_mm)
     Da = ref[(d_a > lim) & vis_a]
@@ -629,13 +654,14 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         R_pts = np.asarray(reference.points, float)
         masks = [np.asarray(m, bool) for _, m in placements]
         sub = max(1, len(R_pts) // 60000)
+        ref_trees = ReferenceTrees.of(R_pts[::sub])  # the same points for every pair: built once
         asym_margin = 1.0
         for i, other in enumerate(rivals):
             if other[3] == k_best:
                 continue
             sa, sb, _ = asymmetry_scores(R_pts[::sub], masks[k_best][::sub], masks[other[3]][::sub],
                                          np.linalg.inv(T_best) @ other[4], partial(apply, T_best),
-                                         partial(apply, other[4]), S, Sn, s_tree, cfg)
+                                         partial(apply, other[4]), S, Sn, s_tree, cfg, ref_trees=ref_trees)
             log.info("coarse: %s (%.3f) vs %s (%.3f) where they differ", chosen, sa, other[2], sb)
             d = max(0.0, sa - sb) if np.isfinite(sa) and np.isfinite(sb) else 0.0
             if d < cfg.deformed_min_margin:  # inconclusive rigidly: ambiguous unless the deformed check decides

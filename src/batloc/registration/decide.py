@@ -13,7 +13,7 @@ import numpy as np
 
 from ..transforms import apply, unit
 from ..types import Cloud, SupportPoints
-from .coarse import asymmetry_scores
+from .coarse import ReferenceTrees, asymmetry_scores
 from .deform import DeformationFit, fit_deformation
 
 log = logging.getLogger(__name__)
@@ -127,6 +127,7 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
         cands.append((r.name, p, p.fit(cloud, cfg, scan_tree)))
     sub = max(1, len(model) // 60000)
     ref = np.asarray(model.points)[::sub]
+    ref_trees = ReferenceTrees.of(ref)  # the same points for every pair: built once
     n = len(cands)
     wins = np.full((n, n), np.inf)  # wins[i, j]: how much better i explains its telling points than j
     for i in range(n):
@@ -137,7 +138,7 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
                 np.linalg.inv(pi.T_ref_to_cam) @ pj.T_ref_to_cam,
                 lambda P, f=fi, q=pi: f.fine.deformation.transform(apply(q.T_ref_to_cam, P)),
                 lambda P, f=fj, q=pj: f.fine.deformation.transform(apply(q.T_ref_to_cam, P)),
-                cloud.points, cloud.normals, scan_tree, c, min_mm=c.deformed_telling_mm)
+                cloud.points, cloud.normals, scan_tree, c, min_mm=c.deformed_telling_mm, ref_trees=ref_trees)
             log.info("deformed check: %s %.3f vs %s %.3f (%d telling points)", cands[i][0], si, cands[j][0], sj, nt)
             d = si - sj if np.isfinite(si) and np.isfinite(sj) else 0.0
             wins[i, j], wins[j, i] = d, -d
