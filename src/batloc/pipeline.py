@@ -26,7 +26,7 @@ from .config import PipelineConfig, resolve_config
 from .errors import InputError
 from .gates import GateInputs, evaluate_gates
 from .result import LocalizationResult, LocalizedPoints
-from .transforms import apply, make_transform, rot_z
+from .transforms import Transform, apply, make_transform, orient, rot_z, unit, unit_vector
 from .types import Calibration, Cloud, SupportPoints
 
 if TYPE_CHECKING:
@@ -63,22 +63,22 @@ def acquire(scan: Cloud | None, views, calibration: Calibration | None, config: 
     """
     from .acquisition import Merger, preprocess_scan
 
-    o2c = None if calibration is None else calibration.object_to_camera
+    T_obj_to_cam = None if calibration is None else calibration.object_to_camera
     if merged is not None:
         res = merged
     elif views is not None:
-        if o2c is None:
+        if T_obj_to_cam is None:
             raise InputError(None, "merging views needs object_to_camera in the calibration file "
                              "(run `batloc calibrate turntable`)")
         on_stage("preprocessing")
-        merger = Merger(o2c, config=config.preprocess)
+        merger = Merger(T_obj_to_cam, config=config.preprocess)
         for angle, cloud in views:
             merger.add_view(cloud, angle)
         on_stage("merging")
         res = merger.finish()
     else:
         on_stage("preprocessing")
-        res = preprocess_scan(scan, object_to_camera=o2c, config=config.preprocess)
+        res = preprocess_scan(scan, object_to_camera=T_obj_to_cam, config=config.preprocess)
     t = res.timings_s
     return res.cloud, {"preprocessing": t["preprocessing"], "merging": t["merging"]}, \
         {"n_points": dict(res.n_points), "timings_parts_s": {k: v for k, v in t.items()
@@ -109,12 +109,12 @@ def warm_up() -> float:
     N[np.arange(3000), axis] = np.sign(side)
     P[:300, 2] += 8.0 * (P[:300, 0] > 0)  # a step, so the box has features
     ref = Cloud(P, N)
-    T = make_transform(rot_z(20.0)[:3, :3], [5.0, -3.0, 600.0])
-    scan = Cloud(apply(T, P), N @ T[:3, :3].T)
+    T_ref_to_cam = make_transform(rot_z(20.0)[:3, :3], [5.0, -3.0, 600.0])
+    scan = Cloud(apply(T_ref_to_cam, P), apply(T_ref_to_cam, N, rotate_only=True))
     coarse_register(ref, scan, up_camera=np.array([0.0, 0.0, 1.0]),
                     placements=[(np.array([0.0, 0.0, 1.0]), np.ones(len(ref), bool))])
-    fine_register(apply(T, P), scan.points, apply(T, P[:5]), FineConfig(n_points=400),
-                  reference_normals=N @ T[:3, :3].T, scan_normals=scan.normals)
+    fine_register(apply(T_ref_to_cam, P), scan.points, apply(T_ref_to_cam, P[:5]), FineConfig(n_points=400),
+                  reference_normals=scan.normals, scan_normals=scan.normals)
     return time.perf_counter() - t0
 
 
@@ -123,22 +123,29 @@ def to_frames(ids, reference_xyz, camera_xyz, sigma_mm, calibration: Calibration
               paths=None) -> LocalizedPoints:
     """Step 4: camera-frame support points (and normals) into the object and robot frames (where calibrated)."""
     obj = rob = n_obj = n_rob = None
-    T_c2o = T_c2r = None
+    # camera_xyz: the module as scanned (camera frame, table angle 0); the robot meets it at table_angle_deg
+    T_cam_to_obj = T_scan_to_robot = None
+    T_cam_to_robot = None if calibration is None or calibration.camera_to_robot is None \
+        else Transform(calibration.camera_to_robot, "camera", "robot")
     if calibration is not None and calibration.object_to_camera is not None:
-        o2c = calibration.object_to_camera
-        T_c2o = np.linalg.inv(o2c)
-        if calibration.camera_to_robot is not None:
-            T_c2r = calibration.camera_to_robot @ o2c @ rot_z(table_angle_deg) @ T_c2o
-    elif calibration is not None and calibration.camera_to_robot is not None:
+        T_obj_to_cam = calibration.object_to_camera
+        T_cam_to_obj = Transform(np.linalg.inv(T_obj_to_cam), "camera", "object")
+        if T_cam_to_robot is not None:
+            # the table turned to table_angle_deg: the object frame turned with it, by Rz about the
+            # axis, from where it stood at angle 0 ("table": the frame object_to_camera maps)
+            T_obj_to_table = Transform(rot_z(table_angle_deg), "object", "table")
+            T_table_to_cam = Transform(T_obj_to_cam, "table", "camera")
+            T_scan_to_robot = T_cam_to_robot @ T_table_to_cam @ T_obj_to_table @ T_cam_to_obj
+    elif T_cam_to_robot is not None:
         if table_angle_deg != 0.0:
             raise InputError(None, "--table-angle needs object_to_camera in the calibration file")
-        T_c2r = calibration.camera_to_robot
-    if T_c2o is not None:
-        obj = apply(T_c2o, camera_xyz)
-        n_obj = None if normals_camera is None else apply(T_c2o, normals_camera, rotate_only=True)
-    if T_c2r is not None:
-        rob = apply(T_c2r, camera_xyz)
-        n_rob = None if normals_camera is None else apply(T_c2r, normals_camera, rotate_only=True)
+        T_scan_to_robot = T_cam_to_robot
+    if T_cam_to_obj is not None:
+        obj = T_cam_to_obj.apply(camera_xyz)
+        n_obj = None if normals_camera is None else T_cam_to_obj.apply_vectors(normals_camera)
+    if T_scan_to_robot is not None:
+        rob = T_scan_to_robot.apply(camera_xyz)
+        n_rob = None if normals_camera is None else T_scan_to_robot.apply_vectors(normals_camera)
     return LocalizedPoints(tuple(ids), np.asarray(reference_xyz, float), np.asarray(camera_xyz, float),
                            np.asarray(sigma_mm, float), obj, rob, tuple(status), tuple(reasons),
                            None if normals_camera is None else np.asarray(normals_camera, float), n_obj, n_rob,
@@ -156,7 +163,10 @@ def check_points_on_reference(points: SupportPoints, reference, max_offset_mm: f
     if isinstance(reference, Cloud):
         from scipy.spatial import cKDTree
 
-        surface = getattr(reference, "surface", None)  # a ReferenceModel keeps its hidden faces for this
+        from .reference import ReferenceModel
+
+        # a ReferenceModel keeps its hidden faces for this
+        surface = reference.surface if isinstance(reference, ReferenceModel) else None
         tree = cKDTree(reference.points if surface is None else np.vstack([reference.points, surface]))
         d, _ = tree.query(points.xyz, k=1)
         # a sampled surface has holes up to about two spacings (thin plates, hidden faces)
@@ -180,9 +190,7 @@ def _support_normals(points: SupportPoints, ref) -> np.ndarray:
     near = ref.normals[ref.tree.query(points.xyz, k=1)[1]]
     if points.normals is None:
         return near
-    n = np.asarray(points.normals, float)
-    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    return np.where((np.einsum("ij,ij->i", n, near) < 0)[:, None], -n, n)
+    return orient(unit(points.normals), near)
 
 
 def _follow(points: SupportPoints, point_normals, model, fitted: _Fitted, seen_and_sigma, calibration,
@@ -217,12 +225,40 @@ def _follow(points: SupportPoints, point_normals, model, fitted: _Fitted, seen_a
     return follow_paths(points.ids, points.xyz, points.paths, field, gates)
 
 
+def _check_placement_of_model(model, placement) -> None:
+    """Refuse a ``placement`` (``cfg.reference.placement``) that a built reference model would
+    silently override: a ``stack_axis`` other than the model's (the stages use the model's axis),
+    or a ``reference_up`` other than the one the model was built with (its resting candidates).
+    A direction the model was not given (``reference_up`` on a model that found its own) is used
+    at localize time, and passes.
+
+    Raises
+    ------
+    InputError
+        Saying which direction differs and what to do.
+    """
+    def differs(a, b, sign_free: bool) -> bool:
+        c = float(np.dot(unit_vector(a, "direction"), unit_vector(b, "direction")))
+        return (abs(c) if sign_free else c) < np.cos(np.radians(0.01))
+
+    def fmt(v) -> str:
+        return ", ".join(f"{float(x):.3f}" for x in v)
+
+    if placement.stack_axis is not None and differs(placement.stack_axis, model.stack_axis, True):
+        raise InputError(None, f"reference.placement.stack_axis ({fmt(placement.stack_axis)}) differs from the "
+                         f"reference model's ({fmt(model.stack_axis)}), which the stages use: build the "
+                         "reference with this stack_axis")
+    if placement.reference_up is not None and model.source == "given" \
+            and differs(placement.reference_up, model.candidates[0].up, False):
+        raise InputError(None, f"reference.placement.reference_up ({fmt(placement.reference_up)}) differs from the "
+                         f"one the reference model was built with ({fmt(model.candidates[0].up)}), which the "
+                         "stages use: build the reference with this reference_up, or without one")
+
+
 def _placements(model, cfg: PipelineConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     """The resting orientations to search: the model's, or the configured up direction alone."""
     given = cfg.reference.placement.reference_up
     if given is not None and model.source != "given":  # told at localize time, not when the model was built
-        from .placement import unit_vector
-
         return [(unit_vector(given, "reference_up"), np.ones(len(model), bool))]
     return [(c.up, model.visible[k]) for k, c in enumerate(model.candidates)]
 
@@ -236,6 +272,7 @@ def _checked_reference(reference, points: SupportPoints, scan, views, merged, ca
     if sum(x is not None for x in (scan, views, merged)) != 1:
         raise InputError(None, "give exactly one of a scan, a views folder or merged views")
     model_ref = as_reference_model(reference, cfg.reference)
+    _check_placement_of_model(model_ref, cfg.reference.placement)
     check_points_on_reference(points, model_ref, cfg.gates.max_point_offset_mm)
     if fixture is not None and (calibration is None or calibration.object_to_camera is None):
         raise InputError(None, "a fixture is given in the object frame: the calibration needs object_to_camera "
@@ -268,8 +305,10 @@ def _acquire_scene(scan, views, merged, calibration, fixture, cfg: PipelineConfi
     cloud, timings, counts = acquire(scan, views, calibration, cfg, on_stage, merged=merged)
     if views is not None:
         angles = [float(a) for a, _ in views]
+    elif merged is not None and merged.view_angles_deg:  # a Merger's result: the views it merged
+        angles = list(merged.view_angles_deg)
     else:  # a merged scan: the turntable's usual 8 views, 45 degrees apart
-        angles = list(getattr(merged, "view_angles_deg", None) or np.arange(8) * 45.0)
+        angles = list(np.arange(8) * 45.0)
     fix_cam, n_on_fixture = None, 0
     if fixture is not None:
         fix_cam = fixture_in_camera(fixture[0], fixture[1], calibration.object_to_camera)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from ..transforms import apply, check_rigid, rot_z
+from ..transforms import apply, check_rigid, grid_keys, orient, rot_z
 from ..types import Cloud, ViewSet
 from ._cluster import module_mask
 from ._config import PreprocessConfig
@@ -49,6 +49,9 @@ class MergeResult:
         the merging): the latency a turntable cell sees when views are processed as they come.
     n_clusters : int
         DBSCAN clusters found in the merged cloud (the module is the largest).
+    view_angles_deg : tuple of float
+        The table angle of every merged view, in the order they were added; empty for a single
+        scan (:func:`preprocess_scan`: which views a merged scan came from is not known).
     """
 
     cloud: Cloud
@@ -57,6 +60,7 @@ class MergeResult:
     timings_s: dict
     time_left_after_last_view_s: float
     n_clusters: int
+    view_angles_deg: tuple[float, ...] = ()
 
 
 class Merger:
@@ -86,6 +90,7 @@ class Merger:
         self._pts: list[np.ndarray] = []
         self._nrm: list[np.ndarray] = []
         self._views: list[ViewResult] = []
+        self._angles: list[float] = []
         self._t_transform = 0.0
         self._t_last_arrival: float | None = None
         self._finished = False
@@ -123,6 +128,7 @@ class Merger:
         self._nrm.append(apply(T, v.cloud.normals, rotate_only=True))
         self._t_transform += time.perf_counter() - t0
         self._views.append(v)
+        self._angles.append(float(angle_deg))
         return v
 
     def finish(self) -> MergeResult:
@@ -133,7 +139,7 @@ class Merger:
         res = _finish(self._pts, self._nrm, self._views, self._cfg, self._t_transform)
         t_end = time.perf_counter()
         return MergeResult(res.cloud, res.n_views, res.n_points, {**res.timings_s, "warm_up": self._t_warm},
-                           float(t_end - self._t_last_arrival), res.n_clusters)
+                           float(t_end - self._t_last_arrival), res.n_clusters, tuple(self._angles))
 
 
 def _finish(pts, nrm, views: list[ViewResult], cfg: PreprocessConfig, t_transform: float) -> MergeResult:
@@ -203,9 +209,7 @@ def looks_merged(points: np.ndarray, *, bin_rad: float = 0.005, depth_gap_mm: fl
     if len(P) < 10:
         return False
     rng_ = np.linalg.norm(P, axis=1)
-    uv = np.floor(P[:, :2] / P[:, 2:3] / bin_rad).astype(np.int64)
-    uv -= uv.min(axis=0)
-    key = uv[:, 0] * (uv[:, 1].max() + 1) + uv[:, 1]
+    _, key, _ = grid_keys(np.floor(P[:, :2] / P[:, 2:3] / bin_rad).astype(np.int64))
     order = np.lexsort((rng_, key))
     k, r = key[order], rng_[order]
     starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
@@ -251,12 +255,12 @@ def orient_merged_normals(points: np.ndarray, normals: np.ndarray, object_to_cam
     N = np.asarray(normals, dtype=np.float64)
     if object_to_camera is None:
         away = P - P.mean(axis=0)
-        return np.where((np.einsum("ij,ij->i", N, away) < 0)[:, None], -N, N)
+        return orient(N, away)
     T = np.asarray(object_to_camera, dtype=np.float64)
-    q = apply(np.linalg.inv(T), P)
-    away = apply(T, q - [0.0, 0.0, float(np.median(q[:, 2]))], rotate_only=True)
-    N = np.where((np.einsum("ij,ij->i", N, away) < 0)[:, None], -N, N)
     T_co = np.linalg.inv(T)
+    q = apply(T_co, P)
+    away = apply(T, q - [0.0, 0.0, float(np.median(q[:, 2]))], rotate_only=True)
+    N = orient(N, away)
     best_plus = np.full(len(P), -np.inf)
     best_minus = np.full(len(P), -np.inf)
     for a in config.scan_view_angles_deg:  # camera centre of the view at table angle a, angle-0 frame

@@ -34,8 +34,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ..placement import unit_vector as _unit
-from ..transforms import apply, rotation_angle_deg, rotation_error_deg
+from ..transforms import apply, rotation_angle_deg, rotation_error_deg, unit, unit_vector
 from ..types import Cloud
 from .features import FeatureConfig, Features, compute_features, match_features
 from .teaser import Certificate, RotationPrior, TeaserConfig, TeaserResult, teaser_register
@@ -303,7 +302,7 @@ def _to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
 
 
 def _score(tree, ref_pts: np.ndarray, T: np.ndarray, thr: float) -> tuple[float, float]:
-    d, _ = tree.query(ref_pts @ T[:3, :3].T + T[:3, 3], k=1, distance_upper_bound=thr)
+    d, _ = tree.query(apply(T, ref_pts), k=1, distance_upper_bound=thr)
     ok = np.isfinite(d)
     fit = float(ok.mean())
     rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("nan")
@@ -332,7 +331,7 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
     T = np.asarray(T, dtype=float).copy()
     max_d = cfg.refine_distance_factor * voxel
     for _ in range(cfg.refine_iterations):
-        P = src @ T[:3, :3].T + T[:3, 3]
+        P = apply(T, src)
         d, j = tree.query(P, k=1, distance_upper_bound=max_d)
         ok = np.isfinite(d)
         if ok.sum() < 6:
@@ -358,16 +357,17 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
     return T
 
 
-def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float = 8.0) -> np.ndarray:
-    """Refine ``S`` (4x4, reference to reference) so that ``S P`` lies on ``P`` (point to point)."""
+def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float = 8.0, tree=None) -> np.ndarray:
+    """Refine ``S`` (4x4, reference to reference) so that ``S P`` lies on ``P`` (point to point);
+    ``tree``: a KD-tree over ``P`` where the caller has one."""
     from scipy.spatial import cKDTree
 
     from ..transforms import kabsch
 
-    tree = cKDTree(P)
+    tree = cKDTree(P) if tree is None else tree
     S = np.asarray(S, float).copy()
     for _ in range(iterations):
-        Q = P @ S[:3, :3].T + S[:3, 3]
+        Q = apply(S, P)
         d, j = tree.query(Q, k=1, distance_upper_bound=max_d)
         ok = np.isfinite(d)
         if ok.sum() < 10:
@@ -379,9 +379,28 @@ def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float =
     return S
 
 
+@dataclass(frozen=True)
+class ReferenceTrees:
+    """The KD-trees :func:`asymmetry_scores` queries on one reference point set: over all of it,
+    and over the (at most about 20,000) points its self-ICP uses. They depend on the points
+    alone, so a caller scoring several pairs of poses builds them once (:meth:`of`)."""
+
+    tree: object
+    icp_points: np.ndarray
+    icp_tree: object
+
+    @classmethod
+    def of(cls, ref: np.ndarray) -> ReferenceTrees:
+        from scipy.spatial import cKDTree
+
+        sub = ref[:: max(1, len(ref) // 20000)]
+        return cls(cKDTree(ref), sub, cKDTree(sub))
+
+
 def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: np.ndarray, pose_a, pose_b,
                      scan_pts: np.ndarray, scan_normals: np.ndarray | None, scan_tree, cfg: CoarseConfig,
-                     min_mm: float | None = None) -> tuple[float, float, int]:
+                     min_mm: float | None = None, *, ref_trees: ReferenceTrees | None = None
+                     ) -> tuple[float, float, int]:
     """How well each of two poses explains the scan where the two poses differ.
 
     ``S = T_a^-1 T_b`` maps the reference onto itself up to the module's asymmetric features (a
@@ -407,6 +426,9 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
     cfg : CoarseConfig
     min_mm : float, optional
         Smallest difference (mm) that counts as telling; default ``cfg.asymmetry_mm``.
+    ref_trees : ReferenceTrees, optional
+        ``ReferenceTrees.of(ref)``, built once by a caller that scores several pairs on the same
+        ``ref`` (built here otherwise).
 
     Returns
     -------
@@ -417,10 +439,13 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
     """
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(ref)
-    S = _self_icp(ref[:: max(1, len(ref) // 20000)], S)
-    d_b, _ = tree.query(ref @ S[:3, :3].T + S[:3, 3], k=1)           # q whose image S q is off the surface
-    d_a, _ = cKDTree(ref @ S[:3, :3].T + S[:3, 3]).query(ref, k=1)  # p that no S q covers
+    trees = ReferenceTrees.of(ref) if ref_trees is None else ref_trees
+    if trees.tree.n != len(ref):
+        raise ValueError(f"ref_trees were built on {trees.tree.n} points, ref has {len(ref)}")
+    S = _self_icp(trees.icp_points, S, tree=trees.icp_tree)
+    S_ref = apply(S, ref)
+    d_b, _ = trees.tree.query(S_ref, k=1)    # q whose image S q is off the surface
+    d_a, _ = cKDTree(S_ref).query(ref, k=1)  # p that no S q covers
     lim = cfg.asymmetry_mm if min_mm is None else float(min_mm)
     Da = ref[(d_a > lim) & vis_a]
     Db = ref[(d_b > lim) & vis_b]
@@ -479,8 +504,11 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     cfg = config if config is not None else CoarseConfig()
     fcfg = cfg.features
     voxel = fcfg.voxel_mm
+    from ..reference import ReferenceModel
+
+    is_model = isinstance(reference, ReferenceModel)
     if placements is None:
-        if getattr(reference, "visible", None) is not None:  # a ReferenceModel
+        if is_model and reference.visible is not None:
             placements = [(c.up, reference.visible[k]) for k, c in enumerate(reference.candidates)]
         else:
             from ..placement import resting_candidates
@@ -493,12 +521,12 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     corr = match_features(f_ref, f_scan, fcfg)
     t2 = time.perf_counter()
     # which feature points each orientation shows (features are on a voxel grid of the reference)
-    ref_tree = getattr(reference, "tree", None)  # a ReferenceModel has one built already
-    nearest = (cKDTree(np.asarray(reference.points)) if ref_tree is None else ref_tree).query(f_ref.points, k=1)[1]
+    ref_tree = reference.tree if is_model else cKDTree(np.asarray(reference.points))  # a model has one built
+    nearest = ref_tree.query(f_ref.points, k=1)[1]
     vis_f = [np.asarray(m, bool)[nearest] for _, m in placements]
-    ups = [_unit(u, "reference up") for u, _ in placements]
+    ups = [unit_vector(u, "reference up") for u, _ in placements]
     upright = cfg.restrict_upright and up_camera is not None
-    up_cam = _unit(up_camera, "up_camera") if up_camera is not None else None
+    up_cam = unit_vector(up_camera, "up_camera") if up_camera is not None else None
     src_all = f_ref.points[corr.src_idx]
     dst_all = f_scan.points[corr.dst_idx]
 
@@ -519,7 +547,7 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
             e = np.eye(3)
             others = e[np.argsort(np.abs(e @ up_ref))[:2]]
             others = [o - (o @ up_ref) * up_ref for o in others]
-            axes += [(f"flip_{k}", o / np.linalg.norm(o)) for k, o in zip("ab", others)]
+            axes += [(f"flip_{k}", unit(o)) for k, o in zip("ab", others)]
         return axes
 
     hyps: dict[str, TeaserResult] = {}
@@ -662,13 +690,14 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         R_pts = np.asarray(reference.points, float)
         masks = [np.asarray(m, bool) for _, m in placements]
         sub = max(1, len(R_pts) // 60000)
+        ref_trees = ReferenceTrees.of(R_pts[::sub])  # the same points for every pair: built once
         asym_margin = 1.0
         for i, other in enumerate(rivals):
             if other[3] == k_best:
                 continue
             sa, sb, _ = asymmetry_scores(R_pts[::sub], masks[k_best][::sub], masks[other[3]][::sub],
                                          np.linalg.inv(T_best) @ other[4], partial(apply, T_best),
-                                         partial(apply, other[4]), S, Sn, s_tree, cfg)
+                                         partial(apply, other[4]), S, Sn, s_tree, cfg, ref_trees=ref_trees)
             log.info("coarse: %s (%.3f) vs %s (%.3f) where they differ", chosen, sa, other[2], sb)
             d = max(0.0, sa - sb) if np.isfinite(sa) and np.isfinite(sb) else 0.0
             if d < cfg.deformed_min_margin:  # inconclusive rigidly: ambiguous unless the deformed check decides
@@ -690,5 +719,5 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     n_in = consistent(T_best, chosen)
     return CoarseResult(T_best, bool(tres.valid), n_c, n_in, n_in / n_c if n_c else 0.0, hres.max_clique_size,
                         hres.certificate, fit, rmse, margin, rival, chosen, hres, int(k_best),
-                        up_ref / np.linalg.norm(up_ref), tuple(float(v) for v in pre_by_k), asym_margin,
+                        unit(up_ref), tuple(float(v) for v in pre_by_k), asym_margin,
                         rival_list, timings)

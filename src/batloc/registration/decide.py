@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..transforms import apply
+from ..transforms import apply, unit
 from ..types import Cloud, SupportPoints
-from .coarse import asymmetry_scores
+from .coarse import ReferenceTrees, asymmetry_scores
 from .deform import DeformationFit, fit_deformation
 
 log = logging.getLogger(__name__)
@@ -52,18 +52,18 @@ class PosedReference:
              point_normals: np.ndarray) -> PosedReference:
         """``point_normals``: the support points' outward normals, reference frame
         (:func:`batloc.pipeline._support_normals`); ``places``: (up, visible mask) per orientation."""
-        T = np.asarray(T_ref_to_cam, float)
+        T_ref_to_cam = np.asarray(T_ref_to_cam, float)
         ref_k = model.subset(places[k][1])
-        return cls(k, T, apply(T, ref_k.points), apply(T, ref_k.normals, rotate_only=True), apply(T, points.xyz),
-                   apply(T, point_normals, rotate_only=True),
-                   apply(T, np.asarray(model.stack_axis, float), rotate_only=True))
+        return cls(k, T_ref_to_cam, apply(T_ref_to_cam, ref_k.points),
+                   apply(T_ref_to_cam, ref_k.normals, rotate_only=True), apply(T_ref_to_cam, points.xyz),
+                   apply(T_ref_to_cam, point_normals, rotate_only=True),
+                   apply(T_ref_to_cam, np.asarray(model.stack_axis, float), rotate_only=True))
 
     def reference_up(self, T_obj_to_cam) -> np.ndarray:
         """The reference direction registered onto the table's up axis (or the candidate's)."""
         if T_obj_to_cam is None:
             return np.asarray(self.T_ref_to_cam[:3, :3].T @ np.array([0.0, -1.0, 0.0]))
-        u = self.T_ref_to_cam[:3, :3].T @ np.asarray(T_obj_to_cam, float)[:3, 2]
-        return u / np.linalg.norm(u)
+        return unit(self.T_ref_to_cam[:3, :3].T @ np.asarray(T_obj_to_cam, float)[:3, 2])
 
     def fit(self, scan: Cloud, cfg, scan_tree=None) -> DeformationFit:
         """The deform stage (:func:`~batloc.registration.deform.fit_deformation`) from this pose
@@ -127,6 +127,7 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
         cands.append((r.name, p, p.fit(cloud, cfg, scan_tree)))
     sub = max(1, len(model) // 60000)
     ref = np.asarray(model.points)[::sub]
+    ref_trees = ReferenceTrees.of(ref)  # the same points for every pair: built once
     n = len(cands)
     wins = np.full((n, n), np.inf)  # wins[i, j]: how much better i explains its telling points than j
     for i in range(n):
@@ -137,7 +138,7 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
                 np.linalg.inv(pi.T_ref_to_cam) @ pj.T_ref_to_cam,
                 lambda P, f=fi, q=pi: f.fine.deformation.transform(apply(q.T_ref_to_cam, P)),
                 lambda P, f=fj, q=pj: f.fine.deformation.transform(apply(q.T_ref_to_cam, P)),
-                cloud.points, cloud.normals, scan_tree, c, min_mm=c.deformed_telling_mm)
+                cloud.points, cloud.normals, scan_tree, c, min_mm=c.deformed_telling_mm, ref_trees=ref_trees)
             log.info("deformed check: %s %.3f vs %s %.3f (%d telling points)", cands[i][0], si, cands[j][0], sj, nt)
             d = si - sj if np.isfinite(si) and np.isfinite(sj) else 0.0
             wins[i, j], wins[j, i] = d, -d
