@@ -138,6 +138,19 @@ def test_streaming_equals_batch_and_timings(case, merged):
         m.add_view(case.views[0][1], 0.0)
 
 
+def test_merge_so_far_then_more_views(case, merged):
+    """``so_far`` merges the views added so far as ``finish`` would, and the merger takes more."""
+    m = Merger(case.object_to_camera)
+    for a, c in case.views[:-1]:
+        m.add_view(c, a)
+    part = m.so_far()
+    want = merge_views(case.views[:-1], case.object_to_camera)
+    np.testing.assert_array_equal(part.cloud.points, want.cloud.points)
+    assert part.n_views == len(case.views) - 1
+    m.add_view(case.views[-1][1], case.views[-1][0])
+    np.testing.assert_array_equal(m.finish().cloud.points, merged.cloud.points)
+
+
 def test_wrong_turntable_direction_is_visible(case):
     """The rotation convention matters: merging with the opposite angle sign smears the module."""
     bad = merge_views([(-a, c) for a, c in case.views], case.object_to_camera)

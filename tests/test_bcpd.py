@@ -7,7 +7,7 @@ import pytest
 from batloc.errors import InputError
 from batloc.registration._downsample import downsample_indices, parse_downsample
 from batloc.registration._estep import estep_dense, estep_kdtree, estep_nystrom
-from batloc.registration.bcpd import BCPDConfig, BCPDResult, bcpd
+from batloc.registration.bcpd import BCPDConfig, BCPDInit, BCPDResult, bcpd
 
 
 def _load(folder, name):
@@ -116,6 +116,24 @@ def test_nonrigid_query_interpolation_and_uncertainty(rng):
     assert res.s == pytest.approx(1.0)
     assert res.point_var.shape == (1500,) and np.all(res.point_var >= 0)
     assert len(res.y_index) == 600
+
+
+def test_warm_start_from_a_fit_stays_there_in_few_loops(rng):
+    """A warm start (``init``) from a converged fit starts where that fit ended: a few loops
+    reproduce it, where the rest state needs many; a wrong-sized start is refused."""
+    Y = _surface(rng, 800)
+    X = Y + [2.0, -1.0, 0.5] + np.column_stack([np.zeros((800, 2)), 1.5 * np.sin(Y[:, 0] / 10)])
+    cfg = BCPDConfig(lmbd=50.0, beta=2.0, gamma=3.0, normalize="x", transform="rigid", tol=1e-6, max_iter=300,
+                     min_iter=30)
+    cold = bcpd(X, Y, cfg)
+    warm = bcpd(X, Y, cfg.model_copy(update={"min_iter": 2, "max_iter": 5}),
+                init=BCPDInit(cold.y, cold.s, cold.R, cold.t, cold.sigma2))
+    assert warm.n_iter <= 5 < cold.n_iter
+    assert np.abs(warm.y - cold.y).max() < 0.05 * np.abs(X - Y).max()
+    rest = bcpd(X, Y, cfg.model_copy(update={"min_iter": 2, "max_iter": 5}))  # the same loops from rest
+    assert np.abs(rest.y - cold.y).max() > 5 * np.abs(warm.y - cold.y).max()
+    with pytest.raises(InputError, match="warm start"):
+        bcpd(X, Y, cfg, init=BCPDInit(cold.y[:10], cold.s, cold.R, cold.t, cold.sigma2))
 
 
 def test_query_equals_source_rows_without_downsampling(rng):

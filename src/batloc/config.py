@@ -26,7 +26,24 @@ from .registration.lateral import LateralConfig
 from .registration.stack import StackConfig
 from .uncertainty import UncertaintyConfig
 
-__all__ = ["PipelineConfig", "PRESETS", "get_preset", "resolve_config", "load_config", "with_reference_up"]
+__all__ = ["PipelineConfig", "WarmStartConfig", "PRESETS", "get_preset", "resolve_config", "load_config",
+           "with_reference_up"]
+
+
+class WarmStartConfig(BaseModel):
+    """How :func:`batloc.localize` refines a fit from fewer views (``warm_start=``; the cell
+    service's streaming mode, docs/service.md). Lengths in mm."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    max_fitness_drop: float = Field(0.01, ge=0.0, le=1.0, description="the earlier rigid pose is kept when its "
+                                    "fitness on the full scan is at most this much below its fitness on the "
+                                    "earlier scan; else the whole pipeline runs (fraction)")
+    sigma_factor: float = Field(16.0, gt=0.0, description="BCPD starts from the earlier fit's final sigma^2 "
+                                "times this (factor)")
+    min_iter: int = Field(3, ge=1, description="BCPD loops at least, from the warm start (count)")
+    max_iter: int = Field(30, ge=1, description="BCPD loops at most, from the warm start (count)")
+    stack_iterations: int = Field(8, ge=1, description="along-stack rounds at most, from the earlier shift (count)")
 
 
 class PipelineConfig(BaseModel):
@@ -57,6 +74,8 @@ class PipelineConfig(BaseModel):
     gates: GateConfig = Field(GateConfig(), description="thresholds of the module gates and per-point checks")
     focus: FocusConfig = Field(FocusConfig(), description="--only: the selected support points, and the region "
                                "around them that the fine stage registers")
+    warm_start: WarmStartConfig = Field(WarmStartConfig(), description="refining a fit from fewer views when the "
+                                        "last one lands (the service's streaming mode)")
 
 
 def _presets() -> dict[str, PipelineConfig]:

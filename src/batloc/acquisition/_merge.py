@@ -127,10 +127,16 @@ class Merger:
 
     def finish(self) -> MergeResult:
         """Homogenise the density, segment the module with DBSCAN and return the result."""
+        res = self.so_far()
+        self._finished = True
+        return res
+
+    def so_far(self) -> MergeResult:
+        """The views added so far, merged as :meth:`finish` would, the merger staying open for
+        more (the cell service runs the pipeline on them while the table turns to the last view)."""
         if not self._views:
             raise InputError(None, "no views were added: a merge needs at least one capture")
-        self._finished = True
-        res = _finish(self._pts, self._nrm, self._views, self._cfg, self._t_transform)
+        res = _finish(list(self._pts), list(self._nrm), list(self._views), self._cfg, self._t_transform)
         t_end = time.perf_counter()
         return MergeResult(res.cloud, res.n_views, res.n_points, {**res.timings_s, "warm_up": self._t_warm},
                            float(t_end - self._t_last_arrival), res.n_clusters)

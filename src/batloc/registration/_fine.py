@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from ._downsample import downsample_indices
 from ._gp import DisplacementField
-from .bcpd import BCPDConfig, bcpd
+from .bcpd import BCPDConfig, BCPDInit, bcpd
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +81,7 @@ class FineResult:
                                       reference: ``deformation.transform(P)`` (K, 3), e.g. the
                                       full-density reference for display (~0.1 s per 100k points)
     timings : dict                    seconds: downsample, bcpd, quality, total (+ BCPD's own)
+    sigma2_mm2 : float                BCPD's final noise variance, mm^2 (a warm start's sigma^2)
     """
 
     query_deformed: np.ndarray
@@ -95,6 +96,7 @@ class FineResult:
     t: np.ndarray
     deformation: DisplacementField
     timings: dict = field(default_factory=dict)
+    sigma2_mm2: float = float("nan")
 
 
 def _pca_normals(sub: np.ndarray, cloud: np.ndarray, tree: cKDTree | None, k: int) -> np.ndarray:
@@ -130,7 +132,8 @@ def _points(a, name: str) -> np.ndarray:
 
 
 def bcpd_plus(reference, scan, query, config: FineConfig | None = None, *,
-              reference_normals=None, scan_normals=None) -> FineResult:
+              reference_normals=None, scan_normals=None, init: FineResult | None = None,
+              init_sigma_factor: float = 1.0) -> FineResult:
     """Deform the posed reference onto the scan and carry the support points along (BCPD++ alone:
     :func:`batloc.registration.fine.fine_register` adds the corrections).
 
@@ -139,6 +142,10 @@ def bcpd_plus(reference, scan, query, config: FineConfig | None = None, *,
     :class:`FineConfig`, and the reference's and the scan's normals (sign free; the missing ones
     estimated by PCA over ``normal_k`` neighbours, at the downsampled points only, when
     ``config.use_normals``). Returns a :class:`FineResult`.
+
+    ``init``, an earlier result on the same posed reference (e.g. from fewer views), warm-starts
+    BCPD: the downsampled reference starts where ``init``'s field carries it, with its
+    similarity part and ``init_sigma_factor`` times its final sigma^2.
     """
     cfg = config or FineConfig()
     t0 = time.perf_counter()
@@ -155,7 +162,11 @@ def bcpd_plus(reference, scan, query, config: FineConfig | None = None, *,
         ny = _normals_for(iy, ref, reference_normals, cfg.normal_k)
         nx = _normals_for(ix, scn, scan_normals, cfg.normal_k, scan_tree)
     t1b = time.perf_counter()
-    res = bcpd(scn[ix], ref[iy], cfg.bcpd, query=qry, normals_x=nx, normals_y=ny)
+    warm = None
+    if init is not None:
+        warm = BCPDInit(np.asarray(init.deformation.transform(ref[iy])), init.s, init.R, init.t,
+                        init_sigma_factor * init.sigma2_mm2)
+    res = bcpd(scn[ix], ref[iy], cfg.bcpd, query=qry, normals_x=nx, normals_y=ny, init=warm)
     t2 = time.perf_counter()
     dist, _ = scan_tree.query(res.y, k=1)
     residual = float(np.median(dist))
@@ -168,5 +179,5 @@ def bcpd_plus(reference, scan, query, config: FineConfig | None = None, *,
     return FineResult(
         query_deformed=res.query_y, query_sigma_mm=res.query_std, source_deformed=res.y,
         source_index=iy, residual_mm=residual, coverage=coverage, n_iter=res.n_iter,
-        s=res.s, R=res.R, t=res.t, deformation=res.deformation, timings=tim,
+        s=res.s, R=res.R, t=res.t, deformation=res.deformation, timings=tim, sigma2_mm2=res.sigma2,
     )

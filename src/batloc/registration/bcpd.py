@@ -41,7 +41,7 @@ from ._nystrom import NUMPY_LINALG_MAX, exact_basis, nystrom_basis
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BCPDConfig", "BCPDResult", "bcpd"]
+__all__ = ["BCPDConfig", "BCPDResult", "BCPDInit", "bcpd"]
 
 #: the M x r x r Gram matrix of the displacement update is split over threads from
 #: M r^2 / GRAM_WORK_PER_ENTRY >= the E-step's MIN_PARALLEL_WORK (about M r^2 >= 5e7)
@@ -167,6 +167,27 @@ class BCPDResult:
     rank_g: int
     deformation: DisplacementField
     timings: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class BCPDInit:
+    """A warm start for :func:`bcpd`: where an earlier fit left the source (target units).
+
+    Attributes
+    ----------
+    y : ndarray (M', D)   the deformed positions of the source rows that are registered
+    s : float             scale, R (D, D) rotation, t (D,) translation: the similarity part
+    R : ndarray (D, D)
+    t : ndarray (D,)
+    sigma2 : float        the noise variance to start from (target units^2), instead of
+                          ``gamma^2`` times the mean pair distance
+    """
+
+    y: np.ndarray
+    s: float
+    R: np.ndarray
+    t: np.ndarray
+    sigma2: float
 
 
 # --------------------------------------------------------------------------- helpers
@@ -393,8 +414,8 @@ def _rotation(Sxu: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- main
-def bcpd(X, Y, config: BCPDConfig | None = None, query=None, *, normals_x=None, normals_y=None
-         ) -> BCPDResult:
+def bcpd(X, Y, config: BCPDConfig | None = None, query=None, *, normals_x=None, normals_y=None,
+         init: BCPDInit | None = None) -> BCPDResult:
     """Register source ``Y`` onto target ``X`` with BCPD (or BCPD++ with ``config.downsample``).
 
     Parameters
@@ -414,6 +435,9 @@ def bcpd(X, Y, config: BCPDConfig | None = None, query=None, *, normals_x=None, 
         probabilities also weigh normal agreement, ``exp((|n_x . R n_y| - 1) / normal_tau)``
         (a von Mises-Fisher-like factor of fixed concentration; not in the reference program):
         points on a face are not drawn to a neighbouring face at right angles.
+    init : BCPDInit, optional
+        Start from an earlier fit (displacement, similarity and sigma^2) instead of the rest
+        state; the loop then needs few iterations (``min_iter`` still applies).
 
     Returns
     -------
@@ -439,7 +463,7 @@ def bcpd(X, Y, config: BCPDConfig | None = None, query=None, *, normals_x=None, 
     """
     cfg = config or BCPDConfig()
     if cfg.blas_threads is None:
-        return _bcpd(X, Y, cfg, query, normals_x, normals_y)
+        return _bcpd(X, Y, cfg, query, normals_x, normals_y, init)
     from threadpoolctl import threadpool_limits
 
     if max(len(X), len(Y)) > NUMPY_LINALG_MAX:
@@ -448,7 +472,23 @@ def bcpd(X, Y, config: BCPDConfig | None = None, query=None, *, normals_x=None, 
         # machine, and rounded differently from every later call)
         import scipy.linalg  # noqa: F401
     with threadpool_limits(limits=cfg.blas_threads, user_api="blas"):
-        return _bcpd(X, Y, cfg, query, normals_x, normals_y)
+        return _bcpd(X, Y, cfg, query, normals_x, normals_y, init)
+
+
+def _warm_state(init: BCPDInit, st: _State, Yr, mx, sx, my, sy):
+    """Set ``st`` (normalised units) from a data-unit warm start; returns the displacement
+    ``v`` and positions ``yh`` of the registered source rows (normalised)."""
+    y0 = np.asarray(init.y, float)
+    if y0.shape != Yr.shape:
+        raise InputError(None, f"the warm start has {y0.shape} positions for {Yr.shape} source points")
+    R = np.asarray(init.R, float)
+    st.R = R.copy()
+    st.s = float(init.s) * sy / sx
+    st.t = (np.asarray(init.t, float) - mx + float(init.s) * (R @ my)) / sx
+    st.sigma2 = float(init.sigma2) / (sx * sx)
+    yh = (y0 - mx) / sx
+    v = ((yh - st.t) @ R) / st.s - Yr  # yh = s (Y + v) R^T + t
+    return v, yh
 
 
 def _unit_normals(n, name: str, rows: int, D: int) -> np.ndarray:
@@ -459,7 +499,7 @@ def _unit_normals(n, name: str, rows: int, D: int) -> np.ndarray:
     return n / np.where(norm > 0, norm, 1.0)
 
 
-def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
+def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y, init: BCPDInit | None = None) -> BCPDResult:
     t_start = time.perf_counter()
     tim = dict.fromkeys(("normalize", "downsample", "kernel", "loop", "estep", "mstep",
                          "interpolate", "total"), 0.0)
@@ -536,6 +576,8 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y) -> BCPDResult:
     uniform_alpha = cfg.kappa >= 1e15
     xx = np.einsum("ij,ij->i", Xr, Xr)
     v = np.zeros_like(Yr)
+    if init is not None:
+        v, yh = _warm_state(init, st, Yr, mx, sx, my, sy)
     w = np.zeros((len(lam), D))
     sig2m = np.zeros(Mr)
     sigma_prev = np.sqrt(st.sigma2)

@@ -65,12 +65,20 @@ class PosedReference:
         u = self.T_ref_to_cam[:3, :3].T @ np.asarray(T_obj_to_cam, float)[:3, 2]
         return u / np.linalg.norm(u)
 
-    def fit(self, scan: Cloud, cfg, scan_tree=None) -> DeformationFit:
+    def fit(self, scan: Cloud, cfg, scan_tree=None, init: DeformationFit | None = None) -> DeformationFit:
         """The deform stage (:func:`~batloc.registration.deform.fit_deformation`) from this pose
-        onto ``scan`` with ``cfg``'s (a ``PipelineConfig``) ``fine``, ``stack`` and ``lateral``."""
+        onto ``scan`` with ``cfg``'s (a ``PipelineConfig``) ``fine``, ``stack`` and ``lateral``;
+        from ``init``, an earlier fit under this pose, with ``cfg.warm_start``'s loops and sigma."""
+        fine, stack, factor = cfg.fine, cfg.stack, 1.0
+        if init is not None:
+            w = cfg.warm_start
+            fine = fine.model_copy(update={"bcpd": fine.bcpd.model_copy(update={
+                "min_iter": w.min_iter, "max_iter": max(w.min_iter, w.max_iter)})})
+            stack = stack.model_copy(update={"iterations": min(stack.iterations, w.stack_iterations)})
+            factor = w.sigma_factor
         return fit_deformation(self.ref_cam, self.ref_normals_cam, scan, self.points_cam, self.point_normals_cam,
-                               self.stack_axis_cam, fine=cfg.fine, stack=cfg.stack, lateral=cfg.lateral,
-                               scan_tree=scan_tree)
+                               self.stack_axis_cam, fine=fine, stack=stack, lateral=cfg.lateral,
+                               scan_tree=scan_tree, init=init, init_sigma_factor=factor)
 
 
 def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model, places, points: SupportPoints,

@@ -123,7 +123,8 @@ def deformed_normals(transform, points: np.ndarray, normals: np.ndarray, h_mm: f
 
 def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, scan: Cloud, points_rigid: np.ndarray,
                     point_normals_cam: np.ndarray, stack_axis_cam: np.ndarray | None, *, fine: FineConfig,
-                    stack: StackConfig, lateral: LateralConfig, scan_tree: cKDTree | None = None) -> DeformationFit:
+                    stack: StackConfig, lateral: LateralConfig, scan_tree: cKDTree | None = None,
+                    init: DeformationFit | None = None, init_sigma_factor: float = 1.0) -> DeformationFit:
     """BCPD++ and the corrections, from the rigidly placed reference to the scan.
 
     Parameters
@@ -144,6 +145,11 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
         The three steps' settings (a ``PipelineConfig``'s ``fine``, ``stack``, ``lateral``).
     scan_tree : cKDTree, optional
         Over ``scan.points``.
+    init : DeformationFit, optional
+        An earlier fit from the same posed reference (the streaming service's, on all views but
+        the last): BCPD++ starts from its field and ``init_sigma_factor`` times its final
+        sigma^2, the along-stack step from its shift (``fine`` then usually allows fewer loops).
+    init_sigma_factor : float
 
     Returns
     -------
@@ -151,7 +157,8 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
     """
     t0 = time.perf_counter()
     res_fine = bcpd_plus(ref_cam, scan.points, points_rigid, config=fine,
-                         reference_normals=ref_normals_cam, scan_normals=scan.normals)
+                         reference_normals=ref_normals_cam, scan_normals=scan.normals,
+                         init=None if init is None else init.fine, init_sigma_factor=init_sigma_factor)
     timings = {"bcpd_plus": time.perf_counter() - t0}
     sp = np.asarray(res_fine.query_deformed)
     sigma = np.asarray(res_fine.query_sigma_mm)
@@ -167,7 +174,7 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
         if stack.enabled and scan.normals is not None:
             t0 = time.perf_counter()
             res_stack = refine_along_stack(moved, ref_normals_cam[sub], scan.points, scan.normals, stack_axis_cam,
-                                           sp, stack, tree)
+                                           sp, stack, tree, init=None if init is None else init.stack)
             sp = res_stack.apply(sp)
             model = res_stack.apply(model)
             moved = res_stack.apply(moved)

@@ -205,7 +205,8 @@ def _misfit(last, P, a, knots, delta, kp, fp, B, cfg):
 
 
 def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
-                       config: StackConfig | None = None, scan_tree: cKDTree | None = None) -> StackResult:
+                       config: StackConfig | None = None, scan_tree: cKDTree | None = None,
+                       init: StackResult | None = None) -> StackResult:
     """Fit the per-cross-section shift along the stack axis that best aligns model and scan.
 
     Parameters
@@ -223,6 +224,9 @@ def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
     config : StackConfig, optional
     scan_tree : scipy.spatial.cKDTree, optional
         A tree over ``scan`` already built.
+    init : StackResult, optional
+        An earlier fit of the same model (e.g. on fewer views): the loop starts from its shift
+        (interpolated onto this fit's knots) instead of zero, so it stops after fewer rounds.
 
     Returns
     -------
@@ -258,7 +262,7 @@ def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
     idx = np.arange(B - 2)
     Dm[idx, idx], Dm[idx, idx + 1], Dm[idx, idx + 2] = 1.0, -2.0, 1.0
     R = Dm.T @ Dm / cfg.curvature_mm ** 2 + np.eye(B) / cfg.prior_mm ** 2
-    delta = np.zeros(B)
+    delta = np.zeros(B) if init is None else np.interp(knots, init.knots_s, init.shift)
     A_data = np.zeros((B, B))
     n_corr, it = 0, 0
     last = None
