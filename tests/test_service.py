@@ -66,18 +66,18 @@ def served(tmp_path_factory, case_files):
     st.stop()
 
 
-def _job(client, calibration, module="twin"):
+def _job(client, calibration, module="twin", **extra):
     r = client.post("/v1/jobs", json={"module": module, "calibration": calibration, "preset": "B",
-                                      "table_angle_deg": 0})
+                                      "table_angle_deg": 0, **extra})
     assert r.status_code == 201, r.text
     return r.json()["id"]
 
 
 @pytest.fixture(scope="module")
 def finished_job(served, case_files):
-    """A whole job over HTTP: views one by one, then finish."""
+    """A whole job over HTTP in exact mode: views one by one, then finish."""
     c = served["client"]
-    jid = _job(c, case_files["calibration"])
+    jid = _job(c, case_files["calibration"], mode="exact")
     for a, data in case_files["views"]:
         r = c.put(f"/v1/jobs/{jid}/views/{a:g}", content=data, headers={"content-type": "application/octet-stream"})
         assert r.status_code == 202, r.text
@@ -112,6 +112,79 @@ def test_http_job_end_to_end_equals_localize(finished_job, case_files, served):
                       calibration=io.read_calibration(case_files["dir"] / "calibration.json"), config=cfg).to_dict()
     want = np.array([p["robot"] for p in direct["points"]])
     assert np.abs(got - want).max() < 1e-6
+
+
+#: The streaming result against the exact one on this twin case (the speculation on 7 views,
+#: refined from there when the 8th lands): 0.57 mm at most, median 0.5 mm, measured on this
+#: code (docs/service.md, "Two modes"); the exact pipeline's own spread over its subsampling
+#: seed is 0.65 mm at most on the same case.
+STREAMING_TOLERANCE_MM = 1.0
+
+
+def _borderline(a: dict, b: dict, gates) -> bool:
+    """Two verdicts on one point that a sub-millimetre move may flip: the point not ok is one scan
+    point short of the seen gate, or within 0.05 mm of the uncertainty gate."""
+    import re
+
+    for p in (a, b):
+        for why in p["reasons"]:
+            m = re.search(r"(\d+) scan points within", why)
+            if m and int(m.group(1)) < gates.min_seen_points - 1:
+                return False
+        if p["status"] == "uncertain" and p["sigma_mm"] > gates.max_sigma_mm + 0.05:
+            return False
+    return a["status"] != "ok" or b["status"] != "ok"
+
+
+def test_streaming_job_refines_the_speculation_and_agrees_with_exact(served, case_files, finished_job):
+    """Default mode: once all views but the last are in, the pipeline runs on them while the
+    table turns; the last view refines that. The result stays within STREAMING_TOLERANCE_MM of
+    the exact mode's, with the same verdict wherever the exact one is not borderline."""
+    from batloc.config import get_preset
+
+    c = served["client"]
+    jid = _job(c, case_files["calibration"])
+    assert c.get(f"/v1/jobs/{jid}").json()["mode"] == "streaming"
+    for a, data in case_files["views"][:-1]:
+        assert c.put(f"/v1/jobs/{jid}/views/{a:g}", content=data).status_code == 202
+    for _ in range(600):  # bounded: 120 s (the speculation is one whole localization on 7 views)
+        spec = c.get(f"/v1/jobs/{jid}").json()["speculation"]
+        if spec["state"] not in ("queued", "running"):
+            break
+        time.sleep(0.2)
+    assert spec["state"] == "done" and spec["views"] == 7
+    a, data = case_files["views"][-1]
+    assert c.put(f"/v1/jobs/{jid}/views/{a:g}", content=data).status_code == 202
+    r = c.post(f"/v1/jobs/{jid}/finish")
+    assert r.status_code == 200, r.text
+    res = r.json()
+    job = c.get(f"/v1/jobs/{jid}").json()
+    assert job["speculation"]["used"] == "warm_start"
+    warm = res["quality"]["warm_start"]
+    assert warm["kept"] and warm["views_before"] == 7 and warm["rigid_fitness"] >= warm["rigid_fitness_before"] - 0.01
+    exact = finished_job["response"].json()
+    assert res["status"] != "rejected" and exact["status"] != "rejected"
+    got = np.array([p["robot"] for p in res["points"]])
+    want = np.array([p["robot"] for p in exact["points"]])
+    diff = np.linalg.norm(got - want, axis=1)
+    assert diff.max() < STREAMING_TOLERANCE_MM, f"streaming {diff.max():.2f} mm from exact"
+    assert diff.max() > 1e-6  # it did refine on its own path (not the exact run under another name)
+    gates = get_preset("B").gates
+    for p, q in zip(res["points"], exact["points"]):
+        assert p["status"] == q["status"] or _borderline(p, q, gates), (p["id"], p["status"], q["status"])
+    err = np.linalg.norm(got - case_files["case"].truth.robot, axis=1)
+    assert np.median(err) < 1.0
+
+
+def test_job_mode_and_views_checked(served, case_files):
+    c = served["client"]
+    for body, word in (({"mode": "fast"}, "mode"), ({"views": 0}, "views"), ({"views": 2.5}, "views"),
+                       ({"views": True}, "views")):
+        r = c.post("/v1/jobs", json={"module": "twin", "calibration": case_files["calibration"], **body})
+        assert r.status_code == 400 and word in r.json()["error"], r.text
+    jid = _job(c, case_files["calibration"], mode="exact", views=4)
+    j = c.get(f"/v1/jobs/{jid}").json()
+    assert j["mode"] == "exact" and j["expected_views"] == 4 and "speculation" not in j
 
 
 def test_job_state_and_listing(served, finished_job):

@@ -30,6 +30,7 @@ from .io import write_text_atomic
 from .result import LocalizedPath
 
 __all__ = ["tool_quaternions", "path_directions", "path_groups", "write_poses_csv", "PathField", "follow_paths",
+           "projection_cloud",
            "project_to_surface", "surface_normals",
            "POSES_HEADER"]
 
@@ -194,6 +195,9 @@ class PathField:
         ``(camera (S, 3), normals (S, 3)) -> dict`` of ``object``/``robot`` and their normals
         (None where not calibrated).
     rigid_sigma_mm : float
+    projection : tuple, optional
+        :func:`projection_cloud` of the reference when it is at hand already (it depends on
+        the reference alone); else computed here.
     """
 
     reference_points: np.ndarray
@@ -209,6 +213,7 @@ class PathField:
     verdict: Callable
     to_frames: Callable
     rigid_sigma_mm: float = 0.0
+    projection: tuple | None = None  # projection_cloud(...) of the reference, when computed once already
 
     def carry(self, P_ref: np.ndarray, N_ref: np.ndarray):
         """Camera-frame positions, normals and posterior std of reference-frame points, by the field alone."""
@@ -273,22 +278,28 @@ def project_to_surface(Q: np.ndarray, points: np.ndarray, normals: np.ndarray, t
     return X, n
 
 
-def _projection_cloud(field: PathField) -> tuple[np.ndarray, np.ndarray]:
-    """The visible reference samples with their normals, and the hidden faces' samples of the
-    whole surface with PCA normals."""
+def projection_cloud(reference_points, reference_normals, surface) -> tuple:
+    """What the milling paths are projected onto: the visible reference samples with their
+    normals, and the hidden faces' samples of the whole surface with PCA normals; and a KD-tree
+    over them. It depends on the reference alone (a ReferenceModel computes it once:
+    ``ReferenceModel.projection_cloud``).
+
+    Returns
+    -------
+    points (R, 3), normals (R, 3), cKDTree
+    """
     from scipy.spatial import cKDTree
 
-    P = np.asarray(field.reference_points, float)
-    N = _unit(np.asarray(field.reference_normals, float))
-    S = None if field.surface is None else np.asarray(field.surface, float)
-    if S is None or not len(S):
-        return P, N
-    vis = cKDTree(P)
-    spacing = float(np.median(vis.query(P[:: max(1, len(P) // 2000)], k=2)[0][:, 1]))
-    far = vis.query(S, k=1)[0] > 1.5 * spacing
-    if not far.any():
-        return P, N
-    return np.vstack([P, S[far]]), np.vstack([N, surface_normals(S)[far]])
+    P = np.asarray(reference_points, float)
+    N = _unit(np.asarray(reference_normals, float))
+    S = None if surface is None else np.asarray(surface, float)
+    if S is not None and len(S):
+        vis = cKDTree(P)
+        spacing = float(np.median(vis.query(P[:: max(1, len(P) // 2000)], k=2)[0][:, 1]))
+        far = vis.query(S, k=1)[0] > 1.5 * spacing
+        if far.any():
+            P, N = np.vstack([P, S[far]]), np.vstack([N, surface_normals(S)[far]])
+    return P, N, cKDTree(P)
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -359,13 +370,11 @@ def follow_paths(ids, reference_xyz: np.ndarray, paths, field: PathField, gates,
     tuple of LocalizedPath
         One per path name with at least two support points, in order of first appearance.
     """
-    from scipy.spatial import cKDTree
-
     groups = {k: v for k, v in path_groups(paths).items() if len(v) >= 2}
     if not groups:
         return ()
-    Rp, Rn = _projection_cloud(field)
-    tree = cKDTree(Rp)
+    Rp, Rn, tree = field.projection if field.projection is not None else \
+        projection_cloud(field.reference_points, field.reference_normals, field.surface)
     ref_xyz = np.asarray(reference_xyz, float)
     ids = tuple(ids)
     # the field alone at the support points, to tie each segment's ends to the located points

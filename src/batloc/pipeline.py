@@ -154,14 +154,13 @@ def check_points_on_reference(points: SupportPoints, reference, max_offset_mm: f
     check against the mesh where there is one).
     """
     if isinstance(reference, Cloud):
-        from scipy.spatial import cKDTree
+        from .reference import surface_lookup
 
-        surface = getattr(reference, "surface", None)  # a ReferenceModel keeps its hidden faces for this
-        tree = cKDTree(reference.points if surface is None else np.vstack([reference.points, surface]))
+        # a ReferenceModel keeps its hidden faces for this, and builds the lookup once
+        tree, spacing = getattr(reference, "surface_lookup", None) or surface_lookup(reference.points, None)
         d, _ = tree.query(points.xyz, k=1)
         # a sampled surface has holes up to about two spacings (thin plates, hidden faces)
-        sub = tree.data[:: max(1, len(tree.data) // 2000)]
-        max_offset_mm = max_offset_mm + 2.0 * float(np.median(tree.query(sub, k=2)[0][:, 1]))
+        max_offset_mm = max_offset_mm + 2.0 * spacing
     else:
         from ._raycast import mesh_distance
 
@@ -213,7 +212,8 @@ def _follow(points: SupportPoints, point_normals, model, fitted: _Fitted, seen_a
         None if fit is None else fit.deform,
         None if fit is None else (lambda X: fit.fine.deformation.transform(X, return_std=True)[1]),
         np.asarray(fitted.points_cam, float), np.asarray(fitted.normals_cam, float),
-        np.asarray(fitted.sigma_post, float), verdict, frames, rigid_sigma_mm)
+        np.asarray(fitted.sigma_post, float), verdict, frames, rigid_sigma_mm,
+        getattr(model, "projection_cloud", None))
     return follow_paths(points.ids, points.xyz, points.paths, field, gates)
 
 
@@ -307,20 +307,25 @@ class _Fitted:
 
 
 def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoints, point_normals, scene: _Scene,
-            cfg: PipelineConfig, on_stage) -> tuple[_Fitted, _Scene]:
+            cfg: PipelineConfig, on_stage, prior: _Fitted | None = None) -> tuple[_Fitted, _Scene]:
     """Steps 3b, 3c: the deform stage under the coarse pose; a near-symmetric pose decided on the
     deformed models; kept clear of whatever touches the module without being it (contact
     regions found, then a refit without them); what the fixture hides under the pose kept.
     Under ``--only`` (``focus.only``) the fine stage works on the focus region: the pose and the
-    scene returned are the region's (:func:`batloc.focus.focus_fine_stage`)."""
+    scene returned are the region's (:func:`batloc.focus.focus_fine_stage`).
+
+    ``prior`` (a fit from fewer views under this very pose, ``localize(warm_start=)``): BCPD++
+    and the along-stack step start from its fit, and its decision between near-symmetric poses
+    (winner and margin) is kept; contact regions are found again on this scan."""
     from .contact import ContactRegions, find_contact, hidden_by_mesh, view_centres
     from .registration.decide import decide_on_deformed
 
     contact = ContactRegions.none(len(scene.cloud))
     flip_margin, decided, fit, focus = float(coarse.flip_margin), None, None, None
+    init = None if prior is None else prior.fit
 
     def fit_on(p, cloud, tree):
-        return p.fit(cloud, cfg, tree)
+        return p.fit(cloud, cfg, tree, init=init)
 
     if cfg.stages == "full":
         on_stage("fine_registration")
@@ -331,7 +336,9 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
             scene = replace(scene, cloud=cloud, tree=tree)
             contact = ContactRegions.none(len(scene.cloud))
         fit = fit_on(pose, scene.cloud, scene.tree)
-        if coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
+        if prior is not None:
+            flip_margin, decided = prior.flip_margin, prior.decided
+        elif coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
             # near-symmetric: decide on the deformed models, where the telling features line up
             flip_margin, pose, fit, decided = decide_on_deformed(pose, fit, coarse, model_ref, places, points,
                                                                  point_normals, scene.cloud, scene.tree, cfg)
@@ -413,10 +420,51 @@ def _reasons(report, calibration, n_points: int) -> tuple[str, ...]:
     return tuple(reasons)
 
 
+def _rigid_fitness(pose: PosedReference, tree: cKDTree, cfg: PipelineConfig) -> float:
+    """The fraction of the posed reference (about 20,000 of its points) with a scan point within
+    the coarse stage's fitness distance."""
+    thr = cfg.coarse.fit_threshold_factor * cfg.coarse.features.voxel_mm
+    P = pose.ref_cam[:: max(1, len(pose.ref_cam) // 20000)]
+    d, _ = tree.query(P, k=1, distance_upper_bound=thr)
+    return float(np.isfinite(d).mean()) if len(P) else 0.0
+
+
+def _warm_prior(warm_start: LocalizationResult | None, model_ref, points: SupportPoints, scene: _Scene,
+                cfg: PipelineConfig):
+    """What ``localize`` keeps of a run on fewer views (``warm_start``): (coarse result, pose,
+    fitted) when it can be refined here, else None; and what ``quality.warm_start`` reports.
+
+    It is kept when it ran on the same reference model, points and configuration, under the full
+    pipeline without ``--only``, and its rigid pose explains the full scan no worse than its own
+    (fitness drop at most ``warm_start.max_fitness_drop``): a new view that contradicts the pose
+    sends the job through the whole pipeline."""
+    if warm_start is None:
+        return None, None
+    ex = warm_start.extras or {}
+    fitted = ex.get("fitted")
+    info = {"views_before": ex.get("n_views"), "kept": False}
+    usable = (fitted is not None and fitted.fit is not None and fitted.focus is None and cfg.stages == "full"
+              and cfg.focus.only is None and ex.get("reference_model") is model_ref
+              and tuple(ex.get("point_ids", ())) == tuple(points.ids)
+              and warm_start.parameters == cfg.model_dump(mode="json"))
+    if not usable:
+        info["why_not"] = "not the same reference, points or configuration"
+        return None, info
+    before = float(ex["rigid_fitness"])
+    after = _rigid_fitness(fitted.pose, scene.tree, cfg)
+    info.update(rigid_fitness_before=before, rigid_fitness=after)
+    if after < before - cfg.warm_start.max_fitness_drop:
+        info["why_not"] = "the rigid pose fits the full scan worse than the earlier one"
+        return None, info
+    info["kept"] = True
+    return (ex["coarse"], fitted.pose, fitted), info
+
+
 def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = None, views=None,
              merged=None, calibration: Calibration | None = None,
              fixture: tuple[np.ndarray, np.ndarray] | None = None, config: PipelineConfig | str | None = None,
-             table_angle_deg: float = 0.0, on_stage: StageCallback = _noop) -> LocalizationResult:
+             table_angle_deg: float = 0.0, on_stage: StageCallback = _noop,
+             warm_start: LocalizationResult | None = None) -> LocalizationResult:
     """Locate the support points on the scanned module.
 
     Parameters
@@ -447,6 +495,14 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
         The table angle at which the robot works (degrees); sets the robot frame coordinates.
     on_stage : callable, optional
         Progress hook, called with each stage's name as it starts.
+    warm_start : LocalizationResult, optional
+        A result of this function on fewer views of the same module (same reference model,
+        points and configuration; the cell service's streaming mode). Its coarse pose and its
+        decision between near-symmetric poses are kept when the pose fits this scan no worse
+        (:class:`~batloc.config.WarmStartConfig`), and the deformation is refined from its fit
+        in a few BCPD loops; the contact regions, the corrections, every quality measure and
+        gate are computed on this scan. ``quality.warm_start`` says what was kept. Otherwise
+        the whole pipeline runs.
 
     Returns
     -------
@@ -477,13 +533,19 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     on_stage("coarse_registration")  # step 3a: rigid pose under each resting orientation
     t0 = time.perf_counter()
     places = _placements(model_ref, cfg)
-    coarse = coarse_register(model_ref, scene.cloud, config=cfg.coarse, placements=places, scan_tree=scene.tree,
-                             up_camera=None if T_obj_to_cam is None else T_obj_to_cam[:3, 2].copy())
-    scene.timings["coarse_registration"] = time.perf_counter() - t0
     point_normals = _support_normals(points, model_ref)
-    pose = PosedReference.make(model_ref, places, coarse.placement, coarse.reference_to_camera, points, point_normals)
+    kept, warm_info = _warm_prior(warm_start, model_ref, points, scene, cfg)
+    prior = None
+    if kept is not None:  # the pose from fewer views, checked on this scan
+        coarse, pose, prior = kept
+    else:
+        coarse = coarse_register(model_ref, scene.cloud, config=cfg.coarse, placements=places, scan_tree=scene.tree,
+                                 up_camera=None if T_obj_to_cam is None else T_obj_to_cam[:3, 2].copy())
+        pose = PosedReference.make(model_ref, places, coarse.placement, coarse.reference_to_camera, points,
+                                   point_normals)
+    scene.timings["coarse_registration"] = time.perf_counter() - t0
     t0 = time.perf_counter()  # steps 3b, 3c: deform (and decide a near-symmetric pose on the deformed models)
-    fitted, scene = _deform(pose, coarse, model_ref, places, points, point_normals, scene, cfg, on_stage)
+    fitted, scene = _deform(pose, coarse, model_ref, places, points, point_normals, scene, cfg, on_stage, prior)
     scene.timings["fine_registration"] = time.perf_counter() - t0
     quality, gq, report, seen_and_sigma = _assess(points, fitted, coarse, scene, model_ref, cfg)  # sigma, gates
     scene.timings["total"] = time.perf_counter() - t_start
@@ -493,17 +555,24 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     paths = _follow(points, point_normals, model_ref, fitted, seen_and_sigma, calibration, table_angle_deg, cfg,
                     float(coarse.fit_rmse_mm))
     rejected = report.status == "rejected"
+    quality_d = quality.to_dict()
+    if warm_info is not None:
+        quality_d["warm_start"] = warm_info
     placement = Placement(fitted.pose.reference_up(T_obj_to_cam), np.asarray(model_ref.stack_axis, float),
                           "given" if cfg.reference.placement.reference_up is not None else "found",
                           fitted.pose.placement, model_ref.stack_periodicity)
     return LocalizationResult(
         status=report.status, reasons=_reasons(report, calibration, len(points)), preset=cfg.name,
         points=localized.withheld() if rejected else localized,
-        reference_to_camera=fitted.pose.T_ref_to_cam, quality=quality.to_dict(), timings_s=scene.timings,
+        reference_to_camera=fitted.pose.T_ref_to_cam, quality=quality_d, timings_s=scene.timings,
         parameters=cfg.model_dump(mode="json"), table_angle_deg=float(table_angle_deg), placement=placement,
         paths=tuple(p.withheld() for p in paths) if rejected else paths,
         extras={"scan": scene.cloud, "model_deformed": fitted.model, "reference_camera": fitted.pose.ref_cam,
                 "coarse": coarse, "gate_inputs": gq, "points_estimated": localized, "contact": fitted.contact,
                 "deform": None if fitted.fit is None else fitted.fit.deform,  # posed reference (camera) -> deformed
-                "deformation_fit": fitted.fit, "quality": quality},
+                "deformation_fit": fitted.fit, "quality": quality,
+                # what a later call's warm_start= takes up (the service's streaming mode)
+                "fitted": fitted, "reference_model": model_ref, "point_ids": tuple(points.ids),
+                "n_views": len(scene.view_angles_deg) if merged is None else getattr(merged, "n_views", None),
+                "rigid_fitness": _rigid_fitness(fitted.pose, scene.tree, cfg)},
     )

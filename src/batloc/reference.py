@@ -40,7 +40,8 @@ from .placement import PlacementConfig, RestingCandidate, find_stack_axis, resti
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ReferenceConfig", "ReferenceModel", "build_reference", "as_reference_model", "sample_mesh",
+__all__ = ["ReferenceConfig", "ReferenceModel", "build_reference", "as_reference_model", "surface_lookup",
+           "sample_mesh",
            "winding_is_outward", "reference_viewpoints",
            "visible_mask",
            "default_cache_dir", "cache_key"]
@@ -128,6 +129,20 @@ class ReferenceModel(Cloud):
 
         return cKDTree(self.points)
 
+    @cached_property
+    def surface_lookup(self):
+        """(KD-tree over ``points`` and ``surface``, their median spacing in mm), built once per
+        model: :func:`batloc.pipeline.check_points_on_reference` checks every job's points with it."""
+        return surface_lookup(self.points, self.surface)
+
+    @cached_property
+    def projection_cloud(self):
+        """:func:`batloc.engagement.projection_cloud` of this model, computed once (the milling
+        paths of every job are projected onto it)."""
+        from .engagement import projection_cloud
+
+        return projection_cloud(self.points, self.normals, self.surface)
+
     def candidate_cloud(self, k: int) -> Cloud:
         """The points seen under resting orientation ``k``."""
         return self.subset(self.visible[k])
@@ -151,6 +166,16 @@ def _stack_axis(P: np.ndarray, N: np.ndarray, candidates, config: ReferenceConfi
     else:
         axis, score, _ = find_stack_axis(P, N, ups, spacing_mm=config.spacing_mm)
     return axis, score
+
+
+def surface_lookup(points: np.ndarray, surface: np.ndarray | None):
+    """A KD-tree over ``points`` (and ``surface``, the hidden faces' samples, where given) and the
+    median spacing of its samples (mm)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points if surface is None else np.vstack([points, surface]))
+    sub = tree.data[:: max(1, len(tree.data) // 2000)]
+    return tree, float(np.median(tree.query(sub, k=2)[0][:, 1]))
 
 
 def as_reference_model(cloud: Cloud, config: ReferenceConfig = _DEFAULT) -> ReferenceModel:

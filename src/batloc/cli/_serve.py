@@ -28,6 +28,9 @@ def register(app: typer.Typer) -> None:
         preset: str = typer.Option("B", "--preset", help="Default preset of jobs that name none."),
         job_ttl: float = typer.Option(600.0, "--job-ttl", min=1.0, help="Seconds an open job waits for its "
                                       "next view or finish before it expires."),
+        exact: bool = typer.Option(False, "--exact", help="Jobs that name no mode run exactly as `batloc "
+                                   "localize` after their last view, instead of streaming (a speculative run on "
+                                   "all views but the last, refined when it lands; docs/service.md)."),
     ):
         """Serve localization jobs to a cell: kernels compiled and module types prepared once, views taken as
         the table turns, the result as soon as the last view is in (docs/service.md)."""
@@ -65,7 +68,8 @@ def register(app: typer.Typer) -> None:
             log.warning("listening on %s without --token-file: anyone on the network may use this service", host)
         so = stdout_console()
         state = state_dir or Path.home() / ".cache" / "batloc" / "service"
-        svc = Service(state, ServiceLimits(job_ttl_s=job_ttl), default_preset=preset)
+        svc = Service(state, ServiceLimits(job_ttl_s=job_ttl), default_preset=preset,
+                      default_mode="exact" if exact else "streaming")
         so.print("compiling / loading kernels ...")
         t = svc.warm_up()
         so.print(f"kernels ready in {t:.1f} s")

@@ -89,6 +89,10 @@ class Busy(ServiceError):         # the queue is full
     status = 503
 
 
+class _Abandoned(Exception):
+    """A speculation gives up: the view set it ran on is no longer the job's."""
+
+
 def _sentence(e: BaseException) -> str:
     """One line of an exception, without the server's temporary file names."""
     msg = e.problem if isinstance(e, InputError) else str(e)
@@ -247,9 +251,14 @@ class ModuleStore:
         key = _ref_key(cfg)
         if key not in m._refs:
             try:
-                m._refs[key] = build_reference(m.data, config=cfg.reference, cache_dir=self.cache_dir)
+                ref = build_reference(m.data, config=cfg.reference, cache_dir=self.cache_dir)
             except InputError as e:
                 raise Unprocessable(f"reference: {_sentence(e)}") from None
+            # what every job looks up on the reference alone, built now rather than in a job's latency
+            _ = ref.surface_lookup
+            if m.points.paths and any(m.points.paths):
+                _ = ref.projection_cloud
+            m._refs[key] = ref
         return m._refs[key]
 
     def load_saved(self) -> list[str]:
@@ -318,6 +327,11 @@ class Job:
     t_finish: float | None = None
     merger: object | None = None     # batloc.acquisition.Merger, fed as views arrive (streaming)
     pending: set = field(default_factory=set)   # angles whose upload is being read
+    mode: str = "streaming"          # "streaming": localize speculatively before the last view; "exact": not
+    expected_views: int = 8          # views the cell sends (the speculation starts at one less)
+    spec_state: str | None = None    # None, "queued", "running", "done", "failed", "abandoned", "dropped"
+    spec: object | None = None       # the speculative LocalizationResult (views so far)
+    spec_views: int = 0              # how many views it saw
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def summary(self) -> dict:
@@ -334,13 +348,20 @@ class Job:
     def public(self) -> dict:
         """GET /v1/jobs/{id}: the state and, once done, the result JSON."""
         d = {"id": self.id, "module": self.module, "state": self.state, "result": self.result,
-             "views": sorted(self.views) or self.timings.get("angles", [])}
+             "views": sorted(self.views) or self.timings.get("angles", []), "mode": self.mode,
+             "expected_views": self.expected_views}
         if self.error:
             d["error"] = self.error
         if self.timings.get("service"):
             d["timings_s"] = self.timings["service"]
+        if self.mode == "streaming":   # what the result came from: "reused", "warm_start" or "none"
+            d["speculation"] = {"state": self.spec_state, "views": self.spec_views,
+                                "used": self.timings.get("speculation_used")}
         return d
 
+
+#: A job's modes (see :class:`Service`).
+MODES = ("streaming", "exact")
 
 #: Hook name the pipeline may offer: ``localize(reference, points, merged=MergeResult, ...)``
 #: takes views already preprocessed and merged (see docs/service.md, "What streams").
@@ -348,7 +369,7 @@ _MERGED_HOOK = "merged"
 
 
 def run_localization(reference, points, views: list, calibration, config, table_angle_deg: float,
-                     merger=None, fixture=None):
+                     merger=None, fixture=None, warm_start=None, merged=None, on_stage=None):
     """The part of a job that runs after its last view: merge (or finish the streaming merge),
     register, check. One function, so the streaming hook can be swapped in here alone.
 
@@ -367,6 +388,13 @@ def run_localization(reference, points, views: list, calibration, config, table_
     fixture : (vertices (V, 3), triangles (F, 3)) or None
         The module type's fixture mesh (object frame, mm), passed where :func:`batloc.localize`
         takes ``fixture=``.
+    warm_start : LocalizationResult or None
+        A speculative result on all views but the last (streaming mode), passed where
+        :func:`batloc.localize` takes ``warm_start=``.
+    merged : MergeResult or None
+        Views merged already (the speculation's views so far); replaces ``merger``.
+    on_stage : callable or None
+        :func:`batloc.localize`'s progress hook (the speculation gives up in it).
 
     Returns
     -------
@@ -378,6 +406,12 @@ def run_localization(reference, points, views: list, calibration, config, table_
     kw = {"calibration": calibration, "config": config, "table_angle_deg": table_angle_deg}
     if fixture is not None and "fixture" in takes:
         kw["fixture"] = fixture
+    if warm_start is not None and "warm_start" in takes:
+        kw["warm_start"] = warm_start
+    if on_stage is not None and "on_stage" in takes:
+        kw["on_stage"] = on_stage
+    if merged is not None and _MERGED_HOOK in takes:
+        return localize(reference, points, merged=merged, **kw)
     if merger is not None and _MERGED_HOOK in takes:
         return localize(reference, points, merged=merger.finish(), **kw)
     return localize(reference, points, views=views, **kw)
@@ -414,20 +448,30 @@ class Service:
         Replaces :func:`run_localization` (tests inject failures with it).
     clock : callable
         Seconds; ``time.monotonic`` by default (tests move it to expire jobs).
+    default_mode : {"streaming", "exact"}
+        A job's mode unless it names one: ``streaming`` runs the pipeline on all views but the
+        last while the table turns, and refines that when the last view lands; ``exact`` runs
+        it on all views after the last (the result equals ``batloc localize``).
     """
 
     def __init__(self, state_dir: str | Path, limits: ServiceLimits = ServiceLimits(), default_preset: str = "B",
-                 localize_fn: Callable | None = None, clock: Callable[[], float] = time.monotonic):
+                 localize_fn: Callable | None = None, clock: Callable[[], float] = time.monotonic,
+                 default_mode: str = "streaming"):
         from ..config import get_preset
 
         self.limits = limits
         self.default_config = get_preset(default_preset)
         self.modules = ModuleStore(Path(state_dir), self.default_config)
         self._localize = localize_fn or run_localization
+        self._speculate_fn = run_localization
         self._clock = clock
+        if default_mode not in MODES:
+            raise ValueError(f"default_mode must be one of {MODES}, not {default_mode!r}")
+        self.default_mode = default_mode
         self._jobs: OrderedDict[str, Job] = OrderedDict()
         self._lock = threading.RLock()
         self._queue: list[Job] = []
+        self._spec_queue: list[Job] = []   # speculations wait behind every finished job
         self._cv = threading.Condition(self._lock)
         self._stop = False
         self._worker = threading.Thread(target=self._work, name="batloc-worker", daemon=True)
@@ -452,8 +496,11 @@ class Service:
 
     # ---- jobs
     def start_job(self, module: str, calibration: dict | None = None, preset: str | None = None,
-                  table_angle_deg: float = 0.0) -> Job:
-        """Open a job for a prepared module type. ``calibration`` is the calibration JSON object."""
+                  table_angle_deg: float = 0.0, mode: str | None = None, views: int | None = None) -> Job:
+        """Open a job for a prepared module type. ``calibration`` is the calibration JSON object;
+        ``mode`` ``streaming`` or ``exact`` (default: the service's); ``views`` how many views the
+        cell will send (default 8, one every 45 degrees): in streaming mode the pipeline runs on
+        the views so far once all but one are in."""
         from .. import io
         from ..config import get_preset
 
@@ -476,13 +523,22 @@ class Service:
             raise BadRequest(f"table_angle_deg must be a number, not {table_angle_deg!r}") from None
         if not np.isfinite(angle):
             raise BadRequest("table_angle_deg must be finite")
+        mode = self.default_mode if mode in (None, "") else mode
+        if mode not in MODES:
+            raise BadRequest(f"mode must be 'streaming' or 'exact', not {mode!r}")
+        n_views = 8 if views is None else views
+        whole = isinstance(n_views, int) and not isinstance(n_views, bool)
+        if not whole or not 1 <= n_views <= self.limits.max_views_per_job:
+            raise BadRequest(f"views must be a whole number of views from 1 to {self.limits.max_views_per_job}, "
+                             f"not {views!r}")
         self.modules.reference(module, cfg)   # built before the first view, not after the last
         now = self._clock()
         with self._lock:
             n_open = sum(j.state == "open" for j in self._jobs.values())
             if n_open >= self.limits.max_open_jobs:
                 raise Busy(f"{n_open} jobs are open already; finish or let them expire first")
-            job = Job(uuid.uuid4().hex[:16], module, cfg, calib, angle, time.time(), now + self.limits.job_ttl_s)
+            job = Job(uuid.uuid4().hex[:16], module, cfg, calib, angle, time.time(), now + self.limits.job_ttl_s,
+                      mode=mode, expected_views=n_views)
             self._jobs[job.id] = job
             self._trim()
         return job
@@ -551,6 +607,11 @@ class Service:
             j.views[key] = cloud
             j.view_seconds[key] = dt
             j.expires_at = self._clock() + self.limits.job_ttl_s
+            if (j.mode == "streaming" and j.spec_state is None and j.merger is not None
+                    and 1 < j.expected_views == len(j.views) + 1):
+                j.spec_state = "queued"   # all views but the last: localize them while the table turns
+                self._spec_queue.append(j)
+                self._cv.notify()
         return {"id": j.id, "angle_deg": key, "points": int(len(cloud)), "views": len(j.views)}
 
     def _stream(self, j: Job, cloud, angle: float, what: str) -> None:
@@ -589,14 +650,59 @@ class Service:
     def _work(self):
         while True:
             with self._cv:
-                while not self._queue and not self._stop:
+                while not self._queue and not self._spec_queue and not self._stop:
                     self._cv.wait(1.0)
                 if self._stop:
                     for j in self._queue:
                         self._fail(j, "the service stopped before this job ran", "internal")
                     return
-                j = self._queue.pop(0)
-            self._run_one(j)
+                if self._queue:   # a finished job never waits for another job's speculation to start
+                    j, speculate = self._queue.pop(0), False
+                else:
+                    j, speculate = self._spec_queue.pop(0), True
+            if speculate:
+                self._speculate(j)
+            else:
+                self._run_one(j)
+
+    def _speculate(self, j: Job):
+        """Localize the views so far (all but the last) while the table turns to the last one;
+        :meth:`_run_one` refines this when the job is finished. A failure only drops the
+        speculation (the job then runs in full)."""
+        with self._lock:
+            if j.state not in ("open", "running") or j.merger is None:
+                j.spec_state = "dropped"
+                return
+            j.spec_state = "running"
+        t0 = time.perf_counter()
+        try:
+            ref = self.modules.reference(j.module, j.config)
+            m = self.modules.get(j.module)
+            with j.lock:  # the merge of the views so far; a view arriving meanwhile waits for this copy
+                merged = j.merger.so_far()
+
+            def on_stage(stage: str):
+                # the last view came before the deform stage started: the full run costs at most one
+                # more coarse registration than refining this would, so this one gives up
+                if stage in ("coarse_registration", "fine_registration") and \
+                        (len(j.views) + len(j.pending) > merged.n_views or j.state != "open"):
+                    raise _Abandoned(stage)
+
+            res = self._speculate_fn(ref, m.points, [], j.calibration, j.config, j.table_angle_deg,
+                                     fixture=m.fixture, merged=merged, on_stage=on_stage)
+        except _Abandoned:
+            log.info("job %s: speculation on %d views abandoned (the last view came first)", j.id, merged.n_views)
+            with self._lock:
+                j.spec_state = "abandoned"
+            return
+        except Exception as e:  # noqa: BLE001 (the full run at finish reports whatever is wrong)
+            log.info("job %s: speculation on %d views dropped: %s", j.id, len(j.views), _sentence(e))
+            with self._lock:
+                j.spec_state = "failed"
+            return
+        with self._lock:
+            j.spec, j.spec_views, j.spec_state = res, int(merged.n_views), "done"
+            j.timings["speculation_s"] = time.perf_counter() - t0
 
     def _run_one(self, j: Job):
         t_start = time.perf_counter()
@@ -605,8 +711,16 @@ class Service:
             m = self.modules.get(j.module)
             views = [(a, j.views[a]) for a in j.views]  # arrival order
             with j.lock:  # a view still being preprocessed lands first
-                res = self._localize(ref, m.points, views, j.calibration, j.config, j.table_angle_deg,
-                                     merger=j.merger, fixture=m.fixture)
+                n_merged = None if j.merger is None else j.merger.n_views
+                spec = j.spec if j.mode == "streaming" and j.spec_state == "done" else None
+                if spec is not None and n_merged == j.spec_views:
+                    res, used = spec, "reused"   # no view came after it: it ran on exactly these views
+                else:
+                    kw = {} if spec is None or n_merged != j.spec_views + 1 else {"warm_start": spec}
+                    used = "warm_start" if kw else "none"
+                    res = self._localize(ref, m.points, views, j.calibration, j.config, j.table_angle_deg,
+                                         merger=j.merger, fixture=m.fixture, **kw)
+            j.timings["speculation_used"] = used
             d = res.to_dict()
             scene = self._scene(res, d)
         except ServiceError as e:
@@ -625,9 +739,12 @@ class Service:
         j.timings["service"] = {"read_views": float(sum(j.view_seconds.values())),
                                 "queued": float(t_start - j.t_finish) if j.t_finish else 0.0,
                                 "finish_to_result": float(t_end - j.t_finish) if j.t_finish else 0.0}
+        if j.mode == "streaming" and "speculation_s" in j.timings:
+            j.timings["service"]["speculation"] = float(j.timings["speculation_s"])
         j.timings["angles"] = sorted(j.views)
         j.views = {}   # the captures are no longer needed
         j.merger = None
+        j.spec = None
 
     def _end(self, j: Job, t_start: float | None = None, *, result: dict | None = None, scene: dict | None = None,
              error: str | None = None, kind: str | None = None):
@@ -679,6 +796,7 @@ class Service:
                     j.timings["angles"] = sorted(j.views)
                     j.views = {}
                     j.merger = None
+                    j.spec = None
                     n += 1
             self._trim()
         return n
@@ -691,7 +809,7 @@ class Service:
     def status(self) -> dict:
         with self._lock:
             return {"modules": self.modules.names(), "jobs": len(self._jobs), "queued": len(self._queue),
-                    "warm_up_s": self.warm_up_s, "streaming": streaming_available(),
+                    "warm_up_s": self.warm_up_s, "streaming": streaming_available(), "mode": self.default_mode,
                     "uptime_s": time.time() - self.started}
 
 

@@ -4,7 +4,8 @@ Routes (``../shared/SPEC.md``, "The cell service"; docs/service.md has the full 
 
 - ``PUT /v1/modules/{name}`` multipart ``reference``, ``points``, optional ``fixture`` and text field
   ``reference_up`` ("x,y,z", as ``--reference-up``) -> 201 summary
-- ``POST /v1/jobs`` ``{"module", "calibration", "preset", "table_angle_deg"}`` -> 201 ``{"id"}``
+- ``POST /v1/jobs`` ``{"module", "calibration", "preset", "table_angle_deg"}`` and optionally ``"mode"``
+  (``streaming``/``exact``) and ``"views"`` (how many the cell sends, default 8) -> 201 ``{"id"}``
 - ``PUT /v1/jobs/{id}/views/{angle_deg}`` body: one capture (binary PLY) -> 202
 - ``POST /v1/jobs/{id}/finish`` -> 200 the result JSON (any status)
 - ``GET /v1/jobs/{id}`` -> ``{"state", "result", ...}``; ``GET /v1/jobs`` the latest jobs;
@@ -145,12 +146,13 @@ def create_app(service: Service, token: str | None = None):
             raise BadRequest("the body must be JSON: {\"module\": name, \"calibration\": {...}}") from None
         if not isinstance(d, dict) or not isinstance(d.get("module"), str):
             raise BadRequest("the body must be a JSON object naming the module type: {\"module\": name, ...}")
-        unknown = set(d) - {"module", "calibration", "preset", "table_angle_deg"}
+        unknown = set(d) - {"module", "calibration", "preset", "table_angle_deg", "mode", "views"}
         if unknown:
             raise BadRequest(f"unknown field(s) {', '.join(sorted(unknown))}")
         job = await asyncio.to_thread(service.start_job, d["module"], d.get("calibration"), d.get("preset"),
-                                      d.get("table_angle_deg", 0.0))
-        return {"id": job.id, "module": job.module, "state": job.state, "expires_in_s": service.limits.job_ttl_s}
+                                      d.get("table_angle_deg", 0.0), d.get("mode"), d.get("views"))
+        return {"id": job.id, "module": job.module, "state": job.state, "expires_in_s": service.limits.job_ttl_s,
+                "mode": job.mode, "views": job.expected_views}
 
     @app.put("/v1/jobs/{job_id}/views/{angle}", status_code=202)
     async def add_view(job_id: str, angle: str, request: Request, format: str = "ply"):
