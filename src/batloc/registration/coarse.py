@@ -660,7 +660,7 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     rival = max((c[0] for c in rivals), default=float("nan"))
     margins = [0.0 if fit <= 0 else max(0.0, 1.0 - c[0] / fit) for c in rivals]
     bound = cfg.noise_bound_factor * voxel
-    axis_ref = getattr(reference, "stack_axis", None)  # a ReferenceModel's
+    axis_ref = reference.stack_axis if is_model else None
     if axis_ref is not None:
         axis_ref = np.asarray(axis_ref, float) / np.linalg.norm(axis_ref)
         s_all = src_all @ axis_ref
