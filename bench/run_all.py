@@ -26,6 +26,7 @@ BENCHES = {
     "bcpd": ([], ["--quick", "--reps", "1"]),
     "fine": ([], ["--seeds", "0", "1", "--sweep", "2000", "6500", "10000"]),
     "pipeline": ([], ["--per-kind", "2"]),
+    "fine_stage": ([], ["--per-kind", "1", "--reps", "1", "--no-one-core"]),
     "peers": ([], ["--per-kind", "1"]),
     "scaling": ([], []),
     "robustness": ([], ["--modules", "2"]),

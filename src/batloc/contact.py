@@ -178,7 +178,7 @@ def find_contact(scan, model: np.ndarray, config: ContactConfig, scan_tree: cKDT
     n = len(S)
     if not config.detect or n == 0:
         return ContactRegions.none(n)
-    d, _ = cKDTree(model).query(S, k=1, distance_upper_bound=4 * config.touch_mm)
+    d, _ = cKDTree(model).query(S, k=1, distance_upper_bound=4 * config.touch_mm, workers=-1)
     un = d > config.unexplained_mm
     if exclude is not None:
         un &= ~exclude

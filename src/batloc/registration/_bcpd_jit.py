@@ -1,6 +1,17 @@
 """numba kernels of BCPD (private), in their own module so that numba loads only when a
 problem is big enough to need them (importing numba and loading the first cached kernel
-costs ~0.4 s, more than a small registration takes)."""
+costs ~0.4 s, more than a small registration takes).
+
+``exp_inplace`` is an ``exp`` for the Gaussian affinities and kernels: numpy's float64 ``exp``
+is not vectorised on AVX2 machines (about 5 ns per value here), and BCPD++'s fine stage spends
+tens of millions of them per fit (the Nystrom E-step's ``N x J`` and ``M x J`` affinities every
+loop, the displacement field at every model point). Written as Cody-Waite range reduction
+``x = k ln2 + r`` (``|r| <= ln2 / 2``), a degree-13 Taylor polynomial of ``exp(r)`` and ``2^k``
+added to the exponent bits, every step is a plain arithmetic loop that LLVM vectorises: about
+2 ns per value, within 2 ulp of numpy's (measured over 1e6 values in [-50, 0]). Arguments below
+``EXP_MIN`` give 0 (numpy gives subnormals down to -745: below 1e-307, nothing here tells them
+from 0).
+"""
 from __future__ import annotations
 
 import numpy as np
@@ -19,6 +30,80 @@ def sqdist_jit(A, B):  # pragma: no cover
                 t = A[i, d] - B[j, d]
                 s += t * t
             out[i, j] = s
+    return out
+
+
+#: below this, exp_inplace returns 0 (2^k must stay a normal number)
+EXP_MIN = -708.0
+_MAGIC = 6755399441055744.0  # 1.5 * 2^52: adding it rounds to an integer kept in the low mantissa bits
+_MAGIC_BITS = 0x4338000000000000
+_LOG2E = 1.4426950408889634
+_LN2_HI = 0.6931471803691238  # ln 2 to 32 bits: k * _LN2_HI is exact for |k| < 2^20
+_LN2_LO = 1.9082149292705877e-10
+
+
+@njit(cache=True, nogil=True, fastmath={"contract"}, error_model="numpy", boundscheck=False)
+def _exp_scratch(a, kb):  # pragma: no cover
+    """``a[:] = exp(a)`` (contiguous 1-D float64, values <= 709) with ``kb`` (at least as long)
+    as scratch."""
+    n = a.shape[0]
+    for i in range(n):
+        v = max(a[i], EXP_MIN)
+        t = v * _LOG2E + _MAGIC
+        kf = t - _MAGIC
+        r = (v - kf * _LN2_HI) - kf * _LN2_LO
+        p = 1.0 / 6227020800.0
+        p = p * r + 1.0 / 479001600.0
+        p = p * r + 1.0 / 39916800.0
+        p = p * r + 1.0 / 3628800.0
+        p = p * r + 1.0 / 362880.0
+        p = p * r + 1.0 / 40320.0
+        p = p * r + 1.0 / 5040.0
+        p = p * r + 1.0 / 720.0
+        p = p * r + 1.0 / 120.0
+        p = p * r + 1.0 / 24.0
+        p = p * r + 1.0 / 6.0
+        p = p * r + 0.5
+        p = p * r + 1.0
+        p = p * r + 1.0
+        kb[i] = t
+        if a[i] < EXP_MIN:
+            p = 0.0
+        a[i] = p
+    ab = a.view(np.int64)
+    kk = kb.view(np.int64)
+    for i in range(n):
+        if ab[i] != 0:
+            ab[i] += (kk[i] - _MAGIC_BITS) << 52
+    return a
+
+
+@njit(cache=True, nogil=True)
+def exp_inplace(a):  # pragma: no cover
+    """``a[:] = exp(a)`` for a contiguous 1-D float64 array of values <= 709 (module docstring)."""
+    return _exp_scratch(a, np.empty(a.shape[0]))
+
+
+@njit(cache=True, nogil=True, boundscheck=False)
+def gauss_rows(A, BT, scale, out):  # pragma: no cover
+    """``out[i, j] = exp(scale * |A_i - B_j|^2)`` (``scale <= 0``) with ``BT = B.T`` contiguous
+    (D, len(B)), row by row (the inner loops run along a row, so they vectorise); ``out``
+    C-contiguous (len(A), len(B))."""
+    n, D = A.shape
+    m = BT.shape[1]
+    kb = np.empty(m)
+    for i in range(n):
+        row = out[i]
+        for j in range(m):
+            row[j] = 0.0
+        for d in range(D):
+            a = A[i, d]
+            for j in range(m):
+                t = a - BT[d, j]
+                row[j] += t * t
+        for j in range(m):
+            row[j] *= scale
+        _exp_scratch(row, kb)
     return out
 
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kernels import sqdist
+from ._kernels import gauss_matrix, sqdist
 
 #: fixed number of row ranges the E-step is cut into (up to this many threads are used)
 CHUNKS = 4
@@ -105,9 +105,7 @@ def gauss_affinity(A: np.ndarray, B: np.ndarray, sigma2: float, workers: int | N
     inv2s = -0.5 / sigma2
 
     def part(lo, hi):
-        blk = sqdist(A[lo:hi], B)
-        blk *= inv2s
-        np.exp(blk, out=out[lo:hi])
+        gauss_matrix(A[lo:hi], B, inv2s, out=out[lo:hi])
 
     map_ranges(part, len(A), len(A) * len(B), workers)
     return out
@@ -183,10 +181,17 @@ def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray,
 
 def knn(X: np.ndarray, Yh: np.ndarray, k: int, radius: float, workers: int = 1) -> np.ndarray:
     """Indices (N, k) of the ``k`` nearest points of ``Yh`` to each ``X`` within ``radius``
-    (``len(Yh)`` where fewer are found)."""
+    (``len(Yh)`` where fewer are found), nearest first.
+
+    In 3-D by the grid search of :mod:`._gridknn` (exact, ~1.5x faster than the KD-tree for
+    ``k = 24`` on the fine stage's surfaces), else by ``scipy.spatial.cKDTree``."""
+    k = min(k, len(Yh))
+    if X.shape[1] == 3 and len(Yh) > 0:
+        from ._gridknn import Grid, grid_knn
+
+        return grid_knn(Grid.build(Yh), X, k, radius, workers)
     from scipy.spatial import cKDTree
 
-    k = min(k, len(Yh))
     _, idx = cKDTree(Yh).query(X, k=k, distance_upper_bound=radius, workers=workers)
     return idx[:, None] if k == 1 else idx
 

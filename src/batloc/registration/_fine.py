@@ -130,7 +130,7 @@ def _points(a, name: str) -> np.ndarray:
 
 
 def bcpd_plus(reference, scan, query, config: FineConfig | None = None, *,
-              reference_normals=None, scan_normals=None) -> FineResult:
+              reference_normals=None, scan_normals=None, scan_tree: cKDTree | None = None) -> FineResult:
     """Deform the posed reference onto the scan and carry the support points along (BCPD++ alone:
     :func:`batloc.registration.fine.fine_register` adds the corrections).
 
@@ -138,7 +138,8 @@ def bcpd_plus(reference, scan, query, config: FineConfig | None = None, *,
     (M, 3), scan (N, 3) and query (K, 3) in the camera frame after the coarse pose (mm), the
     :class:`FineConfig`, and the reference's and the scan's normals (sign free; the missing ones
     estimated by PCA over ``normal_k`` neighbours, at the downsampled points only, when
-    ``config.use_normals``). Returns a :class:`FineResult`.
+    ``config.use_normals``). ``scan_tree``: a ``cKDTree`` over ``scan`` already built (the
+    pipeline's), else one is built. Returns a :class:`FineResult`.
     """
     cfg = config or FineConfig()
     t0 = time.perf_counter()
@@ -150,7 +151,8 @@ def bcpd_plus(reference, scan, query, config: FineConfig | None = None, *,
     ix = downsample_indices(scn, cfg.n_scan_points or cfg.n_points, cfg.voxel_mm, rng)
     t1 = time.perf_counter()
     nx = ny = None
-    scan_tree = cKDTree(scn)
+    if scan_tree is None or scan_tree.n != len(scn):
+        scan_tree = cKDTree(scn)
     if cfg.use_normals:
         ny = _normals_for(iy, ref, reference_normals, cfg.normal_k)
         nx = _normals_for(ix, scn, scan_normals, cfg.normal_k, scan_tree)

@@ -66,11 +66,15 @@ class DisplacementField:
         P = np.asarray(P, dtype=float)
         out = np.empty_like(P)
         std = np.empty(len(P)) if return_std else None
+        Ww = None if return_std else self.basis.W @ self.w  # the mean alone needs k(P, B) @ (W w), not Q(P)
         for i in range(0, len(P), chunk):
             pn = (P[i:i + chunk] - self.my) / self.sy
-            F = self.basis.features(pn)
-            out[i:i + chunk] = self.sx * (self.s * (pn + F @ self.w) @ self.R.T + self.t) + self.mx
             if return_std:
+                F = self.basis.features(pn)
+                v = F @ self.w
                 var = posterior_var_from_features(F, self.S, self.basis, self.lmbd)
                 std[i:i + chunk] = np.sqrt(var) * self.sx * self.s
+            else:
+                v = self.basis.kernel_times(pn, Ww)
+            out[i:i + chunk] = self.sx * (self.s * (pn + v) @ self.R.T + self.t) + self.mx
         return (out, std) if return_std else out

@@ -50,8 +50,28 @@ def kernel_from_sqdist(d2: np.ndarray, beta: float, kind: str) -> np.ndarray:
     raise ValueError(f"unknown kernel {kind!r}; use one of {KERNELS}")
 
 
+def gauss_matrix(A: np.ndarray, B: np.ndarray, scale: float, out: np.ndarray | None = None) -> np.ndarray:
+    """``exp(scale * |A_i - B_j|^2)`` (``scale <= 0``), shape (len(A), len(B)), into ``out`` if given
+    (C-contiguous).
+
+    Above ``NUMPY_MAX_PAIRS`` pairs in one numba pass (distances as :func:`sqdist`, its
+    vectorised ``exp`` within 1-2 ulp of numpy's: ``_bcpd_jit``), about 3x faster than
+    ``np.exp(scale * sqdist(A, B))``."""
+    if len(A) * len(B) <= NUMPY_MAX_PAIRS:
+        d2 = sqdist(A, B)
+        d2 *= scale
+        return np.exp(d2, out=d2 if out is None else out)
+    from ._bcpd_jit import gauss_rows
+
+    out = np.empty((len(A), len(B))) if out is None else out
+    return gauss_rows(np.ascontiguousarray(A, dtype=np.float64), np.ascontiguousarray(np.asarray(B, np.float64).T),
+                      float(scale), out)
+
+
 def kernel_matrix(A: np.ndarray, B: np.ndarray, beta: float, kind: str) -> np.ndarray:
     """Kernel matrix ``k(A_i, B_j)``, shape (len(A), len(B))."""
+    if kind == "gauss":
+        return gauss_matrix(A, B, -0.5 / (beta * beta))
     return kernel_from_sqdist(sqdist(A, B), beta, kind)
 
 

@@ -52,14 +52,22 @@ class KernelBasis:
     def features(self, P: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
         """``Q(P)``, shape (len(P), r); computed in blocks of ``chunk`` kernel entries, the rows
         cut into fixed ranges over all cores (each row's value does not depend on the cut)."""
+        return self.kernel_times(P, self.W, chunk)
+
+    def kernel_times(self, P: np.ndarray, C: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
+        """``k(P, points) @ C`` (len(P), C.shape[1]) for ``C`` (b, c), in blocks as :meth:`features`.
+
+        ``features(P) @ w`` is ``kernel_times(P, W @ w)``: for the displacement field's mean
+        (``c = D``), ``O(len(P) b D)`` instead of the ``O(len(P) b r)`` of the features."""
         P = np.asarray(P, dtype=float)
-        out = np.empty((len(P), self.rank))
+        C = np.asarray(C, dtype=float)
+        out = np.empty((len(P), C.shape[1]))
         step = max(1, chunk // max(1, len(self.points)))
 
         def part(lo, hi):
             for i in range(lo, hi, step):
                 j = min(i + step, hi)
-                out[i:j] = kernel_matrix(P[i:j], self.points, self.beta, self.kind) @ self.W
+                out[i:j] = kernel_matrix(P[i:j], self.points, self.beta, self.kind) @ C
 
         work = len(P) * len(self.points)
         if work < MIN_PARALLEL_WORK:

@@ -150,15 +150,15 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
     DeformationFit
     """
     t0 = time.perf_counter()
+    tree = scan_tree if scan_tree is not None else cKDTree(scan.points)
     res_fine = bcpd_plus(ref_cam, scan.points, points_rigid, config=fine,
-                         reference_normals=ref_normals_cam, scan_normals=scan.normals)
+                         reference_normals=ref_normals_cam, scan_normals=scan.normals, scan_tree=tree)
     timings = {"bcpd_plus": time.perf_counter() - t0}
     sp = np.asarray(res_fine.query_deformed)
     sigma = np.asarray(res_fine.query_sigma_mm)
     model = np.asarray(res_fine.source_deformed)
     res_stack = res_lat = None
     if ref_normals_cam is not None and stack_axis_cam is not None and (stack.enabled or lateral.enabled):
-        tree = scan_tree if scan_tree is not None else cKDTree(scan.points)
         # a model subset before and after the deformation, for the two corrections
         m = len(ref_cam)
         sub = np.sort(np.random.default_rng(stack.seed).choice(m, stack.max_model_points, replace=False)) \
