@@ -1,0 +1,74 @@
+"""The fine stage's compiled kernels against their plain references: the vectorised ``exp``
+against numpy's, the grid k-NN search against scipy's KD-tree, and the displacement field's
+mean from ``k(P, B) @ (W w)`` against ``Q(P) @ w``."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from batloc.registration._bcpd_jit import EXP_MIN, exp_inplace
+from batloc.registration._estep import gauss_affinity, knn
+from batloc.registration._gridknn import Grid, grid_knn
+from batloc.registration._kernels import gauss_matrix, kernel_matrix, sqdist
+from batloc.registration.bcpd import BCPDConfig, bcpd
+
+
+def test_vectorised_exp_within_one_ulp(rng):
+    x = np.concatenate([-rng.random(200_000) * 60.0, rng.random(1000) * 700.0,
+                        [0.0, -0.0, -1e-300, EXP_MIN, EXP_MIN + 0.1, -0.34657359, 0.34657359, 1e-9]])
+    got = exp_inplace(x.copy())
+    ref = np.exp(x)
+    ulp = np.abs(got - ref) / np.spacing(ref)
+    assert ulp.max() <= 2.0  # measured 1.0
+    assert exp_inplace(np.array([EXP_MIN - 1e-9, -745.0, -1e4, -np.inf])).tolist() == [0.0] * 4
+
+
+def test_gauss_matrix_matches_numpy(rng):
+    A, B = rng.normal(size=(700, 3)), rng.normal(size=(90, 3))  # above NUMPY_MAX_PAIRS: the numba path
+    ref = np.exp(-0.7 * sqdist(A, B))
+    np.testing.assert_allclose(gauss_matrix(A, B, -0.7), ref, rtol=5e-16, atol=0)  # the same argument: 1 ulp
+    # the argument scaled another way (a product, not a quotient): its rounding, times |x|
+    np.testing.assert_allclose(kernel_matrix(A, B, 1.5, "gauss"), np.exp(-sqdist(A, B) / 4.5), rtol=1e-14)
+    np.testing.assert_allclose(gauss_affinity(A, B, 0.3, workers=2), np.exp(-sqdist(A, B) / 0.6), rtol=1e-14)
+
+
+def _surface(rng, n, scale=(3.0, 1.0, 0.5)):
+    p = rng.normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True) * scale
+
+
+@pytest.mark.parametrize("k, radius", [(1, np.inf), (8, 0.1), (24, 2.0), (24, 0.05), (3, 0.0)])
+def test_grid_knn_equals_kdtree(rng, k, radius):
+    P = _surface(rng, 6000)
+    Q = np.vstack([P[:1500] + rng.normal(scale=0.05, size=(1500, 3)),
+                   rng.normal(scale=20.0, size=(200, 3))])  # and queries far outside the grid
+    d0, i0 = cKDTree(P).query(Q, k=k, distance_upper_bound=radius)
+    i1, d1 = grid_knn(Grid.build(P), Q, k, radius, workers=2, return_distance=True)
+    assert np.array_equal(i1, i0.reshape(len(Q), k))
+    np.testing.assert_allclose(d1, d0.reshape(len(Q), k), rtol=1e-15)
+    assert np.array_equal(knn(Q, P, k, radius), i0.reshape(len(Q), k))
+
+
+def test_grid_knn_degenerate_sets(rng):
+    flat = np.c_[rng.random((500, 2)), np.zeros(500)]  # a plane: zero extent along z
+    one = np.array([[1.0, 2.0, 3.0]])
+    Q = rng.normal(size=(50, 3))
+    for P, k in ((flat, 4), (one, 1), (np.repeat(one, 5, axis=0), 5)):
+        d0, i0 = cKDTree(P).query(Q, k=k)
+        i1, d1 = grid_knn(Grid.build(P), Q, k, return_distance=True)
+        np.testing.assert_allclose(d1, d0.reshape(len(Q), k), rtol=1e-15)
+        if len(np.unique(P, axis=0)) == len(P):
+            assert np.array_equal(i1, i0.reshape(len(Q), k))
+
+
+def test_field_mean_without_features(rng):
+    """``transform`` without ``return_std`` takes ``k(P, B) @ (W w)``: the same points as the
+    features' ``Q(P) @ w`` to rounding."""
+    Y = _surface(rng, 3000, (30.0, 20.0, 10.0))
+    X = Y * [1.0, 1.0, 1.06] + [0.5, 0.0, 1.0]
+    res = bcpd(X, Y, BCPDConfig(nystrom_g=150, gamma=3.0, max_iter=40, normalize="x"))
+    P = _surface(rng, 20_000, (31.0, 21.0, 11.0))
+    mean = res.deformation.transform(P)
+    with_std, _ = res.deformation.transform(P, return_std=True)
+    np.testing.assert_allclose(mean, with_std, rtol=0, atol=1e-10)
