@@ -44,10 +44,11 @@ def test_grid_knn_equals_kdtree(rng, k, radius):
     Q = np.vstack([P[:1500] + rng.normal(scale=0.05, size=(1500, 3)),
                    rng.normal(scale=20.0, size=(200, 3))])  # and queries far outside the grid
     d0, i0 = cKDTree(P).query(Q, k=k, distance_upper_bound=radius)
-    i1, d1 = grid_knn(Grid.build(P), Q, k, radius, workers=2, return_distance=True)
+    i1, d1 = grid_knn(Grid.build(P), Q, k, radius, return_distance=True)
     assert np.array_equal(i1, i0.reshape(len(Q), k))
     np.testing.assert_allclose(d1, d0.reshape(len(Q), k), rtol=1e-15)
-    assert np.array_equal(knn(Q, P, k, radius), i0.reshape(len(Q), k))
+    for workers in (1, 2):  # BCPD's neighbour lists: the grid search over the E-step's fixed ranges
+        assert np.array_equal(knn(Q, P, k, radius, workers), i0.reshape(len(Q), k))
 
 
 def test_grid_knn_degenerate_sets(rng):

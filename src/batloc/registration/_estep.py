@@ -189,7 +189,7 @@ def knn(X: np.ndarray, Yh: np.ndarray, k: int, radius: float, workers: int = 1) 
     if X.shape[1] == 3 and len(Yh) > 0:
         from ._gridknn import Grid, grid_knn
 
-        return grid_knn(Grid.build(Yh), X, k, radius, workers)
+        return grid_knn(Grid.build(Yh), X, k, radius, lambda fn, n, work: map_ranges(fn, n, work, workers))
     from scipy.spatial import cKDTree
 
     _, idx = cKDTree(Yh).query(X, k=k, distance_upper_bound=radius, workers=workers)

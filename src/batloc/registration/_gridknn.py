@@ -10,8 +10,8 @@ correspondences) it is 2-4x faster than the KD-tree's query, whose heap of ``k``
 query dominates for small ``k`` on 3-D data. Points at equal distance may come in another order
 than the KD-tree's (or, tied at the ``k``-th place, another one of them).
 
-The queries are cut into fixed ranges searched on up to ``workers`` threads (the kernel releases
-the GIL); each query's answer does not depend on the cut.
+The kernel releases the GIL: a caller may cut the queries into ranges searched on threads
+(``mapper``, e.g. the E-step's fixed ranges); each query's answer does not depend on the cut.
 """
 from __future__ import annotations
 
@@ -120,7 +120,7 @@ def _knn_kernel(Q, P, start, lo, cell, dims, k, r2, bd, bi):  # pragma: no cover
             bi[q, p] = -1
 
 
-def grid_knn(grid: Grid, queries: np.ndarray, k: int, radius: float = np.inf, workers: int | None = 1,
+def grid_knn(grid: Grid, queries: np.ndarray, k: int, radius: float = np.inf, mapper=None,
              return_distance: bool = False):
     """The ``k`` nearest indexed points within ``radius`` of each query (module docstring).
 
@@ -132,8 +132,9 @@ def grid_knn(grid: Grid, queries: np.ndarray, k: int, radius: float = np.inf, wo
         Neighbours per query (at most the number of indexed points).
     radius : float
         Only points closer than this (strictly).
-    workers : int or None
-        Threads (None: every core this process may use).
+    mapper : callable, optional
+        ``mapper(fn, n, work)`` calls ``fn(lo, hi)`` over ranges covering ``range(n)`` (on threads,
+        say; ``work`` the size of the job); None: one call over all queries.
 
     Returns
     -------
@@ -142,8 +143,6 @@ def grid_knn(grid: Grid, queries: np.ndarray, k: int, radius: float = np.inf, wo
     dist : ndarray (n, k)
         With ``return_distance``: their distances (``inf`` where none).
     """
-    from ._estep import map_ranges
-
     Q = np.ascontiguousarray(queries, dtype=np.float64)
     n = len(Q)
     k = int(min(k, len(grid.P)))
@@ -154,7 +153,10 @@ def grid_knn(grid: Grid, queries: np.ndarray, k: int, radius: float = np.inf, wo
     def part(lo, hi):
         _knn_kernel(Q[lo:hi], grid.P, grid.start, grid.lo, grid.cell, grid.dims, k, r2, bd[lo:hi], bi[lo:hi])
 
-    map_ranges(part, n, n * k * 8, workers)
+    if mapper is None:
+        part(0, n)
+    else:
+        mapper(part, n, n * k * 8)
     found = bi >= 0
     idx = np.where(found, grid.order[np.where(found, bi, 0)], len(grid.P))
     if return_distance:
