@@ -436,7 +436,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
         sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=fitted.hidden_pts,
         contact_fraction=contact.fraction, stack_periodicity=float(model_ref.stack_periodicity),
         lateral_shift_mm=shift, stack_irregularity_mm=irregular,
-        stack_length_mm=float(np.ptp(np.asarray(model_ref.points) @ np.asarray(model_ref.stack_axis, float))),
+        stack_length_mm=model_ref.stack_span[1] - model_ref.stack_span[0],
         rival_about_up=bool(coarse.rivals) and (fitted.decided or "chosen") == "chosen"
         and coarse.rivals[0].placement == coarse.placement,
     )
@@ -463,12 +463,13 @@ def _reasons(report, calibration, n_points: int) -> tuple[str, ...]:
 
 
 def _rigid_fitness(pose: PosedReference, tree: cKDTree, cfg: PipelineConfig) -> float:
-    """The fraction of the posed reference (about 20,000 of its points) with a scan point within
-    the coarse stage's fitness distance."""
+    """The coarse stage's fitness of the posed reference (about 20,000 of its points): the fraction
+    with a scan point within its fitness distance."""
+    from .registration.coarse import _score
+
     thr = cfg.coarse.fit_threshold_factor * cfg.coarse.features.voxel_mm
     P = pose.ref_cam[:: max(1, len(pose.ref_cam) // 20000)]
-    d, _ = tree.query(P, k=1, distance_upper_bound=thr)
-    return float(np.isfinite(d).mean()) if len(P) else 0.0
+    return _score(tree, P, np.eye(4), thr)[0] if len(P) else 0.0
 
 
 def _warm_prior(warm_start: LocalizationResult | None, model_ref, points: SupportPoints, scene: _Scene,

@@ -131,6 +131,14 @@ class ReferenceModel(Cloud):
         return cKDTree(self.points)
 
     @cached_property
+    def stack_span(self) -> tuple[float, float]:
+        """(lowest, highest) position of ``points`` along the unit ``stack_axis`` (mm), computed
+        once per model: the stack's length scales the displacement gate, its middle the coarse
+        stage's allowance for a grown stack's features."""
+        s = np.asarray(self.points, float) @ unit(np.asarray(self.stack_axis, float))
+        return float(s.min()), float(s.max())
+
+    @cached_property
     def surface_lookup(self):
         """(KD-tree over ``points`` and ``surface``, their median spacing in mm), built once per
         model: :func:`batloc.pipeline.check_points_on_reference` checks every job's points with it."""

@@ -660,12 +660,10 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     rival = max((c[0] for c in rivals), default=float("nan"))
     margins = [0.0 if fit <= 0 else max(0.0, 1.0 - c[0] / fit) for c in rivals]
     bound = cfg.noise_bound_factor * voxel
-    axis_ref = reference.stack_axis if is_model else None
+    axis_ref = unit(np.asarray(reference.stack_axis, float)) if is_model and reference.stack_axis is not None \
+        else None
     if axis_ref is not None:
-        axis_ref = np.asarray(axis_ref, float) / np.linalg.norm(axis_ref)
-        s_all = src_all @ axis_ref
-        s_ref = np.asarray(reference.points) @ axis_ref
-        s_mid = s_all - 0.5 * (s_ref.min() + s_ref.max())  # each feature's distance from the stack's middle
+        s_mid = src_all @ axis_ref - 0.5 * sum(reference.stack_span)  # each feature's distance from the middle
 
     def consistent(T: np.ndarray, name: str) -> int:
         """Correspondences that support the pose ``T`` of candidate ``name``: those within the noise
