@@ -74,6 +74,23 @@ def test_the_distribution_covers_what_it_declares():
     assert draw_case(5, 0, bad_fraction=0.0).bad_input == "none"
 
 
+def test_the_cylindrical_family_replaces_some_modules_and_leaves_every_other_draw_as_it_was():
+    import dataclasses
+
+    cyl = len(MODULE_TYPES) - 1
+    old = [draw_case(7373, i, cylindrical_fraction=0.0) for i in range(400)]
+    new = [draw_case(7373, i) for i in range(400)]
+    assert all(s.module_type != cyl for s in old)
+    # the record of held-out campaign 7373 (drawn before the family existed) is reproduced with 0
+    assert (old[1].module_type, old[1].sim_seed, old[29].fixture) == (2, 29166097, "pallet_jaws")
+    hit = [n.module_type == cyl for n in new]
+    assert 0.10 < np.mean(hit) < 0.20
+    for o, n, h in zip(old, new, hit):
+        assert dataclasses.replace(n, module_type=o.module_type) == o  # nothing else moves
+        assert h or n == o
+    assert all(n.wrong_module_type != n.module_type for n in new)
+
+
 def test_verdicts():
     ok, err = [True, True, False], [0.5, 1.9, 7.0]  # the 7 mm point is withheld: not milled
     assert verdict("none", "ok", [True, True, True], [0.5, 1.9, 0.1]) == "correct"

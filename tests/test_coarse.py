@@ -87,3 +87,19 @@ def test_twin_module_undeformed(seed, kind):
     r2 = coarse_register(ref, case.scan, CoarseConfig(), up_camera=o2c[:3, 2], reference_features=f_ref,
                          placements=up_only)
     np.testing.assert_allclose(r2.reference_to_camera, r.reference_to_camera, atol=1e-9)
+
+
+@pytest.mark.parametrize("s_a,s_b,decided", [
+    (0.957, 0.864, True),   # held-out 7373/1: a stack turned end for end explains most of a large difference
+    (0.935, 0.837, True),   # 7373/70, the closest such case measured (2.5 times as many unexplained)
+    (0.80, 0.45, True),     # a plain margin of 0.35
+    (0.80, 0.60, False),    # neither sure nor far apart
+    (0.95, 0.93, False),    # both explain their own: a module that looks the same turned
+    (0.864, 0.957, False),
+    (float("nan"), 0.1, False),
+])
+def test_a_pair_of_poses_is_decided_by_a_margin_or_by_how_much_each_leaves_unexplained(s_a, s_b, decided):
+    from batloc.registration.coarse import CoarseConfig
+    from batloc.registration.decide import pair_decided
+
+    assert pair_decided(s_a, s_b, CoarseConfig()) is decided

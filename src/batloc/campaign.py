@@ -43,7 +43,8 @@ from typing import Any
 
 from .errors import InputError
 
-__all__ = ["SCHEMA", "TOL_MM", "BAD_KINDS", "BAD_FRACTION", "VERDICTS", "MODULE_TYPES", "CaseSpec", "draw_case",
+__all__ = ["SCHEMA", "TOL_MM", "BAD_KINDS", "BAD_FRACTION", "CYLINDRICAL_FRACTION", "VERDICTS", "MODULE_TYPES",
+           "CaseSpec", "draw_case",
            "run_case", "verdict", "tally", "read_records", "local_cluster", "run_campaign", "CampaignSummary"]
 
 log = logging.getLogger(__name__)
@@ -58,9 +59,16 @@ BAD_KINDS = ("wrong_module", "turntable_only", "partial_scan", "wrong_calibratio
 BAD_FRACTION = 0.2
 VERDICTS = ("correct", "partial", "rejected", "silently_wrong", "wrong_input_rejected", "wrong_input_accepted",
             "error")
-#: The plant's module types: (name, kind, number of cells, further ModuleSpec fields).
+#: The plant's module types: (name, kind, number of cells, further ModuleSpec fields). The first
+#: four are drawn uniformly; the cylindrical one replaces a case's draw with probability
+#: ``cylindrical_fraction`` (added in the seventh session, after the others, so that every case
+#: it does not replace is drawn as before).
 MODULE_TYPES = (("pouch12", "pouch", 12, {}), ("pouch10_w280", "pouch", 10, {"cell_width_mm": 280.0}),
-                ("prismatic8", "prismatic", 8, {}), ("prismatic6_w140", "prismatic", 6, {"cell_width_mm": 140.0}))
+                ("prismatic8", "prismatic", 8, {}), ("prismatic6_w140", "prismatic", 6, {"cell_width_mm": 140.0}),
+                ("cylindrical8", "cylindrical", 8, {}))
+_UNIFORM_TYPES = 4
+#: Share of cases whose module is the cylindrical-cell one (0 reproduces campaigns recorded before it).
+CYLINDRICAL_FRACTION = 0.15
 N_VIEWS = 8
 #: Camera pixel stride of the views: the campaign's (as bench/fault_campaign.py) and ``small=True``'s (tests).
 STRIDE, SMALL_STRIDE = 3, 8
@@ -105,7 +113,8 @@ class CaseSpec:
         return d
 
 
-def draw_case(seed: int, index: int, *, bad_fraction: float = BAD_FRACTION) -> CaseSpec:
+def draw_case(seed: int, index: int, *, bad_fraction: float = BAD_FRACTION,
+              cylindrical_fraction: float = CYLINDRICAL_FRACTION) -> CaseSpec:
     """Draw case ``index`` of campaign ``seed``: the same two integers give the same case anywhere.
 
     Parameters
@@ -114,6 +123,9 @@ def draw_case(seed: int, index: int, *, bad_fraction: float = BAD_FRACTION) -> C
         Non-negative; the case's random stream is ``numpy.random.default_rng([seed, index])``.
     bad_fraction : float
         Probability (0-1) that the case gets a deliberately wrong input.
+    cylindrical_fraction : float
+        Probability (0-1) that the module is the cylindrical-cell one (drawn after everything
+        else: with 0, every case is the one drawn before this family existed).
 
     Returns
     -------
@@ -125,10 +137,11 @@ def draw_case(seed: int, index: int, *, bad_fraction: float = BAD_FRACTION) -> C
 
     if int(seed) < 0 or int(index) < 0:
         raise InputError(None, f"campaign seed and case index must be >= 0, not {seed}, {index}")
-    if not 0.0 <= bad_fraction <= 1.0:
-        raise InputError(None, f"bad_fraction must be within 0-1, not {bad_fraction}")
+    for name, v in (("bad_fraction", bad_fraction), ("cylindrical_fraction", cylindrical_fraction)):
+        if not 0.0 <= v <= 1.0:
+            raise InputError(None, f"{name} must be within 0-1, not {v}")
     rng = np.random.default_rng([int(seed), int(index)])
-    n_types = len(MODULE_TYPES)
+    n_types = _UNIFORM_TYPES
     mt = int(rng.integers(n_types))
     swelling = float(rng.uniform(-0.2, 0.9))
     noise = float(0.1 * rng.uniform(1.0, 3.0))
@@ -143,7 +156,10 @@ def draw_case(seed: int, index: int, *, bad_fraction: float = BAD_FRACTION) -> C
         frame = "random" if rng.random() < 0.5 else "canonical"
         orientation = "horizontal" if rng.random() < 0.25 else "vertical"
         given = bool(rng.random() < 0.5)
-    return CaseSpec(int(seed), int(index), int(rng.integers(2**31 - 1)), mt, swelling, noise, flying, dropped,
+    sim_seed = int(rng.integers(2**31 - 1))
+    if rng.random() < cylindrical_fraction:
+        mt = len(MODULE_TYPES) - 1  # "other" (a wrong module's reference) is then any of the first four
+    return CaseSpec(int(seed), int(index), sim_seed, mt, swelling, noise, flying, dropped,
                     orientation, fixture, frame, given, bad, other if bad == "wrong_module" else None)
 
 
@@ -279,6 +295,8 @@ def run_case(spec: CaseSpec, *, preset: str = "B", cache_dir: str | Path | None 
         median_ok_error_mm=_finite(np.median(err[ok])) if ok.any() else None,
         point_ids=list(res.points.ids), point_ok=[bool(v) for v in ok], point_status=list(res.points.status),
         errors_mm=[_finite(v) for v in err], sigma_mm=[_finite(v) for v in res.points.sigma_mm],
+        contact_distance_mm=[None if pp.get("contact_distance_mm") is None else _finite(pp["contact_distance_mm"])
+                             for pp in res.quality.get("per_point", ())],
         quality={k: _finite(v, 6) for k, v in res.quality.items()
                  if isinstance(v, (int, float)) and not isinstance(v, bool)},
         verdict=verdict(spec.bad_input, res.status, ok, err),
@@ -309,7 +327,8 @@ def error_record(spec: CaseSpec, preset: str, small: bool, message: str, up_give
 
 def _case_task(seed: int, index: int, options: dict, case_fn: Callable | None) -> dict:
     """What a worker runs: draw case ``index`` of campaign ``seed`` and run it."""
-    spec = draw_case(seed, index, bad_fraction=options["bad_fraction"])
+    spec = draw_case(seed, index, bad_fraction=options["bad_fraction"],
+                     cylindrical_fraction=options["cylindrical_fraction"])
     return (case_fn or run_case)(spec, preset=options["preset"], cache_dir=options["cache_dir"],
                                  small=options["small"], up_given=options["up_given"])
 
@@ -398,7 +417,7 @@ class CampaignSummary:
 
 
 def _check_compatible(path: Path, records: list[dict], seed: int, preset: str, small: bool,
-                      up_given: bool = True) -> None:
+                      up_given: bool = True, draw: dict | None = None) -> None:
     def words(small_, up_):
         return f"{' (small)' if small_ else ''}{'' if up_ else ' (placement found)'}"
 
@@ -409,6 +428,12 @@ def _check_compatible(path: Path, records: list[dict], seed: int, preset: str, s
             raise InputError(path, f"holds a campaign with seed {theirs[0]}, preset {theirs[1]}"
                              f"{words(theirs[2], theirs[3])}, not seed {seed}, preset {preset}"
                              f"{words(small, up_given)}: give another output file to start a new one")
+    for r in records if draw is not None else ():
+        if "module" in r and "index" in r and \
+                MODULE_TYPES[draw_case(seed, int(r["index"]), **draw).module_type][0] != r["module"]:
+            raise InputError(path, f"case {r['index']} there is a {r['module']} module, drawn with other draw "
+                             f"options than {draw} (campaigns before the cylindrical family: "
+                             "--cylindrical-fraction 0): give the same options or another output file")
 
 
 def _append(fh, rec: dict) -> None:
@@ -420,7 +445,8 @@ def _append(fh, rec: dict) -> None:
 def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int | None = None,
                  scheduler: str | None = None, preset: str = "B", on_result: Callable | None = None,
                  small: bool = False, cache_dir: str | Path | None = None, bad_fraction: float = BAD_FRACTION,
-                 retries: int = 1, case_fn: Callable | None = None, up_given: bool = True) -> CampaignSummary:
+                 retries: int = 1, case_fn: Callable | None = None, up_given: bool = True,
+                 cylindrical_fraction: float = CYLINDRICAL_FRACTION) -> CampaignSummary:
     """Run (or resume) a campaign of ``n_cases`` cases on Dask, one JSON record a line in ``out_path``.
 
     Parameters
@@ -454,6 +480,8 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
         Replaces :func:`run_case` on the workers (tests); same signature.
     up_given : bool
         Give each case's up direction (default), or let the pipeline find the placement.
+    cylindrical_fraction : float
+        Share of cases with the cylindrical-cell module (:func:`draw_case`).
 
     Returns
     -------
@@ -470,9 +498,11 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
         raise InputError(None, "give either workers (a local cluster) or a scheduler address, not both")
     if workers is not None and int(workers) < 1:
         raise InputError(None, f"workers must be >= 1, not {workers}")
-    if not 0.0 <= bad_fraction <= 1.0:
-        raise InputError(None, f"bad_fraction must be within 0-1, not {bad_fraction}")
+    for name, v in (("bad_fraction", bad_fraction), ("cylindrical_fraction", cylindrical_fraction)):
+        if not 0.0 <= v <= 1.0:
+            raise InputError(None, f"{name} must be within 0-1, not {v}")
     preset = get_preset(preset).name
+    draw = {"bad_fraction": float(bad_fraction), "cylindrical_fraction": float(cylindrical_fraction)}
     try:
         from distributed import Client, as_completed
     except ModuleNotFoundError as e:
@@ -481,7 +511,7 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
     t0 = time.perf_counter()
     with output_lock(out):
         records = read_records(out, repair=True)
-        _check_compatible(out, records, int(seed), preset, bool(small), bool(up_given))
+        _check_compatible(out, records, int(seed), preset, bool(small), bool(up_given), draw)
         done = {int(r["index"]) for r in records}
         todo = [i for i in range(int(n_cases)) if i not in done]
         in_range = [r for r in records if int(r["index"]) < n_cases]
@@ -490,7 +520,7 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
         if on_result is not None:
             on_result(None, dict(counts), n_done, int(n_cases))
         if todo:
-            options = {"preset": preset, "small": bool(small), "bad_fraction": float(bad_fraction),
+            options = {"preset": preset, "small": bool(small), **draw,
                        "up_given": bool(up_given),
                        "cache_dir": None if cache_dir is None else str(cache_dir)}
             cluster = None if scheduler is not None else local_cluster(workers)
@@ -503,7 +533,7 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
                         i = futures[fut]
                         if fut.status == "error":
                             exc = fut.exception()
-                            rec = error_record(draw_case(seed, i, bad_fraction=bad_fraction), preset, small,
+                            rec = error_record(draw_case(seed, i, **draw), preset, small,
                                                f"{type(exc).__name__}: {exc}", bool(up_given))
                         elif fut.status == "finished":
                             rec = fut.result()

@@ -202,8 +202,8 @@ def _follow(points: SupportPoints, point_normals, model, fitted: _Fitted, seen_a
     gates = cfg.gates
     fit = fitted.fit
 
-    def verdict(X, _n, s_post):
-        n_seen, s, _ = seen_and_sigma(X, s_post)
+    def verdict(X, N, s_post):
+        n_seen, s, _ = seen_and_sigma(X, s_post, N)
         status = np.where(n_seen < gates.min_seen_points, "unseen",
                           np.where(~(s <= gates.max_sigma_mm), "uncertain", "ok"))
         return s, status, n_seen
@@ -365,6 +365,17 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
     def fit_on(p, cloud, tree):
         return p.fit(cloud, cfg, tree, init=init)
 
+    def clean_fit(p: PosedReference, cloud, tree):
+        """A fit under ``p`` kept clear of contact: scan regions touching its deformed model that
+        it does not explain are found, and the fit is made again without them."""
+        f = fit_on(p, cloud, tree)
+        dense = p.ref_cam[:: max(1, len(p.ref_cam) // 40000)]  # ~1.5 mm apart: enough to tell 3 mm
+        con = find_contact(cloud, f.deform(dense), cfg.contact, tree)
+        if con.n_regions:
+            kept = cloud.subset(~con.removed)
+            f = fit_on(p, kept, cKDTree(kept.points))
+        return f, con
+
     if cfg.stages == "full":
         on_stage("fine_registration")
         if cfg.focus.only is not None:
@@ -373,18 +384,24 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
             pose, cloud, tree, fit_on, focus = focus_fine_stage(pose, scene.cloud, scene.tree, points, coarse, cfg)
             scene = replace(scene, cloud=cloud, tree=tree)
             contact = ContactRegions.none(len(scene.cloud))
-        fit = fit_on(pose, scene.cloud, scene.tree)
+        fit, contact = clean_fit(pose, scene.cloud, scene.tree)
         if prior is not None:
             flip_margin, decided = prior.flip_margin, prior.decided
         elif coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
-            # near-symmetric: decide on the deformed models, where the telling features line up
+            # near-symmetric: decide on the deformed models, where the telling features line up,
+            # each fitted clear of its own contact regions (a jaw pulling the right pose's fit
+            # by millimetres made it lose to its rivals: held-out campaign 7373, 3 of 3 cases)
+            found = {}
+
+            def fit_pose(p):
+                f, con = clean_fit(p, scene.cloud, scene.tree)
+                found[id(f)] = con
+                return f
+
             flip_margin, pose, fit, decided = decide_on_deformed(pose, fit, coarse, model_ref, places, points,
-                                                                 point_normals, scene.cloud, scene.tree, cfg)
-        dense = pose.ref_cam[:: max(1, len(pose.ref_cam) // 40000)]  # ~1.5 mm apart: enough to tell 3 mm
-        contact = find_contact(scene.cloud, fit.deform(dense), cfg.contact, scene.tree)
-        if contact.n_regions:
-            kept = scene.cloud.subset(~contact.removed)
-            fit = fit_on(pose, kept, cKDTree(kept.points))
+                                                                 point_normals, scene.cloud, scene.tree, cfg,
+                                                                 fit_pose=fit_pose)
+            contact = found.get(id(fit), contact)
     hidden_model = np.zeros(len(pose.ref_cam), bool)
     hidden_pts = np.zeros(len(points), bool)
     if scene.fixture_cam is not None:
@@ -404,15 +421,20 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
 def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model_ref, cfg: PipelineConfig):
     """Quality measures, each point's sigma and the gates: (Quality, GateInputs, GateReport,
     SeenSigma)."""
-    from .quality import Quality, SeenSigma, fit_quality, stack_irregularity
+    from .quality import Quality, SeenSigma, fit_quality, stack_irregularity, vertical_gap
 
     contact, pose = fitted.contact, fitted.pose
     counted = ~contact.removed
     fq = fit_quality(fitted.model, scene.cloud, scene.tree, cfg.gates, model_expected=fitted.model_expected,
                      scan_counted=counted)
     seen_tree = scene.tree if not contact.removed.any() else cKDTree(scene.cloud.points[counted])
-    seen_and_sigma = SeenSigma(seen_tree, fq["seen_radius_mm"], cfg.stages == "rigid", contact, cfg)
-    seen, sigma, c_dist = seen_and_sigma(fitted.points_cam, fitted.sigma_post)
+    gap = None
+    if fitted.fit is not None:
+        si = fitted.fit.fine.source_index
+        up = pose.T_ref_to_cam[:3, :3] @ pose.reference_up(scene.T_obj_to_cam)
+        gap = vertical_gap(pose.ref_cam[si], pose.ref_normals_cam[si], fitted.model, up, pose.stack_axis_cam)
+    seen_and_sigma = SeenSigma(seen_tree, fq["seen_radius_mm"], cfg.stages == "rigid", contact, cfg, gap)
+    seen, sigma, c_dist = seen_and_sigma(fitted.points_cam, fitted.sigma_post, fitted.normals_cam)
     dvec = fitted.points_cam - pose.points_cam
     disp = np.linalg.norm(dvec, axis=1)
     axis = pose.stack_axis_cam
@@ -445,7 +467,8 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
                          scan_points_on_fixture=scene.n_on_fixture, contact=contact,
                          hidden_model=fitted.hidden_model, sigma_post=fitted.sigma_post, contact_distance_mm=c_dist,
                          acquisition=scene.counts, decided_on_deformed=fitted.decided, focus=fitted.focus,
-                         deformation=None if fitted.fit is None else fitted.fit.info)
+                         deformation=None if fitted.fit is None else fitted.fit.info,
+                         vertical_gap_mm=None if gap is None else gap.gap_mm)
     return quality, gq, report, seen_and_sigma
 
 

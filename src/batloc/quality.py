@@ -17,7 +17,78 @@ from .contact import ContactRegions, contact_sigma
 from .types import Cloud
 from .uncertainty import calibrated_sigma
 
-__all__ = ["fit_quality", "stack_irregularity", "SeenSigma", "Quality"]
+__all__ = ["fit_quality", "stack_irregularity", "vertical_gap", "VerticalGap", "SeenSigma", "Quality"]
+
+
+@dataclass(frozen=True)
+class VerticalGap:
+    """How differently a stack's top faces and side faces moved up in the non-rigid fit.
+
+    Attributes
+    ----------
+    direction : ndarray, shape (3,)
+        Unit vector: the up direction across the stack axis (camera frame).
+    gap_mm : float
+        The difference of the two faces' median upward motion, times the share of up that lies
+        across the stack (0 for a vertical stack).
+    """
+
+    direction: np.ndarray
+    gap_mm: float
+
+    def term(self, normals: np.ndarray | None, n: int) -> np.ndarray:
+        """Per point (mm, shape (n,)): the gap times the share of ``direction`` in the point's
+        tangent plane (``normals`` (n, 3); None: all of it)."""
+        if normals is None:
+            return np.full(n, self.gap_mm)
+        c = np.asarray(normals, float) @ self.direction
+        return self.gap_mm * np.sqrt(np.clip(1.0 - c * c, 0.0, 1.0))
+
+
+def vertical_gap(rigid: np.ndarray, rigid_normals: np.ndarray, fitted: np.ndarray, up: np.ndarray,
+                 stack_axis: np.ndarray, min_points: int = 50) -> VerticalGap | None:
+    """What pins a stack lying on its side vertically, and how far the fit leaves that open.
+
+    A side face (its plane holds the up direction) has nothing in the scan that pins it in its
+    own plane: the bottom face rests on the support and no view sees it, the along-stack step
+    resolves the up direction only when it is the stack axis, the sideways step keeps a face's
+    normal motion only. Its height comes from the rigid pose, which the top face (a terminal
+    face bulging by 0.1-1.0 mm per cell on the twin) sets. When the non-rigid fit then moves the
+    top face up or down by ``t`` and the side faces by ``s``, either the top bulged (the sides
+    are right) or the rigid pose was off (the sides are off by about ``t - s``): the scan cannot
+    tell, so a side-face point carries ``|t - s|`` in its sigma (held-out campaign 9393,
+    horizontal stacks: side-face errors of 0.7-2.4 mm against gaps of 0.3-1.85 mm).
+
+    Parameters
+    ----------
+    rigid, rigid_normals : ndarray, shape (M, 3)
+        Model points under the rigid pose and their outward normals (camera frame).
+    fitted : ndarray, shape (M, 3)
+        The same points after the non-rigid fit.
+    up : ndarray, shape (3,)
+        The scene's up direction (camera frame).
+    stack_axis : ndarray, shape (3,)
+    min_points : int
+        Fewest points of the top faces and of the side faces.
+
+    Returns
+    -------
+    VerticalGap or None
+        None for a vertical stack or where either kind of face has fewer than ``min_points``.
+    """
+    a = np.asarray(stack_axis, float) / np.linalg.norm(stack_axis)
+    u = np.asarray(up, float) / np.linalg.norm(up)
+    u = u - (u @ a) * a
+    w = float(np.linalg.norm(u))
+    if w < 1e-3:
+        return None
+    u /= w
+    c = np.asarray(rigid_normals, float) @ u
+    up_motion = (np.asarray(fitted, float) - np.asarray(rigid, float)) @ u
+    top, side = c > 0.8, np.abs(c) < 0.3
+    if top.sum() < min_points or side.sum() < min_points:
+        return None
+    return VerticalGap(u, w * abs(float(np.median(up_motion[top])) - float(np.median(up_motion[side]))))
 
 
 def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates, *, model_expected: np.ndarray | None = None,
@@ -124,6 +195,8 @@ class SeenSigma:
     contact : ContactRegions
     config : PipelineConfig
         ``uncertainty`` and ``contact``.
+    gap : VerticalGap or None
+        A stack lying on its side: what its side faces carry (:func:`vertical_gap`).
     """
 
     seen_tree: cKDTree
@@ -131,15 +204,21 @@ class SeenSigma:
     rigid: bool
     contact: ContactRegions
     config: object
+    gap: VerticalGap | None = None
 
-    def __call__(self, X: np.ndarray, s_post: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """For points ``X`` (K, 3) with posterior sigma ``s_post`` (K,) (mm): the scan points seen
-        near each (int (K,)), the reported sigma (mm, (K,)) and the distance to the nearest
+    def __call__(self, X: np.ndarray, s_post: np.ndarray, normals: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For points ``X`` (K, 3) with posterior sigma ``s_post`` (K,) (mm) and outward
+        ``normals`` (K, 3; for the vertical gap's share, all of it where None): the scan points
+        seen near each (int (K,)), the reported sigma (mm, (K,)) and the distance to the nearest
         contact region (mm, (K,), inf where none)."""
         n_seen = np.array([len(ix) for ix in self.seen_tree.query_ball_point(X, self.seen_radius_mm)], int)
         s = s_post if self.rigid else calibrated_sigma(s_post, n_seen, self.config.uncertainty)
         c_term, c_d = contact_sigma(X, self.contact, self.config.contact)
-        return n_seen, np.sqrt(s ** 2 + c_term ** 2), c_d
+        var = s ** 2 + c_term ** 2
+        if self.gap is not None:
+            var = var + (self.config.uncertainty.vertical_gap_scale * self.gap.term(normals, len(var))) ** 2
+        return n_seen, np.sqrt(var), c_d
 
 
 @dataclass(frozen=True)
@@ -208,9 +287,10 @@ class Quality:
     stack_correspondences: int | None = None
     max_sideways_removed_mm: float | None = None
     focus: dict | None = None
+    vertical_gap_mm: float | None = None
 
     _OPTIONAL = ("decided_on_deformed", "fine_iterations", "stack_max_shift_mm", "stack_correspondences",
-                 "max_sideways_removed_mm", "focus")
+                 "max_sideways_removed_mm", "focus", "vertical_gap_mm")
 
     def to_dict(self) -> dict:
         """The result JSON's ``quality`` object (optional keys only where their step ran)."""
@@ -223,7 +303,8 @@ class Quality:
     def of(cls, coarse, gate_inputs, report, fit: dict, *, placement: int, scan_points: int,
            scan_points_on_fixture: int, contact: ContactRegions, hidden_model: np.ndarray, sigma_post: np.ndarray,
            contact_distance_mm: np.ndarray, acquisition: dict, decided_on_deformed: str | None = None,
-           deformation: dict | None = None, focus: dict | None = None) -> Quality:
+           deformation: dict | None = None, focus: dict | None = None,
+           vertical_gap_mm: float | None = None) -> Quality:
         """From the coarse result, the gate inputs and report, :func:`fit_quality`'s ``fit`` and
         the rest of a run (``deformation``: :attr:`DeformationFit.info`, None for rigid stages)."""
         g = gate_inputs
@@ -250,4 +331,5 @@ class Quality:
             max_lateral_displacement_mm=float(lateral.max()) if len(lateral) else 0.0,
             max_sigma_mm=float(np.max(sigma)) if len(sigma) else 0.0,
             points_ok=int(sum(s == "ok" for s in report.point_status)), per_point=per_point, gates=report.checks,
-            acquisition=acquisition, decided_on_deformed=decided_on_deformed, focus=focus, **(deformation or {}))
+            acquisition=acquisition, decided_on_deformed=decided_on_deformed, focus=focus,
+            vertical_gap_mm=vertical_gap_mm, **(deformation or {}))

@@ -64,6 +64,9 @@ class UncertaintyConfig(BaseModel):
     posterior_scale: float = Field(1.0, ge=0, description="k_post: multiplies BCPD's posterior std (factor)")
     floor_mm: float = Field(0.0, ge=0, description="error floor of every point (mm)")
     visibility_mm: float = Field(0.18, ge=0, description="term that grows as fewer scan points see the point (mm)")
+    vertical_gap_scale: float = Field(1.0, ge=0, description="multiplies the vertical gap (quality.vertical_gap_mm: "
+                                      "how differently the top faces and the side faces of a stack lying on its "
+                                      "side moved up) that a point on a side face carries in its sigma (factor)")
 
 
 def calibrated_sigma(sigma_post: np.ndarray, n_seen: np.ndarray, cfg: UncertaintyConfig) -> np.ndarray:

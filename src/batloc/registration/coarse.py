@@ -101,6 +101,12 @@ class CoarseConfig(BaseModel):
     deformed_min_margin: float = Field(0.3, ge=0.0, le=1.0, description="least difference between the two "
                                        "poses' fractions of explained telling points for the deformed check "
                                        "to decide (fraction); closer is ambiguous (margin 0)")
+    deformed_sure_fraction: float = Field(0.9, ge=0.0, le=1.0, description="a pose that explains at least this "
+                                          "fraction of its telling points on the deformed models also wins a pair "
+                                          "by leaving deformed_min_ratio times fewer unexplained than the other "
+                                          "(fraction)")
+    deformed_min_ratio: float = Field(2.0, ge=1.0, description="with deformed_sure_fraction, how many times more "
+                                      "of its telling points the other pose leaves unexplained (ratio)")
     max_deformed_rivals: int = Field(3, ge=1, description="rivals (closest first) that the deformed check fits "
                                      "the deformation under (count)")
     deformed_rivals: Literal["other_orientations", "turned", "all"] = Field(

@@ -18,7 +18,7 @@ from .deform import DeformationFit, fit_deformation
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PosedReference", "decide_on_deformed"]
+__all__ = ["PosedReference", "decide_on_deformed", "pair_decided"]
 
 
 @dataclass(frozen=True)
@@ -81,8 +81,34 @@ class PosedReference:
                                scan_tree=scan_tree, init=init, init_sigma_factor=factor)
 
 
+def pair_decided(s_a: float, s_b: float, cfg) -> bool:
+    """Whether a pose that explains the fraction ``s_a`` of its telling points beats one that
+    explains ``s_b`` of its own (``cfg``: a ``CoarseConfig``).
+
+    It does by ``cfg.deformed_min_margin`` or more; or, explaining at least
+    ``cfg.deformed_sure_fraction``, by leaving ``cfg.deformed_min_ratio`` times fewer of them
+    unexplained. A swollen stack's deformation makes a wrong pose explain most of a large
+    difference set too: the twin's prismatic stacks turned end for end explain 0.84-0.88 of
+    27,000 telling points against the right pose's 0.94-0.97 (held-out campaign 7373; 3 times
+    as many unexplained), short of a fixed margin of 0.3. NaN (too few telling points) decides
+    nothing.
+
+    Examples
+    --------
+    >>> from batloc.registration.coarse import CoarseConfig
+    >>> c = CoarseConfig()
+    >>> pair_decided(0.957, 0.864, c), pair_decided(0.80, 0.60, c), pair_decided(0.80, 0.45, c)
+    (True, False, True)
+    """
+    if not (np.isfinite(s_a) and np.isfinite(s_b)) or s_a <= s_b:
+        return False
+    if s_a - s_b >= cfg.deformed_min_margin:
+        return True
+    return s_a >= cfg.deformed_sure_fraction and (1.0 - s_b) >= cfg.deformed_min_ratio * (1.0 - s_a)
+
+
 def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model, places, points: SupportPoints,
-                       point_normals: np.ndarray, cloud: Cloud, scan_tree, cfg):
+                       point_normals: np.ndarray, cloud: Cloud, scan_tree, cfg, fit_pose=None):
     """Decide between the chosen rigid pose and its close rivals on the deformed models: the rigid
     fitness cannot, since a swollen stack misplaces the telling features of every rigid pose by
     millimetres, and those features are a small share of the surface.
@@ -91,22 +117,30 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
     for end) whose coarse margin is below ``coarse.deformed_check_below`` (at most
     ``coarse.max_deformed_rivals`` of them), and every two poses are compared where they differ
     (:func:`~batloc.registration.coarse.asymmetry_scores`, differences of at least
-    ``coarse.deformed_telling_mm``): a pose wins a pair when it explains more of its own telling
-    points by at least ``coarse.deformed_min_margin``. The pose that wins every pair is kept,
-    with the smallest of its wins as its margin; when none does (a module that looks the same
-    turned over: no telling points, or fractions within noise) the result is ambiguous (margin
-    0). On a module with telling features the right pose explains nearly all of its own and a
-    wrong one few (measured 0.5-1.0 apart on the twin's variants).
+    ``coarse.deformed_telling_mm``): a pose wins a pair when it explains clearly more of its own
+    telling points (:func:`pair_decided`). The pose that wins every pair is kept, with the
+    smallest of its leads as its margin; when none does (a module that looks the same turned
+    over: no telling points, or fractions within noise) the result is ambiguous (margin 0). On a
+    module with telling features the right pose explains nearly all of its own and a wrong one
+    few (measured 0.5-1.0 apart on the twin's variants), or, where the difference is most of the
+    module, a few times fewer left unexplained.
 
-    Rivals on the chosen resting face (turned about the up axis) keep the coarse stage's fitness
-    margin, which caps the result's, unless ``coarse.deformed_rivals == "all"``. With ``"turned"``
-    (the default) those turned by at least ``coarse.deformed_min_turn_deg`` (end for end) are
-    decided too, under that cap: the fitness can prefer a horizontal stack end for end by a
-    margin of 0.06-0.12 (two held-out campaign cases, 180-300 mm off), and the deformed models
-    then tell the ends apart by 0.6-0.8. Without the cap (``"all"``) modules that the fitness
-    margin refuses as symmetric were accepted with ``ok`` points up to 2.8 mm off (horizontal
-    prismatic stacks in jaws, cylindrical cells: their fits are less accurate than their sigma
-    says), so the cap stays.
+    ``fit_pose`` (callable, ``PosedReference -> DeformationFit``) fits each rival; by default
+    ``PosedReference.fit`` on ``cloud``. A caller that keeps fixtures in contact out of the fit
+    (:func:`batloc.pipeline.localize`) passes its own, and ``fit`` is then the chosen pose's
+    fit made that way: a jaw pulling one pose's fit by millimetres blurs its telling features.
+
+    Rivals on the chosen resting face (turned about the up axis) that are not fitted here keep
+    the coarse stage's fitness margin, which caps the result's, unless
+    ``coarse.deformed_rivals == "all"``. With ``"turned"`` (the default) those turned by at
+    least ``coarse.deformed_min_turn_deg`` (end for end) are decided here: the fitness can prefer
+    a horizontal stack end for end by a margin of 0.06-0.12 (two held-out campaign cases,
+    180-300 mm off), and the deformed models then tell the ends apart by 0.6-0.8. Until the
+    seventh session their fitness margin capped the result's too, and so refused 25 of 27
+    horizontal stacks of held-out campaign 7373 that the deformed models decided by 0.6-0.9.
+    The cap hid an accuracy problem: without it modules were accepted with ``ok`` points up to
+    2.8 mm off (horizontal prismatic stacks in jaws: their side faces' height is not pinned by
+    the scan), which their sigma now carries (:func:`batloc.quality.vertical_gap`).
 
     The comparison uses BCPD++'s smooth field only: it follows the stack's swelling (so the
     telling features of the right pose line up) but cannot make the millimetre steps a wrong
@@ -128,16 +162,19 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
     # unless told otherwise, rivals in the chosen orientation (a turn about the up axis) keep the
     # coarse stage's margin as a cap: the deformed check may pick the other of the two or refuse,
     # never accept what the fitness margin alone would refuse
-    same = 1.0 if every else min((r.margin for r in coarse.rivals if r.placement == pose.placement), default=1.0)
+    fitted = {r.name for r in close}
+    same = 1.0 if every else min((r.margin for r in coarse.rivals
+                                  if r.placement == pose.placement and r.name not in fitted), default=1.0)
     cands = [("chosen", pose, fit)]
     for r in close:
         p = PosedReference.make(model, places, r.placement, r.transform, points, point_normals)
-        cands.append((r.name, p, p.fit(cloud, cfg, scan_tree)))
+        cands.append((r.name, p, p.fit(cloud, cfg, scan_tree) if fit_pose is None else fit_pose(p)))
     sub = max(1, len(model) // 60000)
     ref = np.asarray(model.points)[::sub]
     ref_trees = ReferenceTrees.of(ref)  # the same points for every pair: built once
     n = len(cands)
-    wins = np.full((n, n), np.inf)  # wins[i, j]: how much better i explains its telling points than j
+    lead = np.full((n, n), np.inf)  # lead[i, j]: how much more of its telling points i explains than j
+    beats = np.eye(n, dtype=bool)   # beats[i, j]: i wins the pair (pair_decided)
     for i in range(n):
         for j in range(i + 1, n):
             (_, pi, fi), (_, pj, fj) = cands[i], cands[j]
@@ -149,10 +186,11 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
                 cloud.points, cloud.normals, scan_tree, c, min_mm=c.deformed_telling_mm, ref_trees=ref_trees)
             log.info("deformed check: %s %.3f vs %s %.3f (%d telling points)", cands[i][0], si, cands[j][0], sj, nt)
             d = si - sj if np.isfinite(si) and np.isfinite(sj) else 0.0
-            wins[i, j], wins[j, i] = d, -d
-    best = wins.min(axis=1)
-    w = int(np.argmax(best))
-    if best[w] < c.deformed_min_margin:
+            lead[i, j], lead[j, i] = d, -d
+            beats[i, j], beats[j, i] = pair_decided(si, sj, c), pair_decided(sj, si, c)
+    winners = np.flatnonzero(beats.all(axis=1))
+    if not len(winners):
         return 0.0, pose, fit, "chosen"
+    w = int(winners[0])  # at most one: two poses cannot each beat the other
     name, p, f = cands[w]
-    return float(min(best[w], same)), p, f, name
+    return float(min(lead[w].min(), same)), p, f, name
