@@ -154,6 +154,20 @@ def test_tiny_campaign_streams_one_record_a_case(tmp_path, cache):
         run_campaign(3, SEED, out, workers=2, cache_dir=cache, up_given=False, **FAST)
 
 
+def test_a_file_drawn_before_the_cylindrical_family_is_not_resumed_with_it(tmp_path):
+    # case 3 of SEED is a cylindrical module in today's draw and a prismatic one in a campaign recorded
+    # before the family existed: resuming that file with today's draw would mix the two
+    old = draw_case(SEED, 3, cylindrical_fraction=0.0)
+    assert draw_case(SEED, 3).module_type == len(MODULE_TYPES) - 1 != old.module_type
+    rec = {"schema": "batloc.campaign/1", **old.describe(), "preset": "A", "small": True, "up_given": True,
+           "status": "ok", "verdict": "correct"}
+    out = tmp_path / "old.jsonl"
+    out.write_text(json.dumps(rec) + "\n")
+    with pytest.raises(InputError, match="cylindrical-fraction 0"):
+        run_campaign(4, SEED, out, workers=1, **FAST)
+    assert out.read_text() == json.dumps(rec) + "\n"  # left as it was
+
+
 def test_a_case_without_its_up_direction_finds_the_placement(cache):
     """--find-up: the case is localized as `localize` without --reference-up does; the record says so."""
     spec = draw_case(SEED, 2)

@@ -176,12 +176,16 @@ def test_an_uneven_growth_with_nothing_touching_the_module_has_a_looser_limit(go
     (9191, 0, False),   # a pallet with jaws not given: dragged 10 mm, 6 ok points 9.6-10.6 mm off
     (6161, 21, False),  # the same kind of case (held out from the choice of that gate): 3 ok points 2.35 mm off
     (9393, 209, False),  # two views missing, registered a cell off, no contact: ok points 10 mm off
+    # accepted once decided on contact-free fits (seventh session), ok points 2.1-2.35 mm off with
+    # sigma 0.67-0.70 at 10 mm from the jaws: the point gate went from 0.7 to 0.6 mm
+    (7373, 29, False),
+    (7373, 167, False),
 ])
 def test_held_out_cases_that_were_silently_wrong_are_not_anymore(seed, index, up_given):
     # held-out campaign cases; the gates above were chosen on them
     from batloc.campaign import draw_case, run_case
 
-    rec = run_case(draw_case(seed, index), up_given=up_given)
+    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0), up_given=up_given)
     assert rec["verdict"] != "silently_wrong"
     assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0
 
@@ -213,7 +217,7 @@ def test_held_out_good_cases_refused_for_a_count_or_a_bound_are_accepted(seed, i
     # consistent inlier count and the stack-scaled displacement limit were chosen on its records
     from batloc.campaign import draw_case, run_case
 
-    rec = run_case(draw_case(seed, index), up_given=False)
+    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0), up_given=False)
     assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
     assert rec["max_ok_error_mm"] < 2.0
 
@@ -227,5 +231,28 @@ def test_a_reference_two_cells_off_is_still_refused(seed, index):
     # the displacement gate alone refused these wrong inputs at 25 mm; at 15 % of the stack it must still
     from batloc.campaign import draw_case, run_case
 
-    rec = run_case(draw_case(seed, index), up_given=True)
+    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0), up_given=True)
     assert rec["verdict"] == "wrong_input_rejected", rec["reasons"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed,index,all_ok", [
+    (7373, 1, True),     # vertical prismatic stack: its end-for-end rival explained 0.864 of its telling points, the
+                         # right pose 0.957 (deformed_min_ratio); max error 0.81 mm
+    (7373, 11, False),   # on a pallet in jaws, not given: the deformed check compared fits pulled 20 mm by the jaws
+    (7373, 14, True),    # the same kind: put upside down (324 mm off) and refused, now placed right
+    (7373, 10, True),    # a pouch on its side: the deformed models decided by 0.67, the fitness capped it at 0.005
+    (9393, 59, False),   # a prismatic stack on its side in jaws: accepted without the cap, its side faces were ok
+                         # 2.47 mm off; they carry the vertical gap (2.7 mm) now
+])
+def test_held_out_good_cases_refused_as_ambiguous_are_accepted(seed, index, all_ok):
+    # held-out campaigns 7373 and 9393 refused these correct fits by the flip margin alone; the decision's
+    # ratio rule, its contact-free fits and the lifted cap were chosen on 7373's records
+    from batloc.campaign import draw_case, run_case
+
+    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0), up_given=False)
+    assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
+    assert rec["max_ok_error_mm"] < 2.0
+    if all_ok:
+        assert rec["verdict"] == "correct"
+    assert rec["n_ok"] >= 0.3 * rec["n_points"]

@@ -299,6 +299,8 @@ def run_case(spec: CaseSpec, *, preset: str = "B", cache_dir: str | Path | None 
                              for pp in res.quality.get("per_point", ())],
         quality={k: _finite(v, 6) for k, v in res.quality.items()
                  if isinstance(v, (int, float)) and not isinstance(v, bool)},
+        gate_values={k: _finite(v["value"], 6) for k, v in gates.items()
+                     if isinstance(v.get("value"), (int, float)) and not isinstance(v.get("value"), bool)},
         verdict=verdict(spec.bad_input, res.status, ok, err),
         timings_s=_timings(t0, t_sim, t_ref, t_end, res.timings_s))
     return rec

@@ -52,12 +52,14 @@ class GateConfig(BaseModel):
                                     "longer moves them 55-77 mm)")
     max_lateral_displacement_mm: float = Field(6.0, description="largest displacement across the stack axis (mm): "
                                                "cells swell in thickness and bulge a few mm, they do not widen")
-    max_stack_irregularity_mm: float = Field(5.0, description="where undeclared contact regions were found, the "
+    max_stack_irregularity_mm: float = Field(4.0, description="where undeclared contact regions were found, the "
                                              "largest departure of the support points' fitted motion along the "
                                              "stack from a steady growth (mm, quality.stack_irregularity): fits "
                                              "dragged onto a pallet and jaws not given as --fixture departed 8.1 "
-                                             "and 8.7 mm, their points 10 mm off with sigma 0.7 mm; good cases with "
-                                             "contact 0.6-2.4 mm. Without contact: max_stack_irregularity_free_mm")
+                                             "and 8.7 mm, their points 10 mm off with sigma 0.7 mm, and 4.95 mm "
+                                             "once fitted clear of the contact (6161/21: points 2.4-3.9 mm off, "
+                                             "sigma 0.6 mm); good cases with contact 0.6-2.4 mm. Without contact: "
+                                             "max_stack_irregularity_free_mm")
     max_stack_irregularity_free_mm: float = Field(7.0, description="the same where nothing undeclared touches "
                                                   "the module (mm): a pouch module with two views missing was "
                                                   "registered a cell off in its middle, 7.5 mm off the line, points "
@@ -69,8 +71,10 @@ class GateConfig(BaseModel):
                                         "out across the stack, a slide of the whole module does not (two "
                                         "adjacent views missing: BCPD++ slid a module 3.1 mm along an end face "
                                         "that no view saw, its sigma 0.3 mm)")
-    max_sigma_mm: float = Field(0.7, description="largest accepted support-point uncertainty (mm, 1 sigma): "
-                                "2 mm milling tolerance / 2.8, so the tolerance holds 95 % of such a point's errors")
+    max_sigma_mm: float = Field(0.6, description="largest accepted support-point uncertainty (mm, 1 sigma): "
+                                "2 mm milling tolerance / 3.3, so the tolerance holds 99 % of such a point's "
+                                "errors (at 0.7 mm, 2.8 sigma and 95 %, two held-out modules in jaws had ok points "
+                                "2.1-2.3 mm off with sigma 0.67-0.70)")
     seen_radius_mm: float = Field(3.0, description="a support point needs scan points within this radius (mm)...")
     min_seen_points: int = Field(3, description="...at least this many (count), else it lies where the scan saw "
                                  "nothing")
