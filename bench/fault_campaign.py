@@ -55,6 +55,9 @@ def report(records: list[dict], a, summary, header: str) -> str:
             wrong.append([r["index"], r["variant"], r["bad_input"], r["n_views"], f"{r['depth_noise_mm']:.2f}",
                           pid, f"{e:.2f}", len(bad_pts)])
     errors = [[r["index"], r["variant"], r.get("error", "")[:100]] for r in records if r["verdict"] == "error"]
+    families = _families(good)
+    refused_right = _refused_correct_fits(good)
+    gate_vals = _gate_values(good)
     n_good = max(len(good), 1)
     ok_pts = sum(r.get("n_ok", 0) for r in good)
     all_pts = sum(r.get("n_points", 0) for r in good)
@@ -62,6 +65,7 @@ def report(records: list[dict], a, summary, header: str) -> str:
     reproduce = (f"`.venv/bin/python bench/fault_campaign.py --cases {a.cases} --preset {a.preset} --seed {a.seed}"
                  + (" --find-up" if a.find_up else "")
                  + (f" --bad-fraction {a.bad_fraction}" if a.bad_fraction != 0.2 else "")
+                 + (f" --cylindrical-fraction {a.cylindrical_fraction}" if a.cylindrical_fraction != 0.15 else "")
                  + (f" --out {a.out}" if a.out != DEFAULT_OUT else "") + "`")
     text = ["# Fault campaign\n", header,
             f"- {len(records)} cases, preset {a.preset}, {a.bad_fraction:.0%} drawn with a deliberately wrong input; "
@@ -80,11 +84,20 @@ def report(records: list[dict], a, summary, header: str) -> str:
             f"\nGood inputs: {len(good)}; rejected {sum(r['verdict'] == 'rejected' for r in good) / n_good:.1%}, "
             f"partial {sum(r['verdict'] == 'partial' for r in good) / n_good:.1%}; "
             f"points ok on good inputs: {ok_pts} of {all_pts}\n",
+            "\n## Good inputs by module family and orientation\n",
+            "Not rejected: `ok` or `partial`. Errors over the points each result calls `ok`; "
+            "\"8 views\": the share of points `ok` on the cases with all views.\n\n",
+            md_table(["family", "cases", "not rejected", "points ok", "points ok, 8 views", "median ok error mm",
+                      "P95 ok error mm", "max ok error mm"], families),
             "\n## Good inputs by variant (kind_orientation_fixture_frame)\n",
             md_table(["variant", "cases", *SHOWN, "error"], by_variant),
             "\n## Wrong inputs by kind\n", md_table(["kind", "cases", *BAD, "error"], by_kind),
             "\n## Why good inputs were rejected (gates tripped; a case may trip several)\n",
             md_table(["gate", "cases"], [[k, v] for k, v in gates.most_common()]) if gates else "None.\n",
+            "\n## Rejected good inputs that were fitted correctly (every point within tolerance)\n",
+            refused_right,
+            "\n## Gate values on good inputs that were fitted correctly (all points within tolerance)\n",
+            md_table(["gate", "cases", "median", "max", "limit"], gate_vals) if gate_vals else "None recorded.\n",
             "\n## Points withheld on partial good inputs (by point status)\n",
             md_table(["status", "points"], [[k, v] for k, v in withheld.most_common()]) if withheld else "None.\n",
             "\n## Silently wrong cases\n",
@@ -92,6 +105,73 @@ def report(records: list[dict], a, summary, header: str) -> str:
                       "ok points > tol"], wrong) if wrong else "None.\n",
             "\n## Errors\n", md_table(["case", "variant", "message"], errors) if errors else "None.\n"]
     return "".join(text)
+
+
+def _pct(x: float) -> str:
+    return f"{x:.1%}"
+
+
+def _families(good: list[dict]) -> list[list]:
+    import numpy as np
+
+    rows = []
+    for key in sorted({(r["kind"], r["orientation"]) for r in good}):
+        rs = [r for r in good if (r["kind"], r["orientation"]) == key]
+        acc = [r for r in rs if r["verdict"] != "rejected"]
+        full = [r for r in rs if r.get("n_views") == 8]  # rejected ones included (none of their points ok)
+        ok_e = np.array([e for r in acc for e, ok in zip(r["errors_mm"], r["point_ok"]) if ok and e is not None])
+        n_pts = sum(r["n_points"] for r in rs)
+        rows.append([f"{key[0]} {key[1]}", len(rs), _pct(len(acc) / len(rs)),
+                     _pct(sum(r["n_ok"] for r in rs) / max(n_pts, 1)),
+                     _pct(sum(r["n_ok"] for r in full) / max(sum(r["n_points"] for r in full), 1)) if full else "-",
+                     *([f"{np.median(ok_e):.2f}", f"{np.percentile(ok_e, 95):.2f}", f"{ok_e.max():.2f}"]
+                       if len(ok_e) else ["-", "-", "-"])])
+    return rows
+
+
+def _correct_fit(r: dict) -> bool:
+    e = [x for x in r.get("errors_mm") or [] if x is not None]
+    return bool(e) and max(e) <= 2.0
+
+
+def _refused_correct_fits(good: list[dict]) -> str:
+    from batloc.campaign import TOL_MM  # noqa: F401  (the same tolerance as the verdicts)
+
+    rej = [r for r in good if r["verdict"] == "rejected"]
+    right = [r for r in rej if _correct_fit(r)]
+    alone = Counter(r["tripped"][0] for r in right if len(r.get("tripped") or []) == 1)
+    text = (f"{len(right)} of the {len(rej)} rejected good inputs were fitted correctly; the rest were really wrong "
+            "(a point beyond the tolerance), so refusing them was right.\n\n")
+    if alone:
+        text += md_table(["the only gate tripped", "cases"], [[k, v] for k, v in alone.most_common()])
+    return text
+
+
+def _gate_values(good: list[dict]) -> list[list]:
+    import numpy as np
+
+    from batloc.gates import GateConfig
+
+    limits = GateConfig().model_dump()
+    vals: dict[str, list] = {}
+    for r in good:
+        if not _correct_fit(r):
+            continue
+        contact = (r.get("quality") or {}).get("contact_regions", 0) > 0
+        for k, v in (r.get("gate_values") or {}).items():
+            if v is None:
+                continue
+            if k == "max_stack_irregularity_mm":
+                k = k + (" (with contact)" if contact else " (no contact)")
+            vals.setdefault(k, []).append(float(v))
+    rows = []
+    for k in sorted(vals):
+        v = np.array(vals[k])
+        lim = limits.get(k.split(" ")[0], "")
+        if k.endswith("(no contact)"):
+            lim = limits.get("max_stack_irregularity_free_mm", "")
+        rows.append([k, len(v), f"{np.median(v):.3g}", f"{v.max():.3g}", lim])
+    return rows
 
 
 DEFAULT_OUT = str(Path(__file__).parent / "results" / "fault_campaign.md")
@@ -102,6 +182,8 @@ def main(argv=None):
     ap.add_argument("--cases", type=int, default=200)
     ap.add_argument("--preset", default="B")
     ap.add_argument("--bad-fraction", type=float, default=0.2)
+    ap.add_argument("--cylindrical-fraction", type=float, default=0.15,
+                    help="share of cylindrical-cell modules (0 for the campaigns recorded before that family)")
     ap.add_argument("--seed", type=int, default=2030, help="the campaign's seed")
     ap.add_argument("--workers", type=int, default=None, help="local Dask workers (default: the cores)")
     ap.add_argument("--scheduler", default=None, help="a running Dask scheduler, tcp://HOST:PORT")
@@ -131,7 +213,7 @@ def main(argv=None):
     else:
         s = run_campaign(a.cases, a.seed, records_path, workers=a.workers, scheduler=a.scheduler, preset=a.preset,
                          bad_fraction=a.bad_fraction, cache_dir=out.parent / ".cache", on_result=progress,
-                         up_given=not a.find_up)
+                         up_given=not a.find_up, cylindrical_fraction=a.cylindrical_fraction)
         records = sorted((r for r in read_records(records_path) if r["index"] < a.cases), key=lambda r: r["index"])
     out.write_text(report(records, a, s, header))
     print(f"{out}: {summary_line(s.tally)}")

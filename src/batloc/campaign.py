@@ -62,10 +62,12 @@ VERDICTS = ("correct", "partial", "rejected", "silently_wrong", "wrong_input_rej
 #: The plant's module types: (name, kind, number of cells, further ModuleSpec fields). The first
 #: four are drawn uniformly; the cylindrical one replaces a case's draw with probability
 #: ``cylindrical_fraction`` (added in the seventh session, after the others, so that every case
-#: it does not replace is drawn as before).
+#: it does not replace is drawn as before). Its rows look the same turned over (refused as
+#: ambiguous without --reference-up, rightly); it has a sense-line connector on one end plate,
+#: as real modules do, so that the campaign, which finds the up direction, can tell.
 MODULE_TYPES = (("pouch12", "pouch", 12, {}), ("pouch10_w280", "pouch", 10, {"cell_width_mm": 280.0}),
                 ("prismatic8", "prismatic", 8, {}), ("prismatic6_w140", "prismatic", 6, {"cell_width_mm": 140.0}),
-                ("cylindrical8", "cylindrical", 8, {}))
+                ("cylindrical8", "cylindrical", 8, {"connector": True}))
 _UNIFORM_TYPES = 4
 #: Share of cases whose module is the cylindrical-cell one (0 reproduces campaigns recorded before it).
 CYLINDRICAL_FRACTION = 0.15

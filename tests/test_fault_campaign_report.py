@@ -1,0 +1,54 @@
+"""bench/fault_campaign.py's report: the per-family table, the refused correct fits and the gate
+values come from the records as they are (synthetic records, no campaign run)."""
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+
+
+def _report_module(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))
+    spec = importlib.util.spec_from_file_location("fault_campaign", BENCH / "fault_campaign.py")
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "fault_campaign", mod)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _rec(index, kind, orientation, verdict, errors, ok, tripped=(), contact=0, irregularity=1.0, n_views=8):
+    return {"index": index, "seed": 1, "kind": kind, "orientation": orientation, "variant": f"{kind}_{orientation}_x_y",
+            "bad_input": "none", "verdict": verdict, "status": "rejected" if verdict == "rejected" else "ok",
+            "errors_mm": errors, "point_ok": ok, "point_ids": [f"p{i}" for i in range(len(errors))],
+            "point_status": ["ok" if o else "uncertain" for o in ok], "n_points": len(errors), "n_ok": sum(ok),
+            "n_views": n_views, "tripped": list(tripped), "reasons": ["r"], "depth_noise_mm": 0.1,
+            "quality": {"contact_regions": contact}, "gate_values": {"max_stack_irregularity_mm": irregularity}}
+
+
+def test_report_tables_follow_the_records(monkeypatch):
+    fc = _report_module(monkeypatch)
+    recs = [
+        _rec(0, "pouch", "vertical", "correct", [0.2, 0.4, 0.6, 0.8], [True] * 4, irregularity=1.5),
+        _rec(1, "pouch", "vertical", "partial", [0.3, 1.9], [True, False], contact=2, irregularity=3.0),
+        _rec(2, "pouch", "vertical", "rejected", [0.5, 0.7], [False, False], tripped=["flip_margin"]),
+        _rec(3, "prismatic", "horizontal", "rejected", [9.0, 0.7], [False, False],
+             tripped=["coverage", "rigid_inliers"]),
+    ]
+    fam = {row[0]: row for row in fc._families([r for r in recs])}
+    assert fam["pouch vertical"][1:5] == [3, "66.7%", "62.5%", "62.5%"]  # 5 of 8 points ok
+    assert fam["pouch vertical"][5:] == ["0.40", "0.76", "0.80"]  # over the 5 ok points
+    assert fam["prismatic horizontal"][2] == "0.0%" and fam["prismatic horizontal"][5] == "-"
+    text = fc._refused_correct_fits(recs)
+    assert text.startswith("1 of the 2 rejected") and "| flip_margin | 1 |" in text
+    gv = {row[0]: row for row in fc._gate_values(recs)}
+    # only correctly fitted cases count, split by contact; the limits are the gate defaults
+    assert gv["max_stack_irregularity_mm (no contact)"][1:4] == [2, "1.25", "1.5"]
+    assert gv["max_stack_irregularity_mm (with contact)"][1:] == [1, "3", "3", 4.0]
+    a = SimpleNamespace(cases=4, preset="B", seed=1, find_up=True, bad_fraction=0.2, cylindrical_fraction=0.15,
+                        out=fc.DEFAULT_OUT, workers=2, scheduler=None)
+    s = SimpleNamespace(n_run=4, n_resumed=0, wall_s=60.0, tally={})
+    md = fc.report(recs, a, s, "- header\n")
+    assert "## Good inputs by module family and orientation" in md and "| pouch vertical | 3 |" in md
