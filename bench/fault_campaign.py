@@ -130,13 +130,13 @@ def _families(good: list[dict]) -> list[list]:
 
 
 def _correct_fit(r: dict) -> bool:
+    from batloc.campaign import TOL_MM
+
     e = [x for x in r.get("errors_mm") or [] if x is not None]
-    return bool(e) and max(e) <= 2.0
+    return bool(e) and max(e) <= TOL_MM
 
 
 def _refused_correct_fits(good: list[dict]) -> str:
-    from batloc.campaign import TOL_MM  # noqa: F401  (the same tolerance as the verdicts)
-
     rej = [r for r in good if r["verdict"] == "rejected"]
     right = [r for r in rej if _correct_fit(r)]
     alone = Counter(r["tripped"][0] for r in right if len(r.get("tripped") or []) == 1)

@@ -28,6 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+from batloc.campaign import TOL_MM  # noqa: E402
 from batloc.contact import ContactConfig, contact_term  # noqa: E402
 from batloc.gates import GateConfig  # noqa: E402
 from batloc.uncertainty import COVERAGE_K, maxwell_neg_log_lik  # noqa: E402
@@ -92,7 +93,7 @@ def main(argv=None) -> int:
             if not m.any():
                 continue
             out.append((f"{lo:g}-{hi:g}", int(m.sum()), float(np.mean(e[m] <= COVERAGE_K * sig[m])),
-                        int((ok & m).sum()), int((ok & m & (e > 2.0)).sum()),
+                        int((ok & m).sum()), int((ok & m & (e > TOL_MM)).sum()),
                         float(np.max(e[m & ok])) if (ok & m).any() else float("nan")))
         return out
 
