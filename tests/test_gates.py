@@ -256,3 +256,19 @@ def test_held_out_good_cases_refused_as_ambiguous_are_accepted(seed, index, all_
     if all_ok:
         assert rec["verdict"] == "correct"
     assert rec["n_ok"] >= 0.3 * rec["n_points"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed,index", [
+    (3131, 82),  # on its side, no fixture: the cells' columns taken for the stack; end rows 2.01-2.29 mm off, ok
+    (3131, 6),   # vertical, among posts: the vertical gap on the columns' axis made every point uncertain
+])
+def test_cylindrical_cells_in_a_holder_are_a_lattice(seed, index):
+    # held-out campaign 3131 (seventh session); the lattice (both directions corrected) was built on
+    # its cylindrical cases
+    from batloc.campaign import draw_case, run_case
+
+    rec = run_case(draw_case(seed, index), up_given=False)
+    assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
+    assert rec["max_ok_error_mm"] < 1.5
+    assert rec["n_ok"] >= 0.9 * rec["n_points"]

@@ -77,3 +77,22 @@ def test_along_stack_motion_is_the_cross_sections_not_a_shear():
     assert np.abs(plain.points - true_after).max() > 0.9  # the shear stays without the normals
     res = remove_sideways_sliding(pts, sheared, normals, axis, M, M_after, model_normals=N)
     np.testing.assert_allclose(res.points, true_after, atol=0.1)  # (the rigid fit takes up a little of the tilt)
+
+
+def test_a_lattice_keeps_motion_along_both_directions(model):
+    """Cells in a holder (rows along z, columns along x): a column's motion along x is physical
+    and kept; sliding along y inside a face whose normal is +z (a strip's edge) is still removed."""
+    T = make_transform(np.eye(3), [1.0, 0.5, -0.5])  # (a turn about z would turn the x direction)
+    axes = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    pts = np.array([[20.0, 40.0, 100.0],    # a weld on a cap, normal +y
+                    [-30.0, 0.0, 200.0]])   # top face, normal +z
+    normals = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    physical = np.array([[1.1, 0.3, 2.0], [-0.9, 0.0, 5.0]])   # along x and z, the cap's seating along y
+    sliding = np.array([[0.0, 0.0, 0.0], [0.0, 1.4, 0.0]])     # along the top face, across both
+    after = _rigid(T, pts + physical + sliding)
+    res = remove_sideways_sliding(pts, after, normals, axes, model, _rigid(T, model))
+    np.testing.assert_allclose(res.points, _rigid(T, pts + physical), atol=1e-9)
+    np.testing.assert_allclose(res.removed_mm, np.linalg.norm(sliding, axis=1), atol=1e-9)
+    # with the stack axis alone, the column's motion along x is removed as sliding
+    single = remove_sideways_sliding(pts, after, normals, axes[0], model, _rigid(T, model))
+    assert single.removed_mm[0] > 1.0

@@ -8,6 +8,7 @@ from _upright import upright
 from scipy.spatial.transform import Rotation
 from test_reference import box as _box
 
+from batloc.config import PipelineConfig
 from batloc.pipeline import localize
 from batloc.placement import find_stack_axis, mesh_surface_elements, resting_candidates
 from batloc.reference import build_reference
@@ -35,27 +36,37 @@ def test_resting_candidates_of_a_turned_box_are_its_face_normals():
     assert p_end < p_side
 
 
-@pytest.mark.parametrize("kind,n_cells", [("pouch", 5), ("prismatic", 4), ("pouch", 13), ("cylindrical", 6)])
+@pytest.mark.parametrize("kind,n_cells", [("pouch", 5), ("prismatic", 4), ("pouch", 13), ("cylindrical", 6),
+                                          ("cylindrical", 9)])
 def test_stack_axis_found_in_any_frame(kind, n_cells):
+    from batloc.placement import find_stack_axes
     from batloc.sim import ModuleSpec
     from batloc.sim._modules import build_module
 
     spec = {"pouch": ModuleSpec.pouch, "prismatic": ModuleSpec.prismatic,
-            "cylindrical": ModuleSpec.cylindrical}[kind](n_cells)
+            "cylindrical": lambda n: ModuleSpec.cylindrical(n, cells_per_row=7, connector=True)}[kind](n_cells)
     g = build_module(spec)
     R = Rotation.random(random_state=n_cells).as_matrix()
     V = g.vertices @ R.T + [120.0, -300.0, 45.0]
     C, N, A = mesh_surface_elements(V, g.triangles)
-    axis, score, scores = find_stack_axis(C, N, np.array([c.up for c in resting_candidates(V)]), weights=A,
-                                          spacing_mm=0.5)
+    ups = np.array([c.up for c in resting_candidates(V)])
+    axis, score, scores = find_stack_axis(C, N, ups, weights=A, spacing_mm=0.5)
+    found = find_stack_axes(C, N, ups, weights=A, spacing_mm=0.5)
+    assert np.allclose(found.axis, axis) and found.score == score
     truth = R @ [0.0, 0.0, 1.0]  # the twin builds every family with its stack (rows) along its z
+
+    def deg(a, b):
+        return np.degrees(np.arccos(min(1.0, abs(float(a @ b)))))
+
+    assert deg(axis, truth) < 0.5
     if kind == "cylindrical":
-        # cells in a holder repeat along both lattice directions: the axis is one of the two (a cell
-        # whose swelling runs along the other gives it: placement.stack_axis)
-        lattice = [R @ [0.0, 0.0, 1.0], R @ [1.0, 0.0, 0.0]]
-        assert max(abs(axis @ a) for a in lattice) > np.cos(np.radians(1.0))
+        # cells in a holder repeat along both lattice directions: the stack is the one between
+        # the end plates, the columns (x) the lattice's second direction; a connector tilting the
+        # principal axes by degrees does not tilt either
+        assert found.lattice_axis is not None and deg(found.lattice_axis, R @ [1.0, 0.0, 0.0]) < 0.5
+        assert found.lattice_score > 0.5
         return
-    assert np.degrees(np.arccos(min(1.0, abs(axis @ truth)))) < 1.0
+    assert found.lattice_axis is None  # flat cells: a stack, whatever repeats across it
     assert score > sorted(scores.values())[-2] + 0.03  # and clearly: the runner-up repeats less
 
 
@@ -202,10 +213,12 @@ def test_report_of_a_rejected_result_shows_the_withheld_estimates(jaws_case, jaw
     assert (tmp_path / "rep" / "overview.png").stat().st_size > 1000
 
 
-def test_scanned_reference_without_a_clear_stack_axis_is_refused_until_given():
+def test_scanned_reference_stack_axis_found_or_refused_until_given():
     """A reference scanned from a good module (a sparse scan: the grooves between cells barely
-    show): the stack axis cannot be found from it, so the module is refused rather than corrected
-    along a wrong axis (that gave ok points 5.9 mm off); given the axis, it is localized."""
+    show). Its stack axis is found (the profile's few large faces no longer drown the grooves'
+    repetition) and the module localized; where the repetition is judged too weak, the module is
+    refused rather than corrected along a wrong axis (that once gave ok points 5.9 mm off); given
+    the axis, it is localized."""
     from batloc.io import SupportPoints
 
     good = small_case(3, kind="pouch", stride=4, thickness_tolerance=0.0, bulge_mm=(0.0, 0.0))
@@ -214,7 +227,14 @@ def test_scanned_reference_without_a_clear_stack_axis_is_refused_until_given():
     pts = SupportPoints(good.points.ids, good.truth.camera)  # the plan, on the good module's scan
     ref = build_reference(good.scan, object_to_camera=o2c)
     assert ref.source == "given" and abs(ref.candidates[0].up @ o2c[:3, 2]) > 0.999  # up from the calibration
+    assert abs(ref.stack_axis @ o2c[:3, 2]) > np.cos(np.radians(3.0))  # a vertical stack: along up
     res = localize(ref, pts, views=worn.views, calibration=worn.calibration)
+    assert res.status in ("ok", "partial"), res.reasons
+    err = np.linalg.norm(res.points.camera - worn.truth.camera, axis=1)
+    assert err[res.points.ok].max() < 2.0 and res.points.ok.mean() > 0.8
+    strict = PipelineConfig().model_copy(update={"gates": PipelineConfig().gates.model_copy(
+        update={"min_stack_periodicity": ref.stack_periodicity + 0.05})})
+    res = localize(ref, pts, views=worn.views, calibration=worn.calibration, config=strict)
     assert res.status == "rejected" and any("stack axis" in r for r in res.reasons)
     cfg = upright(up=o2c[:3, 2])
     rc = cfg.reference.model_copy(update={"placement": cfg.reference.placement.model_copy(

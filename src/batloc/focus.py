@@ -333,7 +333,7 @@ class FocusedFit:
 
         base, c = self.base, self.config
         start = base.deform(np.asarray(pose.ref_cam, float))
-        fit = fit_deformation(start, pose.ref_normals_cam, scan, base.points, base.normals, pose.stack_axis_cam,
+        fit = fit_deformation(start, pose.ref_normals_cam, scan, base.points, base.normals, pose.axes_cam,
                               fine=c.fine, stack=c.stack, lateral=c.lateral, scan_tree=scan_tree)
         return replace(fit, deform=lambda X: fit.deform(base.deform(X)))
 
@@ -350,7 +350,8 @@ def start_focus(ref_cam, ref_normals_cam, scan: Cloud, points_rigid, point_norma
         The whole merged scan (camera frame), N points.
     points_rigid, point_normals_cam : ndarray, shape (K, 3)
         The selected support points under the rigid pose and their CAD normals (camera frame).
-    stack_axis_cam : ndarray, shape (3,)
+    stack_axis_cam : ndarray, shape (3,) or (2, 3)
+        The stack axis (and a lattice's second direction), as :func:`~batloc.registration.deform.fit_deformation`.
     paths : sequence of str, length K, or None
         Path name per selected point (whole paths only, :func:`select_points`).
     cfg : PipelineConfig
@@ -412,7 +413,7 @@ def focus_fine_stage(pose, scan: Cloud, scan_tree, points: SupportPoints, coarse
         return pose, scan, scan_tree, whole, {"region": "whole module: the placement is decided on the deformed models"}
     t0 = time.perf_counter()
     foc = start_focus(pose.ref_cam, pose.ref_normals_cam, scan, pose.points_cam, pose.point_normals_cam,
-                      pose.stack_axis_cam, points.paths, cfg, scan_tree)
+                      pose.axes_cam, points.paths, cfg, scan_tree)
     m = foc.region.model
     cropped = scan.subset(foc.region.scan)
     info = {**foc.region.info(), "whole_pass_s": time.perf_counter() - t0}

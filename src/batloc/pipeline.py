@@ -421,7 +421,7 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
 def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model_ref, cfg: PipelineConfig):
     """Quality measures, each point's sigma and the gates: (Quality, GateInputs, GateReport,
     SeenSigma)."""
-    from .quality import Quality, SeenSigma, fit_quality, stack_irregularity, vertical_gap
+    from .quality import Quality, SeenSigma, across_axes, fit_quality, stack_irregularity, vertical_gap
 
     contact, pose = fitted.contact, fitted.pose
     counted = ~contact.removed
@@ -432,19 +432,18 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
     if fitted.fit is not None:
         si = fitted.fit.fine.source_index
         up = pose.T_ref_to_cam[:3, :3] @ pose.reference_up(scene.T_obj_to_cam)
-        gap = vertical_gap(pose.ref_cam[si], pose.ref_normals_cam[si], fitted.model, up, pose.stack_axis_cam)
+        gap = vertical_gap(pose.ref_cam[si], pose.ref_normals_cam[si], fitted.model, up, pose.axes_cam)
     seen_and_sigma = SeenSigma(seen_tree, fq["seen_radius_mm"], cfg.stages == "rigid", contact, cfg, gap)
     seen, sigma, c_dist = seen_and_sigma(fitted.points_cam, fitted.sigma_post, fitted.normals_cam)
     dvec = fitted.points_cam - pose.points_cam
     disp = np.linalg.norm(dvec, axis=1)
-    axis = pose.stack_axis_cam
-    lateral = np.linalg.norm(dvec - np.outer(dvec @ axis, axis), axis=1)
+    lateral = np.linalg.norm(across_axes(dvec, pose.axes_cam), axis=1)
     shift = irregular = 0.0
     if fitted.fit is not None:
-        irregular = stack_irregularity(pose.points_cam, fitted.points_cam, axis)
-        # the whole model's mean motion across the stack axis
+        irregular = max(stack_irregularity(pose.points_cam, fitted.points_cam, a) for a in pose.axes_cam)
+        # the whole model's mean motion across the stack axis (and a lattice's second direction)
         mvec = (fitted.model - pose.ref_cam[fitted.fit.fine.source_index]).mean(axis=0)
-        shift = float(np.linalg.norm(mvec - (mvec @ axis) * axis))
+        shift = float(np.linalg.norm(across_axes(mvec[None], pose.axes_cam)))
     cert = coarse.certificate
     # the feature matches that support the pose kept (a rival's, when the deformed check chose it)
     won = next((r for r in coarse.rivals if r.name == fitted.decided), None)

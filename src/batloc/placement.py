@@ -28,8 +28,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from .errors import InputError
 from .transforms import unit, unit_vector
 
-__all__ = ["PlacementConfig", "RestingCandidate", "Placement", "resting_candidates", "find_stack_axis",
-           "mesh_surface_elements"]
+__all__ = ["PlacementConfig", "RestingCandidate", "Placement", "StackAxes", "resting_candidates", "find_stack_axis",
+           "find_stack_axes", "mesh_surface_elements"]
 
 
 class PlacementConfig(BaseModel):
@@ -146,6 +146,11 @@ def _periodicity(t: np.ndarray, w: np.ndarray, bin_mm: float, min_lag_mm: float,
     keep = (t > a) & (t < b)
     nb = max(8, int(np.ceil((b - a) / bin_mm)))
     s = np.bincount(np.clip(((t[keep] - a) / bin_mm).astype(int), 0, nb - 1), weights=w[keep], minlength=nb)
+    # one large face (an end plate's inner face behind a holder, a base) must not outweigh the
+    # repeating ones: no bin counts more than the 90th percentile of the occupied bins
+    occupied = s[s > 0]
+    if len(occupied):
+        s = np.minimum(s, np.percentile(occupied, 90.0))
     # smooth over the sampling (a voxel-thinned sampling is itself periodic at its spacing)
     g = max(1.0, smooth_mm / bin_mm)
     xs = np.arange(-int(3 * g), int(3 * g) + 1)
@@ -184,10 +189,96 @@ def mesh_surface_elements(vertices: np.ndarray, triangles: np.ndarray) -> tuple[
     return (a + b + c)[ok] / 3.0, cr[ok] / area2[ok, None], 0.5 * area2[ok]
 
 
-def find_stack_axis(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndarray | None = None, *,
+@dataclass(frozen=True)
+class StackAxes:
+    """What :func:`find_stack_axes` found (reference frame).
+
+    Attributes
+    ----------
+    axis : ndarray, shape (3,)
+        Unit stack axis (sign: toward the larger extent of the samples from their centroid; a
+        stack has no preferred sign).
+    score : float
+        Its repetition score (normalised autocorrelation).
+    lattice_axis : ndarray, shape (3,) or None
+        A second direction, across ``axis``, along which the cross-sections repeat as strongly
+        (cells in a holder: rows and columns); None for a stack of cells.
+    lattice_score : float
+        Its repetition score (NaN when None).
+    scores : dict
+        Every candidate direction's score, keyed by the rounded axis.
+    """
+
+    axis: np.ndarray
+    score: float
+    lattice_axis: np.ndarray | None
+    lattice_score: float
+    scores: dict
+
+
+def _along_faces(N: np.ndarray, W: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """The faces across ``a`` (end plates, cell and terminal faces) have normals along it: their
+    normal tensor's principal direction is the axis itself (a candidate is only a principal axis
+    of the mass or a hull face's normal, which terminals and straps tilt by degrees)."""
+    for _ in range(2):
+        m = np.abs(N @ a) > np.cos(np.radians(10.0))
+        if m.sum() < 6:
+            break
+        w, v = np.linalg.eigh((N[m] * W[m, None]).T @ N[m])
+        a = v[:, -1] * np.sign(v[:, -1] @ a)
+    return unit(a)
+
+
+def _round_share(N: np.ndarray, W: np.ndarray, a1: np.ndarray, a3: np.ndarray) -> float:
+    """Share of the area whose normal lies across ``a3`` (within 11.5 degrees) but along neither
+    ``a1`` nor ``a3 x a1`` (by more than 25 degrees): round cells whose axes run along ``a3``."""
+    a2 = unit(np.cross(a3, a1))
+    m = (np.abs(N @ a3) < 0.2) & (np.abs(N @ a1) < 0.9) & (np.abs(N @ a2) < 0.9)
+    return float(W[m].sum() / W.sum())
+
+
+def _lattice(N: np.ndarray, W: np.ndarray, axis: np.ndarray, across: list, min_share: float):
+    """The two lattice directions of round cells in a holder, or None.
+
+    The cells' axis ``a3`` is the candidate across ``axis`` around which most area is round
+    (:func:`_round_share` at least ``min_share``), refined as the direction the round faces'
+    normals are all across (their normal tensor's least eigenvector). The two lattice directions
+    lie across it, at the angle where the flat faces across them (end plates, holder sides,
+    strips; folded by 90 degrees, as the two are square) have the most area."""
+    if not across:
+        return None
+    a3 = max(across, key=lambda c: _round_share(N, W, unit(axis - (axis @ c) * c), c))
+    e1 = unit(axis - (axis @ a3) * a3)
+    if _round_share(N, W, e1, a3) < min_share:
+        return None
+    m = np.abs(N @ a3) < 0.2
+    a3 = np.linalg.eigh((N[m] * W[m, None]).T @ N[m])[1][:, 0]
+    e1 = unit(axis - (axis @ a3) * a3)
+    e2 = unit(np.cross(a3, e1))
+    m = np.abs(N @ a3) < 0.05
+    th = np.mod(np.arctan2(N[m] @ e2, N[m] @ e1), np.pi / 2)
+    nb = 360  # 0.25 degree bins over the fold
+    h = np.bincount(np.minimum((th / (np.pi / 2) * nb).astype(int), nb - 1), weights=W[m], minlength=nb)
+    h = h + np.roll(h, 1) + np.roll(h, -1)
+    t0 = (np.argmax(h) + 0.5) * (np.pi / 2) / nb
+    near = np.abs(np.angle(np.exp(4j * (th - t0)))) / 4 < np.radians(0.5)  # the peak's faces, to the exact angle
+    t0 += float(np.angle(np.sum(W[m][near] * np.exp(4j * (th[near] - t0))))) / 4
+    t0 = t0 - np.pi / 2 if t0 > np.pi / 4 else t0  # the lattice direction nearest ``axis``
+    a1 = unit(np.cos(t0) * e1 + np.sin(t0) * e2)
+    return a1, unit(np.cross(a3, a1))
+
+
+def _signed(P: np.ndarray, a: np.ndarray) -> np.ndarray:
+    t = (P - P.mean(axis=0)) @ a
+    return -a if abs(t.max()) < abs(t.min()) else a
+
+
+def find_stack_axes(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndarray | None = None, *,
                     weights: np.ndarray | None = None, bin_mm: float = 0.5, min_lag_mm: float = 4.0,
-                    spacing_mm: float = 1.0) -> tuple[np.ndarray, float, dict]:
-    """The direction along which the module's cross-sections repeat.
+                    spacing_mm: float = 1.0, lattice_min_share: float = 0.08, lattice_min_score: float = 0.5,
+                    axis: np.ndarray | None = None) -> StackAxes:
+    """The direction along which the module's cross-sections repeat, and a second one where they
+    repeat across it too (a lattice).
 
     Parameters
     ----------
@@ -205,16 +296,28 @@ def find_stack_axis(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndar
         Shortest repeat considered (a cell is thicker than this; at least 3 sample spacings).
     spacing_mm : float
         The samples' spacing: the profile is smoothed over it.
+    lattice_min_share : float
+        Round cells in a holder make a lattice when at least this share of the surface area is
+        round about one direction across the stack axis (the cells' axis). On 20 designs of the
+        twin (pouch, prismatic, cylindrical): 0.003-0.028 for the cell stacks, 0.16-0.18 for
+        the holders.
+    lattice_min_score : float
+        Least repetition score of the second lattice direction.
+    axis : ndarray, shape (3,), optional
+        The stack axis, given: only the lattice direction is searched.
 
     Returns
     -------
-    axis : ndarray, shape (3,)
-        Unit vector (sign: toward the larger extent of the samples from their centroid; a stack
-        has no preferred sign).
-    score : float
-        Its repetition score.
-    scores : dict
-        Every candidate's score, keyed by the rounded axis.
+    StackAxes
+
+    Notes
+    -----
+    The repetition score cannot tell a lattice from a stack: a stack's best direction across
+    scores 0.5-0.9 depending on a degree of tilt. Round cells can: a lattice is declared from
+    their shape (:func:`_lattice`), and its two directions are both kept (the along-stack step
+    and the sideways correction run along both). The stack axis is then the lattice direction
+    across which the module has the most flat area (its end plates): the one a holder is
+    clamped along.
     """
     P = np.asarray(points, float)
     N = np.asarray(normals, float)
@@ -228,23 +331,45 @@ def find_stack_axis(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndar
             a = unit(a)
             if all(abs(float(a @ b)) < np.cos(np.radians(8.0)) for b in axes):
                 axes.append(a)
-    best, best_s, scores = axes[0], -np.inf, {}
-    for a in axes:
+    lag = max(min_lag_mm, 3 * spacing_mm)
+
+    def score(a: np.ndarray) -> float:
         c = np.abs(N @ a)
-        s = _periodicity(P @ a, W * c * c, bin_mm, max(min_lag_mm, 3 * spacing_mm), spacing_mm)
-        scores[tuple(np.round(a, 3))] = s
-        if s > best_s:
-            best, best_s = a, s
-    # refine: the faces across the stack (end plates, terminal and cell faces) have normals along
-    # it; their normal tensor's principal direction is the axis (the candidates above are only
-    # principal axes of the mass or hull faces, which terminals and straps tilt by degrees)
-    for _ in range(2):
-        m = np.abs(N @ best) > np.cos(np.radians(10.0))
-        if m.sum() < 6:
-            break
-        w, v = np.linalg.eigh((N[m] * W[m, None]).T @ N[m])
-        best = v[:, -1] * np.sign(v[:, -1] @ best)
-    t = (P - P.mean(axis=0)) @ best
-    if abs(t.max()) < abs(t.min()):
-        best = -best
-    return unit(best), float(best_s), scores
+        return _periodicity(P @ a, W * c * c, bin_mm, lag, spacing_mm)
+
+    scores = {tuple(np.round(a, 3)): score(a) for a in axes}
+    if axis is None:
+        best = max(axes, key=lambda a: scores[tuple(np.round(a, 3))])
+        best_s = scores[tuple(np.round(best, 3))]
+        best = _along_faces(N, W, best)
+    else:
+        best, best_s = unit(np.asarray(axis, float)), float("nan")
+    second, second_s = None, float("nan")
+    lat = _lattice(N, W, best, [a for a in axes if abs(float(a @ best)) < np.cos(np.radians(80.0))],
+                   lattice_min_share)
+    if lat is not None:
+        a1, a2 = lat
+        if axis is None:
+            # the lattice's stack axis: across the end plates (the most flat area)
+            flat = [float(np.sum(W[np.abs(N @ a) > np.cos(np.radians(1.0))])) for a in (a1, a2)]
+            first, other = (a1, a2) if flat[0] >= flat[1] else (a2, a1)
+        else:
+            first = best
+            other = a2 if abs(float(a2 @ best)) < abs(float(a1 @ best)) else a1
+            other = unit(other - (other @ best) * best)
+        other_s = score(other)
+        if other_s >= lattice_min_score:  # else: round parts that do not repeat across the stack
+            second, second_s = _signed(P, other), other_s
+            if axis is None:
+                best, best_s = first, score(first)
+    return StackAxes(_signed(P, best), float(best_s), second, float(second_s), scores)
+
+
+def find_stack_axis(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndarray | None = None, *,
+                    weights: np.ndarray | None = None, bin_mm: float = 0.5, min_lag_mm: float = 4.0,
+                    spacing_mm: float = 1.0) -> tuple[np.ndarray, float, dict]:
+    """The direction along which the module's cross-sections repeat: :func:`find_stack_axes`'s
+    ``(axis, score, scores)`` (parameters as there)."""
+    r = find_stack_axes(points, normals, extra_axes, weights=weights, bin_mm=bin_mm, min_lag_mm=min_lag_mm,
+                        spacing_mm=spacing_mm)
+    return r.axis, r.score, r.scores

@@ -17,7 +17,7 @@ from .contact import ContactRegions, contact_sigma
 from .types import Cloud
 from .uncertainty import calibrated_sigma
 
-__all__ = ["fit_quality", "stack_irregularity", "vertical_gap", "VerticalGap", "SeenSigma", "Quality"]
+__all__ = ["fit_quality", "across_axes", "stack_irregularity", "vertical_gap", "VerticalGap", "SeenSigma", "Quality"]
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,26 @@ class VerticalGap:
         return self.gap_mm * np.sqrt(np.clip(1.0 - c * c, 0.0, 1.0))
 
 
+def _basis(axes) -> list:
+    """Orthonormal rows spanning ``axes`` ((3,) or (k, 3))."""
+    out: list = []
+    for a in np.atleast_2d(np.asarray(axes, float)):
+        for b in out:
+            a = a - (a @ b) * b
+        if np.linalg.norm(a) > 1e-6:
+            out.append(a / np.linalg.norm(a))
+    return out
+
+
+def across_axes(vectors: np.ndarray, axes) -> np.ndarray:
+    """The parts of ``vectors`` (n, 3) across the stack axis (and a lattice's second direction:
+    ``axes`` (3,) or (k, 3))."""
+    v = np.array(vectors, float, copy=True)
+    for a in _basis(axes):
+        v -= np.outer(v @ a, a)
+    return v
+
+
 def vertical_gap(rigid: np.ndarray, rigid_normals: np.ndarray, fitted: np.ndarray, up: np.ndarray,
                  stack_axis: np.ndarray, min_points: int = 50) -> VerticalGap | None:
     """What pins a stack lying on its side vertically, and how far the fit leaves that open.
@@ -67,7 +87,8 @@ def vertical_gap(rigid: np.ndarray, rigid_normals: np.ndarray, fitted: np.ndarra
         The same points after the non-rigid fit.
     up : ndarray, shape (3,)
         The scene's up direction (camera frame).
-    stack_axis : ndarray, shape (3,)
+    stack_axis : ndarray, shape (3,) or (2, 3)
+        The stack axis (and a lattice's second direction: what the along-stack step pins).
     min_points : int
         Fewest points of the top faces and of the side faces.
 
@@ -76,9 +97,9 @@ def vertical_gap(rigid: np.ndarray, rigid_normals: np.ndarray, fitted: np.ndarra
     VerticalGap or None
         None for a vertical stack or where either kind of face has fewer than ``min_points``.
     """
-    a = np.asarray(stack_axis, float) / np.linalg.norm(stack_axis)
     u = np.asarray(up, float) / np.linalg.norm(up)
-    u = u - (u @ a) * a
+    for a in _basis(stack_axis):
+        u = u - (u @ a) * a
     w = float(np.linalg.norm(u))
     if w < 1e-3:
         return None

@@ -36,7 +36,7 @@ from ._raycast import mesh_scene
 from .acquisition import PreprocessConfig, preprocess_scan
 from .errors import InputError
 from .io import MIN_EXTENT_MM, Cloud, atomic_path, read_cloud, read_reference_input, write_cloud
-from .placement import PlacementConfig, RestingCandidate, find_stack_axis, resting_candidates
+from .placement import PlacementConfig, RestingCandidate, StackAxes, find_stack_axes, resting_candidates
 from .transforms import grid_keys, unit, unit_vector
 
 log = logging.getLogger(__name__)
@@ -113,6 +113,9 @@ class ReferenceModel(Cloud):
     surface : ndarray, shape (S, 3) or None
         Samples of the whole surface, hidden faces included (at most 60,000; a mesh's), for
         checking that support points lie on the module (:func:`batloc.pipeline.check_points_on_reference`).
+    lattice_axis : ndarray, shape (3,) or None
+        Cells in a holder repeat across the stack too: that second direction (unit, across
+        ``stack_axis``), along which the fine stage's corrections also run; None for a stack.
     """
 
     candidates: tuple = ()
@@ -122,6 +125,7 @@ class ReferenceModel(Cloud):
     source: str = "found"
     kind: str = "mesh"
     surface: np.ndarray | None = None
+    lattice_axis: np.ndarray | None = None
 
     @cached_property
     def tree(self):
@@ -158,21 +162,18 @@ class ReferenceModel(Cloud):
 
 
 def _stack_axis(P: np.ndarray, N: np.ndarray, candidates, config: ReferenceConfig,
-                mesh: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, float]:
-    """The configured stack axis, or the one found: on the mesh's exact triangles where there is a
-    mesh (independent of the sampling), else on the samples."""
+                mesh: tuple[np.ndarray, np.ndarray] | None = None) -> StackAxes:
+    """The configured stack axis, or the one found, and a lattice's second direction: on the
+    mesh's exact triangles where there is a mesh (independent of the sampling), else on the samples."""
     given = config.placement.stack_axis
-    if given is not None:
-        return unit_vector(given, "stack_axis"), float("nan")
+    axis = None if given is None else unit_vector(given, "stack_axis")
     ups = np.array([c.up for c in candidates])
     if mesh is not None:
         from .placement import mesh_surface_elements
 
         C, Nt, A = mesh_surface_elements(*mesh)
-        axis, score, _ = find_stack_axis(C, Nt, ups, weights=A, spacing_mm=0.5)
-    else:
-        axis, score, _ = find_stack_axis(P, N, ups, spacing_mm=config.spacing_mm)
-    return axis, score
+        return find_stack_axes(C, Nt, ups, weights=A, spacing_mm=0.5, axis=axis)
+    return find_stack_axes(P, N, ups, spacing_mm=config.spacing_mm, axis=axis)
 
 
 def surface_lookup(points: np.ndarray, surface: np.ndarray | None):
@@ -193,10 +194,11 @@ def as_reference_model(cloud: Cloud, config: ReferenceConfig = _DEFAULT) -> Refe
     if cloud.normals is None:
         raise InputError(None, "a reference cloud needs normals (build it with batloc.reference.build_reference)")
     cands = resting_candidates(cloud.points, config.placement)
-    axis, score = _stack_axis(cloud.points, cloud.normals, cands, config)
+    ax = _stack_axis(cloud.points, cloud.normals, cands, config)
     return ReferenceModel(cloud.points, cloud.normals, cloud.colors, cands,
-                          np.ones((len(cands), len(cloud)), bool), axis, score,
-                          "given" if config.placement.reference_up is not None else "found", "cloud")
+                          np.ones((len(cands), len(cloud)), bool), ax.axis, ax.score,
+                          "given" if config.placement.reference_up is not None else "found", "cloud",
+                          lattice_axis=ax.lattice_axis)
 
 
 # --------------------------------------------------------------------------- mesh sampling
@@ -492,9 +494,9 @@ def _from_mesh(V: np.ndarray, F: np.ndarray, config: ReferenceConfig) -> Referen
         log.info("reference: the mesh is open or inconsistently wound; normals are oriented by the viewpoints")
     if config.n_views == 0 and not config.top_view:
         log.info("reference: no viewpoints configured; keeping all %d samples", len(P))
-        axis, score = _stack_axis(P, N, cands, config, (V, F))
-        return ReferenceModel(P, N, None, cands, np.ones((len(cands), len(P)), bool), axis, score, source, "mesh",
-                              P[:: max(1, len(P) // 60000)])
+        ax = _stack_axis(P, N, cands, config, (V, F))
+        return ReferenceModel(P, N, None, cands, np.ones((len(cands), len(P)), bool), ax.axis, ax.score, source,
+                              "mesh", P[:: max(1, len(P) // 60000)], lattice_axis=ax.lattice_axis)
     masks = []
     vote = np.zeros(len(P))
     for c in cands:
@@ -511,8 +513,9 @@ def _from_mesh(V: np.ndarray, F: np.ndarray, config: ReferenceConfig) -> Referen
              len(P), config.spacing_mm, int(union.sum()), 100.0 * union.mean(), len(cands))
     surface = P[:: max(1, len(P) // 60000)]
     P, N, masks = P[union], N[union], masks[:, union]
-    axis, score = _stack_axis(P, N, cands, config, (V, F))
-    return ReferenceModel(P, N, None, cands, masks, axis, score, source, "mesh", surface)
+    ax = _stack_axis(P, N, cands, config, (V, F))
+    return ReferenceModel(P, N, None, cands, masks, ax.axis, ax.score, source, "mesh", surface,
+                          lattice_axis=ax.lattice_axis)
 
 
 def _write_model_cache(path: Path, ref: ReferenceModel) -> None:
@@ -523,6 +526,7 @@ def _write_model_cache(path: Path, ref: ReferenceModel) -> None:
                                 surface=np.zeros((0, 3)) if ref.surface is None else ref.surface,
                                 probs=np.array([c.probability for c in ref.candidates]),
                                 stack_axis=ref.stack_axis, stack_periodicity=ref.stack_periodicity,
+                                lattice_axis=np.zeros(0) if ref.lattice_axis is None else ref.lattice_axis,
                                 source=ref.source, kind=ref.kind)
 
 
@@ -536,7 +540,8 @@ def _read_model_cache(path: Path) -> ReferenceModel | None:
             cands = tuple(RestingCandidate(u, float(p)) for u, p in zip(z["ups"], z["probs"]))
             ref = ReferenceModel(cloud.points, cloud.normals, None, cands, z["visible"].astype(bool),
                                  z["stack_axis"], float(z["stack_periodicity"]), str(z["source"]), str(z["kind"]),
-                                 z["surface"] if len(z["surface"]) else None)
+                                 z["surface"] if len(z["surface"]) else None,
+                                 lattice_axis=z["lattice_axis"] if len(z["lattice_axis"]) else None)
     except (InputError, OSError, KeyError, ValueError) as e:  # a damaged entry: rebuild it
         log.warning("reference cache entry %s unreadable (%s); rebuilding", path, e)
         return None

@@ -37,6 +37,8 @@ class PosedReference:
         The support points and their outward normals, rigidly posed.
     stack_axis_cam : ndarray, shape (3,)
         The model's stack axis.
+    lattice_axis_cam : ndarray, shape (3,) or None
+        Its lattice's second direction (cells in a holder; None for a stack).
     """
 
     placement: int
@@ -46,6 +48,7 @@ class PosedReference:
     points_cam: np.ndarray
     point_normals_cam: np.ndarray
     stack_axis_cam: np.ndarray
+    lattice_axis_cam: np.ndarray | None = None
 
     @classmethod
     def make(cls, model, places, k: int, T_ref_to_cam: np.ndarray, points: SupportPoints,
@@ -57,7 +60,16 @@ class PosedReference:
         return cls(k, T_ref_to_cam, apply(T_ref_to_cam, ref_k.points),
                    apply(T_ref_to_cam, ref_k.normals, rotate_only=True), apply(T_ref_to_cam, points.xyz),
                    apply(T_ref_to_cam, point_normals, rotate_only=True),
-                   apply(T_ref_to_cam, np.asarray(model.stack_axis, float), rotate_only=True))
+                   apply(T_ref_to_cam, np.asarray(model.stack_axis, float), rotate_only=True),
+                   None if getattr(model, "lattice_axis", None) is None
+                   else apply(T_ref_to_cam, np.asarray(model.lattice_axis, float), rotate_only=True))
+
+    @property
+    def axes_cam(self) -> np.ndarray:
+        """The directions the fine stage's corrections run along: the stack axis, and the
+        lattice's second direction where there is one; shape (1, 3) or (2, 3)."""
+        return np.array([self.stack_axis_cam] if self.lattice_axis_cam is None
+                        else [self.stack_axis_cam, self.lattice_axis_cam], float)
 
     def reference_up(self, T_obj_to_cam) -> np.ndarray:
         """The reference direction registered onto the table's up axis (or the candidate's)."""
@@ -77,7 +89,7 @@ class PosedReference:
             stack = stack.model_copy(update={"iterations": min(stack.iterations, w.stack_iterations)})
             factor = w.sigma_factor
         return fit_deformation(self.ref_cam, self.ref_normals_cam, scan, self.points_cam, self.point_normals_cam,
-                               self.stack_axis_cam, fine=fine, stack=stack, lateral=cfg.lateral,
+                               self.axes_cam, fine=fine, stack=stack, lateral=cfg.lateral,
                                scan_tree=scan_tree, init=init, init_sigma_factor=factor)
 
 

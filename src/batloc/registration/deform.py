@@ -54,6 +54,8 @@ class DeformationFit:
         The sideways step (None when off, or without reference normals).
     timings_s : dict
         Seconds: ``bcpd_plus``, ``stack``, ``lateral``, ``normals``.
+    lattice : StackResult or None
+        The same step along a lattice's second direction (None for a stack of cells).
     """
 
     points: np.ndarray
@@ -65,6 +67,7 @@ class DeformationFit:
     stack: StackResult | None = None
     lateral: LateralResult | None = None
     timings_s: dict = field(default_factory=dict)
+    lattice: StackResult | None = None
 
     @property
     def info(self) -> dict:
@@ -140,8 +143,10 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
         Support points after the coarse pose.
     point_normals_cam : ndarray, shape (K, 3)
         Their CAD normals after the coarse pose (outward).
-    stack_axis_cam : ndarray, shape (3,) or None
-        The stack axis in the camera frame (None: no corrections).
+    stack_axis_cam : ndarray, shape (3,) or (2, 3), or None
+        The stack axis in the camera frame (None: no corrections); a second row: a lattice's
+        second direction (cells in a holder), along which the along-stack step runs too and
+        which the sideways correction leaves free.
     fine, stack, lateral : FineConfig, StackConfig, LateralConfig
         The three steps' settings (a ``PipelineConfig``'s ``fine``, ``stack``, ``lateral``).
     scan_tree : cKDTree, optional
@@ -166,8 +171,9 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
     sp = np.asarray(res_fine.query_deformed)
     sigma = np.asarray(res_fine.query_sigma_mm)
     model = np.asarray(res_fine.source_deformed)
-    res_stack = res_lat = None
-    if ref_normals_cam is not None and stack_axis_cam is not None and (stack.enabled or lateral.enabled):
+    res_stack = res_lattice = res_lat = None
+    axes = None if stack_axis_cam is None else np.atleast_2d(np.asarray(stack_axis_cam, float))
+    if ref_normals_cam is not None and axes is not None and (stack.enabled or lateral.enabled):
         # a model subset before and after the deformation, for the two corrections
         m = len(ref_cam)
         sub = np.sort(np.random.default_rng(stack.seed).choice(m, stack.max_model_points, replace=False)) \
@@ -175,25 +181,32 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
         moved = res_fine.deformation.transform(ref_cam[sub])
         if stack.enabled and scan.normals is not None:
             t0 = time.perf_counter()
-            res_stack = refine_along_stack(moved, ref_normals_cam[sub], scan.points, scan.normals, stack_axis_cam,
-                                           sp, stack, tree, init=None if init is None else init.stack)
-            sp = res_stack.apply(sp)
-            model = res_stack.apply(model)
-            moved = res_stack.apply(moved)
-            sigma = np.sqrt(sigma ** 2 + res_stack.query_std ** 2 + res_stack.query_misfit ** 2)
+            steps = []
+            for k, a in enumerate(axes):
+                earlier = None if init is None else (init.stack, init.lattice)[k]
+                r = refine_along_stack(moved, ref_normals_cam[sub], scan.points, scan.normals, a, sp, stack, tree,
+                                       init=earlier)
+                sp, model, moved = r.apply(sp), r.apply(model), r.apply(moved)
+                # a lattice's second direction: its shift's own uncertainty only (the rows of one
+                # column scatter about it by the first step's walk, not by the points' error)
+                sigma = np.sqrt(sigma ** 2 + r.query_std ** 2 + (r.query_misfit ** 2 if k == 0 else 0.0))
+                steps.append(r)
+            res_stack, res_lattice = steps[0], (steps[1] if len(steps) > 1 else None)
             timings["stack"] = time.perf_counter() - t0
         if lateral.enabled:
             t0 = time.perf_counter()
-            res_lat = remove_sideways_sliding(points_rigid, sp, point_normals_cam, stack_axis_cam, ref_cam[sub], moved,
+            res_lat = remove_sideways_sliding(points_rigid, sp, point_normals_cam, axes, ref_cam[sub], moved,
                                               ref_normals_cam[sub], lateral)
             sp = res_lat.points
             timings["lateral"] = time.perf_counter() - t0
 
     def field_map(X):
         Y = res_fine.deformation.transform(X)
-        return res_stack.apply(Y) if res_stack is not None else Y
+        for r in (res_stack, res_lattice):
+            Y = r.apply(Y) if r is not None else Y
+        return Y
 
     t0 = time.perf_counter()
     normals = deformed_normals(field_map, points_rigid, point_normals_cam)
     timings["normals"] = time.perf_counter() - t0
-    return DeformationFit(sp, normals, sigma, model, res_fine, field_map, res_stack, res_lat, timings)
+    return DeformationFit(sp, normals, sigma, model, res_fine, field_map, res_stack, res_lat, timings, res_lattice)

@@ -135,8 +135,10 @@ def remove_sideways_sliding(points_before, points_after, normals, axis, model_be
         The same points after the fine stage.
     normals : array_like, shape (K, 3)
         Surface normals at ``points_before`` (camera frame; sign free).
-    axis : array_like, shape (3,)
-        The stack axis, camera frame.
+    axis : array_like, shape (3,) or (2, 3)
+        The stack axis, camera frame; a second row: a lattice's second direction (cells in a
+        holder move along it too, as along the stack: its displacement is kept, and its
+        cross-sections move as planes as the stack's do).
     model_before, model_after : array_like, shape (M, 3)
         Model points before and after the deformation (rows matching): they define the rigid
         part of the deformation.
@@ -149,7 +151,10 @@ def remove_sideways_sliding(points_before, points_after, normals, axis, model_be
     -------
     LateralResult
     """
-    a = unit(axis)
+    axes = np.atleast_2d(np.asarray(axis, float))
+    A = [unit(axes[0])]
+    if len(axes) > 1:
+        A.append(unit(axes[1] - (axes[1] @ A[0]) * A[0]))
     P0 = np.asarray(points_before, float).reshape(-1, 3)
     P1 = np.asarray(points_after, float).reshape(-1, 3)
     n = unit(np.asarray(normals, float).reshape(-1, 3))
@@ -157,19 +162,20 @@ def remove_sideways_sliding(points_before, points_after, normals, axis, model_be
     base = apply(T, P0)
     n = apply(T, n, rotate_only=True)  # the normals turn with the rigid part
     d = P1 - base
-    da = d @ a
     cfg = config if config is not None else LateralConfig()
     if model_normals is not None and cfg.cross_section_axial:
-        M0 = np.asarray(model_before, float)
-        Mb = apply(T, M0)
+        Mb = apply(T, np.asarray(model_before, float))
         Mn = unit(apply(T, model_normals, rotate_only=True))
-        across = np.abs(Mn @ a) > cfg.across_cos
-        cs = _cross_section_axial(base, Mb, (np.asarray(model_after, float) - Mb) @ a, across, a, cfg)
-        da_out = np.where(np.isfinite(cs), cs, da)
-    else:
-        da_out = da
-    d_lat = d - np.outer(da, a)
-    n_lat = n - np.outer(n @ a, a)
+        d_model = np.asarray(model_after, float) - Mb
+    out, d_lat, n_lat = base.copy(), d.copy(), n.copy()
+    for a in A:
+        da = d @ a
+        if model_normals is not None and cfg.cross_section_axial:
+            cs = _cross_section_axial(base, Mb, d_model @ a, np.abs(Mn @ a) > cfg.across_cos, a, cfg)
+            da = np.where(np.isfinite(cs), cs, da)
+        out += np.outer(da, a)
+        d_lat -= np.outer(d @ a, a)
+        n_lat -= np.outer(n @ a, a)
     keep = np.einsum("ij,ij->i", d_lat, n_lat)[:, None] * n_lat
-    out = base + np.outer(da_out, a) + keep
+    out += keep
     return LateralResult(out, np.linalg.norm(d_lat - keep, axis=1), T)
