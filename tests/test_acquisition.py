@@ -303,3 +303,29 @@ def test_localize_uses_the_angles_a_merger_merged(case, merged):
     assert angles(merged) == [float(a) for a, _ in case.views]
     assert angles(dataclasses.replace(merged, view_angles_deg=(0.0, 120.0, 240.0))) == [0.0, 120.0, 240.0]
     assert angles(dataclasses.replace(merged, view_angles_deg=())) == [45.0 * k for k in range(8)]
+
+
+def test_view_gap_measures_misaligned_views_beyond_the_noise():
+    """Two views of the same box faces: merged right, they agree to within the noise (the gap
+    beyond it is near 0 whatever the noise); one shifted 1.5 mm, the gap is the shift along the
+    faces' normals."""
+    from batloc.acquisition import view_gap
+
+    rng = np.random.default_rng(3)
+
+    def faces(n, noise):
+        P, N = [], []
+        for axis in range(3):  # three faces of a box, 120 mm wide, normals +x, +y, +z
+            f = rng.uniform(-60.0, 60.0, (n, 3))
+            f[:, axis] = 60.0 + rng.normal(0.0, noise, n)
+            P.append(f)
+            N.append(np.tile(np.eye(3)[axis], (n, 1)))
+        return np.concatenate(P), np.concatenate(N)
+
+    for noise in (0.05, 0.3):
+        (Pa, Na), (Pb, Nb) = faces(6000, noise), faces(6000, noise)
+        assert view_gap([Pa, Pb], [Na, Nb], [0.0, 45.0]) < 0.1
+        shifted = Pb + 1.5 * np.array([1.0, 1.0, 1.0]) / np.sqrt(3.0)  # 0.87 mm along each face's normal
+        assert view_gap([Pa, shifted], [Na, Nb], [0.0, 45.0]) == pytest.approx(1.5 / np.sqrt(3.0), abs=0.15)
+    assert np.isnan(view_gap([Pa], [Na], [0.0]))
+    assert np.isnan(view_gap([Pa, Pb], [Na, Nb], [0.0, 180.0]))  # views too far apart to overlap

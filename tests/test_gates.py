@@ -90,6 +90,15 @@ def test_wrong_turntable_calibration_rejected(pouch, pouch_ref):
     calib = Calibration(pouch.calibration.camera_to_robot, pouch.calibration.object_to_camera @ d)
     res = localize(pouch_ref, pouch.points, views=pouch.views, calibration=calib, config=CFG)
     assert res.status == "rejected", res.quality["gates"]
+    # the views themselves say so, whatever the fit: neighbouring views disagree by millimetres
+    assert "view_gap_mm" in _tripped(res) and any("recalibrate" in r for r in res.reasons)
+
+
+def test_the_right_calibration_passes_the_view_gap(good):
+    q = good.extras["gate_inputs"]
+    assert 0.0 <= q.view_gap_mm < 0.2  # measured on the good case's views: their noise is taken out
+    rep = evaluate_gates(dataclasses.replace(q, view_gap_mm=0.9), GateConfig())
+    assert not rep.ok and not rep.checks["view_gap_mm"]["ok"]
 
 
 def test_unseen_support_point_is_flagged_not_the_module(pouch, pouch_ref):

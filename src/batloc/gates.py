@@ -81,11 +81,15 @@ class GateConfig(BaseModel):
     max_point_offset_mm: float = Field(5.0, description="support points farther than this from the reference "
                                        "surface are refused as bad input (mm)")
     min_stack_periodicity: float = Field(0.5, description="least repetition score (dimensionless) of the stack "
-                                         "axis found from the reference (twin CAD: 0.76-1.05; a sparse or noisy "
+                                         "axis found from the reference (twin CAD: 0.74-1.00; a sparse or noisy "
                                          "scanned reference can fall below): a wrong axis would steer the "
                                          "along-stack step wrong; give reference.placement.stack_axis instead")
     max_contact_fraction: float = Field(0.35, description="largest fraction of the scan in contact regions "
                                         "(touching the module, not explained by it) accepted (fraction)")
+    max_view_gap_mm: float = Field(0.5, description="largest misalignment of neighbouring turntable views beyond "
+                                   "the camera's noise (batloc.acquisition.view_gap; twin, 38 cases: 0-0.12 with "
+                                   "the right calibration, 0.84-1.63 with the table axis 2 degrees and 5 mm off, "
+                                   "0.20-0.42 at 0.5 degrees and 1 mm) (mm)")
 
 
 @dataclass(frozen=True)
@@ -113,6 +117,7 @@ class GateInputs:
     lateral_shift_mm: float = 0.0  # the deformation's mean motion of the whole model across the stack axis
     stack_irregularity_mm: float = 0.0  # fitted motion along the stack off a steady growth (quality.stack_irregularity)
     stack_length_mm: float = 0.0  # the reference's extent along its stack axis (scales the displacement limit)
+    view_gap_mm: float = float("nan")  # neighbouring views' misalignment (acquisition.view_gap; NaN: one scan)
 
 
 @dataclass(frozen=True)
@@ -218,6 +223,11 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
              q.stack_periodicity >= cfg.min_stack_periodicity,
              f"The stack axis could not be found from the reference (repetition score {q.stack_periodicity:.2f} < "
              f"{cfg.min_stack_periodicity}); give it: [reference.placement] stack_axis = [x, y, z] in a config file.")
+    if np.isfinite(q.view_gap_mm):
+        gate("view_gap_mm", q.view_gap_mm, cfg.max_view_gap_mm, q.view_gap_mm <= cfg.max_view_gap_mm,
+             f"Neighbouring turntable views disagree by {q.view_gap_mm:.2f} mm beyond the camera's noise (> "
+             f"{cfg.max_view_gap_mm} mm) where they see the same faces: the turntable calibration does not fit "
+             "this cell; recalibrate it (batloc calibrate turntable).")
     gate("contact_fraction", q.contact_fraction, cfg.max_contact_fraction,
          q.contact_fraction <= cfg.max_contact_fraction,
          f"{q.contact_fraction:.0%} of the scan touches the module without being part of it (> "

@@ -59,7 +59,8 @@ def acquire(scan: Cloud | None, views, calibration: Calibration | None, config: 
     timings : dict
         ``preprocessing`` and ``merging`` seconds.
     info : dict
-        Point counts per stage.
+        Point counts per stage, part timings, the time left after the last view and ``view_gap_mm``
+        (neighbouring views' misalignment, :func:`batloc.acquisition.view_gap`; None for one scan).
     """
     from .acquisition import Merger, preprocess_scan
 
@@ -80,10 +81,11 @@ def acquire(scan: Cloud | None, views, calibration: Calibration | None, config: 
         on_stage("preprocessing")
         res = preprocess_scan(scan, object_to_camera=T_obj_to_cam, config=config.preprocess)
     t = res.timings_s
+    gap = float(res.view_gap_mm) if np.isfinite(res.view_gap_mm) else None  # None: one scan (JSON has no NaN)
     return res.cloud, {"preprocessing": t["preprocessing"], "merging": t["merging"]}, \
         {"n_points": dict(res.n_points), "timings_parts_s": {k: v for k, v in t.items()
                                                              if k not in ("preprocessing", "merging")},
-         "time_left_after_last_view_s": res.time_left_after_last_view_s}
+         "time_left_after_last_view_s": res.time_left_after_last_view_s, "view_gap_mm": gap}
 
 
 def warm_up() -> float:
@@ -458,6 +460,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
         contact_fraction=contact.fraction, stack_periodicity=float(model_ref.stack_periodicity),
         lateral_shift_mm=shift, stack_irregularity_mm=irregular,
         stack_length_mm=model_ref.stack_span[1] - model_ref.stack_span[0],
+        view_gap_mm=float("nan") if scene.counts.get("view_gap_mm") is None else float(scene.counts["view_gap_mm"]),
         rival_about_up=bool(coarse.rivals) and (fitted.decided or "chosen") == "chosen"
         and coarse.rivals[0].placement == coarse.placement,
     )

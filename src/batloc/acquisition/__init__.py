@@ -7,9 +7,9 @@ camera frame at table angle 0 (``p_cam0 = object_to_camera @ Rz(-angle) @ inv(ob
 @ p_cam``), density homogenised by a voxel grid, DBSCAN keeps the module.
 """
 from ._config import PreprocessConfig
-from ._merge import Merger, MergeResult, looks_merged, merge_views, orient_merged_normals, preprocess_scan
+from ._merge import Merger, MergeResult, looks_merged, merge_views, orient_merged_normals, preprocess_scan, view_gap
 from ._preprocess import ViewResult, crop_mask, preprocess_view
 from ._voxel import voxel_downsample
 
 __all__ = ["PreprocessConfig", "preprocess_view", "crop_mask", "ViewResult", "Merger", "MergeResult",
-           "merge_views", "preprocess_scan", "looks_merged", "orient_merged_normals", "voxel_downsample"]
+           "merge_views", "preprocess_scan", "looks_merged", "orient_merged_normals", "voxel_downsample", "view_gap"]

@@ -19,7 +19,8 @@ from ._voxel import voxel_downsample
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MergeResult", "Merger", "merge_views", "preprocess_scan", "looks_merged", "orient_merged_normals"]
+__all__ = ["MergeResult", "Merger", "merge_views", "preprocess_scan", "looks_merged", "orient_merged_normals",
+           "view_gap"]
 
 _DEFAULT = PreprocessConfig()
 _VIEW_COUNTS = ("raw", "cropped", "downsampled", "inliers")
@@ -40,8 +41,8 @@ class MergeResult:
         (all views together), ``homogenised`` (after the merge voxel) and ``module`` (kept by
         DBSCAN; the cloud's size).
     timings_s : dict of str to float
-        ``preprocessing`` (all views), ``merging`` (transform, homogenise, DBSCAN) and the parts:
-        ``crop``, ``downsample``, ``outliers_normals``, ``transform``, ``homogenise``, ``dbscan``; and
+        ``preprocessing`` (all views), ``merging`` (transform, homogenise, DBSCAN, the view gap) and the parts:
+        ``crop``, ``downsample``, ``outliers_normals``, ``transform``, ``homogenise``, ``dbscan``, ``view_gap``; and
         ``warm_up``, loading the compiled kernels (once per process, when the merger is made,
         before any view: counted in neither preprocessing nor merging).
     time_left_after_last_view_s : float
@@ -52,6 +53,9 @@ class MergeResult:
     view_angles_deg : tuple of float
         The table angle of every merged view, in the order they were added; empty for a single
         scan (:func:`preprocess_scan`: which views a merged scan came from is not known).
+    view_gap_mm : float
+        How far neighbouring views disagree where they see the same surface (:func:`view_gap`);
+        NaN with fewer than two views.
     """
 
     cloud: Cloud
@@ -61,6 +65,7 @@ class MergeResult:
     time_left_after_last_view_s: float
     n_clusters: int
     view_angles_deg: tuple[float, ...] = ()
+    view_gap_mm: float = float("nan")
 
 
 class Merger:
@@ -143,9 +148,84 @@ class Merger:
         if not self._views:
             raise InputError(None, "no views were added: a merge needs at least one capture")
         res = _finish(list(self._pts), list(self._nrm), list(self._views), self._cfg, self._t_transform)
+        t0 = time.perf_counter()
+        gap = view_gap(self._pts, self._nrm, self._angles)
         t_end = time.perf_counter()
-        return MergeResult(res.cloud, res.n_views, res.n_points, {**res.timings_s, "warm_up": self._t_warm},
-                           float(t_end - self._t_last_arrival), res.n_clusters, tuple(self._angles))
+        t = {**res.timings_s, "warm_up": self._t_warm, "view_gap": t_end - t0}
+        t["merging"] += t["view_gap"]  # a part of the merge (it checks the calibration the merge used)
+        return MergeResult(res.cloud, res.n_views, res.n_points, t,
+                           float(t_end - self._t_last_arrival), res.n_clusters, tuple(self._angles), gap)
+
+
+def view_gap(points: list, normals: list, angles_deg: list, *, max_step_deg: float = 60.0,
+             radius_mm: float = 6.0, sample: int = 3000) -> float:
+    """How far neighbouring turntable views disagree where they see the same surface (mm).
+
+    Views merged with the right turntable calibration lie on one another to within the
+    camera's noise; with a wrong one (a tilted or shifted table axis) each view is off by a
+    different rigid motion, so neighbouring views see the same face millimetres apart. For each
+    pair of views at most ``max_step_deg`` apart, up to ``sample`` points of the one get the
+    point-to-plane distance to their nearest neighbour in the other (within ``radius_mm``, normals
+    within 45 degrees: the same face); the pair's median, then the median over pairs.
+
+    Parameters
+    ----------
+    points, normals : list of ndarray, shape (n_k, 3)
+        Each view's points and unit normals, merged frame (mm).
+    angles_deg : list of float
+        Their table angles.
+
+    Returns
+    -------
+    float
+        The misalignment beyond the noise; NaN with fewer than two views or no pair that overlaps.
+    """
+    from scipy.spatial import cKDTree
+
+    order = np.argsort(np.mod(angles_deg, 360.0))
+    a = np.mod(np.asarray(angles_deg, float), 360.0)[order]
+    pairs = []
+    for k in range(len(a) if len(a) > 2 else len(a) - 1):  # around the table; two views: one pair
+        nxt = (k + 1) % len(a)
+        step = np.mod(a[nxt] - a[k], 360.0)
+        if 0.0 < step <= max_step_deg or 0.0 < 360.0 - step <= max_step_deg and len(a) == 2:
+            pairs.append((order[k], order[nxt]))
+    thin = {}  # at most 8000 points a view: the statistic needs no more, the service's latency less
+
+    def view(v):
+        if v not in thin:
+            s = max(1, len(points[v]) // 8000)
+            thin[v] = (points[v][::s], normals[v][::s], cKDTree(points[v][::s]))
+        return thin[v]
+
+    def plane_gap(q, nq, v, k_nn):
+        """Median point-to-plane distance of ``q`` to their ``k_nn``-th nearest point of view ``v``
+        (on the same face), or NaN."""
+        P, N, t = view(v)
+        d, k = t.query(q, k=k_nn, distance_upper_bound=radius_mm)
+        if k_nn > 1:
+            d, k = d[:, -1], k[:, -1]
+        ok = np.isfinite(d)
+        ok[ok] &= np.einsum("ij,ij->i", nq[ok], N[k[ok]]) > np.cos(np.radians(45.0))
+        if ok.sum() < 50:
+            return float("nan")
+        return float(np.median(np.abs(np.einsum("ij,ij->i", q[ok] - P[k[ok]], N[k[ok]]))))
+
+    cross, own = [], []
+    for i, j in pairs:
+        if len(points[i]) < 50 or len(points[j]) < 50:
+            continue
+        P, N, _ = view(i)
+        step = max(1, len(P) // sample)
+        q, nq = P[::step], N[::step]
+        g = plane_gap(q, nq, j, 1)
+        if np.isfinite(g):
+            cross.append(g)
+            own.append(plane_gap(q, nq, i, 2))  # the same statistic within the view: its noise
+    if not cross:
+        return float("nan")
+    c, w = float(np.median(cross)), float(np.nanmedian(own)) if np.isfinite(own).any() else 0.0
+    return float(np.sqrt(max(0.0, c * c - w * w)))
 
 
 def _finish(pts, nrm, views: list[ViewResult], cfg: PreprocessConfig, t_transform: float) -> MergeResult:
