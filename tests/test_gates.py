@@ -281,3 +281,15 @@ def test_cylindrical_cells_in_a_holder_are_a_lattice(seed, index):
     assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
     assert rec["max_ok_error_mm"] < 1.5
     assert rec["n_ok"] >= 0.9 * rec["n_points"]
+
+
+@pytest.mark.slow
+def test_a_stack_kept_upside_down_meets_the_pose_turned_back():
+    # held-out campaign 3131/196 (seventh session): a prismatic stack on a pallet in jaws, CAD in a
+    # random frame, kept upside down (255 mm off) by a margin of 0.157; its rivals were all turned
+    # about the vertical as well. The best pose turned over end for end is now always a rival.
+    from batloc.campaign import draw_case, run_case
+
+    rec = run_case(draw_case(3131, 196), up_given=False)
+    assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
+    assert rec["max_ok_error_mm"] < 2.0

@@ -651,6 +651,23 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         fit, rmse = _score(tree, f_ref.points[vis_f[k]], Tr, thr)
         scored.append((fit, -i, name, k, Tr, rmse))
     scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
+    # the best pose turned over end for end, about either of the module's horizontal axes, is
+    # always a rival: the opposite resting orientation with the yaw that pose implies (held-out
+    # campaign 3131/196, a stack on a pallet: kept upside down, 255 mm off, by a margin of 0.157
+    # over rivals that were all turned about the vertical as well, so the right pose never met it)
+    if cfg.flip_check and upright and tres.valid:
+        _, _, name0, k0, T0, _ = scored[0]
+        j = int(np.argmax([u @ -ups[k0] for u in ups]))
+        if j != k0 and ups[j] @ -ups[k0] > 0.95:
+            sub = _to_o3d(f_ref.points[vis_f[j]], f_ref.normals[vis_f[j]])
+            for n, (fn, o) in enumerate(zip("ab", _horizontal_axes(f_ref.points, ups[k0]))):
+                T = T0 @ _flip(o, centre)
+                if all(_distinct(T, c[4], cfg, voxel) for c in scored):
+                    Tr = _refine(sub, dst_pcd, T, cfg, voxel)
+                    fit_o, rmse_o = _score(tree, f_ref.points[vis_f[j]], Tr, thr)
+                    scored.append((fit_o, -(len(candidates) + n), f"p{j}:{name0.split(':', 1)[1]}+over_{fn}", j, Tr,
+                                   rmse_o))
+            scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
     log.debug("coarse: refined %s", [(c[2], round(c[0], 3)) for c in scored])
     # The best fit wins; its margin is ``1 - rival / fit`` against the best distinct rival (as
     # tuned on Table 2: a flip about the up axis moves terminals and busbars by a module's width,
