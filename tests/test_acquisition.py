@@ -329,3 +329,10 @@ def test_view_gap_measures_misaligned_views_beyond_the_noise():
         assert view_gap([Pa, shifted], [Na, Nb], [0.0, 45.0]) == pytest.approx(1.5 / np.sqrt(3.0), abs=0.15)
     assert np.isnan(view_gap([Pa], [Na], [0.0]))
     assert np.isnan(view_gap([Pa, Pb], [Na, Nb], [0.0, 180.0]))  # views too far apart to overlap
+    # kept between calls on a growing list of views (a Merger after each view): the same answer
+    (Pc, Nc) = faces(6000, 0.3)
+    memo: dict = {}
+    for n in (2, 3):
+        P, N, a = [Pa, shifted, Pc][:n], [Na, Nb, Nc][:n], [0.0, 45.0, 90.0][:n]
+        assert view_gap(P, N, a, cache=memo) == view_gap(P, N, a)
+    assert sum(k[0] == "pair" for k in memo) == 2  # (0, 1) computed once, then (1, 2)

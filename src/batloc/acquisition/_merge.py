@@ -99,6 +99,7 @@ class Merger:
         self._t_transform = 0.0
         self._t_last_arrival: float | None = None
         self._finished = False
+        self._gap_cache: dict = {}
 
     @property
     def n_views(self) -> int:
@@ -149,7 +150,7 @@ class Merger:
             raise InputError(None, "no views were added: a merge needs at least one capture")
         res = _finish(list(self._pts), list(self._nrm), list(self._views), self._cfg, self._t_transform)
         t0 = time.perf_counter()
-        gap = view_gap(self._pts, self._nrm, self._angles)
+        gap = view_gap(self._pts, self._nrm, self._angles, cache=self._gap_cache)
         t_end = time.perf_counter()
         t = {**res.timings_s, "warm_up": self._t_warm, "view_gap": t_end - t0}
         t["merging"] += t["view_gap"]  # a part of the merge (it checks the calibration the merge used)
@@ -158,7 +159,7 @@ class Merger:
 
 
 def view_gap(points: list, normals: list, angles_deg: list, *, max_step_deg: float = 60.0,
-             radius_mm: float = 6.0, sample: int = 3000) -> float:
+             radius_mm: float = 6.0, sample: int = 3000, cache: dict | None = None) -> float:
     """How far neighbouring turntable views disagree where they see the same surface (mm).
 
     Views merged with the right turntable calibration lie on one another to within the
@@ -174,6 +175,10 @@ def view_gap(points: list, normals: list, angles_deg: list, *, max_step_deg: flo
         Each view's points and unit normals, merged frame (mm).
     angles_deg : list of float
         Their table angles.
+    cache : dict, optional
+        Kept between calls on a growing list of views (a :class:`Merger`'s, called after every
+        view): each view's thinned points and tree, each pair's medians, so a new view costs its
+        own pairs only.
 
     Returns
     -------
@@ -190,13 +195,14 @@ def view_gap(points: list, normals: list, angles_deg: list, *, max_step_deg: flo
         step = np.mod(a[nxt] - a[k], 360.0)
         if 0.0 < step <= max_step_deg or 0.0 < 360.0 - step <= max_step_deg and len(a) == 2:
             pairs.append((order[k], order[nxt]))
-    thin = {}  # at most 8000 points a view: the statistic needs no more, the service's latency less
+    memo = {} if cache is None else cache
 
     def view(v):
-        if v not in thin:
+        # at most 8000 points a view: the statistic needs no more, the service's latency less
+        if ("view", v) not in memo:
             s = max(1, len(points[v]) // 8000)
-            thin[v] = (points[v][::s], normals[v][::s], cKDTree(points[v][::s]))
-        return thin[v]
+            memo["view", v] = (points[v][::s], normals[v][::s], cKDTree(points[v][::s]))
+        return memo["view", v]
 
     def plane_gap(q, nq, v, k_nn):
         """Median point-to-plane distance of ``q`` to their ``k_nn``-th nearest point of view ``v``
@@ -211,17 +217,23 @@ def view_gap(points: list, normals: list, angles_deg: list, *, max_step_deg: flo
             return float("nan")
         return float(np.median(np.abs(np.einsum("ij,ij->i", q[ok] - P[k[ok]], N[k[ok]]))))
 
-    cross, own = [], []
-    for i, j in pairs:
+    def pair(i, j):
         if len(points[i]) < 50 or len(points[j]) < 50:
-            continue
+            return float("nan"), float("nan")
         P, N, _ = view(i)
         step = max(1, len(P) // sample)
         q, nq = P[::step], N[::step]
         g = plane_gap(q, nq, j, 1)
+        return g, (plane_gap(q, nq, i, 2) if np.isfinite(g) else float("nan"))  # within the view: its noise
+
+    cross, own = [], []
+    for i, j in pairs:
+        if ("pair", i, j) not in memo:
+            memo["pair", i, j] = pair(i, j)
+        g, w = memo["pair", i, j]
         if np.isfinite(g):
             cross.append(g)
-            own.append(plane_gap(q, nq, i, 2))  # the same statistic within the view: its noise
+            own.append(w)
     if not cross:
         return float("nan")
     c, w = float(np.median(cross)), float(np.nanmedian(own)) if np.isfinite(own).any() else 0.0
