@@ -78,6 +78,12 @@ class CoarseConfig(BaseModel):
                                         "counts as fitted (voxels)")
     n_top_placements: int = Field(3, ge=1, description="resting orientations that get the further hypotheses "
                                   "(count)")
+    all_placements_below: float = Field(0.5, ge=0.0, le=1.0, description="when no resting orientation's best "
+                                        "candidate fits this fraction of the reference features (at the fit "
+                                        "threshold, before ICP), every orientation gets the further hypotheses, "
+                                        "not only the n_top_placements best (fraction; held-out campaign 3131: "
+                                        "three modules whose first runs all failed reached 0.24-0.26, good cases "
+                                        "0.81-0.84)")
     n_hypotheses: int = Field(3, ge=1, description="TEASER++ runs (count): after the first, each drops the "
                               "previous max clique, so that a wrong clique made by a repeated structure "
                               "(identical cells) cannot hide the right one")
@@ -595,9 +601,13 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     pre_by_k = np.zeros(len(placements))
     for c in candidates:
         pre_by_k[c[1]] = max(pre_by_k[c[1]], pre_score(c, thr))
+    log.debug("coarse: best tight pre-score per orientation %s", np.round(pre_by_k, 3).tolist())
     # further hypotheses for the best orientations: TEASER++ again without the previous cliques
     # (a repeated structure, e.g. a stack of identical cells, can make a wrong clique the largest)
-    for k in [int(k) for k in np.argsort(-pre_by_k)[: cfg.n_top_placements]]:
+    # (every orientation when none fits well: the first runs all failed, and the right one may be
+    # among the improbable, a stack standing on its end)
+    n_top = cfg.n_top_placements if pre_by_k.max() >= cfg.all_placements_below else len(placements)
+    for k in [int(k) for k in np.argsort(-pre_by_k)[:n_top]]:
         if k not in first:
             continue
         prev, idx = first[k]
