@@ -13,7 +13,9 @@ reference frame's axes is assumed. Two things are needed from the geometry:
   the surface samples: along a candidate axis ``a``, the profile of surface area whose normal
   has a component along ``a`` (groove flanks, terminal and busbar faces across the axis) is
   autocorrelated; the axis with the strongest repetition (the highest normalised
-  autocorrelation at a lag giving at least three repeats) is the stack axis.
+  autocorrelation at a lag giving at least three repeats) is the stack axis. Round cells in a
+  holder repeat along two directions (a lattice, :func:`find_stack_axes`): the second is kept
+  too, and the fine stage's corrections run along both.
 
 Both can be given instead (:class:`PlacementConfig`, ``batloc localize --reference-up``):
 the result says which (``placement.source``: ``"found"`` or ``"given"``).
@@ -244,7 +246,8 @@ def _lattice(N: np.ndarray, W: np.ndarray, axis: np.ndarray, across: list, min_s
     (:func:`_round_share` at least ``min_share``), refined as the direction the round faces'
     normals are all across (their normal tensor's least eigenvector). The two lattice directions
     lie across it, at the angle where the flat faces across them (end plates, holder sides,
-    strips; folded by 90 degrees, as the two are square) have the most area."""
+    strips; their angles folded by 90 degrees, the two directions being at right angles) have the
+    most area."""
     if not across:
         return None
     a3 = max(across, key=lambda c: _round_share(N, W, unit(axis - (axis @ c) * c), c))
@@ -298,9 +301,9 @@ def find_stack_axes(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndar
         The samples' spacing: the profile is smoothed over it.
     lattice_min_share : float
         Round cells in a holder make a lattice when at least this share of the surface area is
-        round about one direction across the stack axis (the cells' axis). On 20 designs of the
-        twin (pouch, prismatic, cylindrical): 0.003-0.028 for the cell stacks, 0.16-0.18 for
-        the holders.
+        round about one direction across the stack axis (the cells' axis). On 23 designs of the
+        twin (the campaign's 5 module types, 6 pouch, 6 prismatic and 6 cylindrical ones drawn by
+        ``ModuleSpec.draw``): at most 0.028 for the 17 cell stacks, 0.16-0.18 for the 6 holders.
     lattice_min_score : float
         Least repetition score of the second lattice direction.
     axis : ndarray, shape (3,), optional
