@@ -303,7 +303,8 @@ def find_stack_axes(points: np.ndarray, normals: np.ndarray, extra_axes: np.ndar
         Round cells in a holder make a lattice when at least this share of the surface area is
         round about one direction across the stack axis (the cells' axis). On 23 designs of the
         twin (the campaign's 5 module types, 6 pouch, 6 prismatic and 6 cylindrical ones drawn by
-        ``ModuleSpec.draw``): at most 0.028 for the 17 cell stacks, 0.16-0.18 for the 6 holders.
+        ``ModuleSpec.draw``; bench/results/stack_axis_survey.md): at most 0.028 for the 16 cell
+        stacks, 0.16-0.18 for the 7 holders.
     lattice_min_score : float
         Least repetition score of the second lattice direction.
     axis : ndarray, shape (3,), optional
