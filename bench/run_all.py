@@ -47,10 +47,11 @@ BENCHES = {
     "cli_startup": ([], ["--reps", "3"]),
     "service": ([], ["--jobs", "20", "--latency-jobs", "5", "--max-seconds", "300"]),
     "asymmetry": ([], ["--reps", "1"]),
+    "stack_axis_survey": ([], ["--per-kind", "2"]),
 }
 #: benchmarks whose script is not bench_NAME.py
 SCRIPTS = {"fault_campaign": "fault_campaign.py", "fault_campaign_heldout": "fault_campaign.py",
-           "fit_uncertainty": "fit_uncertainty.py"}
+           "fit_uncertainty": "fit_uncertainty.py", "stack_axis_survey": "stack_axis_survey.py"}
 
 
 def main(argv=None) -> int:
