@@ -14,6 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .contact import ContactRegions, contact_sigma
+from .transforms import orthonormal_rows
 from .types import Cloud
 from .uncertainty import calibrated_sigma
 
@@ -45,22 +46,11 @@ class VerticalGap:
         return self.gap_mm * np.sqrt(np.clip(1.0 - c * c, 0.0, 1.0))
 
 
-def _basis(axes) -> list:
-    """Orthonormal rows spanning ``axes`` ((3,) or (k, 3))."""
-    out: list = []
-    for a in np.atleast_2d(np.asarray(axes, float)):
-        for b in out:
-            a = a - (a @ b) * b
-        if np.linalg.norm(a) > 1e-6:
-            out.append(a / np.linalg.norm(a))
-    return out
-
-
 def across_axes(vectors: np.ndarray, axes) -> np.ndarray:
     """The parts of ``vectors`` (n, 3) across the stack axis (and a lattice's second direction:
     ``axes`` (3,) or (k, 3))."""
     v = np.array(vectors, float, copy=True)
-    for a in _basis(axes):
+    for a in orthonormal_rows(axes):
         v -= np.outer(v @ a, a)
     return v
 
@@ -98,7 +88,7 @@ def vertical_gap(rigid: np.ndarray, rigid_normals: np.ndarray, fitted: np.ndarra
         None for a vertical stack or where either kind of face has fewer than ``min_points``.
     """
     u = np.asarray(up, float) / np.linalg.norm(up)
-    for a in _basis(stack_axis):
+    for a in orthonormal_rows(stack_axis):
         u = u - (u @ a) * a
     w = float(np.linalg.norm(u))
     if w < 1e-3:

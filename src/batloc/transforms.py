@@ -41,6 +41,7 @@ __all__ = [
     "apply",
     "unit",
     "unit_vector",
+    "orthonormal_rows",
     "orient",
     "pca_normals",
     "grid_keys",
@@ -198,6 +199,25 @@ def unit(v, eps: float = 1e-12) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     n = np.linalg.norm(v) if v.ndim == 1 else np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.maximum(n, eps)
+
+
+def orthonormal_rows(axes) -> np.ndarray:
+    """Orthonormal rows spanning the directions ``axes`` ((3,) or (k, 3)), in their order
+    (Gram-Schmidt; a row within 1e-6 of the span of those before it is dropped): shape (m, 3).
+
+    Examples
+    --------
+    >>> orthonormal_rows([[0.0, 0.0, 2.0], [1.0, 0.0, 1.0]])
+    array([[0., 0., 1.],
+           [1., 0., 0.]])
+    """
+    out: list = []
+    for a in np.atleast_2d(np.asarray(axes, float)):
+        for b in out:
+            a = a - (a @ b) * b
+        if np.linalg.norm(a) > 1e-6:
+            out.append(a / np.linalg.norm(a))
+    return np.array(out).reshape(-1, 3)
 
 
 def unit_vector(v, what: str) -> np.ndarray:

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..transforms import apply, kabsch, unit
+from ..transforms import apply, kabsch, orthonormal_rows, unit
 
 __all__ = ["LateralConfig", "LateralResult", "remove_sideways_sliding"]
 
@@ -151,10 +151,7 @@ def remove_sideways_sliding(points_before, points_after, normals, axis, model_be
     -------
     LateralResult
     """
-    axes = np.atleast_2d(np.asarray(axis, float))
-    A = [unit(axes[0])]
-    if len(axes) > 1:
-        A.append(unit(axes[1] - (axes[1] @ A[0]) * A[0]))
+    A = orthonormal_rows(axis)
     P0 = np.asarray(points_before, float).reshape(-1, 3)
     P1 = np.asarray(points_after, float).reshape(-1, 3)
     n = unit(np.asarray(normals, float).reshape(-1, 3))
