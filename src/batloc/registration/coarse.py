@@ -565,6 +565,15 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     hyps: dict[str, TeaserResult] = {}
     candidates: list[tuple[str, int, np.ndarray]] = []  # (name, placement, T)
 
+    def turned_over(k: int, T: np.ndarray) -> list:
+        """``(axis name, j, pose)``: the pose ``T`` of orientation ``k`` turned upside down about
+        each of the module's own horizontal axes, into the opposite orientation ``j`` (an upright
+        search with such an orientation only; else none)."""
+        j = int(np.argmax([u @ -ups[k] for u in ups]))
+        if not (upright and j != k and ups[j] @ -ups[k] > 0.95):
+            return []
+        return [(fn, j, T @ _flip(o, centre)) for fn, o in zip("ab", _horizontal_axes(f_ref.points, ups[k]))]
+
     def add(k: int, name: str, hres: TeaserResult):
         hyps[f"p{k}:{name}"] = hres
         if not hres.valid:
@@ -574,10 +583,7 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
             candidates.extend((f"p{k}:{name}+{fn}", k, hres.transform @ _flip(ax, centre)) for fn, ax in flips(ups[k]))
             # the same pose turned upside down, in the opposite resting orientation: its own TEASER++
             # run may have failed, and then no rival from there would be scored at all
-            j = int(np.argmax([u @ -ups[k] for u in ups]))
-            if upright and j != k and ups[j] @ -ups[k] > 0.95:
-                for fn, o in zip("ab", _horizontal_axes(f_ref.points, ups[k])):  # the module's own axes
-                    candidates.append((f"p{j}:from_p{k}:{name}+turn_{fn}", j, hres.transform @ _flip(o, centre)))
+            candidates.extend((f"p{j}:from_p{k}:{name}+turn_{fn}", j, T) for fn, j, T in turned_over(k, hres.transform))
 
     first: dict[int, tuple[TeaserResult, np.ndarray]] = {}  # orientation -> its first run, its correspondences
     for k in range(len(placements)):
@@ -653,31 +659,31 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
         if all(_distinct(candidates[i][2], candidates[j][2], cfg, voxel) for j in keep):
             keep.append(i)
             per_k[k] = per_k.get(k, 0) + 1
-    scored = []
-    for i in keep:
-        name, k, T = candidates[i]
+    def refined(k: int, T: np.ndarray) -> tuple[float, np.ndarray, float]:
+        """``(fitness, pose, rmse)`` of the pose ``T`` of orientation ``k`` after ICP."""
         sub = _to_o3d(f_ref.points[vis_f[k]], f_ref.normals[vis_f[k]])
         Tr = _refine(sub, dst_pcd, T, cfg, voxel) if tres.valid else T
         fit, rmse = _score(tree, f_ref.points[vis_f[k]], Tr, thr)
+        return fit, Tr, rmse
+
+    scored = []
+    for i in keep:
+        name, k, T = candidates[i]
+        fit, Tr, rmse = refined(k, T)
         scored.append((fit, -i, name, k, Tr, rmse))
     scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
     # the best pose turned over end for end, about either of the module's horizontal axes, is
     # always a rival: the opposite resting orientation with the yaw that pose implies (held-out
     # campaign 3131/196, a stack on a pallet: kept upside down, 255 mm off, by a margin of 0.157
     # over rivals that were all turned about the vertical as well, so the right pose never met it)
-    if cfg.flip_check and upright and tres.valid:
+    if cfg.flip_check and tres.valid:
         _, _, name0, k0, T0, _ = scored[0]
-        j = int(np.argmax([u @ -ups[k0] for u in ups]))
-        if j != k0 and ups[j] @ -ups[k0] > 0.95:
-            sub = _to_o3d(f_ref.points[vis_f[j]], f_ref.normals[vis_f[j]])
-            for n, (fn, o) in enumerate(zip("ab", _horizontal_axes(f_ref.points, ups[k0]))):
-                T = T0 @ _flip(o, centre)
-                if all(_distinct(T, c[4], cfg, voxel) for c in scored):
-                    Tr = _refine(sub, dst_pcd, T, cfg, voxel)
-                    fit_o, rmse_o = _score(tree, f_ref.points[vis_f[j]], Tr, thr)
-                    scored.append((fit_o, -(len(candidates) + n), f"p{j}:{name0.split(':', 1)[1]}+over_{fn}", j, Tr,
-                                   rmse_o))
-            scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
+        for n, (fn, j, T) in enumerate(turned_over(k0, T0)):
+            if all(_distinct(T, c[4], cfg, voxel) for c in scored):
+                fit_o, Tr, rmse_o = refined(j, T)
+                name = f"p{j}:{name0.split(':', 1)[1]}+over_{fn}"
+                scored.append((fit_o, -(len(candidates) + n), name, j, Tr, rmse_o))
+        scored.sort(key=lambda x: (x[0], x[1]), reverse=True)
     log.debug("coarse: refined %s", [(c[2], round(c[0], 3)) for c in scored])
     # The best fit wins; its margin is ``1 - rival / fit`` against the best distinct rival (as
     # tuned on Table 2: a flip about the up axis moves terminals and busbars by a module's width,
