@@ -8,6 +8,7 @@ import importlib
 import pytest
 
 MODULES = [
+    "batloc._threads",
     "batloc.transforms",
     "batloc.config",
     "batloc.quality",

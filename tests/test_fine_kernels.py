@@ -73,3 +73,22 @@ def test_field_mean_without_features(rng):
     mean = res.deformation.transform(P)
     with_std, _ = res.deformation.transform(P, return_std=True)
     np.testing.assert_allclose(mean, with_std, rtol=0, atol=1e-10)
+
+
+def test_kd_query_on_the_pool_is_scipys_query():
+    """kd_query cuts the queries into ranges run on threads: the answer is one query's, bit for bit."""
+    from scipy.spatial import cKDTree
+
+    from batloc._threads import kd_query
+
+    rng = np.random.default_rng(5)
+    P = rng.random((20000, 3)) * 100
+    Q = rng.random((30000, 3)) * 100
+    tree = cKDTree(P)
+    for k, dub in ((1, 2.0), (8, 3.0), (1, np.inf)):
+        d0, i0 = tree.query(Q, k=k, distance_upper_bound=dub)
+        for w in (1, 2, 3):
+            d1, i1 = kd_query(tree, Q, k, dub, workers=w)
+            assert np.array_equal(i0, i1) and np.array_equal(d0, d1)
+    d, i = kd_query(tree, Q[:0], 4, 1.0)
+    assert d.shape == (0, 4) and i.shape == (0, 4)

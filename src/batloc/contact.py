@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from ._raycast import mesh_distance, mesh_scene
+from ._threads import kd_query
 from .transforms import apply, rot_z
 
 __all__ = ["ContactConfig", "ContactRegions", "contact_term", "fixture_in_camera", "view_centres", "points_near_mesh",
@@ -178,7 +179,7 @@ def find_contact(scan, model: np.ndarray, config: ContactConfig, scan_tree: cKDT
     n = len(S)
     if not config.detect or n == 0:
         return ContactRegions.none(n)
-    d, _ = cKDTree(model).query(S, k=1, distance_upper_bound=4 * config.touch_mm, workers=-1)
+    d, _ = kd_query(cKDTree(model), S, 1, 4 * config.touch_mm)
     un = d > config.unexplained_mm
     if exclude is not None:
         un &= ~exclude

@@ -14,27 +14,21 @@ The dense and KD-tree variants work in the log domain per column, so nothing und
 when sigma is small. The KD-tree variant is a numba kernel (``_bcpd_jit``, loaded on first use); the dense one stays in
 numpy, whose vectorised ``exp`` is faster than a scalar loop.
 
-Both cores (or ``workers`` threads): the target points are cut into ``CHUNKS`` fixed row
-ranges (the cut depends on the sizes only, never on the number of threads) and each range is
-reduced by one thread (numpy's ufuncs, BLAS and the ``nogil`` numba kernels release the GIL);
-the partial sums are added in range order, so the result is the same bit for bit whatever
-``workers`` is.
+Both cores (or ``workers`` threads): the target points are cut into fixed row ranges, each
+reduced by one thread of :mod:`batloc._threads`' pool, and the partial sums are added in range
+order, so the result is the same bit for bit whatever ``workers`` is.
 """
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 
+from .._threads import CHUNKS, MIN_PARALLEL_WORK, blas_one_thread, map_ranges, n_workers
 from ._kernels import gauss_matrix, sqdist
 
-#: fixed number of row ranges the E-step is cut into (up to this many threads are used)
-CHUNKS = 4
-#: below this many point pairs (dense) or neighbour entries (KD-tree) one range, one thread
-MIN_PARALLEL_WORK = 250_000
+__all__ = ["CHUNKS", "MIN_PARALLEL_WORK", "EStats", "blas_one_thread", "estep_dense", "estep_kdtree",
+           "estep_nystrom", "gauss_affinity", "knn", "map_ranges", "n_workers"]
 
 
 @dataclass(frozen=True)
@@ -46,57 +40,6 @@ class EStats:
     nup: np.ndarray
     PX: np.ndarray
     pxx: np.ndarray | None = None
-
-
-def n_workers(workers: int | None) -> int:
-    """Threads to use: ``workers``, or the cores this process may run on when None."""
-    if workers is not None:
-        return max(1, int(workers))
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
-
-
-_POOLS: dict[int, ThreadPoolExecutor] = {}
-
-
-def _ranges(n: int, work: int) -> list[tuple[int, int]]:
-    """Fixed row ranges of ``range(n)``: ``CHUNKS`` of them when ``work`` is large, else one."""
-    k = CHUNKS if work >= MIN_PARALLEL_WORK else 1
-    k = max(1, min(k, n))
-    cuts = [n * i // k for i in range(k + 1)]
-    return [(cuts[i], cuts[i + 1]) for i in range(k)]
-
-
-def map_ranges(fn, n: int, work: int, workers: int | None):
-    """``[fn(lo, hi) for (lo, hi) in _ranges(n, work)]``, run on up to ``workers`` threads."""
-    rr = _ranges(n, work)
-    w = min(n_workers(workers), len(rr))
-    if w <= 1:
-        return [fn(lo, hi) for lo, hi in rr]
-    pool = _POOLS.get(w)
-    if pool is None:
-        pool = _POOLS[w] = ThreadPoolExecutor(max_workers=w, thread_name_prefix="batloc-estep")
-    return list(pool.map(lambda r: fn(*r), rr))
-
-
-_BLAS_CONTROLLER = None
-
-
-@contextmanager
-def blas_one_thread():
-    """BLAS limited to one thread while our own threads split the work (OpenBLAS' threads on
-    top of ours oversubscribe the cores, far slower on a shared machine). Loads scipy.linalg
-    first so that its own OpenBLAS is limited too; ~10 us once set up."""
-    global _BLAS_CONTROLLER
-    if _BLAS_CONTROLLER is None:
-        import scipy.linalg  # noqa: F401
-        from threadpoolctl import ThreadpoolController
-
-        _BLAS_CONTROLLER = ThreadpoolController()
-    with _BLAS_CONTROLLER.limit(limits=1, user_api="blas"):
-        yield
 
 
 def gauss_affinity(A: np.ndarray, B: np.ndarray, sigma2: float, workers: int | None = None) -> np.ndarray:

@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 __all__ = ["BCPDConfig", "BCPDResult", "BCPDInit", "bcpd"]
 
 #: the M x r x r Gram matrix of the displacement update is split over threads from
-#: M r^2 / GRAM_WORK_PER_ENTRY >= the E-step's MIN_PARALLEL_WORK (about M r^2 >= 5e7)
+#: M r^2 / GRAM_WORK_PER_ENTRY >= the E-step's MIN_PARALLEL_WORK (about M r^2 >= 2e7)
 GRAM_WORK_PER_ENTRY = 200
 #: from this rank of G on, the displacement update is solved by preconditioned CG (see _GSolver)
 PCG_MIN_RANK = 400

@@ -36,6 +36,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
+from .._threads import kd_query
 from ..transforms import unit
 
 __all__ = ["StackConfig", "StackResult", "refine_along_stack"]
@@ -136,7 +137,7 @@ def _match(tree: cKDTree, cur: np.ndarray, Pn: np.ndarray, Xn: np.ndarray, cfg: 
 
     # the nearest scan point first (a k=1 query is several times cheaper): where it is in range
     # and agrees, it is the answer; the k-neighbour search runs only for the other points
-    d1, j1 = tree.query(cur, k=1, distance_upper_bound=cfg.max_distance_mm, workers=-1)
+    d1, j1 = kd_query(tree, cur, 1, cfg.max_distance_mm)
     found1 = np.isfinite(d1)
     all_rows = np.arange(len(cur))
     ok1 = np.zeros(len(cur), bool)
@@ -144,7 +145,7 @@ def _match(tree: cKDTree, cur: np.ndarray, Pn: np.ndarray, Xn: np.ndarray, cfg: 
     # without any scan point in range, no neighbour is: only the found ones that disagree remain
     rest = np.flatnonzero(found1 & ~ok1)
     if cfg.neighbours > 1 and len(rest):
-        d, j = tree.query(cur[rest], k=cfg.neighbours, distance_upper_bound=cfg.max_distance_mm, workers=-1)
+        d, j = kd_query(tree, cur[rest], cfg.neighbours, cfg.max_distance_mm)
         d, j = d.reshape(len(rest), -1), j.reshape(len(rest), -1)
         found = np.isfinite(d)
         jc = np.where(found, j, 0)
