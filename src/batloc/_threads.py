@@ -65,8 +65,8 @@ def map_ranges(fn, n: int, work: int, workers: int | None):
 
 
 def kd_query(tree, queries: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf,
-             workers: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``tree.query(queries, k=k, distance_upper_bound=...)`` on the pool's threads.
+             workers: int | None = None, eps: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """``tree.query(queries, k=k, distance_upper_bound=..., eps=...)`` on the pool's threads.
 
     Parameters
     ----------
@@ -78,6 +78,8 @@ def kd_query(tree, queries: np.ndarray, k: int = 1, distance_upper_bound: float 
         Neighbours farther than this are reported as ``inf`` and ``tree.n``.
     workers : int or None
         Threads (None: all cores); the result does not depend on it.
+    eps : float
+        scipy's approximate search (the ``k``-th neighbour within ``1 + eps`` of the true one).
 
     Returns
     -------
@@ -94,8 +96,11 @@ def kd_query(tree, queries: np.ndarray, k: int = 1, distance_upper_bound: float 
     ((500, 2), True)
     """
     Q = np.asarray(queries, float)
-    parts = map_ranges(lambda lo, hi: tree.query(Q[lo:hi], k=k, distance_upper_bound=distance_upper_bound),
-                       len(Q), len(Q) * max(int(k), 1) * KD_QUERY_WORK, workers)
+
+    def part(lo, hi):
+        return tree.query(Q[lo:hi], k=k, distance_upper_bound=distance_upper_bound, eps=eps)
+
+    parts = map_ranges(part, len(Q), len(Q) * max(int(k), 1) * KD_QUERY_WORK, workers)
     if len(parts) == 1:
         return parts[0]
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])

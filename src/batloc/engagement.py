@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._threads import kd_query
 from .io import write_text_atomic
 from .result import LocalizedPath
 from .transforms import apply, orient, pca_normals, unit
@@ -251,7 +252,7 @@ def project_to_surface(Q: np.ndarray, points: np.ndarray, normals: np.ndarray, t
     n = np.zeros_like(X)
     rows = np.arange(len(X))
     for _ in range(rounds):
-        d, j = tree.query(X, k=k)
+        d, j = kd_query(tree, X, k)
         nn = normals[j]  # (S, k, 3)
         off = np.einsum("skc,skc->sk", X[:, None, :] - points[j], nn)
         lateral = np.sqrt(np.maximum(d ** 2 - off ** 2, 0.0))
@@ -279,7 +280,7 @@ def projection_cloud(reference_points, reference_normals, surface) -> tuple:
     if S is not None and len(S):
         vis = cKDTree(P)
         spacing = float(np.median(vis.query(P[:: max(1, len(P) // 2000)], k=2)[0][:, 1]))
-        far = vis.query(S, k=1)[0] > 1.5 * spacing
+        far = kd_query(vis, S)[0] > 1.5 * spacing
         if far.any():
             P, N = np.vstack([P, S[far]]), np.vstack([N, pca_normals(S, S)[far]])
     return P, N, cKDTree(P)

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from ._threads import kd_query
 from .errors import InputError
 from .types import Cloud, SupportPoints
 
@@ -204,7 +205,7 @@ def near(X: np.ndarray, anchors: np.ndarray, paths, margin_mm: float) -> np.ndar
     S0, S1 = path_segments(A, paths)
     # a point within the margin of a segment is within margin + half its length of an end
     reach = margin_mm + (0.5 * float(np.linalg.norm(S1 - S0, axis=1).max()) if len(S0) else 0.0)
-    d, _ = cKDTree(A).query(X, k=1, distance_upper_bound=reach * (1 + 1e-9))
+    d, _ = kd_query(cKDTree(A), X, 1, reach * (1 + 1e-9))
     if len(S0):
         cand = np.flatnonzero(np.isfinite(d) & (d > margin_mm))
         d[cand] = np.minimum(d[cand], _distance_to_segments(X[cand], S0, S1))

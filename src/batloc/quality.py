@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ._threads import kd_query
 from .contact import ContactRegions, contact_sigma
 from .transforms import orthonormal_rows
 from .types import Cloud
@@ -121,7 +122,7 @@ def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates, *, model_expec
     model_tree = cKDTree(model)
     model_spacing = float(np.median(model_tree.query(model[:: max(1, len(model) // 5000)], k=2)[0][:, 1]))
     near = gates.near_mm
-    d, j = scan_tree.query(model, k=1)
+    d, j = kd_query(scan_tree, model)
     if scan.normals is not None:
         r = np.abs(np.einsum("ij,ij->i", model - S[j], scan.normals[j]))
     else:
@@ -134,7 +135,7 @@ def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates, *, model_expec
     qi = cnt[:: max(1, len(cnt) // 20000)]
     q = S[qi]
     nq = None if scan.normals is None else scan.normals[qi]
-    d2, k = model_tree.query(q, k=1)
+    d2, k = kd_query(model_tree, q)
     r2 = d2 if nq is None else np.abs(np.einsum("ij,ij->i", q - model[k], nq))
     explained = float(np.mean((r2 <= near) & (d2 <= max(near, 2.0 * model_spacing)))) if len(q) else 0.0
     return {"fit_residual_mm": float(np.median(r[exp] if exp.any() else r)), "coverage": coverage,

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._threads import kd_query
 from ..errors import InputError
 from ..transforms import apply, check_rigid, grid_keys, orient, rot_z
 from ..types import Cloud, ViewSet
@@ -208,7 +209,7 @@ def view_gap(points: list, normals: list, angles_deg: list, *, max_step_deg: flo
         """Median point-to-plane distance of ``q`` to their ``k_nn``-th nearest point of view ``v``
         (on the same face), or NaN."""
         P, N, t = view(v)
-        d, k = t.query(q, k=k_nn, distance_upper_bound=radius_mm)
+        d, k = kd_query(t, q, k_nn, radius_mm)
         if k_nn > 1:
             d, k = d[:, -1], k[:, -1]
         ok = np.isfinite(d)

@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
+from .._threads import kd_query
 from ..errors import InputError
 from ..transforms import pca_normals
 from ._downsample import downsample_indices
@@ -158,7 +159,7 @@ def bcpd_plus(reference, scan, query, config: FineConfig | None = None, *,
                         init_sigma_factor * init.sigma2_mm2)
     res = bcpd(scn[ix], ref[iy], cfg.bcpd, query=qry, normals_x=nx, normals_y=ny, init=warm)
     t2 = time.perf_counter()
-    dist, _ = scan_tree.query(res.y, k=1)
+    dist, _ = kd_query(scan_tree, res.y)
     residual = float(np.median(dist))
     coverage = float(np.mean(dist <= cfg.coverage_radius_mm))
     t3 = time.perf_counter()

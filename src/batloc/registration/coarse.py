@@ -34,6 +34,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .._threads import kd_query
 from ..transforms import apply, rotation_angle_deg, rotation_error_deg, unit, unit_vector
 from ..types import Cloud
 from .features import FeatureConfig, Features, compute_features, match_features
@@ -314,7 +315,7 @@ def _to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
 
 
 def _score(tree, ref_pts: np.ndarray, T: np.ndarray, thr: float) -> tuple[float, float]:
-    d, _ = tree.query(apply(T, ref_pts), k=1, distance_upper_bound=thr)
+    d, _ = kd_query(tree, apply(T, ref_pts), 1, thr)
     ok = np.isfinite(d)
     fit = float(ok.mean())
     rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("nan")
@@ -344,7 +345,7 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
     max_d = cfg.refine_distance_factor * voxel
     for _ in range(cfg.refine_iterations):
         P = apply(T, src)
-        d, j = tree.query(P, k=1, distance_upper_bound=max_d)
+        d, j = kd_query(tree, P, 1, max_d)
         ok = np.isfinite(d)
         if ok.sum() < 6:
             break
@@ -380,7 +381,7 @@ def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float =
     S = np.asarray(S, float).copy()
     for _ in range(iterations):
         Q = apply(S, P)
-        d, j = tree.query(Q, k=1, distance_upper_bound=max_d)
+        d, j = kd_query(tree, Q, 1, max_d)
         ok = np.isfinite(d)
         if ok.sum() < 10:
             break
@@ -456,8 +457,8 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
         raise ValueError(f"ref_trees were built on {trees.tree.n} points, ref has {len(ref)}")
     S = _self_icp(trees.icp_points, S, tree=trees.icp_tree)
     S_ref = apply(S, ref)
-    d_b, _ = trees.tree.query(S_ref, k=1)    # q whose image S q is off the surface
-    d_a, _ = cKDTree(S_ref).query(ref, k=1)  # p that no S q covers
+    d_b, _ = kd_query(trees.tree, S_ref)    # q whose image S q is off the surface
+    d_a, _ = kd_query(cKDTree(S_ref), ref)  # p that no S q covers
     lim = cfg.asymmetry_mm if min_mm is None else float(min_mm)
     Da = ref[(d_a > lim) & vis_a]
     Db = ref[(d_b > lim) & vis_b]
@@ -466,7 +467,7 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
         if len(P) < 20:
             return float("nan")
         P = np.asarray(pose(P), float)
-        d, j = scan_tree.query(P, k=1, distance_upper_bound=cfg.asymmetry_radius_mm)
+        d, j = kd_query(scan_tree, P, 1, cfg.asymmetry_radius_mm)
         ok = np.isfinite(d)
         good = np.zeros(len(P), bool)
         if scan_normals is not None:

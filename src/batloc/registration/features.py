@@ -159,10 +159,12 @@ def match_features(src: Features, dst: Features, config: FeatureConfig | None = 
     """
     from scipy.spatial import cKDTree
 
+    from .._threads import kd_query
+
     cfg = config if config is not None else FeatureConfig()
     k = min(cfg.top_k, len(dst), len(src))
     tree_d = cKDTree(dst.descriptors)
-    dist, j = tree_d.query(src.descriptors, k=k, eps=cfg.knn_eps)
+    dist, j = kd_query(tree_d, src.descriptors, k, eps=cfg.knn_eps)
     dist = dist.reshape(len(src), k)
     j = j.reshape(len(src), k)
     i = np.repeat(np.arange(len(src)), k)
@@ -170,7 +172,7 @@ def match_features(src: Features, dst: Features, config: FeatureConfig | None = 
     dist = dist.ravel()
     if cfg.mutual:
         tree_s = cKDTree(src.descriptors)
-        _, back = tree_s.query(dst.descriptors, k=k, eps=cfg.knn_eps)
+        _, back = kd_query(tree_s, dst.descriptors, k, eps=cfg.knn_eps)
         back = back.reshape(len(dst), k)
         ok = (back[j] == i[:, None]).any(axis=1)
         i, j, dist = i[ok], j[ok], dist[ok]
