@@ -92,3 +92,20 @@ def test_kd_query_on_the_pool_is_scipys_query():
             assert np.array_equal(i0, i1) and np.array_equal(d0, d1)
     d, i = kd_query(tree, Q[:0], 4, 1.0)
     assert d.shape == (0, 4) and i.shape == (0, 4)
+
+
+@pytest.mark.parametrize("shape, voxel", [((40000, 3), 0.02), ((40000, 3), 1e-6), ((3000, 2), 0.05)])
+def test_downsample_voxel_counts_table_equals_sort(shape, voxel, monkeypatch):
+    """BCPD++'s density-weighted downsampling: the compiled voxel keys with a count table draw
+    exactly the points the sort-based count draws (a grid too fine for a table, and 2-D data,
+    take the sort)."""
+    from batloc.registration import _downsample
+    from batloc.transforms import grid_keys
+
+    P = np.random.default_rng(3).random(shape) * [1.0, 2.0, 0.5][: shape[1]]
+    _, key, _ = grid_keys(np.floor((P - P.min(axis=0)) / voxel).astype(np.int64))
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    assert np.array_equal(_downsample._voxel_counts(P, voxel), counts[inv.ravel()])
+    fast = _downsample.downsample_indices(P, 1000, voxel, np.random.default_rng(0))
+    monkeypatch.setattr(_downsample, "MAX_TABLE_CELLS_PER_POINT", -1)
+    assert np.array_equal(fast, _downsample.downsample_indices(P, 1000, voxel, np.random.default_rng(0)))

@@ -12,8 +12,52 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from ..transforms import grid_keys
+
+#: a voxel count table (``np.bincount``) is used up to this many cells per point, else a sort
+MAX_TABLE_CELLS_PER_POINT = 16
+
+
+@njit(cache=True, nogil=True)
+def _voxel_keys_3d(P, voxel):  # pragma: no cover (compiled)
+    """One pass each for the extent and the keys: what ``grid_keys(floor((P - min P) / voxel))``
+    gives for (N, 3) points, without its five (N, 3) temporaries (each costs a page-faulting
+    allocation here: 25 of the 38 ms of a 157,000-point scan's downsampling)."""
+    n = P.shape[0]
+    lo = np.empty(3)
+    for d in range(3):
+        lo[d] = P[0, d]
+    for i in range(1, n):
+        for d in range(3):
+            if P[i, d] < lo[d]:
+                lo[d] = P[i, d]
+    hi = np.zeros(3, np.int64)
+    cells = np.empty((n, 3), np.int64)
+    for i in range(n):
+        for d in range(3):
+            c = np.int64(np.floor((P[i, d] - lo[d]) / voxel))
+            cells[i, d] = c
+            if c > hi[d]:
+                hi[d] = c
+    dims = hi + 1
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        keys[i] = (cells[i, 0] * dims[1] + cells[i, 1]) * dims[2] + cells[i, 2]
+    return keys, dims
+
+
+def _voxel_counts(P: np.ndarray, voxel: float) -> np.ndarray:
+    """Points in each point's voxel of side ``voxel`` (grid anchored at the points' minimum), (N,)."""
+    if P.ndim == 2 and P.shape[1] == 3:
+        key, dims = _voxel_keys_3d(np.ascontiguousarray(P, dtype=np.float64), float(voxel))
+        if int(dims[0]) * int(dims[1]) * int(dims[2]) <= MAX_TABLE_CELLS_PER_POINT * len(P):  # Python ints
+            return np.bincount(key)[key]
+    else:
+        _, key, _ = grid_keys(np.floor((P - P.min(axis=0)) / voxel).astype(np.int64))
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    return counts[inv.ravel()]
 
 
 @dataclass(frozen=True)
@@ -58,9 +102,7 @@ def downsample_indices(P: np.ndarray, n: int, voxel: float, rng: np.random.Gener
         return np.arange(N)
     if voxel > 0:
         # one integer per voxel (no overflow below 2^63 cells)
-        _, key, _ = grid_keys(np.floor((P - P.min(axis=0)) / voxel).astype(np.int64))
-        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-        w = 1.0 / counts[inv.ravel()]
+        w = 1.0 / _voxel_counts(P, voxel)
         w /= w.sum()
         idx = rng.choice(N, size=n, replace=False, p=w)
     else:
