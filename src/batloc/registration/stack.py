@@ -33,6 +33,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
@@ -125,6 +126,21 @@ def _hat(s: np.ndarray, s0: float, h: float, B: int) -> tuple[np.ndarray, np.nda
     return k, u - k
 
 
+@njit(cache=True, nogil=True)
+def _agreement(Xn, Pn, jj, rows, signed, thr):  # pragma: no cover (compiled)
+    """``(Xn[jj[i, c]] . Pn[rows[i]]) >= thr`` (absolute value unless ``signed``), (n, k) bools,
+    without the (n, k, 3) gathers of the NumPy form (a fifth of the along-stack step's time)."""
+    n, k = jj.shape
+    out = np.zeros((n, k), np.bool_)
+    for i in range(n):
+        r = rows[i]
+        for c in range(k):
+            j = jj[i, c]
+            a = Xn[j, 0] * Pn[r, 0] + Xn[j, 1] * Pn[r, 1] + Xn[j, 2] * Pn[r, 2]
+            out[i, c] = (a if signed else abs(a)) >= thr
+    return out
+
+
 def _match(tree: cKDTree, cur: np.ndarray, Pn: np.ndarray, Xn: np.ndarray, cfg: StackConfig):
     """For each model point the nearest of its ``neighbours`` scan points within
     ``max_distance_mm`` whose normal agrees; returns (model rows, scan rows)."""
@@ -132,8 +148,9 @@ def _match(tree: cKDTree, cur: np.ndarray, Pn: np.ndarray, Xn: np.ndarray, cfg: 
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
 
     def agrees(jj, rows):
-        a = np.einsum("...d,...d->...", Xn[jj], Pn[rows] if jj.ndim == 1 else Pn[rows][:, None, :])
-        return (a if cfg.signed_normals else np.abs(a)) >= cfg.min_normal_agreement
+        ok = _agreement(Xn, Pn, np.ascontiguousarray(jj, np.int64).reshape(len(rows), -1),
+                        np.ascontiguousarray(rows, np.int64), bool(cfg.signed_normals), float(cfg.min_normal_agreement))
+        return ok.reshape(jj.shape)
 
     # the nearest scan point first (a k=1 query is several times cheaper): where it is in range
     # and agrees, it is the answer; the k-neighbour search runs only for the other points
