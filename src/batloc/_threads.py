@@ -9,7 +9,10 @@ whatever ``workers`` is.
 :func:`kd_query` is ``cKDTree.query`` over those ranges: scipy's own ``workers=-1`` starts new
 threads on every call, which costs more than the search itself for the 10^4-10^5 queries of the
 fine stage (20,000 nearest-neighbour queries into a 157,000-point scan: 11.0 ms with
-``workers=-1``, 13.5 ms on one thread, 6.7 ms on this pool's two).
+``workers=-1``, 13.5 ms on one thread, 6.7 ms on this pool's two). :func:`kd_tree` builds the
+trees it queries with scipy's sliding-midpoint split instead of the median one: 31 instead of
+53 ms for that scan, the queries as fast or faster, the answers the same (the nearest point is
+the nearest point, whatever the tree's shape; only exact ties may come in another order).
 """
 from __future__ import annotations
 
@@ -19,7 +22,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["CHUNKS", "MIN_PARALLEL_WORK", "blas_one_thread", "kd_query", "map_ranges", "n_workers"]
+__all__ = ["CHUNKS", "MIN_PARALLEL_WORK", "blas_one_thread", "kd_query", "kd_tree", "map_ranges", "n_workers"]
 
 #: fixed number of row ranges work is cut into (up to this many threads are used)
 CHUNKS = 4
@@ -62,6 +65,14 @@ def map_ranges(fn, n: int, work: int, workers: int | None):
     if pool is None:
         pool = _POOLS[w] = ThreadPoolExecutor(max_workers=w, thread_name_prefix="batloc-estep")
     return list(pool.map(lambda r: fn(*r), rr))
+
+
+def kd_tree(points: np.ndarray):
+    """A ``scipy.spatial.cKDTree`` over ``points`` (n, D), built by sliding-midpoint splits
+    (``balanced_tree=False``): faster to build on the scans' and models' surfaces, same answers."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(np.asarray(points, float), balanced_tree=False)
 
 
 def kd_query(tree, queries: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf,

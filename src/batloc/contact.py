@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from ._raycast import mesh_distance, mesh_scene
-from ._threads import kd_query
+from ._threads import kd_query, kd_tree
 from .transforms import apply, rot_z
 
 __all__ = ["ContactConfig", "ContactRegions", "contact_term", "fixture_in_camera", "view_centres", "points_near_mesh",
@@ -179,7 +179,7 @@ def find_contact(scan, model: np.ndarray, config: ContactConfig, scan_tree: cKDT
     n = len(S)
     if not config.detect or n == 0:
         return ContactRegions.none(n)
-    d, _ = kd_query(cKDTree(model), S, 1, 4 * config.touch_mm)
+    d, _ = kd_query(kd_tree(model), S, 1, 4 * config.touch_mm)
     un = d > config.unexplained_mm
     if exclude is not None:
         un &= ~exclude
@@ -202,7 +202,7 @@ def find_contact(scan, model: np.ndarray, config: ContactConfig, scan_tree: cKDT
     removed = np.zeros(n, bool)
     removed[idx[keep]] = True
     if config.dilate_mm > 0:
-        tree = scan_tree if scan_tree is not None else cKDTree(S)
+        tree = scan_tree if scan_tree is not None else kd_tree(S)
         near = tree.query_ball_point(pts[:: max(1, len(pts) // 20000)], config.dilate_mm)
         removed[np.unique(np.concatenate([np.asarray(x, int) for x in near]))] = True
     return ContactRegions(removed, pts, n_regions, float(len(pts) / n))

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._threads import kd_query
+from ._threads import kd_query, kd_tree
 from .io import write_text_atomic
 from .result import LocalizedPath
 from .transforms import apply, orient, pca_normals, unit
@@ -245,9 +245,8 @@ def project_to_surface(Q: np.ndarray, points: np.ndarray, normals: np.ndarray, t
     normal : ndarray, shape (S, 3)
         The surface's unit normal there (signed like the chosen sample's).
     """
-    from scipy.spatial import cKDTree
 
-    tree = tree if tree is not None else cKDTree(points)
+    tree = tree if tree is not None else kd_tree(points)
     X = np.array(Q, float, copy=True)
     n = np.zeros_like(X)
     rows = np.arange(len(X))
@@ -272,18 +271,17 @@ def projection_cloud(reference_points, reference_normals, surface) -> tuple:
     -------
     points (R, 3), normals (R, 3), cKDTree
     """
-    from scipy.spatial import cKDTree
 
     P = np.asarray(reference_points, float)
     N = unit(np.asarray(reference_normals, float))
     S = None if surface is None else np.asarray(surface, float)
     if S is not None and len(S):
-        vis = cKDTree(P)
+        vis = kd_tree(P)
         spacing = float(np.median(vis.query(P[:: max(1, len(P) // 2000)], k=2)[0][:, 1]))
         far = kd_query(vis, S)[0] > 1.5 * spacing
         if far.any():
             P, N = np.vstack([P, S[far]]), np.vstack([N, pca_normals(S, S)[far]])
-    return P, N, cKDTree(P)
+    return P, N, kd_tree(P)
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:

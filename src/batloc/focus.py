@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ._threads import kd_query
+from ._threads import kd_query, kd_tree
 from .errors import InputError
 from .types import Cloud, SupportPoints
 
@@ -196,7 +196,6 @@ def path_segments(xyz: np.ndarray, paths) -> tuple[np.ndarray, np.ndarray]:
 def near(X: np.ndarray, anchors: np.ndarray, paths, margin_mm: float) -> np.ndarray:
     """Which points of ``X`` (n, 3) lie within ``margin_mm`` of an anchor (K, 3) or of a segment
     between consecutive anchors of one path (``paths``: name per anchor, ``''`` for none). bool (n,)."""
-    from scipy.spatial import cKDTree
 
     X = np.asarray(X, float)
     A = np.asarray(anchors, float)
@@ -205,7 +204,7 @@ def near(X: np.ndarray, anchors: np.ndarray, paths, margin_mm: float) -> np.ndar
     S0, S1 = path_segments(A, paths)
     # a point within the margin of a segment is within margin + half its length of an end
     reach = margin_mm + (0.5 * float(np.linalg.norm(S1 - S0, axis=1).max()) if len(S0) else 0.0)
-    d, _ = kd_query(cKDTree(A), X, 1, reach * (1 + 1e-9))
+    d, _ = kd_query(kd_tree(A), X, 1, reach * (1 + 1e-9))
     if len(S0):
         cand = np.flatnonzero(np.isfinite(d) & (d > margin_mm))
         d[cand] = np.minimum(d[cand], _distance_to_segments(X[cand], S0, S1))
@@ -405,7 +404,6 @@ def focus_fine_stage(pose, scan: Cloud, scan_tree, points: SupportPoints, coarse
     """
     from dataclasses import replace
 
-    from scipy.spatial import cKDTree
 
     def whole(p, s, t):
         return p.fit(s, cfg, t)
@@ -419,4 +417,4 @@ def focus_fine_stage(pose, scan: Cloud, scan_tree, points: SupportPoints, coarse
     cropped = scan.subset(foc.region.scan)
     info = {**foc.region.info(), "whole_pass_s": time.perf_counter() - t0}
     return (replace(pose, ref_cam=pose.ref_cam[m], ref_normals_cam=pose.ref_normals_cam[m]), cropped,
-            cKDTree(cropped.points), foc.fit, info)
+            kd_tree(cropped.points), foc.fit, info)

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ._threads import kd_tree
 from .config import PipelineConfig, resolve_config
 from .errors import InputError
 from .gates import GateInputs, evaluate_gates
@@ -320,7 +321,7 @@ def _acquire_scene(scan, views, merged, calibration, fixture, cfg: PipelineConfi
         raise InputError(None, f"only {len(cloud)} scan points survived preprocessing: nothing to register "
                          "(check the crop volume and the calibration)")
     T_obj_to_cam = None if calibration is None else calibration.object_to_camera
-    return _Scene(cloud, cKDTree(cloud.points), T_obj_to_cam, angles, fix_cam, n_on_fixture, timings, counts)
+    return _Scene(cloud, kd_tree(cloud.points), T_obj_to_cam, angles, fix_cam, n_on_fixture, timings, counts)
 
 
 @dataclass(frozen=True)
@@ -375,7 +376,7 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
         con = find_contact(cloud, f.deform(dense), cfg.contact, tree)
         if con.n_regions:
             kept = cloud.subset(~con.removed)
-            f = fit_on(p, kept, cKDTree(kept.points))
+            f = fit_on(p, kept, kd_tree(kept.points))
         return f, con
 
     if cfg.stages == "full":
@@ -429,7 +430,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
     counted = ~contact.removed
     fq = fit_quality(fitted.model, scene.cloud, scene.tree, cfg.gates, model_expected=fitted.model_expected,
                      scan_counted=counted)
-    seen_tree = scene.tree if not contact.removed.any() else cKDTree(scene.cloud.points[counted])
+    seen_tree = scene.tree if not contact.removed.any() else kd_tree(scene.cloud.points[counted])
     gap = None
     if fitted.fit is not None:
         si = fitted.fit.fine.source_index

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ._threads import kd_query
+from ._threads import kd_query, kd_tree
 from .contact import ContactRegions, contact_sigma
 from .transforms import orthonormal_rows
 from .types import Cloud
@@ -119,7 +119,7 @@ def fit_quality(model: np.ndarray, scan: Cloud, scan_tree, gates, *, model_expec
     S = scan.points
     sub = S[:: max(1, len(S) // 5000)]
     scan_spacing = float(np.median(scan_tree.query(sub, k=2)[0][:, 1]))
-    model_tree = cKDTree(model)
+    model_tree = kd_tree(model)
     model_spacing = float(np.median(model_tree.query(model[:: max(1, len(model) // 5000)], k=2)[0][:, 1]))
     near = gates.near_mm
     d, j = kd_query(scan_tree, model)

@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from .._threads import kd_query
+from .._threads import kd_query, kd_tree
 from ..errors import InputError
 from ..transforms import pca_normals
 from ._downsample import downsample_indices
@@ -148,7 +148,7 @@ def bcpd_plus(reference, scan, query, config: FineConfig | None = None, *,
     t1 = time.perf_counter()
     nx = ny = None
     if scan_tree is None or scan_tree.n != len(scn):
-        scan_tree = cKDTree(scn)
+        scan_tree = kd_tree(scn)
     if cfg.use_normals:
         ny = _normals_for(iy, ref, reference_normals, cfg.normal_k)
         nx = _normals_for(ix, scn, scan_normals, cfg.normal_k, scan_tree)

@@ -34,7 +34,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .._threads import kd_query
+from .._threads import kd_query, kd_tree
 from ..transforms import apply, rotation_angle_deg, rotation_error_deg, unit, unit_vector
 from ..types import Cloud
 from .features import FeatureConfig, Features, compute_features, match_features
@@ -330,7 +330,6 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
     ``refine_distance_factor * voxel``; stops after ``refine_iterations`` or when the update is
     below 1e-9 (rad / mm).
     """
-    from scipy.spatial import cKDTree
 
     from ..transforms import make_transform, project_to_so3
 
@@ -340,7 +339,7 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
     dst = np.asarray(dst_pcd.points, dtype=float)
     dst_n = np.asarray(dst_pcd.normals, dtype=float) if dst_pcd.has_normals() else None
     plane = cfg.refine == "point_to_plane" and dst_n is not None
-    tree = cKDTree(dst)
+    tree = kd_tree(dst)
     T = np.asarray(T, dtype=float).copy()
     max_d = cfg.refine_distance_factor * voxel
     for _ in range(cfg.refine_iterations):
@@ -373,11 +372,10 @@ def _refine(src_pcd, dst_pcd, T: np.ndarray, cfg: CoarseConfig, voxel: float) ->
 def _self_icp(P: np.ndarray, S: np.ndarray, iterations: int = 15, max_d: float = 8.0, tree=None) -> np.ndarray:
     """Refine ``S`` (4x4, reference to reference) so that ``S P`` lies on ``P`` (point to point);
     ``tree``: a KD-tree over ``P`` where the caller has one."""
-    from scipy.spatial import cKDTree
 
     from ..transforms import kabsch
 
-    tree = cKDTree(P) if tree is None else tree
+    tree = kd_tree(P) if tree is None else tree
     S = np.asarray(S, float).copy()
     for _ in range(iterations):
         Q = apply(S, P)
@@ -404,10 +402,9 @@ class ReferenceTrees:
 
     @classmethod
     def of(cls, ref: np.ndarray) -> ReferenceTrees:
-        from scipy.spatial import cKDTree
 
         sub = ref[:: max(1, len(ref) // 20000)]
-        return cls(cKDTree(ref), sub, cKDTree(sub))
+        return cls(kd_tree(ref), sub, kd_tree(sub))
 
 
 def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: np.ndarray, pose_a, pose_b,
@@ -450,7 +447,6 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
     n_diff : int
         Telling points of both poses together.
     """
-    from scipy.spatial import cKDTree
 
     trees = ReferenceTrees.of(ref) if ref_trees is None else ref_trees
     if trees.tree.n != len(ref):
@@ -458,7 +454,7 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
     S = _self_icp(trees.icp_points, S, tree=trees.icp_tree)
     S_ref = apply(S, ref)
     d_b, _ = kd_query(trees.tree, S_ref)    # q whose image S q is off the surface
-    d_a, _ = kd_query(cKDTree(S_ref), ref)  # p that no S q covers
+    d_a, _ = kd_query(kd_tree(S_ref), ref)  # p that no S q covers
     lim = cfg.asymmetry_mm if min_mm is None else float(min_mm)
     Da = ref[(d_a > lim) & vis_a]
     Db = ref[(d_b > lim) & vis_b]
@@ -543,7 +539,7 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     src_all = f_ref.points[corr.src_idx]
     dst_all = f_scan.points[corr.dst_idx]
 
-    tree = cKDTree(f_scan.points)
+    tree = kd_tree(f_scan.points)
     thr = cfg.fit_threshold_factor * voxel
     pre_thr = cfg.refine_distance_factor * voxel
     centre = f_ref.points.mean(axis=0)
@@ -724,7 +720,7 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     if cfg.asymmetry_check and tres.valid and any(c[3] != k_best for c in rivals):
         S = np.asarray(scan.points, float)
         Sn = None if scan.normals is None else np.asarray(scan.normals, float)
-        s_tree = cKDTree(S) if scan_tree is None else scan_tree
+        s_tree = kd_tree(S) if scan_tree is None else scan_tree
         R_pts = np.asarray(reference.points, float)
         masks = [np.asarray(m, bool) for _, m in placements]
         sub = max(1, len(R_pts) // 60000)

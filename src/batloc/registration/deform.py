@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .._threads import kd_tree
 from ..transforms import unit
 from ..types import Cloud
 from ._fine import FineConfig, FineResult, bcpd_plus
@@ -162,7 +163,7 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
     DeformationFit
     """
     t0 = time.perf_counter()
-    tree = scan_tree if scan_tree is not None else cKDTree(scan.points)
+    tree = scan_tree if scan_tree is not None else kd_tree(scan.points)
     res_fine = bcpd_plus(ref_cam, scan.points, points_rigid, config=fine,
                          reference_normals=ref_normals_cam, scan_normals=scan.normals,
                          init=None if init is None else init.fine, init_sigma_factor=init_sigma_factor,

@@ -37,7 +37,7 @@ from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from .._threads import kd_query
+from .._threads import kd_query, kd_tree
 from ..transforms import unit
 
 __all__ = ["StackConfig", "StackResult", "refine_along_stack"]
@@ -265,7 +265,7 @@ def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
     X = np.asarray(scan, float)
     Xn = unit(scan_normals)
     Qp = np.asarray(query, float).reshape(-1, 3)
-    tree = scan_tree if scan_tree is not None else cKDTree(X)
+    tree = scan_tree if scan_tree is not None else kd_tree(X)
 
     # only model points whose normal has a component along the axis can say anything
     useful = np.abs(Pn @ a) >= cfg.min_axis_normal

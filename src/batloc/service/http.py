@@ -166,7 +166,9 @@ def create_app(service: Service, token: str | None = None):
         # shielded: a client that disconnects does not cancel the job; its result stays under GET
         job = await asyncio.shield(asyncio.wrap_future(fut))
         if job.state == "done":
-            return job.result
+            # the result is plain JSON types already: rendered directly (FastAPI's jsonable_encoder
+            # walk of a 270 kB result took 38 ms of the job's latency)
+            return JSONResponse(job.result)
         status = 500 if job.error_kind == "internal" else 422
         return _error(status, job.error or "the job failed", state=job.state, id=job.id)
 
