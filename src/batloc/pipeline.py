@@ -118,6 +118,9 @@ def warm_up() -> float:
                     placements=[(np.array([0.0, 0.0, 1.0]), np.ones(len(ref), bool))])
     fine_register(apply(T_ref_to_cam, P), scan.points, apply(T_ref_to_cam, P[:5]), FineConfig(n_points=400),
                   reference_normals=scan.normals, scan_normals=scan.normals)
+    from .registration.stack import _agreement  # the along-stack step's kernel (the box has no stack)
+
+    _agreement(N, N, np.zeros((1, 1), np.int64), np.zeros(1, np.int64), True, 0.8)
     return time.perf_counter() - t0
 
 

@@ -23,8 +23,8 @@ MAX_TABLE_CELLS_PER_POINT = 16
 @njit(cache=True, nogil=True)
 def _voxel_keys_3d(P, voxel):  # pragma: no cover (compiled)
     """One pass each for the extent and the keys: what ``grid_keys(floor((P - min P) / voxel))``
-    gives for (N, 3) points, without its five (N, 3) temporaries (each costs a page-faulting
-    allocation here: 25 of the 38 ms of a 157,000-point scan's downsampling)."""
+    gives for (N, 3) points, without its (N, 3) temporaries and NumPy's slow reductions over the
+    short axis (``P.min(axis=0)`` alone took 5 ms of a 157,000-point scan's 33 ms)."""
     n = P.shape[0]
     lo = np.empty(3)
     for d in range(3):
