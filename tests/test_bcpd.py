@@ -269,13 +269,13 @@ def test_estep_same_result_on_any_number_of_threads(rng):
         for name in ("nu", "nup", "PX"):
             assert np.array_equal(getattr(one, name), getattr(three, name)), name
     # and the several-range result is the single-range one up to rounding
-    from batloc.registration import _estep
+    from batloc import _threads
 
     ref = estep_dense(X, Y, 0.5, a, 0.1, 50.0, block_entries=10**9, workers=1)
     split = estep_dense(X, Y, 0.5, a, 0.1, 50.0, workers=3)
     np.testing.assert_allclose(split.nu, ref.nu, rtol=1e-12)
     np.testing.assert_allclose(split.PX, ref.PX, rtol=1e-12, atol=1e-14)
-    assert _estep.CHUNKS > 1
+    assert _threads.CHUNKS > 1
 
 
 def test_nystrom_sigma2_terms_from_one_product(rng):

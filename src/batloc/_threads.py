@@ -63,7 +63,7 @@ def map_ranges(fn, n: int, work: int, workers: int | None):
         return [fn(lo, hi) for lo, hi in rr]
     pool = _POOLS.get(w)
     if pool is None:
-        pool = _POOLS[w] = ThreadPoolExecutor(max_workers=w, thread_name_prefix="batloc-estep")
+        pool = _POOLS[w] = ThreadPoolExecutor(max_workers=w, thread_name_prefix="batloc-pool")
     return list(pool.map(lambda r: fn(*r), rr))
 
 

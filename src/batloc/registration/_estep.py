@@ -24,11 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._threads import CHUNKS, MIN_PARALLEL_WORK, blas_one_thread, map_ranges, n_workers
+from .._threads import map_ranges, n_workers
 from ._kernels import gauss_matrix, sqdist
 
-__all__ = ["CHUNKS", "MIN_PARALLEL_WORK", "EStats", "blas_one_thread", "estep_dense", "estep_kdtree",
-           "estep_nystrom", "gauss_affinity", "knn", "map_ranges", "n_workers"]
+__all__ = ["EStats", "estep_dense", "estep_kdtree", "estep_nystrom", "gauss_affinity", "knn"]
 
 
 @dataclass(frozen=True)

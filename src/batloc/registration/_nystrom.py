@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._estep import MIN_PARALLEL_WORK, blas_one_thread, map_ranges
+from .._threads import MIN_PARALLEL_WORK, blas_one_thread, map_ranges
 from ._kernels import kernel_diag, kernel_matrix
 
 #: up to this many points the small dense linear algebra of BCPD stays in numpy: importing

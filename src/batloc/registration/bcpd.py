@@ -33,10 +33,11 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from .._threads import map_ranges, n_workers
 from ..errors import InputError
 from ..transforms import unit
 from ._downsample import downsample_indices, parse_downsample
-from ._estep import EStats, estep_dense, estep_kdtree, estep_nystrom, knn, map_ranges, n_workers
+from ._estep import EStats, estep_dense, estep_kdtree, estep_nystrom, knn
 from ._gp import DisplacementField, interpolate, posterior_var_from_features
 from ._nystrom import NUMPY_LINALG_MAX, exact_basis, nystrom_basis
 
@@ -45,7 +46,7 @@ log = logging.getLogger(__name__)
 __all__ = ["BCPDConfig", "BCPDResult", "BCPDInit", "bcpd"]
 
 #: the M x r x r Gram matrix of the displacement update is split over threads from
-#: M r^2 / GRAM_WORK_PER_ENTRY >= the E-step's MIN_PARALLEL_WORK (about M r^2 >= 2e7)
+#: M r^2 / GRAM_WORK_PER_ENTRY >= ``batloc._threads.MIN_PARALLEL_WORK`` (about M r^2 >= 2e7)
 GRAM_WORK_PER_ENTRY = 200
 #: from this rank of G on, the displacement update is solved by preconditioned CG (see _GSolver)
 PCG_MIN_RANK = 400
