@@ -109,3 +109,13 @@ def test_downsample_voxel_counts_table_equals_sort(shape, voxel, monkeypatch):
     fast = _downsample.downsample_indices(P, 1000, voxel, np.random.default_rng(0))
     monkeypatch.setattr(_downsample, "MAX_TABLE_CELLS_PER_POINT", -1)
     assert np.array_equal(fast, _downsample.downsample_indices(P, 1000, voxel, np.random.default_rng(0)))
+
+
+def test_warm_up_compiles_the_fine_stages_kernels():
+    """pipeline.warm_up runs the deform stage with a stack axis, so the along-stack step's kernel
+    and the downsampling's are loaded before the first module (not in its latency)."""
+    from batloc.pipeline import warm_up
+    from batloc.registration import _downsample, stack
+
+    warm_up()
+    assert stack._agreement.signatures and _downsample._voxel_keys_3d.signatures

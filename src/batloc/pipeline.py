@@ -116,11 +116,10 @@ def warm_up() -> float:
     scan = Cloud(apply(T_ref_to_cam, P), apply(T_ref_to_cam, N, rotate_only=True))
     coarse_register(ref, scan, up_camera=np.array([0.0, 0.0, 1.0]),
                     placements=[(np.array([0.0, 0.0, 1.0]), np.ones(len(ref), bool))])
+    # with a stack axis (the box's z), so the along-stack and sideways corrections' kernels load too
     fine_register(apply(T_ref_to_cam, P), scan.points, apply(T_ref_to_cam, P[:5]), FineConfig(n_points=400),
-                  reference_normals=scan.normals, scan_normals=scan.normals)
-    from .registration.stack import _agreement  # the along-stack step's kernel (the box has no stack)
-
-    _agreement(N, N, np.zeros((1, 1), np.int64), np.zeros(1, np.int64), True, 0.8)
+                  reference_normals=scan.normals, scan_normals=scan.normals,
+                  stack_axis=apply(T_ref_to_cam, np.array([0.0, 0.0, 1.0]), rotate_only=True))
     return time.perf_counter() - t0
 
 
