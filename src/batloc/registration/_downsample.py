@@ -22,29 +22,26 @@ MAX_TABLE_CELLS_PER_POINT = 16
 
 @njit(cache=True, nogil=True)
 def _voxel_keys_3d(P, voxel):  # pragma: no cover (compiled)
-    """One pass each for the extent and the keys: what ``grid_keys(floor((P - min P) / voxel))``
-    gives for (N, 3) points, without its (N, 3) temporaries and NumPy's slow reductions over the
-    short axis (``P.min(axis=0)`` alone took 5 ms of a 157,000-point scan's 33 ms)."""
+    """What ``grid_keys(floor((P - min P) / voxel))`` gives for (N, 3) points, in two passes (the
+    extent, then the keys) without NumPy's (N, 3) temporaries and its slow reductions over the
+    short axis (``P.min(axis=0)`` alone took 5 ms of a 157,000-point scan's 33 ms). The largest
+    cell is the largest point's: ``floor((p - lo) / voxel)`` does not decrease with ``p``."""
     n = P.shape[0]
-    lo = np.empty(3)
-    for d in range(3):
-        lo[d] = P[0, d]
+    lo = P[0].copy()
+    hi = P[0].copy()
     for i in range(1, n):
         for d in range(3):
-            if P[i, d] < lo[d]:
-                lo[d] = P[i, d]
-    hi = np.zeros(3, np.int64)
-    cells = np.empty((n, 3), np.int64)
-    for i in range(n):
-        for d in range(3):
-            c = np.int64(np.floor((P[i, d] - lo[d]) / voxel))
-            cells[i, d] = c
-            if c > hi[d]:
-                hi[d] = c
-    dims = hi + 1
+            lo[d] = min(lo[d], P[i, d])
+            hi[d] = max(hi[d], P[i, d])
+    dims = np.empty(3, np.int64)
+    for d in range(3):
+        dims[d] = np.int64(np.floor((hi[d] - lo[d]) / voxel)) + 1
     keys = np.empty(n, np.int64)
     for i in range(n):
-        keys[i] = (cells[i, 0] * dims[1] + cells[i, 1]) * dims[2] + cells[i, 2]
+        c0 = np.int64(np.floor((P[i, 0] - lo[0]) / voxel))
+        c1 = np.int64(np.floor((P[i, 1] - lo[1]) / voxel))
+        c2 = np.int64(np.floor((P[i, 2] - lo[2]) / voxel))
+        keys[i] = (c0 * dims[1] + c1) * dims[2] + c2
     return keys, dims
 
 
