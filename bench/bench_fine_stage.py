@@ -12,8 +12,12 @@ worker's CPU seconds over the run; errors are the support points' against truth 
 which must not change.
 
     .venv/bin/python bench/bench_fine_stage.py [--per-kind 5] [--reps 3] [--before 04a357b]
+    .venv/bin/python bench/bench_fine_stage.py --campaign 7777:0,1,5,9 --before 6d02c8f --out FILE
 
-Writes bench/results/fine_stage.md (and fine_stage.json with every run).
+Writes bench/results/fine_stage.md (and fine_stage.json with every run). ``--campaign SEED:I,J,...``
+runs fault-campaign cases instead (:func:`batloc.campaign.draw_case`: other module families,
+fixtures, CAD export frames, missing views) as a campaign runs them, with the placement found
+(no up given) and the fixture given where the case says so; their inputs must be good ones.
 """
 from __future__ import annotations
 
@@ -37,6 +41,7 @@ from _env import machine_header, md_table  # noqa: E402
 STAGES = ("preprocessing", "merging", "coarse_registration", "fine_registration", "total")
 #: issue 17's baseline: main before the fine-stage work
 BASELINE = "04a357b"
+DEFAULT_OUT = str(HERE / "results" / "fine_stage.md")
 
 
 def worker() -> int:
@@ -51,13 +56,19 @@ def worker() -> int:
         path, cache = line.strip().split("\t")
         case = pickle.loads(Path(path).read_bytes())
         cfg = get_preset("B")
-        cfg = with_reference_up(cfg, np.asarray(case.reference_to_object)[:3, :3].T @ [0.0, 0.0, 1.0])
+        kw = {}
+        if isinstance(case, dict):  # a campaign case (--campaign): its views, fixture, placement found
+            kw["fixture"] = case["fixture"]
+            views, case = case["views"], case["case"]
+        else:
+            cfg = with_reference_up(cfg, np.asarray(case.reference_to_object)[:3, :3].T @ [0.0, 0.0, 1.0])
+            views = case.views
         key = (path, cache)
         if key not in refs:
             refs[key] = build_reference(case.reference_mesh, cfg.reference, cache_dir=Path(cache))
         load = os.getloadavg()[0]
         c0 = time.process_time()
-        res = localize(refs[key], case.points, views=case.views, calibration=case.calibration, config=cfg)
+        res = localize(refs[key], case.points, views=views, calibration=case.calibration, config=cfg, **kw)
         cpu = time.process_time() - c0
         truth = Truth(case.truth.ids, {"camera": case.truth.camera, "robot": case.truth.robot})
         e = point_errors(res, truth, "robot", estimated=True).errors_mm
@@ -106,7 +117,9 @@ def main(argv=None) -> int:
     ap.add_argument("--before", default=BASELINE, help="git revision of the 'before' code")
     ap.add_argument("--no-one-core", action="store_true", help="skip the 'after, 1 core' runs")
     ap.add_argument("--stack-change", type=float, default=14.0)
-    ap.add_argument("--out", default=str(HERE / "results" / "fine_stage.md"))
+    ap.add_argument("--campaign", default=None, metavar="SEED:I,J,...",
+                    help="fault-campaign cases (good inputs only) instead of Table 2's")
+    ap.add_argument("--out", default=DEFAULT_OUT)
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.worker:
@@ -116,6 +129,14 @@ def main(argv=None) -> int:
         return 2
     from bench_pipeline import draw_case
 
+    picks = None
+    if a.campaign is not None:
+        try:
+            seed_s, idx_s = a.campaign.split(":")
+            picks = (int(seed_s), [int(i) for i in idx_s.split(",")])
+        except ValueError:
+            print(f"bench_fine_stage: --campaign {a.campaign!r} must look like 7777:0,1,5", file=sys.stderr)
+            return 2
     repo = HERE.parent
     rev = subprocess.run(["git", "rev-parse", "--short", a.before], cwd=repo, capture_output=True, text=True)
     if rev.returncode:
@@ -129,11 +150,18 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     try:
         cases = []
-        for kind in ("pouch", "prismatic"):
-            for seed in range(100, 100 + a.per_kind):
-                p = tmp / f"{kind}_{seed}.pkl"
-                p.write_bytes(pickle.dumps(draw_case(seed, kind, a.stack_change)))
-                cases.append((kind, seed, p))
+        if picks is not None:
+            for i in picks[1]:
+                name, obj = _campaign_case(picks[0], i)
+                p = tmp / f"campaign_{i}.pkl"
+                p.write_bytes(pickle.dumps(obj))
+                cases.append((name, i, p))
+        else:
+            for kind in ("pouch", "prismatic"):
+                for seed in range(100, 100 + a.per_kind):
+                    p = tmp / f"{kind}_{seed}.pkl"
+                    p.write_bytes(pickle.dumps(draw_case(seed, kind, a.stack_change)))
+                    cases.append((kind, seed, p))
         variants = [("before", base_tree / "src", None), ("after", repo / "src", None)]
         if not a.no_one_core and len(os.sched_getaffinity(0)) > 1:
             variants.append(("after, 1 core", repo / "src", str(min(os.sched_getaffinity(0)))))
@@ -166,6 +194,20 @@ def main(argv=None) -> int:
     out.with_suffix(".json").write_text(json.dumps(runs, indent=1))
     print(text)
     return 0
+
+
+def _campaign_case(seed: int, index: int):
+    """Campaign case ``(seed, index)`` as the campaign simulates it: (variant name, the worker's dict)."""
+    from batloc import campaign
+
+    spec = campaign.draw_case(seed, index)
+    if spec.bad_input != "none":
+        raise SystemExit(f"bench_fine_stage: campaign case {seed}/{index} has a wrong input ({spec.bad_input}); "
+                         "pick good ones")
+    case = campaign.simulate_spec(spec)
+    views = [v for k, v in enumerate(case.views) if k not in spec.dropped_views]
+    name = spec.variant + ("+fixture" if spec.fixture_given else "")
+    return name, {"case": case, "views": views, "fixture": case.fixture_mesh if spec.fixture_given else None}
 
 
 def _report(runs, labels, cases, a, before_rev, header, wall) -> str:
@@ -204,8 +246,11 @@ def _report(runs, labels, cases, a, before_rev, header, wall) -> str:
     text = ["# Fine stage at preset B, before and after, side by side (issue 17)\n", header,
             f"- before: {before_rev} (a git worktree of it, imported by its own worker process); after: this "
             "checkout; 'after, 1 core': this checkout pinned to one core by taskset\n",
-            f"- cases: Table 2's, {a.per_kind} pouch + {a.per_kind} prismatic (bench_pipeline's draws, seeds 100+, "
-            f"~{a.stack_change:.0f} mm stack change), preset B with the up direction given, as in table2.md\n",
+            (f"- cases: fault campaign {a.campaign} (batloc.campaign.draw_case; the seed column is the case's "
+             "index), preset B, placement found (no up given), the fixture given where the case gives it, its "
+             "missing views left out\n") if a.campaign else
+            (f"- cases: Table 2's, {a.per_kind} pouch + {a.per_kind} prismatic (bench_pipeline's draws, seeds 100+, "
+             f"~{a.stack_change:.0f} mm stack change), preset B with the up direction given, as in table2.md\n"),
             f"- {a.reps} repetitions interleaved (repetition, case, then the versions in alternating order), after "
             "one warm-up run per worker; times are the medians over repetitions of the pipeline's own stage times "
             "(wall, compute only), then the median over cases; CPU s: the worker's CPU time over the whole run "
@@ -213,8 +258,10 @@ def _report(runs, labels, cases, a, before_rev, header, wall) -> str:
             f"- load average (1 min) during the runs: median {np.median(loads):.2f}, range {min(loads):.2f} to "
             f"{max(loads):.2f} (a shared 2-core machine: the ratios, measured interleaved, matter more than the "
             "absolute times)\n",
-            f"- reproduce: `.venv/bin/python bench/bench_fine_stage.py --per-kind {a.per_kind} --reps {a.reps} "
-            f"--before {a.before}` ({wall / 60:.1f} min)\n",
+            "- reproduce: `.venv/bin/python bench/bench_fine_stage.py "
+            + (f"--campaign {a.campaign}" if a.campaign else f"--per-kind {a.per_kind}")
+            + f" --reps {a.reps} --before {a.before}" + ("" if a.out == DEFAULT_OUT else f" --out {a.out}")
+            + f"` ({wall / 60:.1f} min)\n",
             "\n## Stage split (medians over cases)\n",
             md_table(["version", "preprocessing s", "merging s", "coarse s", "fine s", "total s", "CPU s",
                       "fine: before / this (median over cases)", "ok / not rejected / cases", "median mm", "P95 mm",

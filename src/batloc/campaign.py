@@ -44,7 +44,7 @@ from typing import Any
 from .errors import InputError
 
 __all__ = ["SCHEMA", "TOL_MM", "BAD_KINDS", "BAD_FRACTION", "CYLINDRICAL_FRACTION", "VERDICTS", "MODULE_TYPES",
-           "CaseSpec", "draw_case",
+           "CaseSpec", "draw_case", "simulate_spec",
            "run_case", "verdict", "tally", "read_records", "local_cluster", "run_campaign", "CampaignSummary"]
 
 log = logging.getLogger(__name__)
@@ -206,6 +206,20 @@ def _finite(x, nd: int = 4):
     return round(x, nd) if math.isfinite(x) else None
 
 
+def simulate_spec(spec: CaseSpec, *, small: bool = False):
+    """The twin case ``spec`` describes (all its views; ``spec.dropped_views`` are the caller's to
+    leave out), as :func:`run_case` simulates it: a :class:`batloc.sim.SimCase`.
+
+    ``small``: the coarse camera stride of the tests."""
+    from .sim import SimConfig, simulate_case
+
+    cfg = SimConfig(calibration_captures=False, stride=SMALL_STRIDE if small else STRIDE, n_views=N_VIEWS,
+                    swelling_bias=spec.swelling_bias, depth_noise_mm=spec.depth_noise_mm,
+                    flying_pixel_fraction=spec.flying_pixel_fraction, orientation=spec.orientation,
+                    fixture=spec.fixture, export_frame=spec.export_frame)
+    return simulate_case(spec.sim_seed, module=_module_spec(spec.module_type), config=cfg)
+
+
 def run_case(spec: CaseSpec, *, preset: str = "B", cache_dir: str | Path | None = None, small: bool = False,
              up_given: bool = True) -> dict:
     """Simulate, localize and score one case.
@@ -242,11 +256,7 @@ def run_case(spec: CaseSpec, *, preset: str = "B", cache_dir: str | Path | None 
 
     t0 = time.perf_counter()
     rec = _base_record(spec, preset, small, up_given)
-    cfg_sim = SimConfig(calibration_captures=False, stride=SMALL_STRIDE if small else STRIDE, n_views=N_VIEWS,
-                        swelling_bias=spec.swelling_bias, depth_noise_mm=spec.depth_noise_mm,
-                        flying_pixel_fraction=spec.flying_pixel_fraction, orientation=spec.orientation,
-                        fixture=spec.fixture, export_frame=spec.export_frame)
-    case = simulate_case(spec.sim_seed, module=_module_spec(spec.module_type), config=cfg_sim)
+    case = simulate_spec(spec, small=small)
     t_sim = time.perf_counter()
     cfg = get_preset(preset)
     if up_given:
