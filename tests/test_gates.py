@@ -159,6 +159,7 @@ def test_narrower_module_of_the_same_kind_rejected(pouch):
 @pytest.mark.parametrize("field,limit,value,says", [
     ("lateral_shift_mm", "max_lateral_shift_mm", 3.1, "whole module 3.1 mm across the stack axis"),
     ("stack_irregularity_mm", "max_stack_irregularity_mm", 8.7, "departs 8.7 mm from a steady growth"),
+    ("lateral_deformation_mm", "max_lateral_deformation_mm", 2.0, "bends the module 2.0 mm across the stack axis"),
 ])
 def test_a_fit_no_module_can_make_is_rejected(good, field, limit, value, says):
     # a slide of the whole module (missing views), a stack dragged onto a clamp (no --fixture)

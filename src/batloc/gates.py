@@ -71,6 +71,13 @@ class GateConfig(BaseModel):
                                         "out across the stack, a slide of the whole module does not (two "
                                         "adjacent views missing: BCPD++ slid a module 3.1 mm along an end face "
                                         "that no view saw, its sigma 0.3 mm)")
+    max_lateral_deformation_mm: float = Field(
+        1.8, description="largest median bending of the fitted model across the stack axis beyond a rigid motion "
+        "(mm, batloc.quality.lateral_deformation): a swelling module moves along its stack and bulges only at its sides "
+        "(twin, 29 accepted good cases of campaigns 5858 and 7373, every family and fixture: 0.05-1.02 mm, and "
+        "1.55 mm for a horizontal prismatic stack on a block not given); a horizontal pouch stack on a pallet in "
+        "jaws not given as --fixture was bent 2.02 mm, every weld 1.8 mm off sideways with sigma 0.35 mm "
+        "(held-out 6868/38)")
     max_sigma_mm: float = Field(0.6, description="largest accepted support-point uncertainty (mm, 1 sigma): "
                                 "2 mm milling tolerance / 3.3, so the tolerance holds 99 % of such a point's "
                                 "errors (at 0.7 mm, 2.8 sigma and 95 %, two held-out modules in jaws had ok points "
@@ -115,6 +122,7 @@ class GateInputs:
     stack_periodicity: float = float("nan")
     rival_about_up: bool = False  # the closest rival is the pose turned about the up axis (same resting face)
     lateral_shift_mm: float = 0.0  # the deformation's mean motion of the whole model across the stack axis
+    lateral_deformation_mm: float = 0.0  # its median bending across the axis, beyond a rigid motion
     stack_irregularity_mm: float = 0.0  # fitted motion along the stack off a steady growth (quality.stack_irregularity)
     stack_length_mm: float = 0.0  # the reference's extent along its stack axis (scales the displacement limit)
     view_gap_mm: float = float("nan")  # neighbouring views' misalignment (acquisition.view_gap; NaN: one scan)
@@ -218,6 +226,11 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
          f"The non-rigid fit moved the whole module {q.lateral_shift_mm:.1f} mm across the stack axis from the rigid "
          f"pose (> {cfg.max_lateral_shift_mm} mm): the scan does not pin it there (a face no view saw? missing "
          "views); re-scan with every view.")
+    gate("max_lateral_deformation_mm", q.lateral_deformation_mm, cfg.max_lateral_deformation_mm,
+         q.lateral_deformation_mm <= cfg.max_lateral_deformation_mm,
+         f"The non-rigid fit bends the module {q.lateral_deformation_mm:.1f} mm across the stack axis beyond a rigid "
+         f"motion (median over the model, > {cfg.max_lateral_deformation_mm} mm): cells swell along the stack and "
+         "bulge only at their sides; something pulled the fit (a clamp or pallet not given: give it with --fixture).")
     if np.isfinite(q.stack_periodicity):  # NaN: the axis was given
         gate("stack_periodicity", q.stack_periodicity, cfg.min_stack_periodicity,
              q.stack_periodicity >= cfg.min_stack_periodicity,

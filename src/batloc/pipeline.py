@@ -426,7 +426,15 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
 def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model_ref, cfg: PipelineConfig):
     """Quality measures, each point's sigma and the gates: (Quality, GateInputs, GateReport,
     SeenSigma)."""
-    from .quality import Quality, SeenSigma, across_axes, fit_quality, stack_irregularity, vertical_gap
+    from .quality import (
+        Quality,
+        SeenSigma,
+        across_axes,
+        fit_quality,
+        lateral_deformation,
+        stack_irregularity,
+        vertical_gap,
+    )
 
     contact, pose = fitted.contact, fitted.pose
     counted = ~contact.removed
@@ -443,12 +451,13 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
     dvec = fitted.points_cam - pose.points_cam
     disp = np.linalg.norm(dvec, axis=1)
     lateral = np.linalg.norm(across_axes(dvec, pose.axes_cam), axis=1)
-    shift = irregular = 0.0
+    shift = irregular = bending = 0.0
     if fitted.fit is not None:
         irregular = max(stack_irregularity(pose.points_cam, fitted.points_cam, a) for a in pose.axes_cam)
         # the whole model's mean motion across the stack axis (and a lattice's second direction)
         mvec = (fitted.model - pose.ref_cam[fitted.fit.fine.source_index]).mean(axis=0)
         shift = float(np.linalg.norm(across_axes(mvec[None], pose.axes_cam)))
+        bending = lateral_deformation(pose.ref_cam[fitted.fit.fine.source_index], fitted.model, pose.axes_cam)
     cert = coarse.certificate
     # the feature matches that support the pose kept (a rival's, when the deformed check chose it)
     won = next((r for r in coarse.rivals if r.name == fitted.decided), None)
@@ -461,7 +470,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
         scan_explained=fq["scan_explained"], displacement_mm=disp, lateral_displacement_mm=lateral,
         sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=fitted.hidden_pts,
         contact_fraction=contact.fraction, stack_periodicity=float(model_ref.stack_periodicity),
-        lateral_shift_mm=shift, stack_irregularity_mm=irregular,
+        lateral_shift_mm=shift, lateral_deformation_mm=bending, stack_irregularity_mm=irregular,
         stack_length_mm=model_ref.stack_span[1] - model_ref.stack_span[0],
         view_gap_mm=float("nan") if scene.counts.get("view_gap_mm") is None else float(scene.counts["view_gap_mm"]),
         rival_about_up=bool(coarse.rivals) and (fitted.decided or "chosen") == "chosen"

@@ -15,11 +15,12 @@ from scipy.spatial import cKDTree
 
 from ._threads import kd_query, kd_tree
 from .contact import ContactRegions, contact_sigma
-from .transforms import orthonormal_rows
+from .transforms import kabsch, orthonormal_rows
 from .types import Cloud
 from .uncertainty import calibrated_sigma
 
-__all__ = ["fit_quality", "across_axes", "stack_irregularity", "vertical_gap", "VerticalGap", "SeenSigma", "Quality"]
+__all__ = ["fit_quality", "across_axes", "lateral_deformation", "stack_irregularity", "vertical_gap", "VerticalGap",
+           "SeenSigma", "Quality"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,53 @@ def across_axes(vectors: np.ndarray, axes) -> np.ndarray:
     for a in orthonormal_rows(axes):
         v -= np.outer(v @ a, a)
     return v
+
+
+def lateral_deformation(rigid: np.ndarray, fitted: np.ndarray, axes) -> float:
+    """How far the non-rigid fit bends the model across the stack axis, beyond a rigid motion.
+
+    The rigid transform that best fits the motion of the model's points (Kabsch) is taken out;
+    what is left, across the stack axis (and a lattice's second direction), is measured at
+    every point; the median is returned. A swelling module moves along its stack axis, and only
+    its side faces bulge across it, by one to two millimetres at their middle: most of the
+    model does not move across the axis at all (twin, 29 accepted good cases in every family
+    and fixture: 0.05-1.02 mm, one horizontal prismatic stack 1.55 mm). A fit dragged across
+    the axis by something it should not follow does (a horizontal pouch stack on a pallet in
+    jaws not given as fixture: 2.02 mm, every weld 1.8 mm off sideways with sigma 0.35 mm,
+    held-out case 6868/38).
+
+    Parameters
+    ----------
+    rigid, fitted : ndarray, shape (M, 3)
+        Model points under the rigid pose and after the fit (rows matching; camera frame, mm).
+    axes : array_like, shape (3,) or (k, 3)
+        The stack axis (and a lattice's second direction).
+
+    Returns
+    -------
+    float
+        Median across-axis residual (mm); 0 for fewer than 3 points.
+
+    Examples
+    --------
+    A rigid motion leaves nothing; a shear across the axis does:
+
+    >>> rng = np.random.default_rng(0)
+    >>> P = rng.uniform(-100, 100, (500, 3))
+    >>> R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    >>> round(lateral_deformation(P, P @ R.T + 5.0, [0.0, 0.0, 1.0]), 6)
+    0.0
+    >>> sheared = P + np.c_[0.03 * P[:, 2], np.zeros((500, 2))]
+    >>> 0.5 < lateral_deformation(P, sheared, [0.0, 1.0, 0.0]) < 2.0
+    True
+    """
+    P0 = np.asarray(rigid, float).reshape(-1, 3)
+    P1 = np.asarray(fitted, float).reshape(-1, 3)
+    if len(P0) < 3:
+        return 0.0
+    T = kabsch(P0, P1)
+    residual = P1 - (P0 @ T[:3, :3].T + T[:3, 3])
+    return float(np.median(np.linalg.norm(across_axes(residual, axes), axis=1)))
 
 
 def vertical_gap(rigid: np.ndarray, rigid_normals: np.ndarray, fitted: np.ndarray, up: np.ndarray,
