@@ -73,8 +73,8 @@ class GateConfig(BaseModel):
                                         "that no view saw, its sigma 0.3 mm)")
     max_lateral_deformation_mm: float = Field(
         1.8, description="largest median bending of the fitted model across the stack axis beyond a rigid motion "
-        "(mm, batloc.quality.lateral_deformation): a swelling module moves along its stack and bulges only at its sides "
-        "(twin, 29 accepted good cases of campaigns 5858 and 7373, every family and fixture: 0.05-1.02 mm, and "
+        "(mm, batloc.quality.lateral_deformation): a swelling module moves along its stack and bulges only at its "
+        "sides (twin, 29 accepted good cases of campaigns 5858 and 7373, every family and fixture: 0.05-1.02 mm, and "
         "1.55 mm for a horizontal prismatic stack on a block not given); a horizontal pouch stack on a pallet in "
         "jaws not given as --fixture was bent 2.02 mm, every weld 1.8 mm off sideways with sigma 0.35 mm "
         "(held-out 6868/38)")
