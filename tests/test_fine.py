@@ -94,6 +94,27 @@ def test_fine_register_with_the_stack_axis_runs_the_corrections_as_localize_does
     assert np.all(fit.sigma_posterior_mm >= fit.fine.query_sigma_mm)  # the stack step's std and misfit added
 
 
+def test_the_corrections_on_an_earlier_bcpd_fit_are_the_whole_fit(rng):
+    """A fit without the corrections (a rival's, in the deformed check), then the corrections on
+    its BCPD++ result (fine_result=): the same numbers as the whole deform stage at once."""
+    ref = _box_surface(rng, 6000)
+    scan = _grow(_box_surface(rng, 20000)) + rng.normal(scale=0.1, size=(20000, 3))
+    query = _box_surface(rng, 30)
+    rn, qn, sn = _box_normals(ref), _box_normals(query), _box_normals(scan / [1.0, 1.0, 1.06])
+    axis, cfg, cloud = np.array([0.0, 0.0, 1.0]), FineConfig(n_points=1000), Cloud(scan, sn)
+    whole = fit_deformation(ref, rn, cloud, query, qn, axis, fine=cfg, stack=StackConfig(), lateral=LateralConfig())
+    field = fit_deformation(ref, rn, cloud, query, qn, axis, fine=cfg, stack=StackConfig(enabled=False),
+                            lateral=LateralConfig(enabled=False))
+    assert field.stack is None and field.lateral is None
+    np.testing.assert_array_equal(field.points, whole.fine.query_deformed)  # BCPD++ alone
+    later = fit_deformation(ref, rn, cloud, query, qn, axis, fine=cfg, stack=StackConfig(), lateral=LateralConfig(),
+                            fine_result=field.fine)
+    assert later.fine is field.fine and "bcpd_plus" in later.timings_s
+    for name in ("points", "normals", "sigma_posterior_mm", "model"):
+        np.testing.assert_array_equal(getattr(later, name), getattr(whole, name))
+    assert not np.array_equal(later.points, field.points)  # the corrections moved them
+
+
 def test_fine_register_rejects_bad_arrays(rng):
     ref = rng.normal(size=(100, 3)) * 10
     with pytest.raises(InputError):

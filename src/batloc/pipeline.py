@@ -370,16 +370,23 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
     def fit_on(p, cloud, tree):
         return p.fit(cloud, cfg, tree, init=init)
 
-    def clean_fit(p: PosedReference, cloud, tree):
+    def field_on(p, cloud, tree):
+        # a rival's BCPD++ alone: the deformed check compares the smooth fields, nothing else
+        return p.fit(cloud, cfg, tree, corrections=False)
+
+    def clean_fit(p: PosedReference, cloud, tree, fitter=None):
         """A fit under ``p`` kept clear of contact: scan regions touching its deformed model that
-        it does not explain are found, and the fit is made again without them."""
-        f = fit_on(p, cloud, tree)
+        it does not explain are found, and the fit is made again without them. Returns the fit,
+        the regions, and the scan it was fitted to (and its tree)."""
+        fitter = fit_on if fitter is None else fitter
+        f = fitter(p, cloud, tree)
         dense = p.ref_cam[:: max(1, len(p.ref_cam) // 40000)]  # ~1.5 mm apart: enough to tell 3 mm
         con = find_contact(cloud, f.deform(dense), cfg.contact, tree)
         if con.n_regions:
-            kept = cloud.subset(~con.removed)
-            f = fit_on(p, kept, kd_tree(kept.points))
-        return f, con
+            cloud = cloud.subset(~con.removed)
+            tree = kd_tree(cloud.points)
+            f = fitter(p, cloud, tree)
+        return f, con, cloud, tree
 
     if cfg.stages == "full":
         on_stage("fine_registration")
@@ -389,24 +396,28 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
             pose, cloud, tree, fit_on, focus = focus_fine_stage(pose, scene.cloud, scene.tree, points, coarse, cfg)
             scene = replace(scene, cloud=cloud, tree=tree)
             contact = ContactRegions.none(len(scene.cloud))
-        fit, contact = clean_fit(pose, scene.cloud, scene.tree)
+        fit, contact = clean_fit(pose, scene.cloud, scene.tree)[:2]
         if prior is not None:
             flip_margin, decided = prior.flip_margin, prior.decided
         elif coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
             # near-symmetric: decide on the deformed models, where the telling features line up,
             # each fitted clear of its own contact regions (a jaw pulling the right pose's fit
             # by millimetres made it lose to its rivals: held-out campaign 7373, 3 of 3 cases)
+            # rivals: BCPD++ alone (what the check compares), each clear of its own contact
+            # regions; a rival that wins gets the corrections on top of its BCPD++ fit
             found = {}
 
             def fit_pose(p):
-                f, con = clean_fit(p, scene.cloud, scene.tree)
-                found[id(f)] = con
+                f, con, cloud, tree = clean_fit(p, scene.cloud, scene.tree, field_on)
+                found[id(f)] = (con, cloud, tree)
                 return f
 
-            flip_margin, pose, fit, decided = decide_on_deformed(pose, fit, coarse, model_ref, places, points,
-                                                                 point_normals, scene.cloud, scene.tree, cfg,
-                                                                 fit_pose=fit_pose)
-            contact = found.get(id(fit), contact)
+            flip_margin, pose, fit_won, decided = decide_on_deformed(
+                pose, fit, coarse, model_ref, places, points, point_normals, scene.cloud, scene.tree, cfg,
+                fit_pose=fit_pose)
+            if fit_won is not fit:
+                contact, cloud, tree = found[id(fit_won)]
+                fit = pose.fit(cloud, cfg, tree, field=fit_won)
     hidden_model = np.zeros(len(pose.ref_cam), bool)
     hidden_pts = np.zeros(len(points), bool)
     if scene.fixture_cam is not None:

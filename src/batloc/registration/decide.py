@@ -77,11 +77,19 @@ class PosedReference:
             return np.asarray(self.T_ref_to_cam[:3, :3].T @ np.array([0.0, -1.0, 0.0]))
         return unit(self.T_ref_to_cam[:3, :3].T @ np.asarray(T_obj_to_cam, float)[:3, 2])
 
-    def fit(self, scan: Cloud, cfg, scan_tree=None, init: DeformationFit | None = None) -> DeformationFit:
+    def fit(self, scan: Cloud, cfg, scan_tree=None, init: DeformationFit | None = None, *,
+            corrections: bool = True, field: DeformationFit | None = None) -> DeformationFit:
         """The deform stage (:func:`~batloc.registration.deform.fit_deformation`) from this pose
         onto ``scan`` with ``cfg``'s (a ``PipelineConfig``) ``fine``, ``stack`` and ``lateral``;
-        from ``init``, an earlier fit under this pose, with ``cfg.warm_start``'s loops and sigma."""
-        fine, stack, factor = cfg.fine, cfg.stack, 1.0
+        from ``init``, an earlier fit under this pose, with ``cfg.warm_start``'s loops and sigma.
+        ``corrections=False``: BCPD++ alone, without the along-stack and sideways corrections
+        (what :func:`decide_on_deformed` compares: the smooth field). ``field``: such a fit
+        under this pose on this very ``scan``; its BCPD++ is kept and only the corrections run
+        (the same fit as with ``corrections=True`` from the start)."""
+        fine, stack, lateral, factor = cfg.fine, cfg.stack, cfg.lateral, 1.0
+        if not corrections:
+            stack = stack.model_copy(update={"enabled": False})
+            lateral = lateral.model_copy(update={"enabled": False})
         if init is not None:
             w = cfg.warm_start
             fine = fine.model_copy(update={"bcpd": fine.bcpd.model_copy(update={
@@ -89,8 +97,9 @@ class PosedReference:
             stack = stack.model_copy(update={"iterations": min(stack.iterations, w.stack_iterations)})
             factor = w.sigma_factor
         return fit_deformation(self.ref_cam, self.ref_normals_cam, scan, self.points_cam, self.point_normals_cam,
-                               self.axes_cam, fine=fine, stack=stack, lateral=cfg.lateral,
-                               scan_tree=scan_tree, init=init, init_sigma_factor=factor)
+                               self.axes_cam, fine=fine, stack=stack, lateral=lateral,
+                               scan_tree=scan_tree, init=init, init_sigma_factor=factor,
+                               fine_result=None if field is None else field.fine)
 
 
 def pair_decided(s_a: float, s_b: float, cfg) -> bool:
@@ -138,9 +147,12 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
     module, a few times fewer left unexplained.
 
     ``fit_pose`` (callable, ``PosedReference -> DeformationFit``) fits each rival; by default
-    ``PosedReference.fit`` on ``cloud``. A caller that keeps fixtures in contact out of the fit
+    BCPD++ alone (``PosedReference.fit(..., corrections=False)``) on ``cloud``: the comparison
+    uses nothing else. A caller that keeps fixtures in contact out of the fit
     (:func:`batloc.pipeline.localize`) passes its own, and ``fit`` is then the chosen pose's
     fit made that way: a jaw pulling one pose's fit by millimetres blurs its telling features.
+    When a rival wins, the fit returned is the one ``fit_pose`` made: without the corrections
+    (``PosedReference.fit(..., field=)`` adds them).
 
     Rivals on the chosen resting face (turned about the up axis) that are not fitted here keep
     the coarse stage's fitness margin, which caps the result's, unless
@@ -180,7 +192,8 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
     cands = [("chosen", pose, fit)]
     for r in close:
         p = PosedReference.make(model, places, r.placement, r.transform, points, point_normals)
-        cands.append((r.name, p, p.fit(cloud, cfg, scan_tree) if fit_pose is None else fit_pose(p)))
+        cands.append((r.name, p, p.fit(cloud, cfg, scan_tree, corrections=False) if fit_pose is None
+                      else fit_pose(p)))
     sub = max(1, len(model) // 60000)
     ref = np.asarray(model.points)[::sub]
     ref_trees = ReferenceTrees.of(ref)  # the same points for every pair: built once

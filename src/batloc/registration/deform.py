@@ -129,7 +129,8 @@ def deformed_normals(transform, points: np.ndarray, normals: np.ndarray, h_mm: f
 def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, scan: Cloud, points_rigid: np.ndarray,
                     point_normals_cam: np.ndarray, stack_axis_cam: np.ndarray | None, *, fine: FineConfig,
                     stack: StackConfig, lateral: LateralConfig, scan_tree: cKDTree | None = None,
-                    init: DeformationFit | None = None, init_sigma_factor: float = 1.0) -> DeformationFit:
+                    init: DeformationFit | None = None, init_sigma_factor: float = 1.0,
+                    fine_result: FineResult | None = None) -> DeformationFit:
     """BCPD++ and the corrections, from the rigidly placed reference to the scan.
 
     Parameters
@@ -157,6 +158,10 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
         the last): BCPD++ starts from its field and ``init_sigma_factor`` times its final
         sigma^2, the along-stack step from its shift (``fine`` then usually allows fewer loops).
     init_sigma_factor : float
+    fine_result : FineResult, optional
+        BCPD++'s result on these very inputs, computed before (a fit without the corrections:
+        ``DeformationFit.fine``): only the corrections run, on top of it. The same fit as
+        computing it again, since BCPD++ does not depend on the corrections' settings.
 
     Returns
     -------
@@ -164,10 +169,10 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
     """
     t0 = time.perf_counter()
     tree = scan_tree if scan_tree is not None else kd_tree(scan.points)
-    res_fine = bcpd_plus(ref_cam, scan.points, points_rigid, config=fine,
-                         reference_normals=ref_normals_cam, scan_normals=scan.normals,
-                         init=None if init is None else init.fine, init_sigma_factor=init_sigma_factor,
-                         scan_tree=tree)
+    res_fine = fine_result if fine_result is not None else bcpd_plus(
+        ref_cam, scan.points, points_rigid, config=fine, reference_normals=ref_normals_cam,
+        scan_normals=scan.normals, init=None if init is None else init.fine, init_sigma_factor=init_sigma_factor,
+        scan_tree=tree)
     timings = {"bcpd_plus": time.perf_counter() - t0}
     sp = np.asarray(res_fine.query_deformed)
     sigma = np.asarray(res_fine.query_sigma_mm)
