@@ -260,7 +260,8 @@ def _report(runs, labels, cases, a, before_rev, header, wall) -> str:
             "absolute times)\n",
             "- reproduce: `.venv/bin/python bench/bench_fine_stage.py "
             + (f"--campaign {a.campaign}" if a.campaign else f"--per-kind {a.per_kind}")
-            + f" --reps {a.reps} --before {a.before}" + ("" if a.out == DEFAULT_OUT else f" --out {a.out}")
+            + f" --reps {a.reps}" + (" --no-one-core" if a.no_one_core else "") + f" --before {a.before}"
+            + ("" if a.out == DEFAULT_OUT else f" --out {a.out}")
             + f"` ({wall / 60:.1f} min)\n",
             "\n## Stage split (medians over cases)\n",
             md_table(["version", "preprocessing s", "merging s", "coarse s", "fine s", "total s", "CPU s",
