@@ -200,6 +200,22 @@ def test_held_out_cases_that_were_silently_wrong_are_not_anymore(seed, index, up
     assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0
 
 
+@pytest.mark.slow
+def test_a_fit_bent_across_the_stack_is_rejected():
+    # held-out campaign case 6868/38 (eighth session's draw, cylindrical cells in the mix): a
+    # horizontal pouch stack on a pallet in jaws not given, view 5 missing; BCPD++ dragged across
+    # the stack and 48 ok welds 2.0-2.5 mm off with sigma 0.3-0.4 mm; max_lateral_deformation_mm
+    # was chosen on it
+    from batloc.campaign import draw_case, run_case
+
+    spec = draw_case(6868, 38)
+    assert (spec.orientation, spec.fixture, spec.fixture_given) == ("horizontal", "pallet_jaws", False)
+    rec = run_case(spec, up_given=False)
+    assert rec["verdict"] != "silently_wrong"
+    assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0
+    assert rec["gate_values"]["max_lateral_deformation_mm"] > GateConfig().max_lateral_deformation_mm
+
+
 def test_displacement_limit_grows_with_the_stack(good):
     """A support point at one end of a grown stack moves by the whole growth: 30 mm on a 250 mm stack
     (0.12) is plausible, 60 mm (a module type two cells longer) is not; a short stack keeps 25 mm."""

@@ -230,7 +230,8 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
          q.lateral_deformation_mm <= cfg.max_lateral_deformation_mm,
          f"The non-rigid fit bends the module {q.lateral_deformation_mm:.1f} mm across the stack axis beyond a rigid "
          f"motion (median over the model, > {cfg.max_lateral_deformation_mm} mm): cells swell along the stack and "
-         "bulge only at their sides; something pulled the fit (a clamp or pallet not given: give it with --fixture).")
+         "bulge only at their sides; something pulled the fit (a clamp or pallet not given: give it with --fixture) "
+         "or the scan does not pin it (missing views: re-scan with every view).")
     if np.isfinite(q.stack_periodicity):  # NaN: the axis was given
         gate("stack_periodicity", q.stack_periodicity, cfg.min_stack_periodicity,
              q.stack_periodicity >= cfg.min_stack_periodicity,
