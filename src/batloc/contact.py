@@ -149,7 +149,7 @@ def hidden_by_mesh(points: np.ndarray, normals: np.ndarray, eyes: np.ndarray, me
     return (facing_any & ~clear_any) | (mesh_distance(P, mesh, scene) < contact_mm)
 
 
-def find_contact(scan, model: np.ndarray, config: ContactConfig, scan_tree: cKDTree | None = None,
+def find_contact(scan, model: np.ndarray, config: ContactConfig, *,
                  exclude: np.ndarray | None = None) -> ContactRegions:
     """Scan regions that touch the fitted model but that it does not explain.
 
@@ -160,9 +160,6 @@ def find_contact(scan, model: np.ndarray, config: ContactConfig, scan_tree: cKDT
     model : ndarray, shape (M, 3)
         The fitted (deformed) model.
     config : ContactConfig
-    scan_tree : cKDTree, optional
-        Over ``scan.points``; not used any more (the dilation queries a tree of the regions'
-        points), accepted so that callers need not change.
     exclude : ndarray of bool, shape (N,), optional
         Scan points already accounted for (a given fixture's).
 

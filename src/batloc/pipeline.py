@@ -381,7 +381,7 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
         fitter = fit_on if fitter is None else fitter
         f = fitter(p, cloud, tree)
         dense = p.ref_cam[:: max(1, len(p.ref_cam) // 40000)]  # ~1.5 mm apart: enough to tell 3 mm
-        con = find_contact(cloud, f.deform(dense), cfg.contact, tree)
+        con = find_contact(cloud, f.deform(dense), cfg.contact)
         if con.n_regions:
             cloud = cloud.subset(~con.removed)
             tree = kd_tree(cloud.points)
@@ -466,9 +466,10 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
     if fitted.fit is not None:
         irregular = max(stack_irregularity(pose.points_cam, fitted.points_cam, a) for a in pose.axes_cam)
         # the whole model's mean motion across the stack axis (and a lattice's second direction)
-        mvec = (fitted.model - pose.ref_cam[fitted.fit.fine.source_index]).mean(axis=0)
+        rigid_model = pose.ref_cam[fitted.fit.fine.source_index]  # the fitted model's rows, before the fit
+        mvec = (fitted.model - rigid_model).mean(axis=0)
         shift = float(np.linalg.norm(across_axes(mvec[None], pose.axes_cam)))
-        bending = lateral_deformation(pose.ref_cam[fitted.fit.fine.source_index], fitted.model, pose.axes_cam)
+        bending = lateral_deformation(rigid_model, fitted.model, pose.axes_cam)
     cert = coarse.certificate
     # the feature matches that support the pose kept (a rival's, when the deformed check chose it)
     won = next((r for r in coarse.rivals if r.name == fitted.decided), None)

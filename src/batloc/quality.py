@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 
 from ._threads import kd_query, kd_tree
 from .contact import ContactRegions, contact_sigma
-from .transforms import kabsch, orthonormal_rows
+from .transforms import apply, kabsch, orthonormal_rows
 from .types import Cloud
 from .uncertainty import calibrated_sigma
 
@@ -99,8 +99,7 @@ def lateral_deformation(rigid: np.ndarray, fitted: np.ndarray, axes) -> float:
     P1 = np.asarray(fitted, float).reshape(-1, 3)
     if len(P0) < 3:
         return 0.0
-    T = kabsch(P0, P1)
-    residual = P1 - (P0 @ T[:3, :3].T + T[:3, 3])
+    residual = P1 - apply(kabsch(P0, P1), P0)
     return float(np.median(np.linalg.norm(across_axes(residual, axes), axis=1)))
 
 
