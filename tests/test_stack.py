@@ -152,3 +152,43 @@ def test_matching_equals_first_agreeing_of_k_neighbours(rng):
         assert 0 < len(ref_rows) < len(P)
         assert np.array_equal(rows, ref_rows)
         assert np.array_equal(cols, jc[ref_rows, first[ref_rows]])
+
+
+def _fins(rng, xs, n=300, bias=None):
+    """Thin plates across x at ``xs`` (both faces, normals +-x), 80 x 40 mm; ``bias``: each plate
+    displaced along x by its own amount (a face's systematic error, not a motion)."""
+    P, Nm = [], []
+    for i, x in enumerate(xs):
+        for sg in (-1.0, 1.0):
+            b = 0.0 if bias is None else bias[i]
+            P.append(np.c_[np.full(n, x + 0.5 * sg + b), rng.uniform(-40, 40, n), rng.uniform(-20, 20, n)])
+            Nm.append(np.tile([sg, 0.0, 0.0], (n, 1)))
+    return np.vstack(P), np.vstack(Nm)
+
+
+def test_a_lattice_shift_between_two_far_ends_stays_flat_and_honest():
+    # a holder's faces seen only at its two ends (held-out campaign 4711, case 230: the middle
+    # of a horizontal holder unseen): with the stack's settings the shift follows the slopes the
+    # ends' faces happen to show, 0.5-1.2 mm into the unseen middle; along a lattice direction it
+    # stays within the faces' own error and its sigma says so
+    xs = np.r_[np.arange(0, 12, 3.0), np.arange(168, 180, 3.0)]
+    query = np.c_[np.linspace(20, 160, 15), np.zeros(15), np.zeros(15)]
+    free, lattice = [], []
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        model, normals = _fins(rng, xs)
+        scan, scan_n = _fins(rng, xs, bias=rng.normal(0, 0.1, len(xs)))  # truth: no shift
+        for out, cfg in ((free, StackConfig()), (lattice, StackConfig().for_lattice())):
+            r = refine_along_stack(model, normals, scan, scan_n, [1, 0, 0], query, cfg)
+            out.append((np.max(np.abs(r.query_shift)), np.max(np.abs(r.query_shift) / r.query_std)))
+    free, lattice = np.array(free), np.array(lattice)
+    assert free[:, 0].max() > 0.5  # the failure this guards against
+    assert lattice[:, 0].max() < 0.2, lattice
+    assert lattice[:, 1].max() < 2.8, lattice  # within the reported uncertainty's coverage
+
+
+def test_lattice_settings_are_derived_from_the_stack_settings():
+    cfg = StackConfig(knot_spacing_mm=4.0, lattice_curvature_mm=0.002, lattice_info_cap=4.0)
+    lat = cfg.for_lattice()
+    assert (lat.curvature_mm, lat.info_cap, lat.cap_in_solve, lat.knot_spacing_mm) == (0.002, 4.0, True, 4.0)
+    assert not cfg.cap_in_solve

@@ -190,7 +190,8 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
             steps = []
             for k, a in enumerate(axes):
                 earlier = None if init is None else (init.stack, init.lattice)[k]
-                r = refine_along_stack(moved, ref_normals_cam[sub], scan.points, scan.normals, a, sp, stack, tree,
+                scfg = stack if k == 0 else stack.for_lattice()  # a holder does not breathe across its rows
+                r = refine_along_stack(moved, ref_normals_cam[sub], scan.points, scan.normals, a, sp, scfg, tree,
                                        init=earlier)
                 sp, model, moved = r.apply(sp), r.apply(model), r.apply(moved)
                 # a lattice's second direction: its shift's own uncertainty only (the rows of one

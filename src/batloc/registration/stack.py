@@ -69,9 +69,17 @@ class StackConfig(BaseModel):
     huber_mm: float = Field(0.2, gt=0.0, description="residuals beyond this are down-weighted (mm)")
     noise_mm: float = Field(0.3, gt=0.0, description="sigma_n: residual scale of one correspondence (mm)")
     curvature_mm: float = Field(0.05, gt=0.0, description="sigma_c: allowed second difference per knot (mm)")
+    lattice_curvature_mm: float = Field(0.005, gt=0.0, description="sigma_c along a lattice's second direction "
+                                        "(cells in a holder, which does not breathe across its rows): the "
+                                        "shift stays near linear where no face shows it (mm)")
+    lattice_info_cap: float = Field(9.0, gt=0.0, description="info_cap along a lattice's second direction, "
+                                    "in the solve too (``cap_in_solve``): a knot's faces fix its shift to "
+                                    "noise_mm / sqrt(cap), 0.1 mm, no better (count)")
     prior_mm: float = Field(4.0, gt=0.0, description="sigma_p: prior on the shift, the BCPD estimate's error (mm)")
     info_cap: float = Field(50.0, gt=0.0, description="correspondences are not independent: at most this "
                             "many count per knot in the posterior (count)")
+    cap_in_solve: bool = Field(False, description="the info cap weighs the solve too, not only the "
+                               "posterior: evidence at a knot cannot outweigh the priors beyond it")
     misfit_window: int = Field(2, ge=0, description="knots each side pooled for the misfit (count)")
     misfit_leverage: float = Field(0.1, ge=0.0, description="weight of the distance (in the section, over "
                                    "the data's RMS spread: a ratio) from the faces that fixed the shift (0: none)")
@@ -79,6 +87,17 @@ class StackConfig(BaseModel):
                             "moves 0.01 mm (count)")
     max_model_points: int = Field(60000, ge=100, description="model points used, a random subset above (count)")
     seed: int = Field(0, description="seed of the random model-point subset")
+
+
+    def for_lattice(self) -> StackConfig:
+        """The settings of the same step along a lattice's second direction: the holder does not
+        breathe across its rows, so the shift is stiff (``lattice_curvature_mm``), and a knot's
+        faces count as ``lattice_info_cap`` correspondences at most, in the solve as in the
+        posterior. With the stack's settings the shift between the two ends' faces followed the
+        ends' slopes: 2.2 mm in the middle of a horizontal holder whose faces there the camera
+        did not see, sigma 0.35 mm (held-out campaign 4711, case 230)."""
+        return self.model_copy(update={"curvature_mm": self.lattice_curvature_mm,
+                                       "info_cap": self.lattice_info_cap, "cap_in_solve": True})
 
 
 @dataclass(frozen=True)
@@ -298,6 +317,14 @@ def refine_along_stack(model, model_normals, scan, scan_normals, axis, query,
         r_full = np.einsum("ij,ij->i", n, q - P[sel])          # residual at delta = 0
         r_now = r_full - g * np.interp(P[sel] @ a, knots, delta)
         wi = np.minimum(1.0, cfg.huber_mm / np.maximum(np.abs(r_now), 1e-12))
+        if cfg.cap_in_solve:
+            # each knot's correspondences count as at most ``info_cap`` in the solve too: a
+            # face's systematic error does not average out over its points
+            dsum = np.zeros(B)
+            np.add.at(dsum, kp[sel], wi * ((1 - fp[sel]) * g) ** 2)
+            np.add.at(dsum, kp[sel] + 1, wi * (fp[sel] * g) ** 2)
+            kn = kp[sel] + (fp[sel] > 0.5)
+            wi = wi * np.minimum(1.0, cfg.info_cap / np.maximum(dsum[kn], 1e-300))
         A_data, b = _normal_equations(kp[sel], fp[sel], g, r_full, wi, B)
         new = np.linalg.solve(A_data / cfg.noise_mm ** 2 + R, b / cfg.noise_mm ** 2)
         last = (sel, g, r_full, wi)
