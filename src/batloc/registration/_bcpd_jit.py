@@ -43,12 +43,13 @@ _LN2_LO = 1.9082149292705877e-10
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"}, error_model="numpy", boundscheck=False)
-def _exp_scratch(a, kb):  # pragma: no cover
-    """``a[:] = exp(a)`` (contiguous 1-D float64, values <= 709) with ``kb`` (at least as long)
-    as scratch."""
+def _exp_scratch(a, kb, shift=0.0):  # pragma: no cover
+    """``a[:] = exp(a - shift)`` (contiguous 1-D float64, ``a - shift <= 709``) with ``kb`` (at
+    least as long) as scratch."""
     n = a.shape[0]
     for i in range(n):
-        v = max(a[i], EXP_MIN)
+        x = a[i] - shift
+        v = max(x, EXP_MIN)
         t = v * _LOG2E + _MAGIC
         kf = t - _MAGIC
         r = (v - kf * _LN2_HI) - kf * _LN2_LO
@@ -67,7 +68,7 @@ def _exp_scratch(a, kb):  # pragma: no cover
         p = p * r + 1.0
         p = p * r + 1.0
         kb[i] = t
-        if a[i] < EXP_MIN:
+        if x < EXP_MIN:
             p = 0.0
         a[i] = p
     ab = a.view(np.int64)
@@ -182,4 +183,111 @@ def weighted_gram_apply(Q, nu, xT, lo, hi):  # pragma: no cover
             t *= w
             for j in range(r):
                 out[d, j] += Q[m, j] * t
+    return out
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"}, boundscheck=False)
+def dense_estep(X, YT, logc, lout, inv2s, nx, nyT, inv_tau, use_normals, lo, hi, nup):  # pragma: no cover
+    """Numba kernel of :func:`estep_dense` for the target rows ``lo:hi``: one column of P at a
+    time (``M`` values, in cache), never an ``M x block`` matrix; distances and the log-sum-exp
+    maximum in one pass, ``exp`` and the normaliser in two, the sums in one.
+
+    ``YT`` (D, M) the moved source transposed (contiguous), ``logc`` (M,), ``lout`` (or -inf),
+    ``inv2s = -1 / (2 sigma^2)``; ``nx`` (N, D) and ``nyT`` (D, M) the normals when
+    ``use_normals``. Writes ``nup[lo:hi]``; returns ``nu`` (M,) and ``PX`` transposed (D, M),
+    the sums over these rows only. The sums are reassociated (SIMD), so they differ from numpy's
+    by rounding; the result depends only on the inputs and ``lo, hi``."""
+    D, M = YT.shape
+    nu = np.zeros(M)
+    PXT = np.zeros((D, M))
+    L = np.empty(M)
+    kb = np.empty(M)
+    for n in range(lo, hi):
+        # log of (1 - w) a_m phi_mn (+ the normals' term); the 2-D and 3-D loops written out
+        # so that they vectorise
+        if D == 3:
+            x0, x1, x2 = X[n, 0], X[n, 1], X[n, 2]
+            for m in range(M):
+                t0 = YT[0, m] - x0
+                t1 = YT[1, m] - x1
+                t2 = YT[2, m] - x2
+                L[m] = (t0 * t0 + t1 * t1 + t2 * t2) * inv2s + logc[m]
+        elif D == 2:
+            x0, x1 = X[n, 0], X[n, 1]
+            for m in range(M):
+                t0 = YT[0, m] - x0
+                t1 = YT[1, m] - x1
+                L[m] = (t0 * t0 + t1 * t1) * inv2s + logc[m]
+        else:
+            for m in range(M):
+                L[m] = 0.0
+            for d in range(D):
+                xd = X[n, d]
+                for m in range(M):
+                    t = YT[d, m] - xd
+                    L[m] += t * t
+            for m in range(M):
+                L[m] = L[m] * inv2s + logc[m]
+        if use_normals:
+            for m in range(M):
+                dot = 0.0
+                for d in range(D):
+                    dot += nyT[d, m] * nx[n, d]
+                L[m] += (abs(dot) - 1.0) * inv_tau
+        a = lout
+        for m in range(M):
+            a = max(a, L[m])
+        if a == -np.inf:
+            nup[n] = 0.0
+            continue
+        _exp_scratch(L, kb, a)
+        den = 0.0
+        for m in range(M):
+            den += L[m]
+        if lout > -np.inf:
+            den += np.exp(lout - a)
+        inv = 1.0 / den
+        tot = 0.0
+        if D == 3:
+            x0, x1, x2 = X[n, 0], X[n, 1], X[n, 2]
+            for m in range(M):
+                p = L[m] * inv
+                nu[m] += p
+                tot += p
+                PXT[0, m] += p * x0
+                PXT[1, m] += p * x1
+                PXT[2, m] += p * x2
+        else:
+            for m in range(M):
+                p = L[m] * inv
+                L[m] = p
+                nu[m] += p
+                tot += p
+            for d in range(D):
+                xd = X[n, d]
+                for m in range(M):
+                    PXT[d, m] += L[m] * xd
+        nup[n] = tot
+    return nu, PXT
+
+
+@njit(cache=True, nogil=True, boundscheck=False)
+def scaled_lower(G, act, sq, c, shift, out):  # pragma: no cover
+    """Lower triangle of ``out = shift I + c diag(sq) G[act][:, act] diag(sq)`` (``out`` (k, k)
+    C-contiguous, ``act`` (k,) sorted row indices of ``G``, ``sq`` (k,)); the upper triangle is
+    left as it was. One pass over half of the entries (numpy's scaled copy takes four over all);
+    each entry is ``(G_ij * (c sq_i)) * sq_j``, as numpy would round it."""
+    k = act.shape[0]
+    full = k == G.shape[0]
+    for i in range(k):
+        si = c * sq[i]
+        gi = G[act[i]]
+        row = out[i]
+        if full:
+            for j in range(i + 1):
+                row[j] = (gi[j] * si) * sq[j]
+        else:
+            for j in range(i + 1):
+                row[j] = (gi[act[j]] * si) * sq[j]
+        row[i] += shift
     return out

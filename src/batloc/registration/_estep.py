@@ -11,8 +11,9 @@ where ``p_mn = (1-w) a_m phi_mn / (w / V + (1-w) sum_m' a_m' phi_m'n)`` and
 in column blocks (O(M * block) memory), the KD-tree variant keeps ``k`` neighbours per target
 point (O(N k)), the Nystrom variant uses ``J`` landmark points (O((M + N) J)).
 The dense and KD-tree variants work in the log domain per column, so nothing underflows
-when sigma is small. The KD-tree variant is a numba kernel (``_bcpd_jit``, loaded on first use); the dense one stays in
-numpy, whose vectorised ``exp`` is faster than a scalar loop.
+when sigma is small. The KD-tree variant is a numba kernel (``_bcpd_jit``, loaded on first use);
+so is the dense one above ``_kernels.NUMPY_MAX_PAIRS`` pairs (one column of P at a time, with
+``_bcpd_jit``'s vectorised ``exp``); below, the dense one stays in numpy (no numba start-up).
 
 Both cores (or ``workers`` threads): the target points are cut into fixed row ranges, each
 reduced by one thread of :mod:`batloc._threads`' pool, and the partial sums are added in range
@@ -25,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._threads import map_ranges, n_workers
-from ._kernels import gauss_matrix, sqdist
+from ._kernels import NUMPY_MAX_PAIRS, gauss_matrix, sqdist
 
 __all__ = ["EStats", "estep_dense", "estep_kdtree", "estep_nystrom", "gauss_affinity", "knn"]
 
@@ -71,11 +72,15 @@ def _normal_args(normals, D: int):
 def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray, omega: float,
                 vol: float, block_entries: int = 200_000, normals=None, workers: int | None = None
                 ) -> EStats:
-    """Exact E-step, O(M N D) time, O(block_entries) memory per thread.
+    """Exact E-step, O(M N D) time, O(block_entries) memory per thread (O(M D) above
+    ``NUMPY_MAX_PAIRS`` pairs).
 
-    ``block_entries``: columns are taken ``block_entries // M`` at a time; the default (1.6 MB
-    of doubles) keeps each block in a core's cache through the ~10 passes over it, 2-3x faster
-    than 16 MB blocks on the 2000 x 2000 case.
+    Above ``NUMPY_MAX_PAIRS`` pairs by a numba kernel that takes one column of P at a time
+    (distances, log-sum-exp, the vectorised ``exp`` of ``_bcpd_jit`` and the sums in one
+    pass each over ``M`` values in cache): about 5x faster than numpy on 2000 x 2000. Below,
+    in numpy (no numba start-up), ``block_entries``: columns are taken ``block_entries // M``
+    at a time; the default (1.6 MB of doubles) keeps each block in a core's cache through the
+    ~10 passes over it.
 
     ``normals``: optional ``(nx (N, 3), ny (M, 3), tau)``; multiplies ``phi_mn`` by the axial
     normal-agreement factor ``exp((|nx_n . ny_m| - 1) / tau)``. ``workers``: threads (None: all
@@ -85,8 +90,10 @@ def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray,
     M = len(Yh)
     logc, lout = _log_terms(alpha, sigma2, omega, vol, D)
     nup = np.empty(N)
-    step = max(1, block_entries // M)
     inv2s = -0.5 / sigma2
+    if M * N > NUMPY_MAX_PAIRS:
+        return _estep_dense_jit(X, Yh, logc, lout, inv2s, normals, nup, workers)
+    step = max(1, block_entries // M)
 
     def part(lo, hi):
         nu = np.zeros(M)
@@ -119,6 +126,31 @@ def estep_dense(X: np.ndarray, Yh: np.ndarray, sigma2: float, alpha: np.ndarray,
         nu += a
         PX += b
     return EStats(nu, nup, PX)
+
+
+def _estep_dense_jit(X, Yh, logc, lout, inv2s, normals, nup, workers) -> EStats:
+    """:func:`estep_dense` by the numba kernel (``_bcpd_jit.dense_estep``) over fixed row ranges."""
+    from ._bcpd_jit import dense_estep
+
+    N, D = X.shape
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    YT = np.ascontiguousarray(Yh.T, dtype=np.float64)
+    logc = np.ascontiguousarray(logc, dtype=np.float64)
+    if normals is None:
+        nx, nyT, inv_tau, use = np.zeros((1, D)), np.zeros((D, 1)), 0.0, False
+    else:
+        nx, ny, tau = normals
+        nx, nyT, inv_tau, use = np.ascontiguousarray(nx), np.ascontiguousarray(ny.T), 1.0 / tau, True
+
+    def part(lo, hi):
+        return dense_estep(X, YT, logc, float(lout), float(inv2s), nx, nyT, inv_tau, use, lo, hi, nup)
+
+    parts = map_ranges(part, N, N * len(Yh), workers)
+    nu, PXT = parts[0]
+    for a, b in parts[1:]:
+        nu += a
+        PXT += b
+    return EStats(nu, nup, np.ascontiguousarray(PXT.T))
 
 
 def knn(X: np.ndarray, Yh: np.ndarray, k: int, radius: float, workers: int = 1) -> np.ndarray:

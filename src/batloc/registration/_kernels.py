@@ -22,13 +22,22 @@ def sqdist(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Squared Euclidean distances, shape (len(A), len(B)).
 
     Computed from the differences (exact to rounding, unlike |a|^2 + |b|^2 - 2 a.b), in a
-    numba loop: for D = 2 or 3 that is ~3x faster than the GEMM form (numpy broadcasting for
-    fewer than ``NUMPY_MAX_PAIRS`` pairs, where numba's start-up would dominate).
+    numba loop: for D = 2 or 3 that is ~3x faster than the GEMM form (numpy, one coordinate at
+    a time, for fewer than ``NUMPY_MAX_PAIRS`` pairs, where numba's start-up would dominate).
     """
     if len(A) * len(B) <= NUMPY_MAX_PAIRS:
-        diff = np.asarray(A, dtype=np.float64)[:, None, :] - np.asarray(B, dtype=np.float64)[None, :, :]
-        diff *= diff
-        return diff.sum(axis=2)
+        # one coordinate at a time: a reduction over a last axis of length D is ~10x slower
+        # than D whole-array adds, and an (n, m, D) temporary is not needed (the same sums, in
+        # the same order, for D <= 8)
+        A = np.asarray(A, dtype=np.float64)
+        B = np.asarray(B, dtype=np.float64)
+        out = np.subtract.outer(A[:, 0], B[:, 0])
+        out *= out
+        for d in range(1, A.shape[1]):
+            t = np.subtract.outer(A[:, d], B[:, d])
+            t *= t
+            out += t
+        return out
     from ._bcpd_jit import sqdist_jit
 
     return sqdist_jit(np.ascontiguousarray(A, dtype=np.float64), np.ascontiguousarray(B, dtype=np.float64))

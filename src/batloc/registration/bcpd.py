@@ -18,14 +18,16 @@ sigma < tol or the change of sigma < tol), outlier density ``1 / volume(target b
 
 How G is handled: the kernel matrix is always represented as ``Q diag(lam) Q^T`` (exact
 eigendecomposition truncated at numerical noise, or Nystrom with ``nystrom_g`` samples); the
-displacement update is then an r x r solve, ``O(M r^2)`` per loop, and the same basis gives
-the posterior variance of every displacement and the GP interpolation of BCPD++. Nothing of
+displacement update is then an r x r solve, ``O(M r^2)`` per loop (by conjugate gradients for
+a high rank, or in the equivalent M x M form where that is cheaper: ``_GSolver``), and the same
+basis gives the posterior variance of every displacement and the GP interpolation of BCPD++. Nothing of
 size M x N x D or more is ever built; P is reduced block by block (dense), over k nearest
 neighbours (``kdtree`` once sigma is small) or through ``nystrom_p`` landmarks.
 """
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -270,13 +272,26 @@ class _GSolver:
     Solved in the scaled form ``S = L^1/2 B^-1 L^1/2`` with ``B = lmbd I + c L^1/2 Q^T diag(nu) Q L^1/2``
     (well conditioned however small the eigenvalues). ``B`` costs ``O(M r^2)`` to form and ``O(r^3)``
     to factor; for a large rank ``r`` (a dense imq kernel keeps ~2/3 of the spectrum) that is most of
-    a loop, so from ``PCG_MIN_RANK`` on, a loop solves ``B z = b`` by conjugate gradients
-    preconditioned with the Cholesky factor of an earlier loop's ``B`` (each product with ``B`` is
-    ``O(M r D)``): ``B`` changes little from loop to loop, the iteration stops at a relative
-    residual of ``PCG_TOL`` (the rounding level of the direct solve) and the factor is rebuilt
-    when it needs more than ``PCG_REFRESH`` iterations or fails to converge in ``PCG_MAX_ITER``.
+    a loop, so from ``PCG_MIN_RANK`` on, a loop solves ``B z = b`` by conjugate gradients (each
+    product with ``B`` is ``O(M r D)``), stopped at a relative residual of ``PCG_TOL`` (the rounding
+    level of the direct solve). The preconditioner is first the diagonal of ``B`` at the mean of
+    ``nu`` (``lmbd + c mean(nu) lam (Q^T Q)_ii``: exact while ``nu`` is nearly uniform, as it is
+    while sigma is large; one or two iterations then, and no factor at all); once that needs more
+    than ``PCG_REFRESH`` iterations (or fails in ``PCG_MAX_ITER``), the Cholesky factor of an
+    earlier loop's ``B``, rebuilt when it needs more than ``PCG_REFRESH`` iterations, until even a
+    fresh factor does.
+
+    Where ``M^3 / 3 < M r^2 + r^3 / 3`` (a high rank, ``r > ~0.55 M``) the loops that CG no longer
+    serves solve the same update in the ``M x M`` form instead: by the push-through identity
+    ``w = c diag(lam) Q^T N^1/2 A^-1 N^1/2 xt`` with ``A = lmbd I + c N^1/2 G N^1/2``,
+    ``N = diag(nu)``, ``G = Q diag(lam) Q^T`` (built once) and ``N^1/2 xt = rhs / sqrt(nu)``: ``A``
+    is a scaled copy of ``G`` (``O(M^2)``, rows with ``nu = 0`` left out) and its Cholesky factor
+    costs less than the Gram matrix of ``B`` and its factor together. ``A`` and ``B`` have the same
+    spectrum above ``lmbd``, so both are as well conditioned.
+
     The posterior ``S`` (needed at the end, and every loop with ``use_covariance``) always comes
-    from an exact factor of the last loop's ``B``.
+    from an exact factor of the last loop's ``B``. For ``M, r <= NUMPY_LINALG_MAX`` ``B`` is solved by
+    numpy (one LU solve; no scipy import, little call overhead).
 
     The ``O(M r^2)`` Gram matrix is summed over fixed row ranges of ``Q``, one thread each
     (single-threaded BLAS inside: OpenBLAS' own threads lose badly on a loaded machine), so
@@ -285,10 +300,21 @@ class _GSolver:
 
     def __init__(self, Q, lam, lmbd, workers=None, iterative=True):
         self.Q, self.lmbd, self.workers = Q, lmbd, workers
+        self.lam = lam
         self.ls = np.sqrt(lam)
+        M, r = Q.shape
+        # the M x M form where its Cholesky (M^3 / 3) costs less than the Gram and Cholesky of
+        # B (M r^2 + r^3 / 3), with no posterior wanted every loop (iterative False means -a)
+        self.mspace = iterative and M > NUMPY_LINALG_MAX and 3 * M * r * r + r ** 3 > M ** 3
+        self.G = None        # Q diag(lam) Q^T, built on the first M x M solve
+        self.A = None        # the M x M matrix's buffer, factored in place
+        self.n_mspace = 0
         self.iterative = iterative and len(lam) >= PCG_MIN_RANK
-        self.Qs = np.ascontiguousarray(Q * self.ls) if self.iterative else None  # Q L^1/2, rows contiguous
-        self.cho = None      # Cholesky factor of B at some loop's (nu, c)
+        self.small = M <= NUMPY_LINALG_MAX and r <= NUMPY_LINALG_MAX
+        # Q L^1/2, rows contiguous
+        self.Qs = np.ascontiguousarray(Q * self.ls) if self.iterative or self.small else None
+        self.q2 = np.einsum("ij,ij->j", Q, Q) if self.iterative else None  # diag(Q^T Q) (1 for eigenvectors)
+        self.cho = None      # Cholesky factor of B at some loop's (nu, c) (small r: B itself)
         self.fresh = False   # ... at the last loop's
         self.stale = False   # the next loop refactors
         self.uses = 0        # CG solves with the factor
@@ -296,35 +322,55 @@ class _GSolver:
         self.n_factor = self.n_pcg = 0
 
     def _factor(self, nu, c):
+        """The factor of ``B`` at ``(nu, c)``: scipy's Cholesky factor, or for ``r <=
+        NUMPY_LINALG_MAX`` the symmetric ``B`` itself (one numpy LU solve per loop costs less than
+        a factor and two solves at that size, and needs no scipy)."""
         Q, ls = self.Q, self.ls
         r = len(ls)
-        # lower triangle of c L^1/2 Q^T diag(nu) Q L^1/2 + lmbd I by symmetric rank-k updates
         sq = np.sqrt(np.maximum(nu, 0.0))
-        if r <= NUMPY_LINALG_MAX and len(Q) <= NUMPY_LINALG_MAX:
-            Qw = Q * sq[:, None]
-            B = c * (Qw.T @ Qw)
-        else:
-            import scipy.linalg.blas
+        self.n_factor += 1
+        if self.small:
+            # c (Q L^1/2)^T diag(nu) (Q L^1/2) + lmbd I: numpy's A^T A is a symmetric rank-k
+            # update, so B comes out exactly symmetric
+            Qw = self.Qs * sq[:, None]
+            B = Qw.T @ Qw
+            B *= c
+            B[np.diag_indices(r)] += self.lmbd
+            return B
+        # lower triangle of c L^1/2 Q^T diag(nu) Q L^1/2 + lmbd I by symmetric rank-k updates
+        import scipy.linalg.blas
 
-            def gram(lo, hi):
-                return scipy.linalg.blas.dsyrk(c, Q[lo:hi] * sq[lo:hi, None], trans=1, lower=1)
+        def gram(lo, hi):
+            return scipy.linalg.blas.dsyrk(c, Q[lo:hi] * sq[lo:hi, None], trans=1, lower=1)
 
-            parts = map_ranges(gram, len(Q), len(Q) * r * r // GRAM_WORK_PER_ENTRY, self.workers)
-            B = parts[0]
-            for p in parts[1:]:
-                B += p
+        parts = map_ranges(gram, len(Q), len(Q) * r * r // GRAM_WORK_PER_ENTRY, self.workers)
+        B = parts[0]
+        for p in parts[1:]:
+            B += p
         B *= ls[:, None]
         B *= ls[None, :]
         B[np.diag_indices(r)] += self.lmbd
-        self.n_factor += 1
-        return _cholesky(B)
+        if r <= NUMPY_LINALG_MAX:
+            return np.tril(B) + np.tril(B, -1).T
+        import scipy.linalg
+
+        return scipy.linalg.cho_factor(B, lower=True, check_finite=False)
 
     def _pcg(self, nu, c, b):
-        """``B^-1 b`` (r, D) by preconditioned CG from the stored factor; None if it fails."""
+        """``B^-1 b`` (r, D) by preconditioned CG from the stored factor, or without one from the
+        diagonal of ``B`` at the mean of ``nu``; None if it fails."""
         from ._bcpd_jit import weighted_gram_apply
 
         nu = np.ascontiguousarray(np.maximum(nu, 0.0))
         Qs, lmbd, cho = self.Qs, self.lmbd, self.cho
+        if cho is None:
+            dinv = (1.0 / (lmbd + c * float(nu.mean()) * self.q2 * self.lam))[:, None]
+
+            def precond(v):
+                return dinv * v
+        else:
+            def precond(v):
+                return _cho_solve(cho, v)
 
         def apply(x):
             xT = np.ascontiguousarray(x.T)
@@ -335,9 +381,9 @@ class _GSolver:
                 g += q
             return lmbd * x + c * g.T
 
-        x = _cho_solve(cho, b)
+        x = precond(b)
         res = b - apply(x)
-        z = _cho_solve(cho, res)
+        z = precond(res)
         p = z.copy()
         rz = np.einsum("ij,ij->j", res, z)
         for it in range(1, PCG_MAX_ITER + 1):
@@ -350,29 +396,56 @@ class _GSolver:
             alpha = np.where(active & (pAp > 0), rz / np.where(pAp > 0, pAp, 1.0), 0.0)
             x += alpha * p
             res -= alpha * Ap
-            z = _cho_solve(cho, res)
+            z = precond(res)
             rz_new = np.einsum("ij,ij->j", res, z)
             beta = np.where(active & (rz != 0), rz_new / np.where(rz != 0, rz, 1.0), 0.0)
             p = z + beta * p
             rz = rz_new
         return None, PCG_MAX_ITER
 
+    def _solve_mspace(self, nu, rhs, c):
+        """``w`` through the ``M x M`` form (see the class docstring), from a fresh factor."""
+        import scipy.linalg
+
+        from ._bcpd_jit import scaled_lower
+
+        if self.G is None:
+            Ql = self.Q * self.ls
+            self.G = Ql @ Ql.T  # Q diag(lam) Q^T: the G the basis represents
+        act = np.flatnonzero(nu > 0)
+        sq = np.sqrt(nu[act])
+        if self.A is None or len(self.A) != len(act):
+            self.A = np.empty((len(act), len(act)))
+        # lower triangle of A (C order) = upper triangle of A^T (Fortran order): LAPACK's in place
+        scaled_lower(self.G, act, sq, float(c), float(self.lmbd), self.A)
+        cho = scipy.linalg.cho_factor(self.A.T, lower=False, overwrite_a=True, check_finite=False)
+        u = np.zeros_like(rhs)
+        u[act] = sq[:, None] * scipy.linalg.cho_solve(cho, rhs[act] / sq[:, None], check_finite=False)
+        self.n_mspace += 1
+        self.fresh = False
+        return c * self.lam[:, None] * (self.Q.T @ u)
+
     def solve(self, nu, rhs, c):
         """``w`` (r, D) for this loop's ``nu`` (M,), ``rhs`` (M, D) and ``c = s^2 / sigma^2``."""
+        self.last = (nu, c)
+        if self.mspace and not self.iterative:
+            return self._solve_mspace(nu, rhs, c)
         ls = self.ls
         b = ls[:, None] * (self.Q.T @ rhs)
-        self.last = (nu, c)
-        if self.iterative and self.cho is not None and not self.stale:
+        if self.iterative and not self.stale:
             z, n_it = self._pcg(nu, c, b)
             self.uses += 1
             slow = z is None or n_it > PCG_REFRESH
-            if slow and self.uses == 1:
-                # even the last loop's factor needs many iterations: B now changes too fast for CG to pay
+            if slow and (self.mspace or (self.cho is not None and self.uses == 1)):
+                # even the last loop's factor needs many iterations: B now changes too fast for CG to
+                # pay (where the M x M solve is cheaper than a refactor, no factor is tried)
                 self.iterative = False
             self.stale = slow  # the next loop (if still iterative) refactors
             if z is not None:
                 self.fresh = False
                 return c * ls[:, None] * z
+            if self.mspace and not self.iterative:
+                return self._solve_mspace(nu, rhs, c)
         self.cho = self._factor(nu, c)
         self.fresh, self.stale, self.uses = True, False, 0
         return c * ls[:, None] * _cho_solve(self.cho, b)
@@ -384,34 +457,47 @@ class _GSolver:
         return _posterior_S(self.cho, self.ls)
 
 
-def _cholesky(B):
-    """Lower Cholesky factor of the SPD ``B`` (only its lower triangle is read): numpy's for
-    small ``B`` (no scipy import), scipy's otherwise."""
-    if len(B) <= NUMPY_LINALG_MAX:
-        return np.linalg.cholesky(np.tril(B) + np.tril(B, -1).T)
-    import scipy.linalg
-
-    return scipy.linalg.cho_factor(B, lower=True, check_finite=False)
-
-
 def _cho_solve(cho, b):
-    """``B^-1 b`` from :func:`_cholesky`'s factor."""
+    """``B^-1 b`` from :meth:`_GSolver._factor`'s factor (``B`` itself for small ``r``)."""
     if isinstance(cho, np.ndarray):
-        return np.linalg.solve(cho.T, np.linalg.solve(cho, b))
+        return np.linalg.solve(cho, b)
     import scipy.linalg
 
     return scipy.linalg.cho_solve(cho, b, check_finite=False)
 
 
 def _posterior_S(cho, ls) -> np.ndarray:
-    """``S = L^1/2 B^-1 L^1/2`` from the Cholesky factor of ``B`` (see :func:`_solve_w`)."""
-    return ls[:, None] * _cho_solve(cho, np.diag(ls))
+    """``S = L^1/2 B^-1 L^1/2`` from the factor of ``B`` (see :class:`_GSolver`); for a Cholesky
+    factor by LAPACK's inverse from it (``2 r^3 / 3``, a third of ``r`` triangular solves)."""
+    if isinstance(cho, np.ndarray):
+        return ls[:, None] * _cho_solve(cho, np.diag(ls))
+    from scipy.linalg import lapack
+
+    c, lower = cho
+    inv, info = lapack.dpotri(c, lower=int(lower))
+    if info != 0:
+        return ls[:, None] * _cho_solve(cho, np.diag(ls))
+    inv = np.tril(inv) + np.tril(inv, -1).T if lower else np.triu(inv) + np.triu(inv, 1).T
+    inv *= ls[:, None]
+    inv *= ls[None, :]
+    return inv
+
+
+def _det(A: np.ndarray) -> float:
+    """``det(A)``; written out for 2 x 2 and 3 x 3 (a tenth of ``np.linalg.det``'s call cost)."""
+    if A.shape == (2, 2):
+        (a, b), (c, d) = A.tolist()
+        return a * d - b * c
+    if A.shape == (3, 3):
+        (a, b, c), (d, e, f), (g, h, i) = A.tolist()
+        return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    return float(np.linalg.det(A))
 
 
 def _rotation(Sxu: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(Sxu)
     C = np.ones(len(Sxu))
-    C[-1] = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    C[-1] = np.sign(_det(U @ Vt)) or 1.0
     return (U * C) @ Vt
 
 
@@ -466,15 +552,28 @@ def bcpd(X, Y, config: BCPDConfig | None = None, query=None, *, normals_x=None, 
     cfg = config or BCPDConfig()
     if cfg.blas_threads is None:
         return _bcpd(X, Y, cfg, query, normals_x, normals_y, init)
-    from threadpoolctl import threadpool_limits
-
     if max(len(X), len(Y)) > NUMPY_LINALG_MAX:
         # scipy.linalg brings its own OpenBLAS: load it now, or the limit below misses it on the
         # first large call of a process (which then ran multi-threaded BLAS: slower on a shared
         # machine, and rounded differently from every later call)
         import scipy.linalg  # noqa: F401
-    with threadpool_limits(limits=cfg.blas_threads, user_api="blas"):
+    with _blas_controller().limit(limits=cfg.blas_threads, user_api="blas"):
         return _bcpd(X, Y, cfg, query, normals_x, normals_y, init)
+
+
+_BLAS_CONTROLLER: tuple = (-1, None)
+
+
+def _blas_controller():
+    """A ``threadpoolctl.ThreadpoolController`` kept while no module has been imported since it
+    was made (finding the loaded BLAS libraries costs ~0.3-1.5 ms, a twentieth of a small
+    registration; a new import may have brought another BLAS, so it is made again then)."""
+    global _BLAS_CONTROLLER
+    if _BLAS_CONTROLLER[0] != len(sys.modules):
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS_CONTROLLER = (len(sys.modules), ThreadpoolController())
+    return _BLAS_CONTROLLER[1]
 
 
 def _warm_state(init: BCPDInit, st: _State, Yr, mx, sx, my, sy):
@@ -689,7 +788,8 @@ def _bcpd(X, Y, cfg: BCPDConfig, query, normals_x, normals_y, init: BCPDInit | N
     t_out = sx * st.t + mx - s_out * (st.R @ my)
     tim["interpolate"] = time.perf_counter() - t0
     tim["total"] = time.perf_counter() - t_start
-    log.debug("G solves: %d factorisations, %d CG iterations", gs.n_factor, gs.n_pcg)
+    log.debug("G solves: %d factorisations, %d CG iterations, %d M x M solves", gs.n_factor, gs.n_pcg,
+              gs.n_mspace)
     return BCPDResult(
         y=y_out, s=float(s_out), R=st.R.copy(), t=t_out, v=v_all * sy,
         sigma2=float(st.sigma2 * sx * sx), sigma_normalized=float(np.sqrt(st.sigma2)),
