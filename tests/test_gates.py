@@ -231,6 +231,21 @@ def test_a_lattice_unseen_in_its_middle_is_not_bent():
     assert rec["max_ok_error_mm"] < 1.0
 
 
+@pytest.mark.slow
+def test_a_holder_sheared_along_its_columns_keeps_its_rigid_motion_there():
+    # held-out campaign case 1357/20: a vertical holder of cylindrical cells on posts (given),
+    # views 5 and 7 missing; BCPD++ sheared it along its columns (2.6 mm at the bottom rows, 1.3 at
+    # the top) and the sideways correction kept that motion: 25 ok welds and cuts 2.0-2.77 mm off
+    # with sigma 0.33 mm. The rigid motion along the rows' direction alone: no ok point 2 mm off
+    from batloc.campaign import draw_case, run_case
+
+    spec = draw_case(1357, 20)
+    assert (spec.kind, spec.orientation, spec.dropped_views) == ("cylindrical", "vertical", (5, 7))
+    rec = run_case(spec, up_given=False)
+    assert rec["verdict"] in ("correct", "partial")
+    assert rec["max_ok_error_mm"] < 2.0
+
+
 def test_displacement_limit_grows_with_the_stack(good):
     """A support point at one end of a grown stack moves by the whole growth: 30 mm on a 250 mm stack
     (0.12) is plausible, 60 mm (a module type two cells longer) is not; a short stack keeps 25 mm."""

@@ -147,8 +147,9 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
         Their CAD normals after the coarse pose (outward).
     stack_axis_cam : ndarray, shape (3,) or (2, 3), or None
         The stack axis in the camera frame (None: no corrections); a second row: a lattice's
-        second direction (cells in a holder), along which the along-stack step runs too and
-        which the sideways correction leaves free.
+        second direction (cells in a holder), along which the along-stack step runs too (with
+        ``StackConfig.for_lattice``); the sideways correction keeps only the stack axis free
+        (a holder moves rigidly along its rows).
     fine, stack, lateral : FineConfig, StackConfig, LateralConfig
         The three steps' settings (a ``PipelineConfig``'s ``fine``, ``stack``, ``lateral``).
     scan_tree : cKDTree, optional
@@ -202,7 +203,10 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
             timings["stack"] = time.perf_counter() - t0
         if lateral.enabled:
             t0 = time.perf_counter()
-            res_lat = remove_sideways_sliding(points_rigid, sp, point_normals_cam, axes, ref_cam[sub], moved,
+            # along the stack only: a holder does not breathe across its rows either, so a lattice's
+            # second direction keeps the rigid motion alone (BCPD++ sheared a holder along its
+            # columns by 2.6 mm at one end: held-out campaign 1357, case 20)
+            res_lat = remove_sideways_sliding(points_rigid, sp, point_normals_cam, axes[:1], ref_cam[sub], moved,
                                               ref_normals_cam[sub], lateral)
             sp = res_lat.points
             timings["lateral"] = time.perf_counter() - t0
