@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["gnc_tls_rotation"]
+__all__ = ["clique_rotation", "gnc_tls_rotation"]
 
 
 @njit(cache=True)
@@ -175,6 +175,53 @@ def _gnc(A, B, nb2, gnc_factor, max_iter, cost_thr, use_yaw, u):
         prev_cost = cost
         mu *= gnc_factor
     return R, w, r2, it + 1
+
+
+@njit(cache=True)
+def clique_rotation(src, dst, clique, scale, complete, nb2, gnc_factor, max_iter, cost_thr, R_out):
+    """GNC-TLS rotation over the TIMs of a clique, in one compiled call (TEASER's rotation step).
+
+    The TIMs are ``(scale (src_j - src_i), dst_j - dst_i)`` for the pairs of ``clique`` (ids
+    into ``src``/``dst``): every pair ``p < q`` in row-major order (``np.triu_indices``) when
+    ``complete`` or ``len(clique) <= 3``, else the ring ``(clique[p], clique[p + 1 mod K])``.
+    Writes the rotation into ``R_out`` (3, 3) and returns the ids (ascending) of the clique
+    members in at least one inlier TIM (``|b - R a|^2 <= nb2``); ``nb2`` is
+    ``noise_bound^2 cbar2`` as in :func:`gnc_tls_rotation`.
+    """
+    k = clique.shape[0]
+    full = complete or k <= 3
+    m = k * (k - 1) // 2 if full else k
+    ti = np.empty(m, dtype=np.int64)
+    tj = np.empty(m, dtype=np.int64)
+    if full:
+        r = 0
+        for p in range(k):
+            for q in range(p + 1, k):
+                ti[r] = clique[p]
+                tj[r] = clique[q]
+                r += 1
+    else:
+        for p in range(k):
+            ti[p] = clique[p]
+            tj[p] = clique[(p + 1) % k]
+    A = np.empty((m, 3))
+    B = np.empty((m, 3))
+    for r in range(m):
+        i = ti[r]
+        j = tj[r]
+        for d in range(3):
+            A[r, d] = scale * (src[j, d] - src[i, d])
+            B[r, d] = dst[j, d] - dst[i, d]
+    R, _, r2, _ = _gnc(A, B, nb2, gnc_factor, max_iter, cost_thr, False, np.zeros(3))
+    for r in range(3):
+        for c in range(3):
+            R_out[r, c] = R[r, c]
+    used = np.zeros(src.shape[0], dtype=np.bool_)
+    for r in range(m):
+        if r2[r] <= nb2:
+            used[ti[r]] = True
+            used[tj[r]] = True
+    return np.flatnonzero(used)
 
 
 def gnc_tls_rotation(a: np.ndarray, b: np.ndarray, noise_bound: float, cbar2: float = 1.0,

@@ -228,6 +228,7 @@ def _exact(adj, core, order, init, deadline, max_steps):
     Q = np.empty(nw, dtype=np.uint64)
     done = np.zeros(nw, dtype=np.uint64)
     alive = _alive_mask(core, best_size, nw)
+    alive_size = best_size
     steps = 0
     timed_out = False
     for oi in range(n):
@@ -300,9 +301,27 @@ def _exact(adj, core, order, init, deadline, max_steps):
                     break
                 if best_size >= max_core + 1:
                     break
-                alive = _alive_mask(core, best_size, nw)
+                if best_size != alive_size:  # the mask depends on the bound alone
+                    alive = _alive_mask(core, best_size, nw)
+                    alive_size = best_size
         done[v >> 6] |= np.uint64(1) << np.uint64(v & 63)
     return best[:best_size].copy(), timed_out, steps
+
+
+@njit(cache=True)
+def _search(adj, exact, deadline, max_steps):
+    """Cores, the greedy clique and, when ``exact`` and it is not proven maximum, the branch and
+    bound, in one compiled call. Returns (clique ids ascending, max core, optimal, timed_out,
+    steps)."""
+    core, order = _cores(adj)
+    max_core = core.max()
+    clique, timed_out = _greedy(adj, core, order, deadline)
+    optimal = clique.shape[0] == max_core + 1
+    steps = 0
+    if exact and not optimal and not timed_out:
+        clique, timed_out, steps = _exact(adj, core, order, clique, deadline, max_steps)
+        optimal = not timed_out
+    return np.sort(clique), max_core, optimal, timed_out, steps
 
 
 def core_numbers(adj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -348,15 +367,8 @@ def max_clique(adj: np.ndarray, exact: bool = True, time_limit_s: float = 10.0,
     if n == 0:
         return CliqueResult(np.zeros(0, dtype=np.int64), 0, True, False)
     deadline = time.perf_counter() + float(time_limit_s)
-    core, order = _cores(adj)
-    max_core = int(core.max())
-    clique, timed_out = _greedy(adj, core, order, deadline)
-    optimal = len(clique) == max_core + 1
-    steps = 0
-    if exact and not optimal and not timed_out:
-        clique, timed_out, steps = _exact(adj, core, order, clique, deadline, int(max_steps or 0))
-        optimal = not timed_out
-    return CliqueResult(np.sort(clique), max_core, bool(optimal), bool(timed_out), int(steps))
+    clique, max_core, optimal, timed_out, steps = _search(adj, bool(exact), deadline, int(max_steps or 0))
+    return CliqueResult(clique, max_core, optimal, timed_out, steps)
 
 
 def is_clique(adj: np.ndarray, vertices: np.ndarray) -> bool:

@@ -14,36 +14,97 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._bits import n_words
+from ._bits import lowest_bit_index, n_words
+
+
+@njit(cache=True)
+def all_finite(src, dst):
+    """True when every entry of the two float arrays is finite (one pass, no temporaries)."""
+    for x in src.flat:
+        if not np.isfinite(x):
+            return False
+    for x in dst.flat:
+        if not np.isfinite(x):
+            return False
+    return True
 
 
 @njit(cache=True)
 def _graph_known_scale(src, dst, scale, thr, use_axis, axis_src, axis_dst, axis_slack, adj):
+    """Fill ``adj`` (zeros on entry) with the consistent pairs.
+
+    Row ``i`` is tested against ``j > i`` in runs of whole bytes (from the byte holding ``i + 1``
+    to the last one, the coordinates zero-padded past ``N``): a loop without branches over
+    coordinate columns, which the compiler vectorises (SIMD square roots); each byte of results
+    is then packed, its bits outside ``(i, N)`` cleared, and mirrored into the rows ``j``. The
+    tests are those of the scalar form, value for value (an edge unless a bound is exceeded).
+    """
     n = src.shape[0]
+    ng = (n + 7) >> 3  # bytes of a row
+    m = 8 * ng
+    sx = np.zeros(m)
+    sy = np.zeros(m)
+    sz = np.zeros(m)
+    dx = np.zeros(m)
+    dy = np.zeros(m)
+    dz = np.zeros(m)
+    for i in range(n):
+        sx[i] = src[i, 0]
+        sy[i] = src[i, 1]
+        sz[i] = src[i, 2]
+        dx[i] = dst[i, 0]
+        dy[i] = dst[i, 1]
+        dz[i] = dst[i, 2]
+    near = np.zeros(m, dtype=np.uint8)  # 1: pair (i, j) consistent
+    a0, a1, a2 = axis_src[0], axis_src[1], axis_src[2]
+    b0, b1, b2 = axis_dst[0], axis_dst[1], axis_dst[2]
     one = np.uint64(1)
     for i in range(n):
-        ax, ay, az = src[i, 0], src[i, 1], src[i, 2]
-        bx, by, bz = dst[i, 0], dst[i, 1], dst[i, 2]
+        ax, ay, az = sx[i], sy[i], sz[i]
+        bx, by, bz = dx[i], dy[i], dz[i]
+        g0 = (i + 1) >> 3
+        if use_axis:
+            for j in range(8 * g0, m):
+                dax = sx[j] - ax
+                day = sy[j] - ay
+                daz = sz[j] - az
+                dbx = dx[j] - bx
+                dby = dy[j] - by
+                dbz = dz[j] - bz
+                la = np.sqrt(dax * dax + day * day + daz * daz)
+                lb = np.sqrt(dbx * dbx + dby * dby + dbz * dbz)
+                pa = dax * a0 + day * a1 + daz * a2
+                pb = dbx * b0 + dby * b1 + dbz * b2
+                near[j] = np.uint8(not ((abs(lb - scale * la) > thr)
+                                        | (abs(pb - scale * pa) > thr + scale * la * axis_slack)))
+        else:
+            for j in range(8 * g0, m):
+                dax = sx[j] - ax
+                day = sy[j] - ay
+                daz = sz[j] - az
+                dbx = dx[j] - bx
+                dby = dy[j] - by
+                dbz = dz[j] - bz
+                la = np.sqrt(dax * dax + day * day + daz * daz)
+                lb = np.sqrt(dbx * dbx + dby * dby + dbz * dbz)
+                near[j] = np.uint8(not (abs(lb - scale * la) > thr))
         wi = i >> 6
         bi = one << np.uint64(i & 63)
-        for j in range(i + 1, n):
-            dax = src[j, 0] - ax
-            day = src[j, 1] - ay
-            daz = src[j, 2] - az
-            dbx = dst[j, 0] - bx
-            dby = dst[j, 1] - by
-            dbz = dst[j, 2] - bz
-            la = np.sqrt(dax * dax + day * day + daz * daz)
-            lb = np.sqrt(dbx * dbx + dby * dby + dbz * dbz)
-            if abs(lb - scale * la) > thr:
+        for g in range(g0, ng):
+            e = 8 * g
+            byte = np.uint64(near[e] | (near[e + 1] << 1) | (near[e + 2] << 2) | (near[e + 3] << 3)
+                             | (near[e + 4] << 4) | (near[e + 5] << 5) | (near[e + 6] << 6)
+                             | (near[e + 7] << 7))
+            if g == g0:
+                byte &= np.uint64(0xFF) << np.uint64((i + 1) & 7)
+            if g == ng - 1 and (n & 7) != 0:
+                byte &= (one << np.uint64(n & 7)) - one
+            if byte == 0:
                 continue
-            if use_axis:
-                pa = dax * axis_src[0] + day * axis_src[1] + daz * axis_src[2]
-                pb = dbx * axis_dst[0] + dby * axis_dst[1] + dbz * axis_dst[2]
-                if abs(pb - scale * pa) > thr + scale * la * axis_slack:
-                    continue
-            adj[i, j >> 6] |= one << np.uint64(j & 63)
-            adj[j, wi] |= bi
+            adj[i, g >> 3] |= byte << np.uint64(8 * (g & 7))
+            while byte != 0:
+                adj[e + lowest_bit_index(byte), wi] |= bi
+                byte &= byte - one
 
 
 @njit(cache=True)

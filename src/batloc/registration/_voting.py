@@ -10,7 +10,26 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["adaptive_voting", "adaptive_voting_columns"]
+__all__ = ["adaptive_voting", "adaptive_voting_columns", "clique_translation"]
+
+
+@njit(cache=True)
+def _stable_argsort(x):
+    """``np.argsort(x, kind="mergesort")`` (a stable sort: the same permutation); an insertion
+    sort below 64 elements, whose allocations and recursion would dominate."""
+    m = x.shape[0]
+    if m > 64:
+        return np.argsort(x, kind="mergesort")
+    idx = np.arange(m)
+    for e in range(1, m):
+        v = idx[e]
+        xv = x[v]
+        f = e - 1
+        while f >= 0 and x[idx[f]] > xv:
+            idx[f + 1] = idx[f]
+            f -= 1
+        idx[f + 1] = v
+    return idx
 
 
 @njit(cache=True)
@@ -28,10 +47,7 @@ def _vote(values, bounds, cbar2):
         kind[2 * i + 1] = 1
         who[2 * i + 1] = i
     # sort by (end value, kind): opening before closing at equal values
-    key = np.empty(2 * k)
-    for e in range(2 * k):
-        key[e] = ends[e]
-    idx = np.argsort(key, kind="mergesort")
+    idx = _stable_argsort(ends)
     # fix ties: stable sort keeps 2i before 2i+1 only within one measurement; enforce opens first
     e = 0
     while e < 2 * k:
@@ -98,6 +114,26 @@ def _vote_columns(values, bound, cbar2):
             if abs(col[i] - est[c]) > lim:
                 inl[i] = False
     return est, inl
+
+
+@njit(cache=True)
+def clique_translation(src, dst, clique, R, scale, bound, cbar2, t_out):
+    """Translation of a clique by component-wise adaptive voting, in one compiled call
+    (TEASER's translation step): the measurements are ``dst_c - scale R src_c`` over the ids
+    ``c`` of ``clique``, each component voted with the one ``bound`` (> 0) as in
+    :func:`adaptive_voting_columns`. Writes the estimate into ``t_out`` (3,) and returns the
+    ids of ``clique`` (in its order) within ``bound sqrt(cbar2)`` of it in every component."""
+    k = clique.shape[0]
+    values = np.empty((k, 3))
+    for p in range(k):
+        c = clique[p]
+        for d in range(3):
+            values[p, d] = dst[c, d] - scale * (src[c, 0] * R[d, 0] + src[c, 1] * R[d, 1]
+                                                + src[c, 2] * R[d, 2])
+    est, inl = _vote_columns(values, bound, cbar2)
+    for d in range(3):
+        t_out[d] = est[d]
+    return clique[inl]
 
 
 def adaptive_voting_columns(values: np.ndarray, bound: float, cbar2: float = 1.0

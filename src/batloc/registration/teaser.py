@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -31,10 +32,10 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from ..errors import InputError
 from ..transforms import rotation_between
 from ._certify import Certificate, certify_rotation
-from ._gnc import gnc_tls_rotation
+from ._gnc import clique_rotation, gnc_tls_rotation
 from ._maxclique import max_clique
-from ._tims import consistency_graph, graph_from_pairs, pair_scales
-from ._voting import adaptive_voting, adaptive_voting_columns
+from ._tims import all_finite, consistency_graph, graph_from_pairs, pair_scales
+from ._voting import adaptive_voting, clique_translation
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +110,7 @@ class TeaserConfig(BaseModel):
 
 
 _EMPTY = np.zeros(0, dtype=np.int64)
+_EYE4 = np.eye(4)
 
 
 @dataclass(frozen=True)
@@ -183,9 +185,11 @@ def _check_inputs(src, dst) -> tuple[np.ndarray, np.ndarray]:
     if a.ndim != 2 or a.shape[1] != 3 or b.shape != a.shape:
         raise InputError(None, f"correspondences must be two (N, 3) arrays of the same shape, got "
                                f"{a.shape} and {b.shape}")
-    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+    a = np.ascontiguousarray(a)
+    b = np.ascontiguousarray(b)
+    if not all_finite(a, b):
         raise InputError(None, "correspondences contain NaN or inf; drop those rows first")
-    return np.ascontiguousarray(a), np.ascontiguousarray(b)
+    return a, b
 
 
 @functools.lru_cache(maxsize=64)
@@ -228,14 +232,15 @@ def teaser_register(src: np.ndarray, dst: np.ndarray, config: TeaserConfig | Non
     InputError
         When the arrays are not matching (N, 3) arrays of finite numbers.
     """
-    cfg = config if config is not None else TeaserConfig()
+    cfg = config if config is not None else _default_config()
     t0 = time.perf_counter()
     a, b = _check_inputs(src, dst)
     n = len(a)
     timings = {"graph": 0.0, "max_clique": 0.0, "rotation": 0.0, "translation": 0.0,
                "certification": 0.0, "total": 0.0}
     nb = cfg.noise_bound
-    thr = 2.0 * nb * np.sqrt(cfg.cbar2)
+    cbar2 = cfg.cbar2
+    thr = 2.0 * nb * math.sqrt(cbar2)
     prior = cfg.rotation_prior
     axis = None
     if prior is not None:
@@ -246,7 +251,7 @@ def teaser_register(src: np.ndarray, dst: np.ndarray, config: TeaserConfig | Non
     scale = 1.0
     if cfg.estimate_scaling and n >= 2:
         vals, bnds, ii, jj = pair_scales(a, b, 2.0 * nb)
-        scale, keep = adaptive_voting(vals, bnds, cfg.cbar2)
+        scale, keep = adaptive_voting(vals, bnds, cbar2)
         if not np.isfinite(scale) or scale <= 0:
             scale = 1.0
         if axis is not None:
@@ -272,56 +277,66 @@ def teaser_register(src: np.ndarray, dst: np.ndarray, config: TeaserConfig | Non
                  "max core %d)", cl.steps, timings["max_clique"], cfg.clique_max_steps, cfg.clique_time_limit_s,
                  len(clique), cl.max_core)
 
+    k = len(clique)
     min_size = 2 if prior is not None else 3
-    if len(clique) < min_size:
+    if k < min_size:
         timings["total"] = time.perf_counter() - t0
         return TeaserResult(np.eye(4), float(scale), False, _EMPTY, _EMPTY, _EMPTY, clique,
-                            len(clique), cl.optimal, cl.timed_out, 0, None, n, cfg, timings)
+                            k, cl.optimal, cl.timed_out, 0, None, n, cfg, timings)
 
     # -- rotation by GNC-TLS over the clique's TIMs
-    ti, tj = _rotation_tims(clique, cfg.rotation_tim_graph)
-    A = scale * (a[tj] - a[ti])
-    B = b[tj] - b[ti]
-    gnc = dict(noise_bound=thr / np.sqrt(cfg.cbar2), cbar2=cfg.cbar2,
-               gnc_factor=cfg.rotation_gnc_factor, max_iterations=cfg.rotation_max_iterations,
-               cost_threshold=cfg.rotation_cost_threshold)
-    R, tim_in, _ = gnc_tls_rotation(A, B, **gnc)
+    complete = cfg.rotation_tim_graph == "complete" or k <= 3
+    n_tims = k * (k - 1) // 2 if complete else k
+    beta = thr / math.sqrt(cbar2)  # the TIMs' noise bound, 2 noise_bound
+    nb2 = max(beta ** 2 * cbar2, 1e-16)  # as gnc_tls_rotation
+    T = _EYE4.copy()
+    R = T[:3, :3]
+    rot_in = clique_rotation(a, b, clique, float(scale), complete, nb2, float(cfg.rotation_gnc_factor),
+                             int(cfg.rotation_max_iterations), float(cfg.rotation_cost_threshold), R)
+    A = B = None
+    if prior is not None or cfg.certify:
+        ti, tj = _rotation_tims(clique, cfg.rotation_tim_graph)
+        A = scale * (a[tj] - a[ti])
+        B = b[tj] - b[ti]
     if prior is not None:
         tilt = np.degrees(np.arccos(np.clip(R @ axis[0] @ axis[1], -1.0, 1.0)))
         if tilt > prior.max_angle_deg:
+            gnc = dict(noise_bound=beta, cbar2=cbar2, gnc_factor=cfg.rotation_gnc_factor,
+                       max_iterations=cfg.rotation_max_iterations, cost_threshold=cfg.rotation_cost_threshold)
             R0 = rotation_between(axis[0], axis[1])
             Ry, tim_in, _ = gnc_tls_rotation(A @ R0.T, B, yaw_axis=axis[1], **gnc)
-            R = Ry @ R0
-    used = np.zeros(n, bool)  # the clique's points in an inlier TIM, sorted (np.unique, faster)
-    used[ti[tim_in]] = True
-    used[tj[tim_in]] = True
-    rot_in = np.flatnonzero(used)
+            R[:] = Ry @ R0
+            used = np.zeros(n, bool)  # the clique's points in an inlier TIM, sorted (np.unique, faster)
+            used[ti[tim_in]] = True
+            used[tj[tim_in]] = True
+            rot_in = np.flatnonzero(used)
     t3 = time.perf_counter()
     timings["rotation"] = t3 - t2
 
     # -- translation by component-wise adaptive voting over the clique
-    t, tin = adaptive_voting_columns(b[clique] - scale * (a[clique] @ R.T), nb, cfg.cbar2)
-    trans_in = clique[tin]
+    trans_in = clique_translation(a, b, clique, R, float(scale), max(float(nb), 1e-15), float(cbar2), T[:3, 3])
     t4 = time.perf_counter()
     timings["translation"] = t4 - t3
 
     cert = None
-    if cfg.certify and len(A) > cfg.certify_max_tims:
+    if cfg.certify and n_tims > cfg.certify_max_tims:
         log.warning("certification skipped: %d rotation TIMs > certify_max_tims=%d",
-                    len(A), cfg.certify_max_tims)
+                    n_tims, cfg.certify_max_tims)
         cert = Certificate(False, float("inf"), 0)
     elif cfg.certify:
-        cert = certify_rotation(A, B, R, thr / np.sqrt(cfg.cbar2), cfg.cbar2,
-                                max_iterations=cfg.certify_max_iterations,
+        cert = certify_rotation(A, B, R.copy(), beta, cbar2, max_iterations=cfg.certify_max_iterations,
                                 tolerance=cfg.certify_tolerance)
         timings["certification"] = time.perf_counter() - t4
 
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = t
     timings["total"] = time.perf_counter() - t0
-    return TeaserResult(T, float(scale), True, rot_in, trans_in, trans_in, clique, len(clique),
-                        cl.optimal, cl.timed_out, len(ti), cert, n, cfg, timings)
+    return TeaserResult(T, float(scale), True, rot_in, trans_in, trans_in, clique, k,
+                        cl.optimal, cl.timed_out, n_tims, cert, n, cfg, timings)
+
+
+@functools.lru_cache(maxsize=1)
+def _default_config() -> TeaserConfig:
+    """``TeaserConfig()``, built once (it is frozen; validating it costs a few microseconds)."""
+    return TeaserConfig()
 
 
 def warm_up() -> float:
