@@ -88,7 +88,6 @@ class StackConfig(BaseModel):
     max_model_points: int = Field(60000, ge=100, description="model points used, a random subset above (count)")
     seed: int = Field(0, description="seed of the random model-point subset")
 
-
     def for_lattice(self) -> StackConfig:
         """The settings of the same step along a lattice's second direction: the holder does not
         breathe across its rows, so the shift is stiff (``lattice_curvature_mm``), and a knot's
