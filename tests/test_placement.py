@@ -8,7 +8,7 @@ from _upright import upright
 from scipy.spatial.transform import Rotation
 from test_reference import box as _box
 
-from batloc.config import PipelineConfig
+from batloc.config import PipelineConfig, with_reference_up
 from batloc.pipeline import localize
 from batloc.placement import find_stack_axis, mesh_surface_elements, resting_candidates
 from batloc.reference import build_reference
@@ -309,3 +309,23 @@ def test_a_placement_the_built_model_would_override_is_refused():
         _check_placement_of_model(given, PlacementConfig(stack_axis=(0.0, 1.0, 0.0)))
     with pytest.raises(InputError, match="reference_up"):
         _check_placement_of_model(given, PlacementConfig(reference_up=(0.0, 0.0, -1.0)))
+
+
+def test_rivals_fitted_at_once_decide_as_when_fitted_one_after_the_other():
+    """The deformed check fits the chosen pose and its close rivals at the same time (#17): the
+    results do not depend on it (every fit, telling set and measure as on one thread)."""
+    case = small_case(1, kind="prismatic", stride=4, orientation="horizontal")
+    cfg = with_reference_up(PipelineConfig(), _true_up(case))
+    ref = build_reference(case.reference_mesh, cfg.reference)
+
+    def run(threads):
+        c = cfg.model_copy(update={"fine": cfg.fine.model_copy(update={
+            "bcpd": cfg.fine.bcpd.model_copy(update={"threads": threads})})})
+        return localize(ref, case.points, views=case.views, calibration=case.calibration, config=c)
+
+    together, apart = run(2), run(1)
+    assert together.quality["decided_on_deformed"] is not None  # the check ran, on rivals
+    assert together.status == apart.status and together.reasons == apart.reasons
+    untimed = [{k: v for k, v in r.quality.items() if k != "acquisition"} for r in (together, apart)]
+    assert untimed[0] == untimed[1] and len(untimed[0]) > 20
+    assert np.array_equal(together.points.sigma_mm, apart.points.sigma_mm, equal_nan=True)

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import _threads
 from ._threads import kd_tree
 from .config import PipelineConfig, resolve_config
 from .errors import InputError
@@ -349,6 +350,18 @@ class _Fitted:
     focus: dict | None = None  # --only: the focus region (quality.focus)
 
 
+def _run_all(tasks: list[Callable], workers: int) -> list:
+    """``[t() for t in tasks]``, on up to ``workers`` threads at once (BLAS on one thread each)."""
+    if len(tasks) < 2 or workers < 2:
+        return [t() for t in tasks]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with _threads.blas_one_thread(), ThreadPoolExecutor(max_workers=min(workers, len(tasks)),
+                                                        thread_name_prefix="batloc-fit") as ex:
+        futures = [ex.submit(t) for t in tasks]
+        return [f.result() for f in futures]
+
+
 def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoints, point_normals, scene: _Scene,
             cfg: PipelineConfig, on_stage, prior: _Fitted | None = None) -> tuple[_Fitted, _Scene]:
     """Steps 3b, 3c: the deform stage under the coarse pose; a near-symmetric pose decided on the
@@ -361,18 +374,28 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
     and the along-stack step start from its fit, and its decision between near-symmetric poses
     (winner and margin) is kept; contact regions are found again on this scan."""
     from .contact import ContactRegions, find_contact, hidden_by_mesh, view_centres
-    from .registration.decide import decide_on_deformed
+    from .registration.decide import decide_on_deformed, rival_poses, telling_pairs
 
     contact = ContactRegions.none(len(scene.cloud))
     flip_margin, decided, fit, focus = float(coarse.flip_margin), None, None, None
     init = None if prior is None else prior.fit
+    # near-symmetric: the close rivals are fitted too, at the same time as the chosen pose
+    check = prior is None and bool(coarse.rivals) and flip_margin < cfg.coarse.deformed_check_below
+    rivals = rival_poses(coarse, model_ref, places, points, point_normals, cfg) if check else []
+    workers = _threads.n_workers(cfg.fine.bcpd.threads)
+    if rivals and workers > 1:  # each fit on its share of the cores (the results do not depend on it)
+        share = max(1, workers // min(workers, 1 + len(rivals)))
+        fit_cfg = cfg.model_copy(update={"fine": cfg.fine.model_copy(update={
+            "bcpd": cfg.fine.bcpd.model_copy(update={"threads": share})})})
+    else:
+        fit_cfg = cfg
 
     def fit_on(p, cloud, tree):
-        return p.fit(cloud, cfg, tree, init=init)
+        return p.fit(cloud, fit_cfg, tree, init=init)
 
     def field_on(p, cloud, tree):
         # a rival's BCPD++ alone: the deformed check compares the smooth fields, nothing else
-        return p.fit(cloud, cfg, tree, corrections=False)
+        return p.fit(cloud, fit_cfg, tree, corrections=False)
 
     def clean_fit(p: PosedReference, cloud, tree, fitter=None):
         """A fit under ``p`` kept clear of contact: scan regions touching its deformed model that
@@ -396,27 +419,26 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
             pose, cloud, tree, fit_on, focus = focus_fine_stage(pose, scene.cloud, scene.tree, points, coarse, cfg)
             scene = replace(scene, cloud=cloud, tree=tree)
             contact = ContactRegions.none(len(scene.cloud))
-        fit, contact = clean_fit(pose, scene.cloud, scene.tree)[:2]
+        # the chosen pose and its close rivals, all at once: decided on the deformed models, where
+        # the telling features line up, each fitted clear of its own contact regions (a jaw
+        # pulling the right pose's fit by millimetres made it lose to its rivals: held-out
+        # campaign 7373, 3 of 3 cases); rivals: BCPD++ alone (what the check compares); a rival
+        # that wins gets the corrections on top of its BCPD++ fit
+        tasks = [lambda: clean_fit(pose, scene.cloud, scene.tree)]
+        tasks += [lambda p=p: clean_fit(p, scene.cloud, scene.tree, field_on) for _, p in rivals]
+        if rivals:  # where the poses differ: the rigid poses tell, not the fits
+            tasks.append(lambda: telling_pairs([pose] + [p for _, p in rivals], model_ref, places, cfg))
+        chosen, *fitted = _run_all(tasks, workers)
+        telling = fitted.pop() if rivals else None
+        fit, contact = chosen[:2]
         if prior is not None:
             flip_margin, decided = prior.flip_margin, prior.decided
-        elif coarse.rivals and flip_margin < cfg.coarse.deformed_check_below:
-            # near-symmetric: decide on the deformed models, where the telling features line up,
-            # each fitted clear of its own contact regions (a jaw pulling the right pose's fit
-            # by millimetres made it lose to its rivals: held-out campaign 7373, 3 of 3 cases)
-            # rivals: BCPD++ alone (what the check compares), each clear of its own contact
-            # regions; a rival that wins gets the corrections on top of its BCPD++ fit
-            found = {}
-
-            def fit_pose(p):
-                f, con, cloud, tree = clean_fit(p, scene.cloud, scene.tree, field_on)
-                found[id(f)] = (con, cloud, tree)
-                return f
-
+        elif check:
             flip_margin, pose, fit_won, decided = decide_on_deformed(
                 pose, fit, coarse, model_ref, places, points, point_normals, scene.cloud, scene.tree, cfg,
-                fit_pose=fit_pose)
+                rivals=[(name, p, f[0]) for (name, p), f in zip(rivals, fitted)], telling=telling)
             if fit_won is not fit:
-                contact, cloud, tree = found[id(fit_won)]
+                _, contact, cloud, tree = next(f for f in fitted if f[0] is fit_won)
                 fit = pose.fit(cloud, cfg, tree, field=fit_won)
     hidden_model = np.zeros(len(pose.ref_cam), bool)
     hidden_pts = np.zeros(len(points), bool)

@@ -448,6 +448,23 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
         Telling points of both poses together.
     """
 
+    Da, Db = telling_points(ref, vis_a, vis_b, S, cfg, min_mm, ref_trees=ref_trees)
+    return (explained_fraction(Da, pose_a, scan_pts, scan_normals, scan_tree, cfg),
+            explained_fraction(Db, pose_b, scan_pts, scan_normals, scan_tree, cfg), int(len(Da) + len(Db)))
+
+
+def telling_points(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: np.ndarray, cfg: CoarseConfig,
+                   min_mm: float | None = None, *, ref_trees: ReferenceTrees | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The reference points that tell two rigid poses apart: :func:`asymmetry_scores`' first
+    half, which needs the poses alone (``S``), not the scan nor any fit; the arguments are its.
+
+    Returns
+    -------
+    Da, Db : ndarray, shape (Ka, 3) and (Kb, 3)
+        Reference points (reference frame) seen under pose a's (b's) orientation that ``S``
+        does not map onto the surface by ``min_mm`` (a's), or onto which no point maps (b's).
+    """
     trees = ReferenceTrees.of(ref) if ref_trees is None else ref_trees
     if trees.tree.n != len(ref):
         raise ValueError(f"ref_trees were built on {trees.tree.n} points, ref has {len(ref)}")
@@ -456,24 +473,27 @@ def asymmetry_scores(ref: np.ndarray, vis_a: np.ndarray, vis_b: np.ndarray, S: n
     d_b, _ = kd_query(trees.tree, S_ref)    # q whose image S q is off the surface
     d_a, _ = kd_query(kd_tree(S_ref), ref)  # p that no S q covers
     lim = cfg.asymmetry_mm if min_mm is None else float(min_mm)
-    Da = ref[(d_a > lim) & vis_a]
-    Db = ref[(d_b > lim) & vis_b]
+    return ref[(d_a > lim) & vis_a], ref[(d_b > lim) & vis_b]
 
-    def explained(P, pose):
-        if len(P) < 20:
-            return float("nan")
-        P = np.asarray(pose(P), float)
-        d, j = kd_query(scan_tree, P, 1, cfg.asymmetry_radius_mm)
-        ok = np.isfinite(d)
-        good = np.zeros(len(P), bool)
-        if scan_normals is not None:
-            jj = j[ok]
-            good[ok] = np.abs(np.einsum("ij,ij->i", P[ok] - scan_pts[jj], scan_normals[jj])) < cfg.asymmetry_fit_mm
-        else:
-            good[ok] = d[ok] < cfg.asymmetry_fit_mm
-        return float(good.mean())
 
-    return explained(Da, pose_a), explained(Db, pose_b), int(len(Da) + len(Db))
+def explained_fraction(P: np.ndarray, pose, scan_pts: np.ndarray, scan_normals: np.ndarray | None, scan_tree,
+                       cfg: CoarseConfig) -> float:
+    """Fraction of the telling points ``P`` (K, 3; reference frame) that the scan explains once
+    placed by ``pose`` (callable, reference -> camera points): a scan point within
+    ``cfg.asymmetry_radius_mm`` whose tangent plane (its normal's; plain distance without
+    normals) lies within ``cfg.asymmetry_fit_mm``. NaN with fewer than 20 points."""
+    if len(P) < 20:
+        return float("nan")
+    P = np.asarray(pose(P), float)
+    d, j = kd_query(scan_tree, P, 1, cfg.asymmetry_radius_mm)
+    ok = np.isfinite(d)
+    good = np.zeros(len(P), bool)
+    if scan_normals is not None:
+        jj = j[ok]
+        good[ok] = np.abs(np.einsum("ij,ij->i", P[ok] - scan_pts[jj], scan_normals[jj])) < cfg.asymmetry_fit_mm
+    else:
+        good[ok] = d[ok] < cfg.asymmetry_fit_mm
+    return float(good.mean())
 
 
 def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None = None,

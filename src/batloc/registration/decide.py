@@ -13,12 +13,12 @@ import numpy as np
 
 from ..transforms import apply, unit
 from ..types import Cloud, SupportPoints
-from .coarse import ReferenceTrees, asymmetry_scores
+from .coarse import ReferenceTrees, explained_fraction, telling_points
 from .deform import DeformationFit, fit_deformation
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PosedReference", "decide_on_deformed", "pair_decided"]
+__all__ = ["PosedReference", "decide_on_deformed", "pair_decided", "rival_poses", "telling_pairs"]
 
 
 @dataclass(frozen=True)
@@ -128,8 +128,39 @@ def pair_decided(s_a: float, s_b: float, cfg) -> bool:
     return s_a >= cfg.deformed_sure_fraction and (1.0 - s_b) >= cfg.deformed_min_ratio * (1.0 - s_a)
 
 
+def rival_poses(coarse, model, places, points: SupportPoints, point_normals: np.ndarray,
+                cfg) -> list[tuple[str, PosedReference]]:
+    """The close rivals :func:`decide_on_deformed` fits and compares, posed: ``(name, pose)``
+    each, closest first (``coarse.deformed_check_rivals(cfg.coarse)``); the arguments are
+    :func:`decide_on_deformed`'s. A caller may fit them itself (all at once: the fits are
+    independent of each other and of the chosen pose's) and hand them over as ``rivals=``."""
+    return [(r.name, PosedReference.make(model, places, r.placement, r.transform, points, point_normals))
+            for r in coarse.deformed_check_rivals(cfg.coarse)]
+
+
+def telling_pairs(poses: list[PosedReference], model, places, cfg) -> dict[tuple[int, int], tuple]:
+    """The telling points of every pair of ``poses`` (the chosen pose first, then
+    :func:`rival_poses`' in order): ``{(i, j): (Da, Db)}`` for ``i < j``, reference frame
+    (:func:`~batloc.registration.coarse.telling_points` on the reference thinned to at most about
+    60,000 points, differences of ``cfg.coarse.deformed_telling_mm``). Rigid poses only: a caller
+    may make them while the deformations are being fitted."""
+    c = cfg.coarse
+    sub = max(1, len(model) // 60000)
+    ref = np.asarray(model.points)[::sub]
+    ref_trees = ReferenceTrees.of(ref)  # the same points for every pair: built once
+    out = {}
+    for i in range(len(poses)):
+        for j in range(i + 1, len(poses)):
+            pi, pj = poses[i], poses[j]
+            out[(i, j)] = telling_points(ref, places[pi.placement][1][::sub], places[pj.placement][1][::sub],
+                                         np.linalg.inv(pi.T_ref_to_cam) @ pj.T_ref_to_cam, c,
+                                         c.deformed_telling_mm, ref_trees=ref_trees)
+    return out
+
+
 def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model, places, points: SupportPoints,
-                       point_normals: np.ndarray, cloud: Cloud, scan_tree, cfg, fit_pose=None):
+                       point_normals: np.ndarray, cloud: Cloud, scan_tree, cfg, fit_pose=None, rivals=None,
+                       telling=None):
     """Decide between the chosen rigid pose and its close rivals on the deformed models: the rigid
     fitness cannot, since a swollen stack misplaces the telling features of every rigid pose by
     millimetres, and those features are a small share of the surface.
@@ -152,7 +183,10 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
     (:func:`batloc.pipeline.localize`) passes its own, and ``fit`` is then the chosen pose's
     fit made that way: a jaw pulling one pose's fit by millimetres blurs its telling features.
     When a rival wins, the fit returned is the one ``fit_pose`` made: without the corrections
-    (``PosedReference.fit(..., field=)`` adds them).
+    (``PosedReference.fit(..., field=)`` adds them). ``rivals`` (a list of ``(name, pose, fit)``:
+    the poses of :func:`rival_poses`, in its order, each fitted as ``fit_pose`` would): fits made
+    already, used instead of ``fit_pose``. ``telling``: :func:`telling_pairs` of the chosen pose
+    and those rivals, made already (it needs the rigid poses alone).
 
     Rivals on the chosen resting face (turned about the up axis) that are not fitted here keep
     the coarse stage's fitness margin, which caps the result's, unless
@@ -190,25 +224,27 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
     same = 1.0 if every else min((r.margin for r in coarse.rivals
                                   if r.placement == pose.placement and r.name not in fitted), default=1.0)
     cands = [("chosen", pose, fit)]
-    for r in close:
-        p = PosedReference.make(model, places, r.placement, r.transform, points, point_normals)
-        cands.append((r.name, p, p.fit(cloud, cfg, scan_tree, corrections=False) if fit_pose is None
-                      else fit_pose(p)))
-    sub = max(1, len(model) // 60000)
-    ref = np.asarray(model.points)[::sub]
-    ref_trees = ReferenceTrees.of(ref)  # the same points for every pair: built once
+    if rivals is not None:
+        if [name for name, _, _ in rivals] != [r.name for r in close]:
+            raise ValueError("decide_on_deformed: rivals= must be rival_poses()'s, in its order")
+        cands += list(rivals)
+    else:
+        for name, p in rival_poses(coarse, model, places, points, point_normals, cfg):
+            cands.append((name, p, p.fit(cloud, cfg, scan_tree, corrections=False) if fit_pose is None
+                          else fit_pose(p)))
+    if telling is None:
+        telling = telling_pairs([q for _, q, _ in cands], model, places, cfg)
     n = len(cands)
     lead = np.full((n, n), np.inf)  # lead[i, j]: how much more of its telling points i explains than j
     beats = np.eye(n, dtype=bool)   # beats[i, j]: i wins the pair (pair_decided)
     for i in range(n):
         for j in range(i + 1, n):
             (_, pi, fi), (_, pj, fj) = cands[i], cands[j]
-            si, sj, nt = asymmetry_scores(
-                ref, places[pi.placement][1][::sub], places[pj.placement][1][::sub],
-                np.linalg.inv(pi.T_ref_to_cam) @ pj.T_ref_to_cam,
-                lambda P, f=fi, q=pi: f.fine.deformation.transform(apply(q.T_ref_to_cam, P)),
-                lambda P, f=fj, q=pj: f.fine.deformation.transform(apply(q.T_ref_to_cam, P)),
-                cloud.points, cloud.normals, scan_tree, c, min_mm=c.deformed_telling_mm, ref_trees=ref_trees)
+            Da, Db = telling[(i, j)]
+            si, sj = (explained_fraction(D, lambda P, f=f, q=q: f.fine.deformation.transform(apply(q.T_ref_to_cam, P)),
+                                         cloud.points, cloud.normals, scan_tree, c)
+                      for D, f, q in ((Da, fi, pi), (Db, fj, pj)))
+            nt = len(Da) + len(Db)
             log.info("deformed check: %s %.3f vs %s %.3f (%d telling points)", cands[i][0], si, cands[j][0], sj, nt)
             d = si - sj if np.isfinite(si) and np.isfinite(sj) else 0.0
             lead[i, j], lead[j, i] = d, -d
