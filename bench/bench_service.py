@@ -66,15 +66,17 @@ def run_job(client, module: str, case: dict, preset: str, mode: str | None = Non
     for i, (a, data) in enumerate(case["views"]):
         if i and interval_s > 0:
             time.sleep(interval_s)  # the table turns to the next angle and captures
+        t_put = time.perf_counter()
         client.put(f"/v1/jobs/{jid}/views/{a:g}", content=data).raise_for_status()
     t0 = time.perf_counter()
+    put_s = t0 - t_put
     r = client.post(f"/v1/jobs/{jid}/finish")
     lat = time.perf_counter() - t0
     d = r.json()
     j = client.get(f"/v1/jobs/{jid}").json()
     svc = j.get("timings_s", {})
     t = d.get("timings_s", {})
-    return {"latency_s": lat, "http": r.status_code, "status": d.get("status", d.get("error")),
+    return {"latency_s": lat, "put_s": put_s, "arrival_s": put_s + lat, "http": r.status_code, "status": d.get("status", d.get("error")),
             "total_s": t.get("total", float("nan")), "pre_s": t.get("preprocessing", float("nan")),
             "fine_s": t.get("fine_registration", float("nan")), "coarse_s": t.get("coarse_registration", float("nan")),
             "queued_s": svc.get("queued", float("nan")), "spec_s": svc.get("speculation", float("nan")),
@@ -90,6 +92,8 @@ def latency_table(lat: list[dict]) -> str:
 
     return md_table(["", "first job", "median", "P95", "max"],
                     [row("finish -> result (s)", "latency_s"),
+                     row("the last view's upload before it (PUT: read, preprocess, merge) (s)", "put_s"),
+                     row("last view's upload started -> result (s)", "arrival_s"),
                      row("of which waiting for the worker (the speculation still running) (s)", "queued_s"),
                      row("of which pipeline compute after the wait (s)", "total_s"),
                      row("  - coarse registration (streaming: the pose check) (s)", "coarse_s"),
