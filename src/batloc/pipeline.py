@@ -390,17 +390,19 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
     else:
         fit_cfg = cfg
 
-    def fit_on(p, cloud, tree):
-        return p.fit(cloud, fit_cfg, tree, init=init)
+    def fit_on(p, cloud, tree, c=fit_cfg):
+        return p.fit(cloud, c, tree, init=init)
 
-    def field_on(p, cloud, tree):
+    def field_on(p, cloud, tree, c=fit_cfg):
         # a rival's BCPD++ alone: the deformed check compares the smooth fields, nothing else
-        return p.fit(cloud, fit_cfg, tree, corrections=False)
+        return p.fit(cloud, c, tree, corrections=False)
 
     def clean_fit(p: PosedReference, cloud, tree, fitter=None):
         """A fit under ``p`` kept clear of contact: scan regions touching its deformed model that
         it does not explain are found, and the fit is made again without them. Returns the fit,
-        the regions, and the scan it was fitted to (and its tree)."""
+        the regions, and the scan it was fitted to (and its tree). The refit asks for all the
+        cores: it is the last of the concurrent fits to end, the others' threads free up while it
+        runs (the same numbers on any number of threads)."""
         fitter = fit_on if fitter is None else fitter
         f = fitter(p, cloud, tree)
         dense = p.ref_cam[:: max(1, len(p.ref_cam) // 40000)]  # ~1.5 mm apart: enough to tell 3 mm
@@ -408,7 +410,7 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
         if con.n_regions:
             cloud = cloud.subset(~con.removed)
             tree = kd_tree(cloud.points)
-            f = fitter(p, cloud, tree)
+            f = fitter(p, cloud, tree, cfg)
         return f, con, cloud, tree
 
     if cfg.stages == "full":
@@ -416,7 +418,8 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
         if cfg.focus.only is not None:
             from .focus import focus_fine_stage
 
-            pose, cloud, tree, fit_on, focus = focus_fine_stage(pose, scene.cloud, scene.tree, points, coarse, cfg)
+            pose, cloud, tree, region_fit, focus = focus_fine_stage(pose, scene.cloud, scene.tree, points, coarse, cfg)
+            fit_on = lambda p, cloud, tree, c=None: region_fit(p, cloud, tree)  # noqa: E731 (its own settings)
             scene = replace(scene, cloud=cloud, tree=tree)
             contact = ContactRegions.none(len(scene.cloud))
         # the chosen pose and its close rivals, all at once: decided on the deformed models, where
