@@ -141,6 +141,7 @@ def test_tiny_campaign_streams_one_record_a_case(tmp_path, cache):
         if r["verdict"] in ("correct", "partial") and ok.any():
             assert r["max_ok_error_mm"] == pytest.approx(err[ok].max(), abs=1e-3) and err[ok].max() <= TOL_MM
         assert r["timings_s"]["total"] >= r["timings_s"]["localize"] > 0
+        assert r["decided_on_deformed"] is None or isinstance(r["decided_on_deformed"], str)
     here = run_case(draw_case(SEED, 2), cache_dir=cache, **FAST)  # case 2 again, in this process
     there = next(r for r in recs if r["index"] == 2)
     assert here["status"] == there["status"] and here["point_ok"] == there["point_ok"]
@@ -173,6 +174,7 @@ def test_a_case_without_its_up_direction_finds_the_placement(cache):
     spec = draw_case(SEED, 2)
     rec = run_case(spec, cache_dir=cache, up_given=False, **FAST)
     assert rec["up_given"] is False and rec["verdict"] in VERDICTS and rec["verdict"] != "silently_wrong", rec
+    assert rec["decided_on_deformed"] == "chosen"  # its rivals were decided on the deformed models: the record says so
 
 
 # --------------------------------------------------------------------------- (c) kill and resume

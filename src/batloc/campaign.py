@@ -313,6 +313,9 @@ def run_case(spec: CaseSpec, *, preset: str = "B", cache_dir: str | Path | None 
                  if isinstance(v, (int, float)) and not isinstance(v, bool)},
         gate_values={k: _finite(v["value"], 6) for k, v in gates.items()
                      if isinstance(v.get("value"), (int, float)) and not isinstance(v.get("value"), bool)},
+        # which pose the deformed check kept ("chosen", a rival's name; None where it did not run):
+        # a string, so not among the numeric quality figures
+        decided_on_deformed=res.quality.get("decided_on_deformed"),
         verdict=verdict(spec.bad_input, res.status, ok, err),
         timings_s=_timings(t0, t_sim, t_ref, t_end, res.timings_s))
     return rec
