@@ -44,8 +44,8 @@ class WarmStartConfig(BaseModel):
     min_iter: int = Field(3, ge=1, description="BCPD loops at least, from the warm start (count)")
     max_iter: int = Field(30, ge=1, description="BCPD loops at most, from the warm start (count)")
     stack_iterations: int = Field(3, ge=1, description="along-stack rounds at most, from the earlier shift "
-                                  "(count; 3 rounds from the 7-view shift are as accurate as 6-8: "
-                                  "bench/results/service.md)")
+                                  "(count; 3 rounds from the 7-view shift are as accurate as 4-8: "
+                                  "docs/service.md)")
 
 
 class PipelineConfig(BaseModel):
