@@ -38,3 +38,24 @@ def test_warm_start_kept_only_for_the_same_inputs_and_a_pose_that_still_fits():
     moved = SimpleNamespace(tree=cKDTree(P + [0.0, 0.0, 5.0]))  # the new scan says the pose is wrong
     kept, info = _warm_prior(prior, model, points, moved, cfg)
     assert kept is None and info["rigid_fitness"] < 0.9 and "worse" in info["why_not"]
+
+
+def test_warm_fitness_is_computed_once_when_asked_for():
+    """A result's ``rigid_fitness`` (what a later warm start compares with) is computed when first
+    asked for and kept: the service asks during the speculation, a one-shot run never does."""
+    from types import SimpleNamespace
+
+    from batloc.pipeline import _rigid_fitness, warm_fitness
+
+    calls = []
+
+    def fitness():
+        calls.append(1)
+        return 0.75
+
+    import functools
+
+    res = SimpleNamespace(extras={"rigid_fitness": functools.cache(fitness)})
+    assert warm_fitness(res) == 0.75 and warm_fitness(res) == 0.75 and len(calls) == 1
+    assert warm_fitness(SimpleNamespace(extras={"rigid_fitness": 0.5})) == 0.5  # a plain value passes
+    assert callable(_rigid_fitness)

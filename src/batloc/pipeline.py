@@ -13,6 +13,7 @@ Step 4 (frames, ``../shared/SPEC.md``)::
 """
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Callable
@@ -38,7 +39,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-__all__ = ["localize", "acquire", "to_frames", "check_points_on_reference", "warm_up", "StageCallback"]
+__all__ = ["localize", "acquire", "to_frames", "check_points_on_reference", "warm_up", "warm_fitness", "StageCallback"]
 
 #: Called with a stage name when the stage starts ("preprocessing", "coarse_registration", ...).
 StageCallback = Callable[[str], None]
@@ -546,6 +547,16 @@ def _rigid_fitness(pose: PosedReference, tree: cKDTree, cfg: PipelineConfig) -> 
     return _score(tree, P, np.eye(4), thr)[0] if len(P) else 0.0
 
 
+def warm_fitness(result: LocalizationResult) -> float:
+    """The rigid fitness of ``result``'s pose on its own scan (what a later
+    ``localize(warm_start=result)`` compares the new scan's with), computed on the first call and
+    kept: the cell service asks for it right after the speculation, while the table turns, so the
+    job after the last view does not wait for it, and a one-shot run never pays for it."""
+    ex = result.extras or {}
+    v = ex.get("rigid_fitness")
+    return float(v() if callable(v) else v)
+
+
 def _warm_prior(warm_start: LocalizationResult | None, model_ref, points: SupportPoints, scene: _Scene,
                 cfg: PipelineConfig):
     """What ``localize`` keeps of a run on fewer views (``warm_start``): (coarse result, pose,
@@ -567,7 +578,7 @@ def _warm_prior(warm_start: LocalizationResult | None, model_ref, points: Suppor
     if not usable:
         info["why_not"] = "not the same reference, points or configuration"
         return None, info
-    before = float(ex["rigid_fitness"])
+    before = warm_fitness(warm_start)
     after = _rigid_fitness(fitted.pose, scene.tree, cfg)
     info.update(rigid_fitness_before=before, rigid_fitness=after)
     if after < before - cfg.warm_start.max_fitness_drop:
@@ -691,5 +702,6 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
                 # what a later call's warm_start= takes up (the service's streaming mode)
                 "fitted": fitted, "reference_model": model_ref, "point_ids": tuple(points.ids),
                 "n_views": len(scene.view_angles_deg) if merged is None else merged.n_views,
-                "rigid_fitness": _rigid_fitness(fitted.pose, scene.tree, cfg)},
+                # the pose's fitness on this scan, computed when first asked for (warm_fitness)
+                "rigid_fitness": functools.cache(functools.partial(_rigid_fitness, fitted.pose, scene.tree, cfg))},
     )

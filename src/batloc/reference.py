@@ -156,6 +156,15 @@ class ReferenceModel(Cloud):
 
         return projection_cloud(self.points, self.normals, self.surface)
 
+    def memo(self, key: str, make):
+        """``make()``, computed on the first call for ``key`` and kept with this model: what other
+        modules derive from the model alone (the deformed check's reference trees,
+        :func:`batloc.registration.decide.telling_pairs`), built once per model, not per job."""
+        kept = self.__dict__.setdefault("_memo", {})
+        if key not in kept:
+            kept[key] = make()
+        return kept[key]
+
     def candidate_cloud(self, k: int) -> Cloud:
         """The points seen under resting orientation ``k``."""
         return self.subset(self.visible[k])

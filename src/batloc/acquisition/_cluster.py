@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._dbscan import grid_dbscan
 from ._neighbours import estimate_spacing
 from ._voxel import voxel_downsample
 
@@ -34,6 +35,9 @@ def module_mask(points: np.ndarray, voxel_mm: float, eps_mm: float, min_points: 
                 keep_min_fraction: float = 1.0) -> tuple[np.ndarray, int]:
     """Keep the module: the largest DBSCAN cluster (and any at least ``keep_min_fraction`` of it).
 
+    DBSCAN is :func:`._dbscan.grid_dbscan` (Open3D's clusters, in ~60 % of its time on these
+    clouds; :func:`dbscan` is Open3D's, kept as its reference in the tests).
+
     DBSCAN runs on the centroids of ``voxel_mm`` voxels (a density-homogenised copy, so eps
     and min_points do not depend on how many views overlap); each point takes its voxel's label
     and clusters are sized by their points. For sparse clouds (coarse captures) eps grows to
@@ -56,7 +60,7 @@ def module_mask(points: np.ndarray, voxel_mm: float, eps_mm: float, min_points: 
         return np.zeros(0, bool), 0
     C, _, inv = voxel_downsample(points, voxel_mm)
     eps = max(eps_mm, 3.0 * estimate_spacing(C))
-    lab = dbscan(C, eps, min_points)[inv]
+    lab = grid_dbscan(C, eps, min_points)[inv]
     n_clusters = int(lab.max()) + 1
     if n_clusters == 0:
         return np.zeros(len(points), bool), 0

@@ -149,12 +149,22 @@ class Merger:
         more (the cell service runs the pipeline on them while the table turns to the last view)."""
         if not self._views:
             raise InputError(None, "no views were added: a merge needs at least one capture")
-        res = _finish(list(self._pts), list(self._nrm), list(self._views), self._cfg, self._t_transform)
-        t0 = time.perf_counter()
-        gap = view_gap(self._pts, self._nrm, self._angles, cache=self._gap_cache)
+        from concurrent.futures import ThreadPoolExecutor
+
+        def gap_timed():
+            t0 = time.perf_counter()
+            g = view_gap(self._pts, self._nrm, self._angles, cache=self._gap_cache)
+            return g, time.perf_counter() - t0
+
+        # the calibration check beside the merge, on the other core (both mostly outside the GIL)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="batloc-gap") as ex:
+            fut = ex.submit(gap_timed)
+            res = _finish(list(self._pts), list(self._nrm), list(self._views), self._cfg, self._t_transform)
+            t_merged = time.perf_counter()
+            gap, t_gap = fut.result()
         t_end = time.perf_counter()
-        t = {**res.timings_s, "warm_up": self._t_warm, "view_gap": t_end - t0}
-        t["merging"] += t["view_gap"]  # a part of the merge (it checks the calibration the merge used)
+        t = {**res.timings_s, "warm_up": self._t_warm, "view_gap": t_gap}
+        t["merging"] += t_end - t_merged  # a part of the merge (it checks the calibration the merge used)
         return MergeResult(res.cloud, res.n_views, res.n_points, t,
                            float(t_end - self._t_last_arrival), res.n_clusters, tuple(self._angles), gap)
 

@@ -142,12 +142,18 @@ def telling_pairs(poses: list[PosedReference], model, places, cfg) -> dict[tuple
     """The telling points of every pair of ``poses`` (the chosen pose first, then
     :func:`rival_poses`' in order): ``{(i, j): (Da, Db)}`` for ``i < j``, reference frame
     (:func:`~batloc.registration.coarse.telling_points` on the reference thinned to at most about
-    60,000 points, differences of ``cfg.coarse.deformed_telling_mm``). Rigid poses only: a caller
-    may make them while the deformations are being fitted."""
+    60,000 points, differences of ``cfg.coarse.deformed_telling_mm``; a
+    :class:`~batloc.reference.ReferenceModel` keeps those points' trees, ``memo``). Rigid
+    poses only: a caller may make them while the deformations are being fitted."""
     c = cfg.coarse
-    sub = max(1, len(model) // 60000)
-    ref = np.asarray(model.points)[::sub]
-    ref_trees = ReferenceTrees.of(ref)  # the same points for every pair: built once
+
+    def thinned():
+        sub = max(1, len(model) // 60000)
+        ref = np.asarray(model.points)[::sub]
+        return sub, ref, ReferenceTrees.of(ref)  # the same points for every pair: built once
+
+    # a ReferenceModel keeps them: built once per model, not per job
+    sub, ref, ref_trees = model.memo("telling_trees", thinned) if hasattr(model, "memo") else thinned()
     out = {}
     for i in range(len(poses)):
         for j in range(i + 1, len(poses)):

@@ -694,6 +694,10 @@ class Service:
 
             res = self._speculate_fn(ref, m.points, [], j.calibration, j.config, j.table_angle_deg,
                                      fixture=m.fixture, merged=merged, on_stage=on_stage)
+            if res.extras and "rigid_fitness" in res.extras:
+                from ..pipeline import warm_fitness
+
+                warm_fitness(res)  # computed now, while the table turns, not in the job's latency
         except _Abandoned:
             log.info("job %s: speculation on %d views abandoned (the last view came first)", j.id, merged.n_views)
             with self._lock:
