@@ -1,6 +1,6 @@
 """The grid DBSCAN (batloc.acquisition._dbscan) against Open3D's ``cluster_dbscan``: the same
-clusters, numbered alike, on seeded clouds of blobs, surfaces and noise; labels differ only where
-DBSCAN itself is order-dependent (a border point within eps of two clusters' core points)."""
+labels on seeded clouds of blobs, surfaces and noise, border points that two clusters reach
+included (each goes to the lowest-numbered cluster, as Open3D's expansion gives it)."""
 from __future__ import annotations
 
 import numpy as np
@@ -17,8 +17,8 @@ def _cloud(rng):
     return np.vstack(parts)
 
 
-@pytest.mark.parametrize("seed", range(12))
-def test_grid_dbscan_gives_open3d_clusters(seed):
+def _compare(seed: int) -> int:
+    """Both on seed's cloud, asserted equal; returns how many border points two clusters reach."""
     from batloc.acquisition._cluster import dbscan
     from batloc.acquisition._dbscan import grid_dbscan
 
@@ -26,15 +26,22 @@ def test_grid_dbscan_gives_open3d_clusters(seed):
     X = _cloud(rng)
     eps, m = float(rng.uniform(1.0, 6.0)), int(rng.integers(2, 12))
     ours, o3d = grid_dbscan(X, eps, m), dbscan(X, eps, m)
-    assert ours.max() == o3d.max()
-    assert ((ours < 0) == (o3d < 0)).all()  # noise is noise in both
-    tree = cKDTree(X)
-    nbrs = tree.query_ball_point(X, np.nextafter(eps, 0))  # strictly closer than eps
+    nbrs = cKDTree(X).query_ball_point(X, np.nextafter(eps, 0))  # strictly closer than eps
     core = np.array([len(nb) >= m for nb in nbrs])
-    assert (ours[core] == o3d[core]).all()  # the clusters themselves, numbered alike
-    for i in np.flatnonzero(ours != o3d):  # a border point two clusters reach: either may have it
-        near = {int(ours[j]) for j in nbrs[i] if core[j]}
-        assert not core[i] and len(near) >= 2 and {int(ours[i]), int(o3d[i])} <= near
+    contested = [i for i in np.flatnonzero(~core) if len({int(o3d[j]) for j in nbrs[i] if core[j]}) > 1]
+    assert ours.max() == o3d.max() > 0 and (ours == o3d).all(), (len(contested), int((ours != o3d).sum()))
+    return len(contested)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_grid_dbscan_gives_open3d_labels(seed):
+    _compare(seed)
+
+
+def test_grid_dbscan_contested_border_points_are_tested():
+    """The seeded clouds do hold border points that two clusters reach (where a nearest-core rule
+    would differ from Open3D's)."""
+    assert sum(_compare(s) for s in range(12)) > 0
 
 
 def test_grid_dbscan_edges():

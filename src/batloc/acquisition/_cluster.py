@@ -35,7 +35,7 @@ def module_mask(points: np.ndarray, voxel_mm: float, eps_mm: float, min_points: 
                 keep_min_fraction: float = 1.0) -> tuple[np.ndarray, int]:
     """Keep the module: the largest DBSCAN cluster (and any at least ``keep_min_fraction`` of it).
 
-    DBSCAN is :func:`._dbscan.grid_dbscan` (Open3D's clusters, in ~60 % of its time on these
+    DBSCAN is :func:`._dbscan.grid_dbscan` (Open3D's labels, in ~60 % of its time on these
     clouds; :func:`dbscan` is Open3D's, kept as its reference in the tests).
 
     DBSCAN runs on the centroids of ``voxel_mm`` voxels (a density-homogenised copy, so eps

@@ -9,10 +9,10 @@ a core point closer than ``eps`` (a border point), or is noise.
 The search runs over the cells of a grid at least ``eps`` wide (each point's neighbours lie in
 the 27 cells around its own), compiled: counting, joining core points (union-find) and placing
 the border points are each one pass over the neighbours. It gives Open3D's
-``cluster_dbscan`` labels (the same clusters, numbered in the same order: by their first core
-point in input order) except for a border point within ``eps`` of core points of two clusters, which
-the original algorithm gives to whichever cluster reaches it first and this one to the cluster of
-its nearest core point (an order-free rule; tests/test_dbscan.py checks both against each other).
+``cluster_dbscan`` labels: the same clusters, numbered in the same order (by their first core
+point in input order), and a border point within ``eps`` of core points of two clusters goes, as
+there, to the lowest-numbered one (Open3D expands one cluster after the other, and the first to
+reach a border point keeps it). tests/test_dbscan.py checks the two against each other.
 On a merged twin scan's voxel centroids (20,098 points, ~18 neighbours each, eps 6.9 mm) it takes
 15 ms where Open3D's takes 25 (the module mask 25 against 39 ms in the cell service's job after the last view,
 where Open3D's OpenMP threads follow BCPD's): counting stops at ``min_points``, and each pair of
@@ -35,9 +35,9 @@ def _find(parent, i):  # pragma: no cover
 
 
 @njit(cache=True, nogil=True, boundscheck=False)
-def _labels_sorted(P, start, lo, cell, dims, r2, min_points):  # pragma: no cover
-    """Labels of the sorted points (the root, a sorted row, of each one's cluster; -1 for noise)
-    and which are core points."""
+def _labels_sorted(P, order, start, lo, cell, dims, r2, min_points):  # pragma: no cover
+    """Labels of the grid-sorted points ``P`` (``order``: sorted row -> input row): clusters
+    numbered from 0 by their first core point in input order, -1 for noise."""
     n = P.shape[0]
     nx, ny, nz = dims[0], dims[1], dims[2]
     cid = np.empty((n, 3), np.int64)
@@ -49,9 +49,22 @@ def _labels_sorted(P, start, lo, cell, dims, r2, min_points):  # pragma: no cove
     parent = np.arange(n)
     label = np.full(n, -1, np.int64)
     # 0: count neighbours (up to min_points: whether it is a core point), 1: join core points
-    # (each pair once: cells after the point's own, and later points of its own cell), 2: place
-    # the border points
+    # (each pair once: cells after the point's own, and later points of its own cell), then the
+    # clusters' numbers, 2: each border point to the lowest-numbered cluster that reaches it (the
+    # one Open3D's expansion, cluster after cluster, gives it to)
     for phase in range(3):
+        if phase == 2:
+            first = np.full(n, n, np.int64)  # per root: its cluster's first core point, input order
+            for t in range(n):
+                if count[t] >= min_points:
+                    r = _find(parent, t)
+                    first[r] = min(first[r], order[t])
+            roots = np.flatnonzero(first < n)
+            rank = np.full(n, -1, np.int64)
+            rank[roots[np.argsort(first[roots])]] = np.arange(len(roots))
+            for t in range(n):
+                if count[t] >= min_points:
+                    label[t] = rank[_find(parent, t)]
         for t in range(n):
             if phase == 1 and count[t] < min_points:
                 continue
@@ -59,7 +72,6 @@ def _labels_sorted(P, start, lo, cell, dims, r2, min_points):  # pragma: no cove
                 continue
             ci, cj, ck = cid[t, 0], cid[t, 1], cid[t, 2]
             own = (ci * ny + cj) * nz + ck
-            best, best_u = r2, -1
             for i in range(max(ci - 1, 0), min(ci + 1, nx - 1) + 1):
                 for j in range(max(cj - 1, 0), min(cj + 1, ny - 1) + 1):
                     for k in range(max(ck - 1, 0), min(ck + 1, nz - 1) + 1):
@@ -71,11 +83,10 @@ def _labels_sorted(P, start, lo, cell, dims, r2, min_points):  # pragma: no cove
                         for u in range(start[c], start[c + 1]):
                             if phase == 1 and ((c == own and u <= t) or count[u] < min_points):
                                 continue
-                            if phase == 2 and count[u] < min_points:
+                            if phase == 2 and (count[u] < min_points or (0 <= label[t] <= label[u])):
                                 continue
                             dx, dy, dz = P[u, 0] - P[t, 0], P[u, 1] - P[t, 1], P[u, 2] - P[t, 2]
-                            d2 = dx * dx + dy * dy + dz * dz
-                            if d2 >= r2:
+                            if dx * dx + dy * dy + dz * dz >= r2:
                                 continue
                             if phase == 0:
                                 count[t] += 1
@@ -88,14 +99,9 @@ def _labels_sorted(P, start, lo, cell, dims, r2, min_points):  # pragma: no cove
                                         parent[b] = a
                                     else:
                                         parent[a] = b
-                            elif d2 < best:
-                                best, best_u = d2, u
-            if phase == 2 and best_u >= 0:
-                label[t] = _find(parent, best_u)
-    for t in range(n):
-        if count[t] >= min_points:
-            label[t] = _find(parent, t)
-    return label, count >= min_points
+                            else:
+                                label[t] = label[u]
+    return label
 
 
 def grid_dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
@@ -122,16 +128,7 @@ def grid_dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
     if not (np.isfinite(eps) and eps > 0):
         raise ValueError(f"eps must be a positive distance, not {eps!r}")
     g = Grid.build(P, cell=float(eps))  # cells at least eps wide: the neighbours are in the 27 around
-    lab_s, core_s = _labels_sorted(g.P, g.start, g.lo, float(g.cell), g.dims, float(eps) ** 2, int(min_points))
-    root = np.empty(len(P), np.int64)
-    core = np.empty(len(P), np.bool_)
-    root[g.order], core[g.order] = lab_s, core_s
-    out = np.full(len(P), -1, np.int64)
-    if core.any():
-        # clusters numbered by their first core point in input order (where Open3D starts them)
-        roots, first = np.unique(root[core], return_index=True)
-        rank = np.empty(len(roots), np.int64)
-        rank[np.argsort(first, kind="stable")] = np.arange(len(roots))
-        hit = root >= 0
-        out[hit] = rank[np.searchsorted(roots, root[hit])]
+    out = np.empty(len(P), np.int64)
+    out[g.order] = _labels_sorted(g.P, g.order, g.start, g.lo, float(g.cell), g.dims, float(eps) ** 2,
+                                  int(min_points))
     return out
