@@ -43,8 +43,8 @@ class WarmStartConfig(BaseModel):
                                 "times this (factor)")
     min_iter: int = Field(3, ge=1, description="BCPD loops at least, from the warm start (count)")
     max_iter: int = Field(30, ge=1, description="BCPD loops at most, from the warm start (count)")
-    stack_iterations: int = Field(3, ge=1, description="along-stack rounds at most, from the earlier shift "
-                                  "(count; 3 rounds from the 7-view shift are as accurate as 4-8: "
+    stack_iterations: int = Field(2, ge=1, description="along-stack rounds at most, from the earlier shift "
+                                  "(count; 2 rounds from the 7-view shift are as accurate as 3-8: "
                                   "docs/service.md)")
 
 

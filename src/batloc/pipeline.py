@@ -460,18 +460,10 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
                    pose.ref_cam, ~hidden_model, hidden_model, hidden_pts, contact, flip_margin, decided, focus), scene
 
 
-def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model_ref, cfg: PipelineConfig):
-    """Quality measures, each point's sigma and the gates: (Quality, GateInputs, GateReport,
-    SeenSigma)."""
-    from .quality import (
-        Quality,
-        SeenSigma,
-        across_axes,
-        fit_quality,
-        lateral_deformation,
-        stack_irregularity,
-        vertical_gap,
-    )
+def _seen_sigma(fitted: _Fitted, scene: _Scene, cfg: PipelineConfig):
+    """The fit's quality measures and what reports a point's sigma and seen count:
+    (fit_quality's dict, SeenSigma, VerticalGap or None)."""
+    from .quality import SeenSigma, fit_quality, vertical_gap
 
     contact, pose = fitted.contact, fitted.pose
     counted = ~contact.removed
@@ -483,7 +475,17 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
         si = fitted.fit.fine.source_index
         up = pose.T_ref_to_cam[:3, :3] @ pose.reference_up(scene.T_obj_to_cam)
         gap = vertical_gap(pose.ref_cam[si], pose.ref_normals_cam[si], fitted.model, up, pose.axes_cam)
-    seen_and_sigma = SeenSigma(seen_tree, fq["seen_radius_mm"], cfg.stages == "rigid", contact, cfg, gap)
+    return fq, SeenSigma(seen_tree, fq["seen_radius_mm"], cfg.stages == "rigid", contact, cfg, gap), gap
+
+
+def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model_ref, cfg: PipelineConfig,
+            seen_sigma=None):
+    """Quality measures, each point's sigma and the gates: (Quality, GateInputs, GateReport,
+    SeenSigma). ``seen_sigma``: :func:`_seen_sigma` of the same fit, made already."""
+    from .quality import Quality, across_axes, lateral_deformation, stack_irregularity
+
+    contact, pose = fitted.contact, fitted.pose
+    fq, seen_and_sigma, gap = _seen_sigma(fitted, scene, cfg) if seen_sigma is None else seen_sigma
     seen, sigma, c_dist = seen_and_sigma(fitted.points_cam, fitted.sigma_post, fitted.normals_cam)
     dvec = fitted.points_cam - pose.points_cam
     disp = np.linalg.norm(dvec, axis=1)
@@ -675,13 +677,16 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     t0 = time.perf_counter()  # steps 3b, 3c: deform (and decide a near-symmetric pose on the deformed models)
     fitted, scene = _deform(pose, coarse, model_ref, places, points, point_normals, scene, cfg, on_stage, prior)
     scene.timings["fine_registration"] = time.perf_counter() - t0
-    quality, gq, report, seen_and_sigma = _assess(points, fitted, coarse, scene, model_ref, cfg)  # sigma, gates
+    # sigma and gates (the support points'), and the milling paths on the deformed surface, at once
+    seen = _seen_sigma(fitted, scene, cfg)
+    (quality, gq, report, _), paths = _run_all([
+        lambda: _assess(points, fitted, coarse, scene, model_ref, cfg, seen),
+        lambda: _follow(points, point_normals, model_ref, fitted, seen[1], calibration, table_angle_deg, cfg,
+                        float(coarse.fit_rmse_mm))], _threads.n_workers(cfg.fine.bcpd.threads))
     scene.timings["total"] = time.perf_counter() - t_start
     localized = to_frames(points.ids, points.xyz, fitted.points_cam, gq.sigma_mm, calibration,  # step 4
                           table_angle_deg, normals_camera=fitted.normals_cam, status=report.point_status,
                           reasons=report.point_reasons, paths=points.paths)
-    paths = _follow(points, point_normals, model_ref, fitted, seen_and_sigma, calibration, table_angle_deg, cfg,
-                    float(coarse.fit_rmse_mm))
     rejected = report.status == "rejected"
     quality_d = quality.to_dict()
     if warm_info is not None:
