@@ -123,8 +123,16 @@ def test_read_records_drops_a_truncated_last_line(tmp_path):
 def test_tiny_campaign_streams_one_record_a_case(tmp_path, cache):
     out = tmp_path / "c.jsonl"
     seen = []
-    s = run_campaign(3, SEED, out, workers=2, cache_dir=cache, on_result=lambda *a: seen.append(a), **FAST)
-    recs = _lines(out)
+
+    def on_result(*a):
+        seen.append(a)
+        if a[2] == 1:  # after the first record the file is replaced (a new inode), as `git stash` does
+            copy = out.with_suffix(".copy")
+            copy.write_bytes(out.read_bytes())
+            os.replace(copy, out)
+
+    s = run_campaign(3, SEED, out, workers=2, cache_dir=cache, on_result=on_result, **FAST)
+    recs = _lines(out)  # every record in the file that is there now
     assert sorted(r["index"] for r in recs) == [0, 1, 2] and s.n_run == 3 and s.n_resumed == 0
     assert [a[2] for a in seen] == [0, 1, 2, 3] and seen[0][0] is None and seen[-1][1] == s.tally
     assert sum(s.tally.values()) == 3 and s.tally["error"] == 0

@@ -453,10 +453,14 @@ def _check_compatible(path: Path, records: list[dict], seed: int, preset: str, s
                              "--cylindrical-fraction 0): give the same options or another output file")
 
 
-def _append(fh, rec: dict) -> None:
-    fh.write(json.dumps(rec, allow_nan=False, separators=(",", ":")) + "\n")
-    fh.flush()
-    os.fsync(fh.fileno())
+def _append(path: Path, rec: dict) -> None:
+    """One record a line, on disk before the next case is counted. The file is opened for each
+    record: whatever replaced it meanwhile (an editor, a ``git stash``) gets the record, where a
+    handle kept open would write on into the replaced file, lost once the campaign ends."""
+    with open(path, "a") as fh:
+        fh.write(json.dumps(rec, allow_nan=False, separators=(",", ":")) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int | None = None,
@@ -542,7 +546,7 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
                        "cache_dir": None if cache_dir is None else str(cache_dir)}
             cluster = None if scheduler is not None else local_cluster(workers)
             try:
-                with Client(scheduler if scheduler is not None else cluster) as client, open(out, "a") as fh:
+                with Client(scheduler if scheduler is not None else cluster) as client:
                     tag = uuid.uuid4().hex[:8]
                     futures = {client.submit(_case_task, int(seed), i, options, case_fn, retries=int(retries),
                                              key=f"batloc-case-{seed}-{i}-{tag}"): i for i in todo}
@@ -558,7 +562,7 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
                             raise RuntimeError(f"case {i} was {fut.status} (scheduler lost?); rerun the campaign "
                                                "with the same output file to resume")
                         fut.release()
-                        _append(fh, rec)
+                        _append(out, rec)
                         counts[rec["verdict"]] = counts.get(rec["verdict"], 0) + 1
                         n_done += 1
                         if on_result is not None:
