@@ -103,3 +103,19 @@ def test_a_pair_of_poses_is_decided_by_a_margin_or_by_how_much_each_leaves_unexp
     from batloc.registration.decide import pair_decided
 
     assert pair_decided(s_a, s_b, CoarseConfig()) is decided
+
+
+@pytest.mark.slow
+def test_the_winners_own_end_for_end_turn_is_scored():
+    # held-out campaign case 2468/910: a horizontal prismatic stack, no fixture, CAD in a random
+    # frame, the up direction found. The refined slots went to the other resting face's turned
+    # poses; the winner's own turn about the up axis (the truth, pre-scoring fourth) was never
+    # refined, and the module was placed 180 degrees off with 24 points ok (87-202 mm off)
+    from batloc.campaign import draw_case, run_case
+
+    spec = draw_case(2468, 910)
+    assert (spec.kind, spec.orientation, spec.fixture, spec.export_frame) == \
+        ("prismatic", "horizontal", "none", "random")
+    rec = run_case(spec, up_given=False)
+    assert rec["verdict"] in ("correct", "partial", "rejected")
+    assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0

@@ -668,6 +668,17 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
     # (two distinct ones each: turned over about either horizontal axis, only one has the right yaw)
     best_pre = pre[0][0]
     k_top = candidates[pre[0][1]][1]
+    # and the best distinct candidate of the winner's own orientation (its turn end for end about
+    # the up axis): the max_refined slots can all go to the other orientations' turned poses,
+    # which pre-score as well at the loose threshold, and the pass below skips the winner's
+    # orientation (held-out campaign 2468/910, a horizontal prismatic stack: its own turn, the
+    # truth, pre-scored fourth, 0.919 against 0.923, was never refined, and the module was placed
+    # 180 degrees off with 24 points ok)
+    for sc, i in pre:
+        if candidates[i][1] == k_top and sc >= cfg.rival_orientation_pre_fraction * best_pre and \
+                all(_distinct(candidates[i][2], candidates[j][2], cfg, voxel) for j in keep):
+            keep.append(i)
+            break
     per_k: dict[int, int] = {}
     for sc, i in pre:
         k = candidates[i][1]
