@@ -479,13 +479,13 @@ def _seen_sigma(fitted: _Fitted, scene: _Scene, cfg: PipelineConfig):
 
 
 def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model_ref, cfg: PipelineConfig,
-            seen_sigma=None):
-    """Quality measures, each point's sigma and the gates: (Quality, GateInputs, GateReport,
-    SeenSigma). ``seen_sigma``: :func:`_seen_sigma` of the same fit, made already."""
+            seen_sigma):
+    """Quality measures, each point's sigma and the gates: (Quality, GateInputs, GateReport).
+    ``seen_sigma``: :func:`_seen_sigma` of the same fit."""
     from .quality import Quality, across_axes, lateral_deformation, stack_irregularity
 
     contact, pose = fitted.contact, fitted.pose
-    fq, seen_and_sigma, gap = _seen_sigma(fitted, scene, cfg) if seen_sigma is None else seen_sigma
+    fq, seen_and_sigma, gap = seen_sigma
     seen, sigma, c_dist = seen_and_sigma(fitted.points_cam, fitted.sigma_post, fitted.normals_cam)
     dvec = fitted.points_cam - pose.points_cam
     disp = np.linalg.norm(dvec, axis=1)
@@ -523,7 +523,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
                          acquisition=scene.counts, decided_on_deformed=fitted.decided, focus=fitted.focus,
                          deformation=None if fitted.fit is None else fitted.fit.info,
                          vertical_gap_mm=None if gap is None else gap.gap_mm)
-    return quality, gq, report, seen_and_sigma
+    return quality, gq, report
 
 
 def _reasons(report, calibration, n_points: int) -> tuple[str, ...]:
@@ -679,7 +679,7 @@ def localize(reference: Cloud, points: SupportPoints, *, scan: Cloud | None = No
     scene.timings["fine_registration"] = time.perf_counter() - t0
     # sigma and gates (the support points'), and the milling paths on the deformed surface, at once
     seen = _seen_sigma(fitted, scene, cfg)
-    (quality, gq, report, _), paths = _run_all([
+    (quality, gq, report), paths = _run_all([
         lambda: _assess(points, fitted, coarse, scene, model_ref, cfg, seen),
         lambda: _follow(points, point_normals, model_ref, fitted, seen[1], calibration, table_angle_deg, cfg,
                         float(coarse.fit_rmse_mm))], _threads.n_workers(cfg.fine.bcpd.threads))

@@ -661,32 +661,35 @@ def coarse_register(reference: Cloud, scan: Cloud, config: CoarseConfig | None =
             break
         if all(_distinct(candidates[i][2], candidates[j][2], cfg, voxel) for j in keep):
             keep.append(i)
+    best_pre = pre[0][0]
+    k_top = candidates[pre[0][1]][1]
+
+    def keep_rivals(orientations, per_orientation: int):
+        """Keep, per orientation in ``orientations``, the best ``per_orientation`` candidates that
+        pre-score close to the best and are distinct from those kept."""
+        taken: dict[int, int] = {}
+        for sc, i in pre:
+            k = candidates[i][1]
+            if k not in orientations or taken.get(k, 0) >= per_orientation or \
+                    sc < cfg.rival_orientation_pre_fraction * best_pre:
+                continue
+            if all(_distinct(candidates[i][2], candidates[j][2], cfg, voxel) for j in keep):
+                keep.append(i)
+                taken[k] = taken.get(k, 0) + 1
+
+    # the best distinct candidate of the winner's own orientation (its turn end for end about the
+    # up axis): the max_refined slots can all go to the other orientations' turned poses, which
+    # pre-score as well at the loose threshold (held-out campaign 2468/910, a horizontal prismatic
+    # stack: its own turn, the truth, pre-scored fourth, 0.919 against 0.923, was never refined,
+    # and the module was placed 180 degrees off with 24 points ok)
+    keep_rivals({k_top}, 1)
     # and the best candidate of every other resting orientation that pre-scores close to the best
     # (upside down, end for end): without it a wrong orientation could win with no rival from
     # another one scored at all, so neither symmetry check ran (a held-out campaign placed a
     # module upside down so, margin 0.15)
     # (two distinct ones each: turned over about either horizontal axis, only one has the right yaw)
-    best_pre = pre[0][0]
-    k_top = candidates[pre[0][1]][1]
-    # and the best distinct candidate of the winner's own orientation (its turn end for end about
-    # the up axis): the max_refined slots can all go to the other orientations' turned poses,
-    # which pre-score as well at the loose threshold, and the pass below skips the winner's
-    # orientation (held-out campaign 2468/910, a horizontal prismatic stack: its own turn, the
-    # truth, pre-scored fourth, 0.919 against 0.923, was never refined, and the module was placed
-    # 180 degrees off with 24 points ok)
-    for sc, i in pre:
-        if candidates[i][1] == k_top and sc >= cfg.rival_orientation_pre_fraction * best_pre and \
-                all(_distinct(candidates[i][2], candidates[j][2], cfg, voxel) for j in keep):
-            keep.append(i)
-            break
-    per_k: dict[int, int] = {}
-    for sc, i in pre:
-        k = candidates[i][1]
-        if k == k_top or per_k.get(k, 0) >= 2 or sc < cfg.rival_orientation_pre_fraction * best_pre:
-            continue
-        if all(_distinct(candidates[i][2], candidates[j][2], cfg, voxel) for j in keep):
-            keep.append(i)
-            per_k[k] = per_k.get(k, 0) + 1
+    keep_rivals({c[1] for c in candidates} - {k_top}, 2)
+
     def refined(k: int, T: np.ndarray) -> tuple[float, np.ndarray, float]:
         """``(fitness, pose, rmse)`` of the pose ``T`` of orientation ``k`` after ICP."""
         sub = _to_o3d(f_ref.points[vis_f[k]], f_ref.normals[vis_f[k]])
