@@ -115,6 +115,28 @@ def test_the_corrections_on_an_earlier_bcpd_fit_are_the_whole_fit(rng):
     assert not np.array_equal(later.points, field.points)  # the corrections moved them
 
 
+def test_deform_rows_reuses_the_sampled_rows_and_equals_the_field(rng):
+    """deform_rows gives what the fitted field gives on those rows of the posed reference: the
+    rows the corrections sampled come from the fit (sample_deformed), the rest are computed; with
+    a sample smaller than the reference (max_model_points) both kinds occur."""
+    ref = _box_surface(rng, 6000)
+    scan = _grow(_box_surface(rng, 20000)) + rng.normal(scale=0.1, size=(20000, 3))
+    query = _box_surface(rng, 30)
+    rn, qn, sn = _box_normals(ref), _box_normals(query), _box_normals(scan / [1.0, 1.0, 1.06])
+    fit = fit_deformation(ref, rn, Cloud(scan, sn), query, qn, np.array([0.0, 0.0, 1.0]),
+                          fine=FineConfig(n_points=1000), stack=StackConfig(max_model_points=4000),
+                          lateral=LateralConfig())
+    assert len(fit.sample_rows) == 4000 and fit.sample_deformed.shape == (4000, 3)
+    rows = np.arange(0, len(ref), 2)
+    assert 0 < np.isin(rows, fit.sample_rows).sum() < len(rows)
+    np.testing.assert_allclose(fit.deform_rows(ref, rows), fit.deform(ref[rows]), rtol=0, atol=1e-9)
+    assert np.abs(fit.deform(ref[rows]) - ref[rows]).max() > 1.0  # the field does move them
+    bare = fit_deformation(ref, rn, Cloud(scan, sn), query, qn, None, fine=FineConfig(n_points=1000),
+                           stack=StackConfig(), lateral=LateralConfig())
+    assert len(bare.sample_rows) == 0  # no corrections: nothing sampled, every row computed
+    np.testing.assert_allclose(bare.deform_rows(ref, rows), bare.deform(ref[rows]), rtol=0, atol=1e-9)
+
+
 def test_fine_register_rejects_bad_arrays(rng):
     ref = rng.normal(size=(100, 3)) * 10
     with pytest.raises(InputError):

@@ -406,8 +406,8 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
         runs (the same numbers on any number of threads)."""
         fitter = fit_on if fitter is None else fitter
         f = fitter(p, cloud, tree)
-        dense = p.ref_cam[:: max(1, len(p.ref_cam) // 40000)]  # ~1.5 mm apart: enough to tell 3 mm
-        con = find_contact(cloud, f.deform(dense), cfg.contact)
+        dense = np.arange(0, len(p.ref_cam), max(1, len(p.ref_cam) // 40000))  # ~1.5 mm apart: enough to tell 3 mm
+        con = find_contact(cloud, f.deform_rows(p.ref_cam, dense), cfg.contact)
         if con.n_regions:
             cloud = cloud.subset(~con.removed)
             tree = kd_tree(cloud.points)

@@ -38,7 +38,7 @@ __all__ = ["FineConfig", "FineResult", "bcpd_plus", "DEFAULT_FINE_BCPD"]
 DEFAULT_FINE_BCPD = BCPDConfig(
     omega=0.05, lmbd=20.0, beta=8.0, gamma=10.0, tol=1e-5, max_iter=300, min_iter=30,
     normalize="x", transform="rigid", nystrom_g=150, nystrom_p=100, kdtree=True,
-    kdtree_sigma=0.3, kdtree_k=24, normal_tau=0.1,
+    kdtree_sigma=0.3, kdtree_k=24, normal_tau=0.1, kdtree_reuse=16,
 )
 
 

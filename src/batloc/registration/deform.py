@@ -57,6 +57,10 @@ class DeformationFit:
         Seconds: ``bcpd_plus``, ``stack``, ``lateral``, ``normals``.
     lattice : StackResult or None
         The same step along a lattice's second direction (None for a stack of cells).
+    sample_rows : ndarray of int, shape (S,)
+        Rows of the posed reference the corrections worked on (empty without corrections) ...
+    sample_deformed : ndarray, shape (S, 3)
+        ... and where the whole field (``deform``) carries them: :meth:`deform_rows` reuses them.
     """
 
     points: np.ndarray
@@ -69,6 +73,24 @@ class DeformationFit:
     lateral: LateralResult | None = None
     timings_s: dict = field(default_factory=dict)
     lattice: StackResult | None = None
+    sample_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    sample_deformed: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    def deform_rows(self, ref_cam: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """``deform(ref_cam[rows])`` (len(rows), 3), with the rows the corrections sampled
+        (``sample_rows``) taken from ``sample_deformed`` instead of computed again (the field is
+        evaluated row by row: the same values). ``ref_cam``: the posed reference the fit deformed
+        (M, 3), camera frame, mm."""
+        rows = np.asarray(rows, np.int64)
+        out = np.empty((len(rows), 3))
+        at = np.full(len(ref_cam), -1, np.int64)
+        at[self.sample_rows] = np.arange(len(self.sample_rows))
+        k = at[rows]
+        have = k >= 0
+        out[have] = self.sample_deformed[k[have]]
+        if not have.all():
+            out[~have] = self.deform(ref_cam[rows[~have]])
+        return out
 
     @property
     def info(self) -> dict:
@@ -179,6 +201,7 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
     sigma = np.asarray(res_fine.query_sigma_mm)
     model = np.asarray(res_fine.source_deformed)
     res_stack = res_lattice = res_lat = None
+    sub, moved = np.zeros(0, np.int64), np.zeros((0, 3))
     axes = None if stack_axis_cam is None else np.atleast_2d(np.asarray(stack_axis_cam, float))
     if ref_normals_cam is not None and axes is not None and (stack.enabled or lateral.enabled):
         # a model subset before and after the deformation, for the two corrections
@@ -220,4 +243,5 @@ def fit_deformation(ref_cam: np.ndarray, ref_normals_cam: np.ndarray | None, sca
     t0 = time.perf_counter()
     normals = deformed_normals(field_map, points_rigid, point_normals_cam)
     timings["normals"] = time.perf_counter() - t0
-    return DeformationFit(sp, normals, sigma, model, res_fine, field_map, res_stack, res_lat, timings, res_lattice)
+    return DeformationFit(sp, normals, sigma, model, res_fine, field_map, res_stack, res_lat, timings, res_lattice,
+                          np.asarray(sub, np.int64), moved)
