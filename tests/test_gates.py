@@ -160,6 +160,7 @@ def test_narrower_module_of_the_same_kind_rejected(pouch):
     ("lateral_shift_mm", "max_lateral_shift_mm", 3.1, "whole module 3.1 mm across the stack axis"),
     ("stack_irregularity_mm", "max_stack_irregularity_mm", 8.7, "departs 8.7 mm from a steady growth"),
     ("lateral_deformation_mm", "max_lateral_deformation_mm", 2.0, "bends the module 2.0 mm across the stack axis"),
+    ("stack_strain", "max_stack_strain", 0.33, "compresses part of the stack by 33%"),
 ])
 def test_a_fit_no_module_can_make_is_rejected(good, field, limit, value, says):
     # a slide of the whole module (missing views), a stack dragged onto a clamp (no --fixture)
@@ -345,3 +346,32 @@ def test_held_out_modules_placed_wrong_are_placed_right(index):
     rec = run_case(draw_case(3131, index), up_given=False)
     assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
     assert rec["max_ok_error_mm"] < 2.0
+
+
+def test_stack_strain_tells_a_block_slid_a_cell_pitch_from_an_uneven_growth(rng):
+    """A stack of 10 mm cells, each grown by its own -15..+15 %, and the same fit with the lower
+    half slid back one pitch (what a clamp not given as --fixture did to held-out case 2468/774):
+    the first stays within a cell's tolerance, the second does not, while the straight line of
+    stack_irregularity through the support points departs less than its contact limit (4 mm)."""
+    from batloc.quality import stack_irregularity, stack_strain
+
+    growth = rng.uniform(-0.15, 0.15, 11)
+    edges = np.r_[0.0, np.cumsum(10.0 * (1.0 + growth))]  # cell boundaries after growth
+
+    def grown(z):  # each cell's points scaled with their cell
+        c = np.clip((z // 10.0).astype(int), 0, 10)
+        return edges[c] + (z - 10.0 * c) * (1.0 + growth[c])
+
+    m = rng.uniform([-50.0, -20.0, 0.0], [50.0, 20.0, 110.0], size=(8000, 3))
+    fit = m.copy()
+    fit[:, 2] = grown(m[:, 2])
+    axis = np.array([0.0, 0.0, 1.0])
+    assert stack_strain(m, fit, axis) <= 0.15 + 1e-9 < GateConfig().max_stack_strain
+    slid = fit.copy()
+    ramp = np.clip((m[:, 2] - 30.0) / 20.0, 0.0, 1.0)  # a smooth field: the slip spread over two cells
+    slid[:, 2] -= 9.0 * ramp
+    assert stack_strain(m, slid, axis) > GateConfig().max_stack_strain
+    pts = np.c_[np.zeros(12), np.zeros(12), np.linspace(0.0, 110.0, 12)]
+    pts_slid = pts.copy()
+    pts_slid[:, 2] = grown(pts[:, 2]) - 9.0 * np.clip((pts[:, 2] - 30.0) / 20.0, 0.0, 1.0)
+    assert stack_irregularity(pts, pts_slid, axis) < GateConfig().max_stack_irregularity_mm

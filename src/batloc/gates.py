@@ -66,6 +66,14 @@ class GateConfig(BaseModel):
                                                   "10 mm off with sigma 0.6 mm (held-out case 9393/209), while a good "
                                                   "Table 2 module whose cells grew unevenly departs 6.5 mm: a thin "
                                                   "margin, a local measure would separate them better")
+    max_stack_strain: float = Field(0.25, gt=0.0, description="largest strain along the stack (fraction) that the "
+                                    "fitted motion implies between cross-sections of the model 20 mm or more apart "
+                                    "(batloc.quality.stack_strain): a cell's thickness changes by at most its "
+                                    "+-15 % tolerance, plus the fit's scatter over 20 mm. A vertical pouch on a "
+                                    "pallet in jaws not given as --fixture had part of its stack slid a cell pitch "
+                                    "(0.33; 18 ok welds 9-10.6 mm off with sigma 0.5-0.6, under every other gate: "
+                                    "held-out case 2468/774); 40 good cases of that campaign, every family: "
+                                    "0.02-0.17")
     max_lateral_shift_mm: float = Field(2.0, description="largest mean motion of the whole deformed model across "
                                         "the stack axis, from the rigid pose (mm): swelling and bulging average "
                                         "out across the stack, a slide of the whole module does not (two "
@@ -124,6 +132,7 @@ class GateInputs:
     lateral_shift_mm: float = 0.0  # the deformation's mean motion of the whole model across the stack axis
     lateral_deformation_mm: float = 0.0  # its median bending across the axis, beyond a rigid motion
     stack_irregularity_mm: float = 0.0  # fitted motion along the stack off a steady growth (quality.stack_irregularity)
+    stack_strain: float = 0.0  # largest strain along the stack over 20 mm or more (quality.stack_strain)
     stack_length_mm: float = 0.0  # the reference's extent along its stack axis (scales the displacement limit)
     view_gap_mm: float = float("nan")  # neighbouring views' misalignment (acquisition.view_gap; NaN: one scan)
 
@@ -221,6 +230,11 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
          f"{limit} mm): " + ("something touches the module without being declared and likely pulled the fit; give "
                               "the fixture with --fixture." if touched else "part of the stack is likely registered "
                               "a cell off; re-scan with every view."))
+    gate("max_stack_strain", q.stack_strain, cfg.max_stack_strain, q.stack_strain <= cfg.max_stack_strain,
+         f"The fit stretches or compresses part of the stack by {q.stack_strain:.0%} (> {cfg.max_stack_strain:.0%}; "
+         "a cell's thickness changes by at most its tolerance): part of the stack is likely registered a cell off"
+         + ("; something touches the module without being declared: give the fixture with --fixture." if touched
+            else "; re-scan with every view."))
     gate("max_lateral_shift_mm", q.lateral_shift_mm, cfg.max_lateral_shift_mm,
          q.lateral_shift_mm <= cfg.max_lateral_shift_mm,
          f"The non-rigid fit moved the whole module {q.lateral_shift_mm:.1f} mm across the stack axis from the rigid "

@@ -19,8 +19,8 @@ from .transforms import apply, kabsch, orthonormal_rows
 from .types import Cloud
 from .uncertainty import calibrated_sigma
 
-__all__ = ["fit_quality", "across_axes", "lateral_deformation", "stack_irregularity", "vertical_gap", "VerticalGap",
-           "SeenSigma", "Quality"]
+__all__ = ["fit_quality", "across_axes", "lateral_deformation", "stack_irregularity", "stack_strain", "vertical_gap",
+           "VerticalGap", "SeenSigma", "Quality"]
 
 
 @dataclass(frozen=True)
@@ -237,6 +237,71 @@ def stack_irregularity(points_rigid: np.ndarray, points_fit: np.ndarray, stack_a
         res = u - A @ coef
         w = 1.0 / np.maximum(1.0, np.abs(res))
     return float(np.abs(res).max())
+
+
+def stack_strain(model_rigid: np.ndarray, model_fit: np.ndarray, stack_axis: np.ndarray, *,
+                 slice_mm: float = 5.0, span_mm: float = 20.0, min_slice_points: int = 20) -> float:
+    """The largest strain along the stack that the fit implies over any stretch of ``span_mm`` or
+    more (fraction): how much faster than the stack itself the fitted motion along it changes.
+
+    Each cell changes its thickness by at most its tolerance (+-15 %), so between two cross-sections
+    of the stack the fitted motion along it changes by at most that fraction of their distance
+    (plus the fit's own scatter, small over ``span_mm``). A fit that slid part of a periodic stack
+    by a cell pitch (onto a clamp it took for the module, or with the views that tie it missing)
+    compresses or stretches a stretch between by far more, while the support points on either side
+    still fit the scan and the line of :func:`stack_irregularity` through them departs only a few mm.
+
+    Parameters
+    ----------
+    model_rigid, model_fit : ndarray, shape (M, 3)
+        The model points under the rigid pose and deformed (one frame, mm).
+    stack_axis : ndarray, shape (3,)
+        Unit stack axis in that frame.
+    slice_mm : float
+        The cross-sections: slices of the stack this thick, each summarised by the median motion
+        along the stack of its model points (a tilt across the axis averages out).
+    span_mm : float
+        Only cross-sections at least this far apart are compared.
+    min_slice_points : int
+        Slices with fewer model points are left out.
+
+    Returns
+    -------
+    float
+        ``max |du| / ds`` over the pairs of slices (0 where fewer than two slices are far enough apart).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> m = rng.uniform(0.0, 120.0, size=(6000, 3))
+    >>> grown = m * [1.0, 1.0, 1.1]  # a uniform 10 % growth along z
+    >>> round(stack_strain(m, grown, np.array([0.0, 0.0, 1.0])), 3)
+    0.1
+    >>> slid = grown.copy(); slid[m[:, 2] > 60.0, 2] -= 10.0  # the lower half slid back a 10 mm pitch
+    >>> round(stack_strain(m, slid, np.array([0.0, 0.0, 1.0])), 2)  # (10 - 2) mm over 20 mm
+    0.4
+    """
+    a = np.asarray(stack_axis, float)
+    s = np.asarray(model_rigid, float) @ a
+    u = (np.asarray(model_fit, float) - np.asarray(model_rigid, float)) @ a
+    if len(s) == 0:
+        return 0.0
+    k = np.floor((s - s.min()) / slice_mm).astype(np.int64)
+    order = np.argsort(k, kind="stable")
+    k, s, u = k[order], s[order], u[order]
+    cuts = np.flatnonzero(np.diff(k)) + 1
+    pos, mot = [], []
+    for ss, uu in zip(np.split(s, cuts), np.split(u, cuts)):
+        if len(ss) >= min_slice_points:
+            pos.append(np.median(ss))
+            mot.append(np.median(uu))
+    pos, mot = np.asarray(pos), np.asarray(mot)
+    ds = pos[None, :] - pos[:, None]
+    far = ds >= span_mm
+    if not far.any():
+        return 0.0
+    return float(np.max(np.abs(mot[None, :] - mot[:, None])[far] / ds[far]))
 
 
 @dataclass(frozen=True)
