@@ -161,6 +161,7 @@ def test_narrower_module_of_the_same_kind_rejected(pouch):
     ("stack_irregularity_mm", "max_stack_irregularity_mm", 8.7, "departs 8.7 mm from a steady growth"),
     ("lateral_deformation_mm", "max_lateral_deformation_mm", 2.0, "bends the module 2.0 mm across the stack axis"),
     ("stack_strain", "max_stack_strain", 0.33, "compresses part of the stack by 33%"),
+    ("section_tilt_deg", "max_section_tilt_deg", 3.4, "turns cross-sections of the stack 3.4 degrees"),
 ])
 def test_a_fit_no_module_can_make_is_rejected(good, field, limit, value, says):
     # a slide of the whole module (missing views), a stack dragged onto a clamp (no --fixture)
@@ -375,3 +376,23 @@ def test_stack_strain_tells_a_block_slid_a_cell_pitch_from_an_uneven_growth(rng)
     pts_slid = pts.copy()
     pts_slid[:, 2] = grown(pts[:, 2]) - 9.0 * np.clip((pts[:, 2] - 30.0) / 20.0, 0.0, 1.0)
     assert stack_irregularity(pts, pts_slid, axis) < GateConfig().max_stack_irregularity_mm
+
+
+def test_section_tilt_tells_an_end_sheared_along_the_stack_from_uneven_cells(rng):
+    """Cells each grown by its own -15..+15 % and bulged at their faces keep the stack's sections
+    parallel; the same fit with its lower end sheared along the stack on one side (what BCPD++ did
+    where two adjacent views were missing, held-out case 2468/920) turns them by degrees."""
+    from batloc.quality import section_tilt
+
+    growth = rng.uniform(-0.15, 0.15, 12)
+    edges = np.r_[0.0, np.cumsum(10.0 * (1.0 + growth))]
+    m = rng.uniform([-140.0, -50.0, 0.0], [140.0, 50.0, 120.0], size=(30000, 3))
+    c = np.clip((m[:, 2] // 10.0).astype(int), 0, 11)
+    fit = m.copy()
+    fit[:, 2] = edges[c] + (m[:, 2] - 10.0 * c) * (1.0 + growth[c])
+    fit[:, 1] += np.sign(m[:, 1]) * 1.5 * (1.0 - (m[:, 0] / 140.0) ** 2)  # faces bulging 1.5 mm
+    axis = np.array([0.0, 0.0, 1.0])
+    assert section_tilt(m, fit, axis) < 0.2 < GateConfig().max_section_tilt_deg
+    sheared = fit.copy()
+    sheared[:, 2] -= 6.0 * (m[:, 0] / 140.0) * np.clip((m[:, 2] - 60.0) / 60.0, 0.0, 1.0)  # +-6 mm at the end
+    assert section_tilt(m, sheared, axis) > GateConfig().max_section_tilt_deg

@@ -74,6 +74,13 @@ class GateConfig(BaseModel):
                                     "(0.33; 18 ok welds 9-10.6 mm off with sigma 0.5-0.6, under every other gate: "
                                     "held-out case 2468/774); 40 good cases of that campaign, every family: "
                                     "0.02-0.17")
+    max_section_tilt_deg: float = Field(1.5, gt=0.0, description="largest angle by which the fit turns cross-sections "
+                                        "of the stack against each other (degrees, batloc.quality.section_tilt): "
+                                        "cells swell in thickness nearly evenly over their faces, so the sections "
+                                        "stay parallel. A vertical pouch on posts with two adjacent views missing "
+                                        "had its lower end sheared along the stack on the side no view saw (3.4; "
+                                        "bottom strap points 2-3 mm off with sigma 0.5: held-out case 2468/920); 40 "
+                                        "good cases of that campaign, every family: 0.05-0.51")
     max_lateral_shift_mm: float = Field(2.0, description="largest mean motion of the whole deformed model across "
                                         "the stack axis, from the rigid pose (mm): swelling and bulging average "
                                         "out across the stack, a slide of the whole module does not (two "
@@ -133,6 +140,7 @@ class GateInputs:
     lateral_deformation_mm: float = 0.0  # its median bending across the axis, beyond a rigid motion
     stack_irregularity_mm: float = 0.0  # fitted motion along the stack off a steady growth (quality.stack_irregularity)
     stack_strain: float = 0.0  # largest strain along the stack over 20 mm or more (quality.stack_strain)
+    section_tilt_deg: float = 0.0  # largest turn of the stack's sections against each other (quality.section_tilt)
     stack_length_mm: float = 0.0  # the reference's extent along its stack axis (scales the displacement limit)
     view_gap_mm: float = float("nan")  # neighbouring views' misalignment (acquisition.view_gap; NaN: one scan)
 
@@ -235,6 +243,11 @@ def evaluate_gates(q: GateInputs, cfg: GateConfig) -> GateReport:
          "a cell's thickness changes by at most its tolerance): part of the stack is likely registered a cell off"
          + ("; something touches the module without being declared: give the fixture with --fixture." if touched
             else "; re-scan with every view."))
+    gate("max_section_tilt_deg", q.section_tilt_deg, cfg.max_section_tilt_deg,
+         q.section_tilt_deg <= cfg.max_section_tilt_deg,
+         f"The fit turns cross-sections of the stack {q.section_tilt_deg:.1f} degrees against each other (> "
+         f"{cfg.max_section_tilt_deg} degrees; cells swell evenly over their faces): part of the module was likely "
+         "sheared where no view saw it; re-scan with every view.")
     gate("max_lateral_shift_mm", q.lateral_shift_mm, cfg.max_lateral_shift_mm,
          q.lateral_shift_mm <= cfg.max_lateral_shift_mm,
          f"The non-rigid fit moved the whole module {q.lateral_shift_mm:.1f} mm across the stack axis from the rigid "

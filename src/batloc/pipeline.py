@@ -482,7 +482,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
             seen_sigma):
     """Quality measures, each point's sigma and the gates: (Quality, GateInputs, GateReport).
     ``seen_sigma``: :func:`_seen_sigma` of the same fit."""
-    from .quality import Quality, across_axes, lateral_deformation, stack_irregularity, stack_strain
+    from .quality import Quality, across_axes, lateral_deformation, section_tilt, stack_irregularity, stack_strain
 
     contact, pose = fitted.contact, fitted.pose
     fq, seen_and_sigma, gap = seen_sigma
@@ -490,7 +490,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
     dvec = fitted.points_cam - pose.points_cam
     disp = np.linalg.norm(dvec, axis=1)
     lateral = np.linalg.norm(across_axes(dvec, pose.axes_cam), axis=1)
-    shift = irregular = bending = strain = 0.0
+    shift = irregular = bending = strain = tilt = 0.0
     if fitted.fit is not None:
         irregular = max(stack_irregularity(pose.points_cam, fitted.points_cam, a) for a in pose.axes_cam)
         # the whole model's mean motion across the stack axis (and a lattice's second direction)
@@ -499,6 +499,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
         shift = float(np.linalg.norm(across_axes(mvec[None], pose.axes_cam)))
         bending = lateral_deformation(rigid_model, fitted.model, pose.axes_cam)
         strain = max(stack_strain(rigid_model, fitted.model, a) for a in pose.axes_cam)
+        tilt = section_tilt(rigid_model, fitted.model, pose.axes_cam[0])  # a holder's rows: its stack axis
     cert = coarse.certificate
     # the feature matches that support the pose kept (a rival's, when the deformed check chose it)
     won = next((r for r in coarse.rivals if r.name == fitted.decided), None)
@@ -512,7 +513,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
         sigma_mm=sigma, seen_points=seen, ids=points.ids, fixture_hidden=fitted.hidden_pts,
         contact_fraction=contact.fraction, stack_periodicity=float(model_ref.stack_periodicity),
         lateral_shift_mm=shift, lateral_deformation_mm=bending, stack_irregularity_mm=irregular,
-        stack_strain=strain,
+        stack_strain=strain, section_tilt_deg=tilt,
         stack_length_mm=model_ref.stack_span[1] - model_ref.stack_span[0],
         view_gap_mm=float("nan") if scene.counts.get("view_gap_mm") is None else float(scene.counts["view_gap_mm"]),
         rival_about_up=bool(coarse.rivals) and (fitted.decided or "chosen") == "chosen"

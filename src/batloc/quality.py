@@ -19,8 +19,8 @@ from .transforms import apply, kabsch, orthonormal_rows
 from .types import Cloud
 from .uncertainty import calibrated_sigma
 
-__all__ = ["fit_quality", "across_axes", "lateral_deformation", "stack_irregularity", "stack_strain", "vertical_gap",
-           "VerticalGap", "SeenSigma", "Quality"]
+__all__ = ["fit_quality", "across_axes", "lateral_deformation", "section_tilt", "stack_irregularity", "stack_strain",
+           "vertical_gap", "VerticalGap", "SeenSigma", "Quality"]
 
 
 @dataclass(frozen=True)
@@ -302,6 +302,79 @@ def stack_strain(model_rigid: np.ndarray, model_fit: np.ndarray, stack_axis: np.
     if not far.any():
         return 0.0
     return float(np.max(np.abs(mot[None, :] - mot[:, None])[far] / ds[far]))
+
+
+def section_tilt(model_rigid: np.ndarray, model_fit: np.ndarray, stack_axis: np.ndarray, *,
+                 slice_mm: float = 10.0, min_slice_points: int = 60, min_extent_mm: float = 40.0) -> float:
+    """How far the fit turns cross-sections of the stack against each other (degrees).
+
+    Cells are flat and pressed between end plates: they swell in thickness, each nearly evenly over
+    its face, so the stack's cross-sections stay parallel while it grows. A fit that shears one end
+    along the stack (a side no view saw, the field extrapolated there) tilts the sections near it:
+    support points on that side move along the stack by millimetres more than on the other, each
+    with the sigma of a well-seen point.
+
+    Parameters
+    ----------
+    model_rigid, model_fit : ndarray, shape (M, 3)
+        The model points under the rigid pose and deformed (one frame, mm).
+    stack_axis : ndarray, shape (3,)
+        Unit stack axis in that frame.
+    slice_mm : float
+        The cross-sections: slices of the stack this thick; in each, the motion along the stack is
+        fitted as a plane over the two directions across it and its position along the stack
+        (robustly: residuals beyond 1 mm down-weighted); the slope across is the section's tilt.
+    min_slice_points, min_extent_mm : int, float
+        Slices with fewer model points, or spanning less than ``min_extent_mm`` in either direction
+        across the stack (a tilt they cannot tell), are left out.
+
+    Returns
+    -------
+    float
+        The largest angle between two sections' tilts (0 with fewer than two sections).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> m = rng.uniform([-140.0, -60.0, 0.0], [140.0, 60.0, 120.0], size=(20000, 3))
+    >>> grown = m * [1.0, 1.0, 1.1]  # a uniform 10 % growth along z
+    >>> round(section_tilt(m, grown, np.array([0.0, 0.0, 1.0])), 3)
+    0.0
+    >>> sheared = grown.copy(); sheared[:, 2] += m[:, 0] * (m[:, 2] / 120.0) * 0.05  # the far end turned ~2.9 deg
+    >>> 2.5 < section_tilt(m, sheared, np.array([0.0, 0.0, 1.0])) < 3.0
+    True
+    """
+    a = np.asarray(stack_axis, float)
+    a = a / np.linalg.norm(a)
+    P = np.asarray(model_rigid, float)
+    s = P @ a
+    u = (np.asarray(model_fit, float) - P) @ a
+    if len(s) == 0:
+        return 0.0
+    e1 = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    x, y = P @ e1, P @ e2
+    k = np.floor((s - s.min()) / slice_mm).astype(np.int64)
+    order = np.argsort(k, kind="stable")
+    cuts = np.flatnonzero(np.diff(k[order])) + 1
+    slopes = []
+    for rows in np.split(order, cuts):
+        if len(rows) < min_slice_points or min(np.ptp(x[rows]), np.ptp(y[rows])) < min_extent_mm:
+            continue
+        # the motion's change along the slice itself (the growth within it) is fitted too
+        A = np.c_[np.ones(len(rows)), x[rows] - x[rows].mean(), y[rows] - y[rows].mean(), s[rows] - s[rows].mean()]
+        w = np.ones(len(rows))
+        for _ in range(5):
+            c = np.linalg.lstsq(A * w[:, None], u[rows] * w, rcond=None)[0]
+            w = 1.0 / np.maximum(1.0, np.abs(u[rows] - A @ c))
+        slopes.append(c[1:3])
+    if len(slopes) < 2:
+        return 0.0
+    g = np.asarray(slopes)
+    diff = np.linalg.norm(g[:, None, :] - g[None, :, :], axis=2).max()
+    return float(np.degrees(np.arctan(diff)))
 
 
 @dataclass(frozen=True)
