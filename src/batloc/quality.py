@@ -316,10 +316,8 @@ def section_tilt(model_rigid: np.ndarray, model_fit: np.ndarray, stack_axis: np.
 
     Parameters
     ----------
-    model_rigid, model_fit : ndarray, shape (M, 3)
-        The model points under the rigid pose and deformed (one frame, mm).
-    stack_axis : ndarray, shape (3,)
-        Unit stack axis in that frame.
+    model_rigid, model_fit, stack_axis
+        As :func:`stack_strain`'s (M, 3), (M, 3), (3,); mm.
     slice_mm : float
         The cross-sections: slices of the stack this thick; in each, the motion along the stack is
         fitted as a plane over the two directions across it and its position along the stack
