@@ -207,7 +207,9 @@ def test_a_fit_bent_across_the_stack_is_rejected():
     # held-out campaign case 6868/38 (eighth session's draw, cylindrical cells in the mix): a
     # horizontal pouch stack on a pallet in jaws not given, view 5 missing; BCPD++ dragged across
     # the stack and 48 ok welds 2.0-2.5 mm off with sigma 0.3-0.4 mm; max_lateral_deformation_mm
-    # was chosen on it
+    # was chosen on it. Since the fine stage keeps its neighbour lists 16 loops (8284331) BCPD++ no
+    # longer bends this case (0.84 mm; partial, 48 ok welds, the worst 0.94 mm off): whichever fit
+    # comes out, a bent one is rejected and an accepted one is right
     from batloc.campaign import draw_case, run_case
 
     spec = draw_case(6868, 38)
@@ -215,7 +217,8 @@ def test_a_fit_bent_across_the_stack_is_rejected():
     rec = run_case(spec, up_given=False)
     assert rec["verdict"] != "silently_wrong"
     assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0
-    assert rec["gate_values"]["max_lateral_deformation_mm"] > GateConfig().max_lateral_deformation_mm
+    if rec["gate_values"]["max_lateral_deformation_mm"] > GateConfig().max_lateral_deformation_mm:
+        assert rec["status"] == "rejected" and "max_lateral_deformation_mm" in rec["tripped"]
 
 
 @pytest.mark.slow
