@@ -231,12 +231,25 @@ def stack_irregularity(points_rigid: np.ndarray, points_fit: np.ndarray, stack_a
     if len(pos) < min_points or np.ptp(pos) < min_span_mm:
         return 0.0
     A = np.c_[np.ones_like(pos), pos - pos.mean()]
-    w = np.ones_like(pos)
-    for _ in range(5):
-        coef = np.linalg.lstsq(A * w[:, None], u * w, rcond=None)[0]
-        res = u - A @ coef
-        w = 1.0 / np.maximum(1.0, np.abs(res))
-    return float(np.abs(res).max())
+    return float(np.abs(u - A @ _robust_lstsq(A, u)).max())
+
+
+def _robust_lstsq(A: np.ndarray, y: np.ndarray, iterations: int = 5) -> np.ndarray:
+    """``argmin_c |w (A c - y)|`` by iteratively reweighted least squares, residuals beyond 1 mm
+    down-weighted (``w = 1 / max(1, |r|)``): A (n, p), y (n,) -> c (p,)."""
+    w = np.ones(len(y))
+    for _ in range(iterations):
+        c = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
+        w = 1.0 / np.maximum(1.0, np.abs(y - A @ c))
+    return c
+
+
+def _stack_slices(s: np.ndarray, slice_mm: float) -> list[np.ndarray]:
+    """The rows of ``s`` (positions along the stack, mm) in each slice ``slice_mm`` thick, from the
+    lowest position up (empty slices left out)."""
+    k = np.floor((s - s.min()) / slice_mm).astype(np.int64)
+    order = np.argsort(k, kind="stable")
+    return np.split(order, np.flatnonzero(np.diff(k[order])) + 1)
 
 
 def stack_strain(model_rigid: np.ndarray, model_fit: np.ndarray, stack_axis: np.ndarray, *,
@@ -287,16 +300,9 @@ def stack_strain(model_rigid: np.ndarray, model_fit: np.ndarray, stack_axis: np.
     u = (np.asarray(model_fit, float) - np.asarray(model_rigid, float)) @ a
     if len(s) == 0:
         return 0.0
-    k = np.floor((s - s.min()) / slice_mm).astype(np.int64)
-    order = np.argsort(k, kind="stable")
-    k, s, u = k[order], s[order], u[order]
-    cuts = np.flatnonzero(np.diff(k)) + 1
-    pos, mot = [], []
-    for ss, uu in zip(np.split(s, cuts), np.split(u, cuts)):
-        if len(ss) >= min_slice_points:
-            pos.append(np.median(ss))
-            mot.append(np.median(uu))
-    pos, mot = np.asarray(pos), np.asarray(mot)
+    kept = [rows for rows in _stack_slices(s, slice_mm) if len(rows) >= min_slice_points]
+    pos = np.array([np.median(s[rows]) for rows in kept])
+    mot = np.array([np.median(u[rows]) for rows in kept])
     ds = pos[None, :] - pos[:, None]
     far = ds >= span_mm
     if not far.any():
@@ -354,20 +360,13 @@ def section_tilt(model_rigid: np.ndarray, model_fit: np.ndarray, stack_axis: np.
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(a, e1)
     x, y = P @ e1, P @ e2
-    k = np.floor((s - s.min()) / slice_mm).astype(np.int64)
-    order = np.argsort(k, kind="stable")
-    cuts = np.flatnonzero(np.diff(k[order])) + 1
     slopes = []
-    for rows in np.split(order, cuts):
+    for rows in _stack_slices(s, slice_mm):
         if len(rows) < min_slice_points or min(np.ptp(x[rows]), np.ptp(y[rows])) < min_extent_mm:
             continue
         # the motion's change along the slice itself (the growth within it) is fitted too
         A = np.c_[np.ones(len(rows)), x[rows] - x[rows].mean(), y[rows] - y[rows].mean(), s[rows] - s[rows].mean()]
-        w = np.ones(len(rows))
-        for _ in range(5):
-            c = np.linalg.lstsq(A * w[:, None], u[rows] * w, rcond=None)[0]
-            w = 1.0 / np.maximum(1.0, np.abs(u[rows] - A @ c))
-        slopes.append(c[1:3])
+        slopes.append(_robust_lstsq(A, u[rows])[1:3])
     if len(slopes) < 2:
         return 0.0
     g = np.asarray(slopes)
