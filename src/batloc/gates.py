@@ -29,7 +29,12 @@ class GateConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    min_rigid_inliers: int = Field(12, description="fewest TEASER++ inliers (max-clique survivors) accepted (count)")
+    min_rigid_inliers: int = Field(7, description="fewest feature correspondences consistent with the kept pose "
+                                   "accepted (count). Was 12: in 3,366 campaign records no wrong input was refused by "
+                                   "this gate alone, while 12 good cylindrical modules (cells in a holder: FPFH "
+                                   "ambiguous, 7-11 consistent matches) were, every one fitted right (worst point "
+                                   "1.12 mm); the other gates (flip margin, scan explained, coverage, deformation) "
+                                   "refuse wrong poses with few inliers")
     min_rigid_inlier_ratio: float = Field(0.0, description="fewest inliers / correspondences accepted (fraction)")
     require_certificate: bool = Field(False, description="refuse a rigid pose the certifier did not certify")
     min_flip_margin: float = Field(0.05, description="least margin between the best pose and its flipped rival "
