@@ -96,6 +96,8 @@ def report(records: list[dict], a, summary, header: str) -> str:
             md_table(["gate", "cases"], [[k, v] for k, v in gates.most_common()]) if gates else "None.\n",
             "\n## Rejected good inputs that were fitted correctly (every point within tolerance)\n",
             refused_right,
+            "\n## Rejected good inputs, case by case\n",
+            _rejected_cases(good),
             "\n## Gate values on good inputs that were fitted correctly (all points within tolerance)\n",
             md_table(["gate", "cases", "median", "max", "limit"], gate_vals) if gate_vals else "None recorded.\n",
             "\n## Points withheld on partial good inputs (by point status)\n",
@@ -144,6 +146,39 @@ def _refused_correct_fits(good: list[dict]) -> str:
             "(a point beyond the tolerance), so refusing them was right.\n\n")
     if alone:
         text += md_table(["the only gate tripped", "cases"], [[k, v] for k, v in alone.most_common()])
+    return text
+
+
+def _rejected_cases(good: list[dict]) -> str:
+    """Each rejected good input: the module gates it tripped (the point checks apart) and what its
+    ``ok`` points would have been had the module gates let it through: the count and the worst
+    error, so a refusal reads as a save (a point beyond the tolerance) or a loss."""
+    from batloc.campaign import TOL_MM
+    from batloc.gates import POINT_CHECKS
+
+    rows, saves, alone = [], 0, Counter()
+    for r in sorted((r for r in good if r["verdict"] == "rejected"), key=lambda r: r["index"]):
+        module = [g for g in (r.get("tripped") or []) if g not in POINT_CHECKS]
+        e = [x for x, s in zip(r.get("errors_mm") or [], r.get("point_status") or []) if s == "ok"]
+        worst = max((x if x is not None else float("inf") for x in e), default=None)
+        wrong = worst is not None and not worst <= TOL_MM
+        saves += wrong
+        if len(module) == 1:
+            alone[(module[0], "save" if wrong else "loss")] += 1
+        rows.append([r["index"], r["variant"], r.get("n_views", "-"), "yes" if r.get("fixture_given") else "no",
+                     ", ".join(module) or "refused: " + (r.get("reasons") or ["?"])[0][:60], len(e),
+                     "-" if worst is None else f"{worst:.2f}", "save" if wrong else "loss"])
+    if not rows:
+        return "None.\n"
+    text = (f"Had the module gates let them through, {saves} of the {len(rows)} would have had an `ok` point beyond "
+            f"{TOL_MM} mm (a save); the other {len(rows) - saves} were refused with every `ok` point within it "
+            "(a loss). Module gates only: the point checks (" + ", ".join(POINT_CHECKS) + ") withhold points, "
+            "they do not reject.\n\n")
+    text += md_table(["case", "variant", "views", "fixture given", "module gates tripped", "ok points",
+                      "worst ok error mm", "refusal"], rows)
+    if alone:
+        text += "\nRefused by one module gate alone:\n\n" + md_table(
+            ["gate", "refusal", "cases"], [[g, k, v] for (g, k), v in sorted(alone.items())])
     return text
 
 

@@ -43,6 +43,15 @@ def test_report_tables_follow_the_records(monkeypatch):
     assert fam["prismatic horizontal"][2] == "0.0%" and fam["prismatic horizontal"][5] == "-"
     text = fc._refused_correct_fits(recs)
     assert text.startswith("1 of the 2 rejected") and "| flip_margin | 1 |" in text
+    cases = fc._rejected_cases(recs)
+    # 2: its ok points (none) within tolerance -> a loss; 3: coverage alone (rigid_inliers is a module gate too)
+    assert cases.startswith("Had the module gates let them through, 0 of the 2")
+    assert "| 2 | pouch_vertical_x_y | 8 | no | flip_margin | 0 | - | loss |" in cases
+    recs[3]["point_status"] = ["ok", "uncertain"]
+    recs[3]["tripped"] = ["coverage", "max_sigma_mm"]  # a point check does not count as a module gate
+    cases = fc._rejected_cases(recs)
+    assert "1 of the 2" in cases and "| 3 | prismatic_horizontal_x_y | 8 | no | coverage | 1 | 9.00 | save |" in cases
+    assert "| coverage | save | 1 |" in cases and "| flip_margin | loss | 1 |" in cases
     gv = {row[0]: row for row in fc._gate_values(recs)}
     # only correctly fitted cases count, split by contact; the limits are the gate defaults
     assert gv["max_stack_irregularity_mm (no contact)"][1:4] == [2, "1.25", "1.5"]

@@ -136,6 +136,14 @@ def test_uncertain_points_make_a_partial_result(good):
     assert set(rep.point_status) == {"uncertain"} and all("1-sigma" in r[0] for r in rep.point_reasons)
 
 
+def test_point_checks_are_the_point_level_ones(good):
+    """POINT_CHECKS (what reports count apart from the module gates) are the checks marked per point."""
+    from batloc.gates import POINT_CHECKS
+
+    rep = evaluate_gates(good.extras["gate_inputs"], GateConfig())
+    assert {k for k, c in rep.checks.items() if c.get("level") == "point"} == set(POINT_CHECKS)
+
+
 def test_nan_sigma_is_not_accepted(good):
     q = good.extras["gate_inputs"]
     s = q.sigma_mm.copy()

@@ -18,10 +18,14 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["GateConfig", "GateInputs", "GateReport", "evaluate_gates", "POINT_STATUSES"]
+__all__ = ["GateConfig", "GateInputs", "GateReport", "evaluate_gates", "POINT_CHECKS", "POINT_STATUSES"]
 
 #: Per-point statuses, best first.
 POINT_STATUSES = ("ok", "uncertain", "unseen")
+
+#: The checks made per point (``level: "point"`` in :attr:`GateReport.checks`): tripping one makes
+#: points ``uncertain`` or ``unseen`` (the module ``partial``), never rejects the module.
+POINT_CHECKS = ("max_sigma_mm", "min_seen_points")
 
 
 class GateConfig(BaseModel):
