@@ -139,13 +139,17 @@ def _correct_fit(r: dict) -> bool:
 
 
 def _refused_correct_fits(good: list[dict]) -> str:
+    from batloc.gates import POINT_CHECKS
+
     rej = [r for r in good if r["verdict"] == "rejected"]
     right = [r for r in rej if _correct_fit(r)]
-    alone = Counter(r["tripped"][0] for r in right if len(r.get("tripped") or []) == 1)
+    module = [[g for g in (r.get("tripped") or []) if g not in POINT_CHECKS] for r in right]
+    alone = Counter(m[0] for m in module if len(m) == 1)
     text = (f"{len(right)} of the {len(rej)} rejected good inputs were fitted correctly; the rest were really wrong "
             "(a point beyond the tolerance), so refusing them was right.\n\n")
     if alone:
-        text += md_table(["the only gate tripped", "cases"], [[k, v] for k, v in alone.most_common()])
+        text += md_table(["the only module gate tripped (point checks apart)", "cases"],
+                         [[k, v] for k, v in alone.most_common()])
     return text
 
 

@@ -43,6 +43,9 @@ def test_report_tables_follow_the_records(monkeypatch):
     assert fam["prismatic horizontal"][2] == "0.0%" and fam["prismatic horizontal"][5] == "-"
     text = fc._refused_correct_fits(recs)
     assert text.startswith("1 of the 2 rejected") and "| flip_margin | 1 |" in text
+    recs[2]["tripped"] = ["flip_margin", "max_sigma_mm"]  # a point check does not make it two gates
+    assert "| flip_margin | 1 |" in fc._refused_correct_fits(recs)
+    recs[2]["tripped"] = ["flip_margin"]
     cases = fc._rejected_cases(recs)
     # 2: its ok points (none) within tolerance -> a loss; 3: coverage alone (rigid_inliers is a module gate too)
     assert cases.startswith("Had the module gates let them through, 0 of the 2")
