@@ -105,6 +105,20 @@ def test_a_pair_of_poses_is_decided_by_a_margin_or_by_how_much_each_leaves_unexp
     assert pair_decided(s_a, s_b, CoarseConfig()) is decided
 
 
+def test_a_small_difference_set_decides_by_the_margin_alone_and_a_tiny_one_not_at_all():
+    """The ratio test needs many telling points on both poses: on 81 + 115 of them (an 11-cell
+    prismatic module that looks the same upside down) 11 unexplained points against 5 are noise."""
+    from batloc.registration.coarse import CoarseConfig
+    from batloc.registration.decide import pair_decided
+
+    c = CoarseConfig()
+    assert pair_decided(0.957, 0.864, c, 27000, 26000)       # the ratio on a large set
+    assert not pair_decided(0.957, 0.864, c, 115, 81)        # the same fractions on a small one
+    assert pair_decided(0.95, 0.20, c, 500, 400)             # a margin of 0.75 still decides it
+    assert not pair_decided(0.95, 0.20, c, 5000, c.deformed_min_telling - 1)  # too few on one pose
+    assert not pair_decided(0.864, 0.957, c, 27000, 26000)   # never for the pose that explains less
+
+
 @pytest.mark.slow
 def test_the_winners_own_end_for_end_turn_is_scored():
     # held-out campaign case 2468/910: a horizontal prismatic stack, no fixture, CAD in a random

@@ -114,6 +114,12 @@ class CoarseConfig(BaseModel):
                                           "(fraction)")
     deformed_min_ratio: float = Field(2.0, ge=1.0, description="with deformed_sure_fraction, how many times more "
                                       "of its telling points the other pose leaves unexplained (ratio)")
+    deformed_min_telling: int = Field(100, ge=20, description="fewer telling points than this on either pose of a "
+                                      "pair decide nothing on the deformed models (count): a smooth field fits "
+                                      "features that small either way")
+    deformed_ratio_min_telling: int = Field(1000, ge=0, description="the deformed_min_ratio test decides a pair "
+                                            "only with at least this many telling points on each pose (count); "
+                                            "fewer need deformed_min_margin")
     max_deformed_rivals: int = Field(3, ge=1, description="rivals (closest first) that the deformed check fits "
                                      "the deformation under (count)")
     deformed_rivals: Literal["other_orientations", "turned", "all"] = Field(

@@ -102,17 +102,22 @@ class PosedReference:
                                fine_result=None if field is None else field.fine)
 
 
-def pair_decided(s_a: float, s_b: float, cfg) -> bool:
-    """Whether a pose that explains the fraction ``s_a`` of its telling points beats one that
-    explains ``s_b`` of its own (``cfg``: a ``CoarseConfig``).
+def pair_decided(s_a: float, s_b: float, cfg, n_a: int | None = None, n_b: int | None = None) -> bool:
+    """Whether a pose that explains the fraction ``s_a`` of its ``n_a`` telling points beats one
+    that explains ``s_b`` of its ``n_b`` (``cfg``: a ``CoarseConfig``; counts not given are not
+    checked).
 
     It does by ``cfg.deformed_min_margin`` or more; or, explaining at least
     ``cfg.deformed_sure_fraction``, by leaving ``cfg.deformed_min_ratio`` times fewer of them
-    unexplained. A swollen stack's deformation makes a wrong pose explain most of a large
-    difference set too: the twin's prismatic stacks turned end for end explain 0.84-0.88 of
-    27,000 telling points against the right pose's 0.94-0.97 (held-out campaign 7373; 3 times
-    as many unexplained), short of a fixed margin of 0.3. NaN (too few telling points) decides
-    nothing.
+    unexplained, where both poses have ``cfg.deformed_ratio_min_telling`` telling points or more.
+    A swollen stack's deformation makes a wrong pose explain most of a large difference set too:
+    the twin's prismatic stacks turned end for end explain 0.84-0.88 of 27,000 telling points
+    against the right pose's 0.94-0.97 (held-out campaign 7373; 3 times as many unexplained),
+    short of a fixed margin of 0.3. On a small difference set the ratio is noise: a prismatic
+    module of 11 cells (``batloc simulate --seed 1``) looks the same upside down but for 81 + 115
+    telling points, and the wrong pose explained 0.957 of its own against the right one's 0.864:
+    11 points against 5 decided it, 235-336 mm off. Fewer than ``cfg.deformed_min_telling`` on
+    either pose, or NaN, decide nothing.
 
     Examples
     --------
@@ -120,11 +125,18 @@ def pair_decided(s_a: float, s_b: float, cfg) -> bool:
     >>> c = CoarseConfig()
     >>> pair_decided(0.957, 0.864, c), pair_decided(0.80, 0.60, c), pair_decided(0.80, 0.45, c)
     (True, False, True)
+    >>> pair_decided(0.957, 0.864, c, 115, 81), pair_decided(0.957, 0.864, c, 27000, 26000)
+    (False, True)
     """
     if not (np.isfinite(s_a) and np.isfinite(s_b)) or s_a <= s_b:
         return False
+    counted = n_a is not None and n_b is not None
+    if counted and min(n_a, n_b) < cfg.deformed_min_telling:
+        return False
     if s_a - s_b >= cfg.deformed_min_margin:
         return True
+    if counted and min(n_a, n_b) < cfg.deformed_ratio_min_telling:
+        return False
     return s_a >= cfg.deformed_sure_fraction and (1.0 - s_b) >= cfg.deformed_min_ratio * (1.0 - s_a)
 
 
@@ -250,11 +262,12 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
             si, sj = (explained_fraction(D, lambda P, f=f, q=q: f.fine.deformation.transform(apply(q.T_ref_to_cam, P)),
                                          cloud.points, cloud.normals, scan_tree, c)
                       for D, f, q in ((Da, fi, pi), (Db, fj, pj)))
-            nt = len(Da) + len(Db)
-            log.info("deformed check: %s %.3f vs %s %.3f (%d telling points)", cands[i][0], si, cands[j][0], sj, nt)
+            log.info("deformed check: %s %.3f vs %s %.3f (%d + %d telling points)", cands[i][0], si, cands[j][0], sj,
+                     len(Da), len(Db))
             d = si - sj if np.isfinite(si) and np.isfinite(sj) else 0.0
             lead[i, j], lead[j, i] = d, -d
-            beats[i, j], beats[j, i] = pair_decided(si, sj, c), pair_decided(sj, si, c)
+            beats[i, j] = pair_decided(si, sj, c, len(Da), len(Db))
+            beats[j, i] = pair_decided(sj, si, c, len(Db), len(Da))
     winners = np.flatnonzero(beats.all(axis=1))
     if not len(winners):
         return 0.0, pose, fit, "chosen"
