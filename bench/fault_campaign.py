@@ -66,6 +66,7 @@ def report(records: list[dict], a, summary, header: str) -> str:
                  + (" --find-up" if a.find_up else "")
                  + (f" --bad-fraction {a.bad_fraction}" if a.bad_fraction != 0.2 else "")
                  + (f" --cylindrical-fraction {a.cylindrical_fraction}" if a.cylindrical_fraction != 0.15 else "")
+                 + (f" --design-fraction {a.design_fraction}" if a.design_fraction != 0.3 else "")
                  + (f" --out {a.out}" if a.out != DEFAULT_OUT else "") + "`")
     text = ["# Fault campaign\n", header,
             f"- {len(records)} cases, preset {a.preset}, {a.bad_fraction:.0%} drawn with a deliberately wrong input; "
@@ -223,6 +224,8 @@ def main(argv=None):
     ap.add_argument("--bad-fraction", type=float, default=0.2)
     ap.add_argument("--cylindrical-fraction", type=float, default=0.15,
                     help="share of cylindrical-cell modules (0 for the campaigns recorded before that family)")
+    ap.add_argument("--design-fraction", type=float, default=0.3,
+                    help="share of module designs drawn per case (0 for the campaigns recorded before them)")
     ap.add_argument("--seed", type=int, default=2030, help="the campaign's seed")
     ap.add_argument("--workers", type=int, default=None, help="local Dask workers (default: the cores)")
     ap.add_argument("--scheduler", default=None, help="a running Dask scheduler, tcp://HOST:PORT")
@@ -252,7 +255,8 @@ def main(argv=None):
     else:
         s = run_campaign(a.cases, a.seed, records_path, workers=a.workers, scheduler=a.scheduler, preset=a.preset,
                          bad_fraction=a.bad_fraction, cache_dir=out.parent / ".cache", on_result=progress,
-                         up_given=not a.find_up, cylindrical_fraction=a.cylindrical_fraction)
+                         up_given=not a.find_up, cylindrical_fraction=a.cylindrical_fraction,
+                         design_fraction=a.design_fraction)
         records = sorted((r for r in read_records(records_path) if r["index"] < a.cases), key=lambda r: r["index"])
     out.write_text(report(records, a, s, header))
     print(f"{out}: {summary_line(s.tally)}")

@@ -78,8 +78,8 @@ def test_the_cylindrical_family_replaces_some_modules_and_leaves_every_other_dra
     import dataclasses
 
     cyl = len(MODULE_TYPES) - 1
-    old = [draw_case(7373, i, cylindrical_fraction=0.0) for i in range(400)]
-    new = [draw_case(7373, i) for i in range(400)]
+    old = [draw_case(7373, i, cylindrical_fraction=0.0, design_fraction=0.0) for i in range(400)]
+    new = [draw_case(7373, i, design_fraction=0.0) for i in range(400)]
     assert all(s.module_type != cyl for s in old)
     # the record of held-out campaign 7373 (drawn before the family existed) is reproduced with 0
     assert (old[1].module_type, old[1].sim_seed, old[29].fixture) == (2, 29166097, "pallet_jaws")
@@ -89,6 +89,27 @@ def test_the_cylindrical_family_replaces_some_modules_and_leaves_every_other_dra
         assert dataclasses.replace(n, module_type=o.module_type) == o  # nothing else moves
         assert h or n == o
     assert all(n.wrong_module_type != n.module_type for n in new)
+
+
+def test_drawn_designs_replace_some_modules_and_leave_every_other_draw_as_it_was():
+    """A share of the modules are designs drawn for the case (odd cell counts among them, which no
+    plant module type has); 0 draws the campaigns recorded before them."""
+    import dataclasses
+
+    old = [draw_case(5353, i, design_fraction=0.0) for i in range(300)]
+    new = [draw_case(5353, i) for i in range(300)]
+    assert all(s.design is None for s in old)
+    hit = [n.design is not None for n in new]
+    assert 0.22 < np.mean(hit) < 0.38
+    for o, n in zip(old, new):
+        assert dataclasses.replace(n, design=None) == o  # nothing else moves
+    drawn = [n for n in new if n.design is not None]
+    cells = {n.module_spec().n_cells for n in drawn}
+    assert any(c % 2 for c in cells) and any(c % 2 == 0 for c in cells)
+    assert {n.kind for n in drawn} == {"pouch", "prismatic"}
+    d = drawn[0].describe()
+    assert d["module"] == f"drawn_{d['kind']}{drawn[0].module_spec().n_cells}" and d["design"] == drawn[0].design
+    assert drawn[0].module_spec() == drawn[0].module_spec()  # the same design wherever it is drawn
 
 
 def test_verdicts():

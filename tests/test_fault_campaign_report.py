@@ -60,7 +60,7 @@ def test_report_tables_follow_the_records(monkeypatch):
     assert gv["max_stack_irregularity_mm (no contact)"][1:4] == [2, "1.25", "1.5"]
     assert gv["max_stack_irregularity_mm (with contact)"][1:] == [1, "3", "3", 4.0]
     a = SimpleNamespace(cases=4, preset="B", seed=1, find_up=True, bad_fraction=0.2, cylindrical_fraction=0.15,
-                        out=fc.DEFAULT_OUT, workers=2, scheduler=None)
+                        design_fraction=0.3, out=fc.DEFAULT_OUT, workers=2, scheduler=None)
     s = SimpleNamespace(n_run=4, n_resumed=0, wall_s=60.0, tally={})
     md = fc.report(recs, a, s, "- header\n")
     assert "## Good inputs by module family and orientation" in md and "| pouch vertical | 3 |" in md

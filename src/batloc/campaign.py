@@ -43,7 +43,8 @@ from typing import Any
 
 from .errors import InputError
 
-__all__ = ["SCHEMA", "TOL_MM", "BAD_KINDS", "BAD_FRACTION", "CYLINDRICAL_FRACTION", "VERDICTS", "MODULE_TYPES",
+__all__ = ["SCHEMA", "TOL_MM", "BAD_KINDS", "BAD_FRACTION", "CYLINDRICAL_FRACTION", "DESIGN_FRACTION", "VERDICTS",
+           "MODULE_TYPES",
            "CaseSpec", "draw_case", "simulate_spec",
            "run_case", "verdict", "tally", "read_records", "local_cluster", "run_campaign", "CampaignSummary"]
 
@@ -71,6 +72,13 @@ MODULE_TYPES = (("pouch12", "pouch", 12, {}), ("pouch10_w280", "pouch", 10, {"ce
 _UNIFORM_TYPES = 4
 #: Share of cases whose module is the cylindrical-cell one (0 reproduces campaigns recorded before it).
 CYLINDRICAL_FRACTION = 0.15
+#: Share of cases whose module is a design drawn for the case (:meth:`batloc.sim.ModuleSpec.draw`:
+#: pouch or prismatic, any cell count the twin draws, odd ones included, sizes +-5 %), as
+#: ``batloc simulate`` draws one, instead of one of the plant's module types (added in the
+#: seventeenth session, drawn last: 0 reproduces campaigns recorded before it). Every module type
+#: has an even cell count; an odd one can look the same upside down but for a few features, and
+#: ``batloc simulate --seed 1`` (11 prismatic cells) was accepted 235-336 mm off.
+DESIGN_FRACTION = 0.3
 N_VIEWS = 8
 #: Camera pixel stride of the views: the campaign's (as bench/fault_campaign.py) and ``small=True``'s (tests).
 STRIDE, SMALL_STRIDE = 3, 8
@@ -97,10 +105,29 @@ class CaseSpec:
     fixture_given: bool       # the fixture mesh is given to localize (``--fixture``)
     bad_input: str            # "none" or one of BAD_KINDS
     wrong_module_type: int | None  # bad_input == "wrong_module": the reference's module type
+    design: int | None = None  # the module is ModuleSpec.draw(default_rng(design)), not module_type's
 
     @property
     def kind(self) -> str:
-        return MODULE_TYPES[self.module_type][1]
+        return self.module_spec().kind
+
+    def module_spec(self):
+        """The module's :class:`batloc.sim.ModuleSpec` (the drawn design's, or the module type's)."""
+        import numpy as np
+
+        from .sim import ModuleSpec
+
+        if self.design is not None:
+            return ModuleSpec.draw(np.random.default_rng([int(self.design)]))
+        return _module_spec(self.module_type)
+
+    @property
+    def module(self) -> str:
+        """The module type's name, or ``drawn_<kind><cells>`` for a drawn design."""
+        if self.design is None:
+            return MODULE_TYPES[self.module_type][0]
+        m = self.module_spec()
+        return f"drawn_{m.kind}{m.n_cells}"
 
     @property
     def variant(self) -> str:
@@ -111,12 +138,12 @@ class CaseSpec:
         """The spec as a JSON-able dict (with ``kind``, ``variant`` and the module type's name)."""
         d = asdict(self)
         d["dropped_views"] = list(self.dropped_views)
-        d.update(kind=self.kind, variant=self.variant, module=MODULE_TYPES[self.module_type][0])
+        d.update(kind=self.kind, variant=self.variant, module=self.module)
         return d
 
 
 def draw_case(seed: int, index: int, *, bad_fraction: float = BAD_FRACTION,
-              cylindrical_fraction: float = CYLINDRICAL_FRACTION) -> CaseSpec:
+              cylindrical_fraction: float = CYLINDRICAL_FRACTION, design_fraction: float = DESIGN_FRACTION) -> CaseSpec:
     """Draw case ``index`` of campaign ``seed``: the same two integers give the same case anywhere.
 
     Parameters
@@ -128,6 +155,9 @@ def draw_case(seed: int, index: int, *, bad_fraction: float = BAD_FRACTION,
     cylindrical_fraction : float
         Probability (0-1) that the module is the cylindrical-cell one (drawn after everything
         else: with 0, every case is the one drawn before this family existed).
+    design_fraction : float
+        Probability (0-1) that the module is a design drawn for the case (:data:`DESIGN_FRACTION`;
+        drawn after everything else: with 0, every case is the one drawn before designs were).
 
     Returns
     -------
@@ -139,7 +169,8 @@ def draw_case(seed: int, index: int, *, bad_fraction: float = BAD_FRACTION,
 
     if int(seed) < 0 or int(index) < 0:
         raise InputError(None, f"campaign seed and case index must be >= 0, not {seed}, {index}")
-    for name, v in (("bad_fraction", bad_fraction), ("cylindrical_fraction", cylindrical_fraction)):
+    for name, v in (("bad_fraction", bad_fraction), ("cylindrical_fraction", cylindrical_fraction),
+                    ("design_fraction", design_fraction)):
         if not 0.0 <= v <= 1.0:
             raise InputError(None, f"{name} must be within 0-1, not {v}")
     rng = np.random.default_rng([int(seed), int(index)])
@@ -161,8 +192,9 @@ def draw_case(seed: int, index: int, *, bad_fraction: float = BAD_FRACTION,
     sim_seed = int(rng.integers(2**31 - 1))
     if rng.random() < cylindrical_fraction:
         mt = len(MODULE_TYPES) - 1  # "other" (a wrong module's reference) is then any of the first four
+    design = int(rng.integers(2**31 - 1)) if rng.random() < design_fraction else None
     return CaseSpec(int(seed), int(index), sim_seed, mt, swelling, noise, flying, dropped,
-                    orientation, fixture, frame, given, bad, other if bad == "wrong_module" else None)
+                    orientation, fixture, frame, given, bad, other if bad == "wrong_module" else None, design)
 
 
 def _module_spec(module_type: int):
@@ -217,7 +249,7 @@ def simulate_spec(spec: CaseSpec, *, small: bool = False):
                     swelling_bias=spec.swelling_bias, depth_noise_mm=spec.depth_noise_mm,
                     flying_pixel_fraction=spec.flying_pixel_fraction, orientation=spec.orientation,
                     fixture=spec.fixture, export_frame=spec.export_frame)
-    return simulate_case(spec.sim_seed, module=_module_spec(spec.module_type), config=cfg)
+    return simulate_case(spec.sim_seed, module=spec.module_spec(), config=cfg)
 
 
 def run_case(spec: CaseSpec, *, preset: str = "B", cache_dir: str | Path | None = None, small: bool = False,
@@ -345,7 +377,8 @@ def error_record(spec: CaseSpec, preset: str, small: bool, message: str, up_give
 def _case_task(seed: int, index: int, options: dict, case_fn: Callable | None) -> dict:
     """What a worker runs: draw case ``index`` of campaign ``seed`` and run it."""
     spec = draw_case(seed, index, bad_fraction=options["bad_fraction"],
-                     cylindrical_fraction=options["cylindrical_fraction"])
+                     cylindrical_fraction=options["cylindrical_fraction"],
+                     design_fraction=options.get("design_fraction", DESIGN_FRACTION))
     return (case_fn or run_case)(spec, preset=options["preset"], cache_dir=options["cache_dir"],
                                  small=options["small"], up_given=options["up_given"])
 
@@ -446,11 +479,11 @@ def _check_compatible(path: Path, records: list[dict], seed: int, preset: str, s
                              f"{words(theirs[2], theirs[3])}, not seed {seed}, preset {preset}"
                              f"{words(small, up_given)}: give another output file to start a new one")
     for r in records if draw is not None else ():
-        if "module" in r and "index" in r and \
-                MODULE_TYPES[draw_case(seed, int(r["index"]), **draw).module_type][0] != r["module"]:
+        if "module" in r and "index" in r and draw_case(seed, int(r["index"]), **draw).module != r["module"]:
             raise InputError(path, f"case {r['index']} there is a {r['module']} module, drawn with other draw "
                              f"options than {draw} (campaigns before the cylindrical family: "
-                             "--cylindrical-fraction 0): give the same options or another output file")
+                             "--cylindrical-fraction 0; before drawn designs: --design-fraction 0): give the "
+                             "same options or another output file")
 
 
 def _append(path: Path, rec: dict) -> None:
@@ -467,7 +500,8 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
                  scheduler: str | None = None, preset: str = "B", on_result: Callable | None = None,
                  small: bool = False, cache_dir: str | Path | None = None, bad_fraction: float = BAD_FRACTION,
                  retries: int = 1, case_fn: Callable | None = None, up_given: bool = True,
-                 cylindrical_fraction: float = CYLINDRICAL_FRACTION) -> CampaignSummary:
+                 cylindrical_fraction: float = CYLINDRICAL_FRACTION,
+                 design_fraction: float = DESIGN_FRACTION) -> CampaignSummary:
     """Run (or resume) a campaign of ``n_cases`` cases on Dask, one JSON record a line in ``out_path``.
 
     Parameters
@@ -503,6 +537,8 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
         Give each case's up direction (default), or let the pipeline find the placement.
     cylindrical_fraction : float
         Share of cases with the cylindrical-cell module (:func:`draw_case`).
+    design_fraction : float
+        Share of cases with a module design drawn for the case (:func:`draw_case`).
 
     Returns
     -------
@@ -519,11 +555,13 @@ def run_campaign(n_cases: int, seed: int, out_path: str | Path, *, workers: int 
         raise InputError(None, "give either workers (a local cluster) or a scheduler address, not both")
     if workers is not None and int(workers) < 1:
         raise InputError(None, f"workers must be >= 1, not {workers}")
-    for name, v in (("bad_fraction", bad_fraction), ("cylindrical_fraction", cylindrical_fraction)):
+    for name, v in (("bad_fraction", bad_fraction), ("cylindrical_fraction", cylindrical_fraction),
+                    ("design_fraction", design_fraction)):
         if not 0.0 <= v <= 1.0:
             raise InputError(None, f"{name} must be within 0-1, not {v}")
     preset = get_preset(preset).name
-    draw = {"bad_fraction": float(bad_fraction), "cylindrical_fraction": float(cylindrical_fraction)}
+    draw = {"bad_fraction": float(bad_fraction), "cylindrical_fraction": float(cylindrical_fraction),
+            "design_fraction": float(design_fraction)}
     try:
         from distributed import Client, as_completed
     except ModuleNotFoundError as e:

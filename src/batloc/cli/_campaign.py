@@ -35,6 +35,10 @@ def register(app: typer.Typer) -> None:
         cylindrical_fraction: float = typer.Option(0.15, "--cylindrical-fraction", min=0.0, max=1.0,
                                                    help="Share of cases with the cylindrical-cell module (0 "
                                                    "draws the campaigns recorded before it existed)."),
+        design_fraction: float = typer.Option(0.3, "--design-fraction", min=0.0, max=1.0,
+                                              help="Share of cases with a module design drawn for the case (any "
+                                              "cell count, sizes +-5 %) instead of a plant module type (0 draws "
+                                              "the campaigns recorded before designs were)."),
         cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Reference cache the workers share "
                                                  "(default $BATLOC_CACHE or ~/.cache/batloc)."),
         small: bool = typer.Option(False, "--small", help="Coarse camera stride: a quick smoke run, not evidence."),
@@ -88,7 +92,8 @@ def register(app: typer.Typer) -> None:
         try:
             s = run_campaign(cases, seed, out, workers=workers, scheduler=scheduler, preset=preset,
                              on_result=on_result, small=small, cache_dir=cache_dir, bad_fraction=bad_fraction,
-                             up_given=not find_up, cylindrical_fraction=cylindrical_fraction)
+                             up_given=not find_up, cylindrical_fraction=cylindrical_fraction,
+                             design_fraction=design_fraction)
         finally:
             if bar is not None:
                 bar.stop()
