@@ -90,6 +90,13 @@ def report(records: list[dict], a, summary, header: str) -> str:
             "\"8 views\": the share of points `ok` on the cases with all views.\n\n",
             md_table(["family", "cases", "not rejected", "points ok", "points ok, 8 views", "median ok error mm",
                       "P95 ok error mm", "max ok error mm"], families),
+            "\n## By module: the plant's module types and the designs drawn per case\n",
+            "Drawn designs are pouch or prismatic with any cell count the twin draws; with an odd count the "
+            "twin's designs look the same upside down but for a few features (refused as ambiguous without "
+            "--reference-up: docs/conventions.md). \"ambiguous\": good inputs rejected with the flip margin "
+            "among their gates.\n\n",
+            md_table(["module", "cases", "good inputs", "good not rejected", "ambiguous", "silently wrong",
+                      "median ok error mm", "P95 ok error mm", "max ok error mm"], _modules(records)),
             "\n## Good inputs by variant (kind_orientation_fixture_frame)\n",
             md_table(["variant", "cases", *SHOWN, "error"], by_variant),
             "\n## Wrong inputs by kind\n", md_table(["kind", "cases", *BAD, "error"], by_kind),
@@ -127,6 +134,36 @@ def _families(good: list[dict]) -> list[list]:
         rows.append([f"{key[0]} {key[1]}", len(rs), _pct(len(acc) / len(rs)),
                      _pct(sum(r["n_ok"] for r in rs) / max(n_pts, 1)),
                      _pct(sum(r["n_ok"] for r in full) / max(sum(r["n_points"] for r in full), 1)) if full else "-",
+                     *([f"{np.median(ok_e):.2f}", f"{np.percentile(ok_e, 95):.2f}", f"{ok_e.max():.2f}"]
+                       if len(ok_e) else ["-", "-", "-"])])
+    return rows
+
+
+def _module_group(r: dict) -> str:
+    """A record's module for the report: the plant module type's name, or a drawn design by kind
+    and cell-count parity (the twin's odd-count designs look the same upside down)."""
+    import re
+
+    m = re.fullmatch(r"drawn_([a-z]+?)(\d+)", str(r.get("module", "")))
+    if m is None:
+        return str(r.get("module", "?"))
+    return f"drawn {m.group(1)}, {'odd' if int(m.group(2)) % 2 else 'even'} cell count"
+
+
+def _modules(records: list[dict]) -> list[list]:
+    """Per module group (:func:`_module_group`): good inputs, their verdicts and ``ok`` errors, and
+    the silently wrong cases of any input."""
+    import numpy as np
+
+    rows = []
+    for g in sorted({_module_group(r) for r in records}):
+        rs = [r for r in records if _module_group(r) == g]
+        good = [r for r in rs if r["bad_input"] == "none"]
+        acc = [r for r in good if r["verdict"] not in ("rejected", "error")]
+        ok_e = np.array([e for r in acc for e, ok in zip(r["errors_mm"], r["point_ok"]) if ok and e is not None])
+        amb = sum(r["verdict"] == "rejected" and "flip_margin" in (r.get("tripped") or []) for r in good)
+        rows.append([g, len(rs), len(good), _pct(len(acc) / len(good)) if good else "-", amb,
+                     sum(r["verdict"] == "silently_wrong" for r in rs),
                      *([f"{np.median(ok_e):.2f}", f"{np.percentile(ok_e, 95):.2f}", f"{ok_e.max():.2f}"]
                        if len(ok_e) else ["-", "-", "-"])])
     return rows

@@ -64,3 +64,22 @@ def test_report_tables_follow_the_records(monkeypatch):
     s = SimpleNamespace(n_run=4, n_resumed=0, wall_s=60.0, tally={})
     md = fc.report(recs, a, s, "- header\n")
     assert "## Good inputs by module family and orientation" in md and "| pouch vertical | 3 |" in md
+
+
+def test_the_module_table_splits_drawn_designs_by_cell_count_parity(monkeypatch):
+    fc = _report_module(monkeypatch)
+    recs = [
+        {**_rec(0, "pouch", "vertical", "correct", [0.2, 0.4], [True, True]), "module": "pouch12"},
+        {**_rec(1, "prismatic", "vertical", "rejected", [0.5, 0.7], [False, False], tripped=["flip_margin"]),
+         "module": "drawn_prismatic11"},
+        {**_rec(2, "prismatic", "vertical", "silently_wrong", [9.0], [True]), "module": "drawn_prismatic9",
+         "bad_input": "wrong_calibration"},
+        {**_rec(3, "pouch", "vertical", "partial", [0.3, 1.0], [True, False]), "module": "drawn_pouch10"},
+    ]
+    assert fc._module_group(recs[1]) == "drawn prismatic, odd cell count"
+    rows = {r[0]: r for r in fc._modules(recs)}
+    assert rows["pouch12"][1:6] == [1, 1, "100.0%", 0, 0]
+    # two odd designs: one good input rejected as ambiguous, one wrong input accepted silently wrong
+    assert rows["drawn prismatic, odd cell count"][1:6] == [2, 1, "0.0%", 1, 1]
+    assert rows["drawn pouch, even cell count"][1:4] == [1, 1, "100.0%"] and rows["drawn pouch, even cell count"][6:] \
+        == ["0.30", "0.30", "0.30"]
