@@ -114,6 +114,22 @@ def test_inconsistent_winding_still_outward():
     assert np.mean(np.einsum("ij,ij->i", ref.normals, ref.points - centre) > 0) > 0.99
 
 
+def test_a_mesh_wound_inward_drops_the_same_touching_faces(case):
+    """The samples hidden on faces that touch another part (cell on cell, terminal under busbar)
+    do not depend on which way the CAD export wound its triangles."""
+    from batloc.reference import _touching_faces
+
+    V, F = case.reference_mesh
+    P, N = sample_mesh(V, F, ReferenceConfig(spacing_mm=2.0))  # the twin winds outward: N outward
+    out = _touching_faces(V, F, P, N, 1)
+    assert 0.05 < out.mean() < 0.9  # a module's parts touch
+    np.testing.assert_array_equal(_touching_faces(V, F[:, ::-1], P, N, -1), out)
+    cfg = ReferenceConfig(spacing_mm=2.0)
+    n_out = len(sample_mesh(V, F, cfg, drop_touching=1)[0])
+    n_in = len(sample_mesh(V, F[:, ::-1], cfg, drop_touching=-1)[0])
+    assert abs(n_in - n_out) < 0.02 * n_out  # (the samples themselves differ: the triangles' corners are reordered)
+
+
 @pytest.fixture(scope="module")
 def twin_samples(case):
     """CAD samples at 2 mm and the exact ray-cast truth from the twin's own camera positions."""

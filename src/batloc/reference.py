@@ -48,7 +48,7 @@ __all__ = ["ReferenceConfig", "ReferenceModel", "build_reference", "as_reference
            "default_cache_dir", "cache_key"]
 
 #: Bump when the algorithm changes so that old cache entries are not reused.
-_CACHE_VERSION = "3"
+_CACHE_VERSION = "4"  # 4: samples of a mesh wound inward no longer dropped as touching
 
 
 class ReferenceConfig(BaseModel):
@@ -312,7 +312,7 @@ def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, config: ReferenceCo
     u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
     P = a[tri] + u[:, None] * (b - a)[tri] + v[:, None] * (c - a)[tri]
     if drop_touching:
-        keep = ~_touching_faces(V, F, P, drop_touching * tri_n[tri])
+        keep = ~_touching_faces(V, F, P, drop_touching * tri_n[tri], drop_touching)
         P, tri = P[keep], tri[keep]
         n = len(P)
     # one sample per voxel and facing (the normal's dominant signed axis: the two faces of a
@@ -473,12 +473,16 @@ def cache_key(arrays: tuple[np.ndarray, ...], config: ReferenceConfig, kind: str
 
 
 # --------------------------------------------------------------------------- build
-def _touching_faces(V: np.ndarray, F: np.ndarray, P: np.ndarray, N: np.ndarray) -> np.ndarray:
+def _touching_faces(V: np.ndarray, F: np.ndarray, P: np.ndarray, N: np.ndarray, sign: int = 1) -> np.ndarray:
     """Samples on faces that lie on or inside another part (a cell's face on its neighbour's, a
-    terminal's front under its busbar); ``N`` are outward normals. Just outside such a face is
-    inside the other part, so a ray from there along the normal first meets a surface from behind
-    (the other part's far side, its normal along the ray). No camera sees these faces. (Ray-parity
-    inside tests fail on meshes of touching parts; the first hit's side does not.)"""
+    terminal's front under its busbar); ``N`` are outward normals, ``sign`` the winding's
+    (:func:`winding_is_outward`: -1 when the triangles' own normals point inward). Just outside
+    such a face is inside the other part, so a ray from there along the normal first meets a
+    surface from behind (the other part's far side, its outward normal along the ray). No camera
+    sees these faces. (Ray-parity inside tests fail on meshes of touching parts; the first hit's
+    side does not.) Until the seventeenth session the hit side came from the winding alone: on a
+    mesh wound inward (a CAD export's choice) every sample whose outward ray met another part was
+    dropped, and a twin module's welds came out with sigma 0.8 mm instead of 0.3 mm."""
     import open3d as o3d
 
     scene = mesh_scene(V, F)
@@ -487,7 +491,7 @@ def _touching_faces(V: np.ndarray, F: np.ndarray, P: np.ndarray, N: np.ndarray) 
         p, n = P[a:a + 1_000_000], N[a:a + 1_000_000]
         hit = scene.cast_rays(o3d.core.Tensor(np.hstack([p + 0.02 * n, n]).astype(np.float32)))
         t = hit["t_hit"].numpy()
-        back = np.einsum("ij,ij->i", hit["primitive_normals"].numpy(), n) > 0.0
+        back = sign * np.einsum("ij,ij->i", hit["primitive_normals"].numpy(), n) > 0.0
         out[a:a + 1_000_000] = np.isfinite(t) & back
     return out
 
