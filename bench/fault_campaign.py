@@ -97,6 +97,15 @@ def report(records: list[dict], a, summary, header: str) -> str:
             "among their gates.\n\n",
             md_table(["module", "cases", "good inputs", "good not rejected", "ambiguous", "silently wrong",
                       "median ok error mm", "P95 ok error mm", "max ok error mm"], _modules(records)),
+            "\n## Good inputs by what the cell lets the pipeline know\n",
+            "Where the good inputs' rejections come from. \"odd-count design\": a drawn design with an odd cell "
+            "count (it looks the same upside down but for a few features). Horizontal modules of the plant's types "
+            "show their cameras a near-symmetric face too (their rival: lying on the other side). Fixture: "
+            "\"clear\" (none, or posts that stand off the module), \"touching, declared\" (base block, jaws or "
+            "pallet given with --fixture), \"touching, undeclared\" (the same, not given). Ambiguous: rejected "
+            "with the flip margin among the gates.\n\n",
+            md_table(["design", "orientation", "fixture", "good inputs", "rejected", "rejected share", "ambiguous",
+                      "partial", "median ok error mm", "max ok error mm"], _conditions(good)),
             "\n## Good inputs by variant (kind_orientation_fixture_frame)\n",
             md_table(["variant", "cases", *SHOWN, "error"], by_variant),
             "\n## Wrong inputs by kind\n", md_table(["kind", "cases", *BAD, "error"], by_kind),
@@ -166,6 +175,35 @@ def _modules(records: list[dict]) -> list[list]:
                      sum(r["verdict"] == "silently_wrong" for r in rs),
                      *([f"{np.median(ok_e):.2f}", f"{np.percentile(ok_e, 95):.2f}", f"{ok_e.max():.2f}"]
                        if len(ok_e) else ["-", "-", "-"])])
+    return rows
+
+
+TOUCHING = ("base_block", "jaws", "pallet_jaws")
+
+
+def _condition(r: dict) -> tuple[str, str, str]:
+    """A good input's design symmetry, orientation and fixture knowledge (:func:`_conditions`)."""
+    odd = _module_group(r).endswith("odd cell count")
+    fixture = ("clear" if r.get("fixture") not in TOUCHING else
+               "touching, declared" if r.get("fixture_given") else "touching, undeclared")
+    return ("odd-count design" if odd else "plant type or even-count design", str(r.get("orientation", "?")), fixture)
+
+
+def _conditions(good: list[dict]) -> list[list]:
+    """Good inputs per :func:`_condition`: how many were rejected (and as ambiguous), partial, and
+    the ``ok`` errors of those not rejected."""
+    import numpy as np
+
+    rows = []
+    for key in sorted({_condition(r) for r in good}):
+        rs = [r for r in good if _condition(r) == key]
+        rej = [r for r in rs if r["verdict"] in ("rejected", "error")]
+        amb = sum("flip_margin" in (r.get("tripped") or []) for r in rej)
+        acc = [r for r in rs if r not in rej]
+        ok_e = np.array([e for r in acc for e, ok in zip(r["errors_mm"], r["point_ok"]) if ok and e is not None])
+        rows.append([*key, len(rs), len(rej), _pct(len(rej) / len(rs)), amb,
+                     sum(r["verdict"] == "partial" for r in rs),
+                     *([f"{np.median(ok_e):.2f}", f"{ok_e.max():.2f}"] if len(ok_e) else ["-", "-"])])
     return rows
 
 

@@ -83,3 +83,26 @@ def test_the_module_table_splits_drawn_designs_by_cell_count_parity(monkeypatch)
     assert rows["drawn prismatic, odd cell count"][1:6] == [2, 1, "0.0%", 1, 1]
     assert rows["drawn pouch, even cell count"][1:4] == [1, 1, "100.0%"] and rows["drawn pouch, even cell count"][6:] \
         == ["0.30", "0.30", "0.30"]
+
+
+def test_the_conditions_table_separates_symmetric_designs_and_undeclared_contact(monkeypatch):
+    fc = _report_module(monkeypatch)
+    recs = [
+        {**_rec(0, "pouch", "vertical", "correct", [0.2, 0.4], [True, True]), "module": "pouch12", "fixture": "posts"},
+        {**_rec(1, "pouch", "vertical", "rejected", [3.0], [False], tripped=["max_stack_strain"]),
+         "module": "pouch12", "fixture": "jaws", "fixture_given": False},
+        {**_rec(2, "pouch", "vertical", "partial", [0.6, 5.0], [True, False]), "module": "pouch12",
+         "fixture": "jaws", "fixture_given": True},
+        {**_rec(3, "prismatic", "vertical", "rejected", [0.5], [False], tripped=["flip_margin"]),
+         "module": "drawn_prismatic11", "fixture": "none"},
+        {**_rec(4, "prismatic", "horizontal", "rejected", [0.5], [False], tripped=["flip_margin", "coverage"]),
+         "module": "prismatic8", "fixture": "base_block", "fixture_given": False},
+    ]
+    rows = {tuple(r[:3]): r[3:] for r in fc._conditions(recs)}
+    even = "plant type or even-count design"
+    assert rows[(even, "vertical", "clear")] == [1, 0, "0.0%", 0, 0, "0.30", "0.40"]
+    assert rows[(even, "vertical", "touching, undeclared")] == [1, 1, "100.0%", 0, 0, "-", "-"]
+    # a partial case's ok errors count, its withheld point does not
+    assert rows[(even, "vertical", "touching, declared")] == [1, 0, "0.0%", 0, 1, "0.60", "0.60"]
+    assert rows[("odd-count design", "vertical", "clear")][:4] == [1, 1, "100.0%", 1]
+    assert rows[(even, "horizontal", "touching, undeclared")][:4] == [1, 1, "100.0%", 1]
