@@ -349,6 +349,38 @@ class _Fitted:
     flip_margin: float
     decided: str | None
     focus: dict | None = None  # --only: the focus region (quality.focus)
+    agreed: frozenset = frozenset()  # slides of the pose along the stack whose fit gave the same answer
+    spread: np.ndarray | None = None  # (K,) mm: how far apart those answers put each support point
+
+
+def _agreed_slides(slides, slid_fits, fit, cfg) -> tuple[frozenset, np.ndarray | None]:
+    """Which slides of the chosen pose along the stack (``slides``: ``(name, pose)`` each, and
+    ``slid_fits``: their fits, made as the chosen pose's ``fit``) gave the same answer: every
+    support point within ``cfg.slide_agree_mm`` (a ``CoarseConfig``) of the chosen fit's.
+    Returns their names and, per support point, the largest distance between the answers (K,)
+    (None when none agreed): the part of a point's uncertainty that where the rigid pose
+    started leaves. Held-out campaign 4848, case 13 (a prismatic stack lying on its side, 18 mm
+    longer than drawn): the rigid pose slid 18.5 mm along the stack fitted within 0.011 of the
+    chosen one and refused the module; fitted in full, it ends up 0.84 mm (median) and at most
+    1.05 mm from the chosen pose's answer."""
+    names, spread = set(), None
+    for (name, _), f in zip(slides, slid_fits):
+        d = np.linalg.norm(np.asarray(f.points) - np.asarray(fit.points), axis=1)
+        log.info("slide %s: support points %.2f mm (median), %.2f mm (max) from the chosen pose's", name,
+                 float(np.median(d)) if len(d) else 0.0, float(d.max()) if len(d) else 0.0)
+        if len(d) and np.all(d <= cfg.slide_agree_mm):
+            names.add(name)
+            spread = d if spread is None else np.maximum(spread, d)
+    return frozenset(names), spread
+
+
+def _closest_rival_about_up(coarse, fitted: _Fitted) -> bool:
+    """Whether the closest rival that counts (not a slide that gave the same answer) is the pose
+    turned about the up axis on the chosen face (--reference-up does not resolve it)."""
+    if (fitted.decided or "chosen") != "chosen":
+        return False
+    rivals = [r for r in coarse.rivals if r.name not in fitted.agreed]
+    return bool(rivals) and rivals[0].placement == coarse.placement
 
 
 def _run_all(tasks: list[Callable], workers: int) -> list:
@@ -375,17 +407,24 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
     and the along-stack step start from its fit, and its decision between near-symmetric poses
     (winner and margin) is kept; contact regions are found again on this scan."""
     from .contact import ContactRegions, find_contact, hidden_by_mesh, view_centres
-    from .registration.decide import decide_on_deformed, rival_poses, telling_pairs
+    from .registration.decide import PosedReference, decide_on_deformed, rival_poses, telling_pairs
 
     contact = ContactRegions.none(len(scene.cloud))
     flip_margin, decided, fit, focus = float(coarse.flip_margin), None, None, None
+    agreed, spread = frozenset(), None
     init = None if prior is None else prior.fit
     # near-symmetric: the close rivals are fitted too, at the same time as the chosen pose
     check = prior is None and bool(coarse.rivals) and flip_margin < cfg.coarse.deformed_check_below
     rivals = rival_poses(coarse, model_ref, places, points, point_normals, cfg) if check else []
+    # slides of the chosen pose along the stack (a swollen stack fits rigidly against either end):
+    # fitted in full too, and not rivals where they end up as the chosen pose's answer
+    slides = [] if not check or cfg.stages != "full" or cfg.focus.only is not None else [
+        (r.name, PosedReference.make(model_ref, places, r.placement, r.transform, points, point_normals))
+        for r in coarse.slide_rivals(cfg.coarse, model_ref.stack_axis, np.asarray(model_ref.points).mean(axis=0),
+                                     model_ref.stack_span[1] - model_ref.stack_span[0])]
     workers = _threads.n_workers(cfg.fine.bcpd.threads)
-    if rivals and workers > 1:  # each fit on its share of the cores (the results do not depend on it)
-        share = max(1, workers // min(workers, 1 + len(rivals)))
+    if (rivals or slides) and workers > 1:  # each fit on its share of the cores (the results do not depend on it)
+        share = max(1, workers // min(workers, 1 + len(rivals) + len(slides)))
         fit_cfg = cfg.model_copy(update={"fine": cfg.fine.model_copy(update={
             "bcpd": cfg.fine.bcpd.model_copy(update={"threads": share})})})
     else:
@@ -430,17 +469,22 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
         # that wins gets the corrections on top of its BCPD++ fit
         tasks = [lambda: clean_fit(pose, scene.cloud, scene.tree)]
         tasks += [lambda p=p: clean_fit(p, scene.cloud, scene.tree, field_on) for _, p in rivals]
+        tasks += [lambda p=p: clean_fit(p, scene.cloud, scene.tree) for _, p in slides]
         if rivals:  # where the poses differ: the rigid poses tell, not the fits
             tasks.append(lambda: telling_pairs([pose] + [p for _, p in rivals], model_ref, places, cfg))
         chosen, *fitted = _run_all(tasks, workers)
         telling = fitted.pop() if rivals else None
+        slid = [fitted.pop()[0] for _ in slides][::-1]
         fit, contact = chosen[:2]
+        agreed, spread = _agreed_slides(slides, slid, fit, cfg.coarse)
         if prior is not None:
-            flip_margin, decided = prior.flip_margin, prior.decided
+            flip_margin, decided, agreed, spread = prior.flip_margin, prior.decided, prior.agreed, prior.spread
         elif check:
             flip_margin, pose, fit_won, decided = decide_on_deformed(
                 pose, fit, coarse, model_ref, places, points, point_normals, scene.cloud, scene.tree, cfg,
-                rivals=[(name, p, f[0]) for (name, p), f in zip(rivals, fitted)], telling=telling)
+                rivals=[(name, p, f[0]) for (name, p), f in zip(rivals, fitted)], telling=telling, agreed=agreed)
+            if decided != "chosen":
+                agreed, spread = frozenset(), None  # the slides were of the pose that lost
             if fit_won is not fit:
                 _, contact, cloud, tree = next(f for f in fitted if f[0] is fit_won)
                 fit = pose.fit(cloud, cfg, tree, field=fit_won)
@@ -453,9 +497,10 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
         hidden_pts = hidden_by_mesh(pose.points_cam, pose.point_normals_cam, eyes, scene.fixture_cam,
                                     cfg.contact.hidden_contact_mm)
     if fit is not None:
-        return _Fitted(pose, fit, fit.points, fit.normals, fit.sigma_posterior_mm, fit.model,
+        sigma = fit.sigma_posterior_mm if spread is None else np.hypot(fit.sigma_posterior_mm, spread)
+        return _Fitted(pose, fit, fit.points, fit.normals, sigma, fit.model,
                        ~hidden_model[fit.fine.source_index], hidden_model, hidden_pts, contact, flip_margin, decided,
-                       focus), scene
+                       focus, agreed, spread), scene
     return _Fitted(pose, None, pose.points_cam, pose.point_normals_cam, np.full(len(points), float(coarse.fit_rmse_mm)),
                    pose.ref_cam, ~hidden_model, hidden_model, hidden_pts, contact, flip_margin, decided, focus), scene
 
@@ -516,8 +561,7 @@ def _assess(points: SupportPoints, fitted: _Fitted, coarse, scene: _Scene, model
         stack_strain=strain, section_tilt_deg=tilt,
         stack_length_mm=model_ref.stack_span[1] - model_ref.stack_span[0],
         view_gap_mm=float("nan") if scene.counts.get("view_gap_mm") is None else float(scene.counts["view_gap_mm"]),
-        rival_about_up=bool(coarse.rivals) and (fitted.decided or "chosen") == "chosen"
-        and coarse.rivals[0].placement == coarse.placement,
+        rival_about_up=_closest_rival_about_up(coarse, fitted),
     )
     report = evaluate_gates(gq, cfg.gates)
     quality = Quality.of(coarse, gq, report, fq, placement=pose.placement, scan_points=len(scene.cloud),

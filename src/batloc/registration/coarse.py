@@ -120,7 +120,7 @@ class CoarseConfig(BaseModel):
     deformed_ratio_min_telling: int = Field(1000, ge=0, description="the deformed_min_ratio test decides a pair "
                                             "only with at least this many telling points on each pose (count); "
                                             "fewer need deformed_min_margin")
-    max_deformed_rivals: int = Field(3, ge=1, description="rivals (closest first) that the deformed check fits "
+    max_deformed_rivals: int = Field(4, ge=1, description="rivals (closest first) that the deformed check fits "
                                      "the deformation under (count)")
     deformed_rivals: Literal["other_orientations", "turned", "all"] = Field(
         "turned", description="which rivals the deformed check decides: those in another resting "
@@ -129,6 +129,25 @@ class CoarseConfig(BaseModel):
     deformed_min_turn_deg: float = Field(90.0, ge=0.0, le=180.0, description="with deformed_rivals = turned, the "
                                          "least rotation between the chosen pose and a rival on its face for the "
                                          "deformed check to decide between them (degrees)")
+    slide_check: bool = Field(True, description="rivals on the chosen face that differ from it by a slide "
+                              "along the stack axis (a stack swollen by millimetres fits rigidly against either "
+                              "end) are fitted too; where their support points end up within slide_agree_mm of "
+                              "the chosen pose's they are the same answer, not a rival, and the difference goes "
+                              "into each point's sigma")
+    slide_max_turn_deg: float = Field(3.0, ge=0.0, description="a slide turns the module at most this much "
+                                      "(degrees) ...")
+    slide_max_across_mm: float = Field(3.0, ge=0.0, description="... moves its centre at most this far across "
+                                       "the stack axis (mm) ...")
+    slide_max_stack_fraction: float = Field(0.15, ge=0.0, description="... and along it at most this fraction of "
+                                            "the stack's length (the cells' tolerance)")
+    slide_agree_mm: float = Field(1.5, gt=0.0, description="the most any support point may move between the fits "
+                                  "from the chosen pose and from a slide of it for the two to be one answer (mm)")
+    same_answer_mm: float = Field(3.0, gt=0.0, description="two rivals of the deformed check whose smooth fields "
+                                  "put every support point within this of each other are one answer (mm): a pose "
+                                  "that beats one beats the other (different answers are a cell pitch or more "
+                                  "apart)")
+    max_slide_rivals: int = Field(1, ge=0, description="slides (closest first) fitted to check that they agree "
+                                  "(count)")
     asymmetry_mm: float = Field(1.5, gt=0.0, description="a reference point belongs to the difference between "
                                 "two poses when, under one, it lies farther than this from the other's surface "
                                 "(mm)")
@@ -276,6 +295,34 @@ class CoarseResult:
         """Whether the placement is decided on the deformed models: the margin is below
         ``config.deformed_check_below`` and some rival is to be fitted (:meth:`deformed_check_rivals`)."""
         return self.flip_margin < config.deformed_check_below and bool(self.deformed_check_rivals(config))
+
+    def slide_rivals(self, config: CoarseConfig, stack_axis: np.ndarray, centre: np.ndarray,
+                     stack_length_mm: float) -> list[Rival]:
+        """The rivals on the chosen face that are the chosen pose slid along the stack axis
+        (``config.slide_*``; closest first, at most ``config.max_slide_rivals``), below
+        ``config.deformed_check_below``. ``stack_axis`` (3,) and ``centre`` (3,): the reference's
+        stack axis and a point in its middle (reference frame, mm); ``stack_length_mm``: its length.
+
+        A swollen stack fits rigidly almost as well against either of its ends: two poses a few
+        millimetres apart along the stack that the deform stage may bring onto one answer
+        (:func:`batloc.registration.decide.decide_on_deformed`'s ``agreed``)."""
+        if not config.slide_check:
+            return []
+        T = np.asarray(self.reference_to_camera, float)
+        axis = unit(T[:3, :3] @ np.asarray(stack_axis, float))
+        c = T[:3, :3] @ np.asarray(centre, float) + T[:3, 3]
+        out = []
+        for r in self.rivals:
+            if r.placement != self.placement or r.margin >= config.deformed_check_below:
+                continue
+            D = np.asarray(r.transform, float) @ np.linalg.inv(T)
+            d = D[:3, :3] @ c + D[:3, 3] - c
+            along = float(d @ axis)
+            if (rotation_angle_deg(D) <= config.slide_max_turn_deg
+                    and np.linalg.norm(d - along * axis) <= config.slide_max_across_mm
+                    and abs(along) <= config.slide_max_stack_fraction * stack_length_mm):
+                out.append(r)
+        return out[: config.max_slide_rivals]
 
     def deformed_check_rivals(self, config: CoarseConfig) -> list[Rival]:
         """The rivals that the check on the deformed models fits the deformation under (closest

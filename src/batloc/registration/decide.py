@@ -140,6 +140,39 @@ def pair_decided(s_a: float, s_b: float, cfg, n_a: int | None = None, n_b: int |
     return s_a >= cfg.deformed_sure_fraction and (1.0 - s_b) >= cfg.deformed_min_ratio * (1.0 - s_a)
 
 
+def _same_answers(cands, lead, beats, cfg) -> None:
+    """Rivals whose deformed support points agree are one answer (``cfg.same_answer_mm``, every
+    point; BCPD++'s fields, as the check compares them): the pair between them decides nothing
+    (``lead`` and ``beats`` updated in place: neither caps the other, each beats the other), and a
+    pose that beats one of them beats the other too. A rival slid along the stack from another
+    (a swollen stack fits rigidly against either end) explains about as much of the telling
+    points as the chosen pose where the two differ by the slide: held-out campaign 4848, case 102
+    (a prismatic stack lying on its side, turned end for end, 204 mm off) 0.862 of 17,083
+    against the right pose's 0.902, while the same rival unslid explained 0.025 of 981; the two
+    rivals' fields put the support points 1.23 mm (median), 2.03 mm (max) apart, other answers
+    150-280 mm."""
+    n = len(cands)
+    if n < 3:
+        return
+    answers = [np.asarray(f.fine.deformation.transform(q.points_cam)) for _, q, f in cands[1:]]
+    same = np.zeros((n, n), bool)
+    for i in range(1, n):
+        for j in range(i + 1, n):
+            d = np.linalg.norm(answers[i - 1] - answers[j - 1], axis=1)
+            log.info("deformed check: %s and %s put the support points %.2f mm (median), %.2f mm (max) apart",
+                     cands[i][0], cands[j][0], float(np.median(d)), float(d.max()))
+            same[i, j] = same[j, i] = bool(len(d)) and bool(np.all(d <= cfg.same_answer_mm))
+    if not same.any():
+        return
+    for i, j in zip(*np.nonzero(same)):
+        beats[i, j] = True
+        lead[i, j] = np.inf
+    for w in range(n):  # through one shared answer: beating a rival beats its equals
+        for i, j in zip(*np.nonzero(same)):
+            if w not in (i, j) and beats[w, i] and not beats[w, j]:
+                beats[w, j], lead[w, j] = True, lead[w, i]
+
+
 def rival_poses(coarse, model, places, points: SupportPoints, point_normals: np.ndarray,
                 cfg) -> list[tuple[str, PosedReference]]:
     """The close rivals :func:`decide_on_deformed` fits and compares, posed: ``(name, pose)``
@@ -178,7 +211,7 @@ def telling_pairs(poses: list[PosedReference], model, places, cfg) -> dict[tuple
 
 def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model, places, points: SupportPoints,
                        point_normals: np.ndarray, cloud: Cloud, scan_tree, cfg, fit_pose=None, rivals=None,
-                       telling=None):
+                       telling=None, agreed: frozenset = frozenset()):
     """Decide between the chosen rigid pose and its close rivals on the deformed models: the rigid
     fitness cannot, since a swollen stack misplaces the telling features of every rigid pose by
     millimetres, and those features are a small share of the surface.
@@ -204,7 +237,10 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
     (``PosedReference.fit(..., field=)`` adds them). ``rivals`` (a list of ``(name, pose, fit)``:
     the poses of :func:`rival_poses`, in its order, each fitted as ``fit_pose`` would): fits made
     already, used instead of ``fit_pose``. ``telling``: :func:`telling_pairs` of the chosen pose
-    and those rivals, made already (it needs the rigid poses alone).
+    and those rivals, made already (it needs the rigid poses alone). ``agreed``: names of rivals
+    that are not rivals at all: slides of the chosen pose along the stack whose fit came out as
+    the chosen pose's (:meth:`~batloc.registration.coarse.CoarseResult.slide_rivals`; the
+    caller fits and compares them); they neither cap the margin nor count as the closest rival.
 
     Rivals on the chosen resting face (turned about the up axis) that are not fitted here keep
     the coarse stage's fitness margin, which caps the result's, unless
@@ -234,13 +270,15 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
     every = c.deformed_rivals == "all"
     close = coarse.deformed_check_rivals(c)
     if not close:
-        return float(coarse.flip_margin), pose, fit, "chosen"
+        margin = float(coarse.flip_margin) if not agreed else \
+            min((r.margin for r in coarse.rivals if r.name not in agreed), default=1.0)
+        return margin, pose, fit, "chosen"
     # unless told otherwise, rivals in the chosen orientation (a turn about the up axis) keep the
     # coarse stage's margin as a cap: the deformed check may pick the other of the two or refuse,
     # never accept what the fitness margin alone would refuse
     fitted = {r.name for r in close}
-    same = 1.0 if every else min((r.margin for r in coarse.rivals
-                                  if r.placement == pose.placement and r.name not in fitted), default=1.0)
+    same = 1.0 if every else min((r.margin for r in coarse.rivals if r.placement == pose.placement
+                                  and r.name not in fitted and r.name not in agreed), default=1.0)
     cands = [("chosen", pose, fit)]
     if rivals is not None:
         if [name for name, _, _ in rivals] != [r.name for r in close]:
@@ -268,6 +306,7 @@ def decide_on_deformed(pose: PosedReference, fit: DeformationFit, coarse, model,
             lead[i, j], lead[j, i] = d, -d
             beats[i, j] = pair_decided(si, sj, c, len(Da), len(Db))
             beats[j, i] = pair_decided(sj, si, c, len(Db), len(Da))
+    _same_answers(cands, lead, beats, c)
     winners = np.flatnonzero(beats.all(axis=1))
     if not len(winners):
         return 0.0, pose, fit, "chosen"
