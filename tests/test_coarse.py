@@ -127,7 +127,7 @@ def test_the_winners_own_end_for_end_turn_is_scored():
     # refined, and the module was placed 180 degrees off with 24 points ok (87-202 mm off)
     from batloc.campaign import draw_case, run_case
 
-    spec = draw_case(2468, 910)
+    spec = draw_case(2468, 910, design_fraction=0.0)
     assert (spec.kind, spec.orientation, spec.fixture, spec.export_frame) == \
         ("prismatic", "horizontal", "none", "random")
     rec = run_case(spec, up_given=False)

@@ -205,7 +205,7 @@ def test_held_out_cases_that_were_silently_wrong_are_not_anymore(seed, index, up
     # held-out campaign cases; the gates above were chosen on them
     from batloc.campaign import draw_case, run_case
 
-    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0), up_given=up_given)
+    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0, design_fraction=0.0), up_given=up_given)
     assert rec["verdict"] != "silently_wrong"
     assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0
 
@@ -220,7 +220,7 @@ def test_a_fit_bent_across_the_stack_is_rejected():
     # comes out, a bent one is rejected and an accepted one is right
     from batloc.campaign import draw_case, run_case
 
-    spec = draw_case(6868, 38)
+    spec = draw_case(6868, 38, design_fraction=0.0)
     assert (spec.orientation, spec.fixture, spec.fixture_given) == ("horizontal", "pallet_jaws", False)
     rec = run_case(spec, up_given=False)
     assert rec["verdict"] != "silently_wrong"
@@ -237,7 +237,7 @@ def test_a_lattice_unseen_in_its_middle_is_not_bent():
     # sigma 0.4 mm, under every gate. StackConfig.for_lattice was chosen on it
     from batloc.campaign import draw_case, run_case
 
-    spec = draw_case(4711, 230)
+    spec = draw_case(4711, 230, design_fraction=0.0)
     assert (spec.kind, spec.orientation, spec.dropped_views) == ("cylindrical", "horizontal", (5,))
     rec = run_case(spec, up_given=False)
     assert rec["verdict"] in ("correct", "partial")
@@ -252,7 +252,7 @@ def test_a_holder_sheared_along_its_columns_keeps_its_rigid_motion_there():
     # with sigma 0.33 mm. The rigid motion along the rows' direction alone: no ok point 2 mm off
     from batloc.campaign import draw_case, run_case
 
-    spec = draw_case(1357, 20)
+    spec = draw_case(1357, 20, design_fraction=0.0)
     assert (spec.kind, spec.orientation, spec.dropped_views) == ("cylindrical", "vertical", (5, 7))
     rec = run_case(spec, up_given=False)
     assert rec["verdict"] in ("correct", "partial")
@@ -286,7 +286,7 @@ def test_held_out_good_cases_refused_for_a_count_or_a_bound_are_accepted(seed, i
     # consistent inlier count and the stack-scaled displacement limit were chosen on its records
     from batloc.campaign import draw_case, run_case
 
-    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0), up_given=False)
+    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0, design_fraction=0.0), up_given=False)
     assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
     assert rec["max_ok_error_mm"] < 2.0
 
@@ -300,7 +300,7 @@ def test_a_reference_two_cells_off_is_still_refused(seed, index):
     # the displacement gate alone refused these wrong inputs at 25 mm; at 15 % of the stack it must still
     from batloc.campaign import draw_case, run_case
 
-    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0), up_given=True)
+    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0, design_fraction=0.0), up_given=True)
     assert rec["verdict"] == "wrong_input_rejected", rec["reasons"]
 
 
@@ -319,7 +319,7 @@ def test_held_out_good_cases_refused_as_ambiguous_are_accepted(seed, index, all_
     # ratio rule, its contact-free fits and the lifted cap were chosen on 7373's records
     from batloc.campaign import draw_case, run_case
 
-    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0), up_given=False)
+    rec = run_case(draw_case(seed, index, cylindrical_fraction=0.0, design_fraction=0.0), up_given=False)
     assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
     assert rec["max_ok_error_mm"] < 2.0
     if all_ok:
@@ -337,7 +337,7 @@ def test_cylindrical_cells_in_a_holder_are_a_lattice(seed, index):
     # its cylindrical cases
     from batloc.campaign import draw_case, run_case
 
-    rec = run_case(draw_case(seed, index), up_given=False)
+    rec = run_case(draw_case(seed, index, design_fraction=0.0), up_given=False)
     assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
     assert rec["max_ok_error_mm"] < 1.5
     assert rec["n_ok"] >= 0.9 * rec["n_points"]
@@ -355,7 +355,7 @@ def test_held_out_modules_placed_wrong_are_placed_right(index):
     # held-out campaign 3131 (seventh session's code); the two rules were built on these cases
     from batloc.campaign import draw_case, run_case
 
-    rec = run_case(draw_case(3131, index), up_given=False)
+    rec = run_case(draw_case(3131, index, design_fraction=0.0), up_given=False)
     assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
     assert rec["max_ok_error_mm"] < 2.0
 

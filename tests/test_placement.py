@@ -274,7 +274,7 @@ def test_horizontal_stack_the_fitness_puts_end_for_end_is_decided_on_the_deforme
     # held-out campaign case 4242/125 (then 183 mm off, fitness margin 0.12); the fix was chosen on it
     from batloc.campaign import draw_case, run_case
 
-    rec = run_case(draw_case(4242, 125, cylindrical_fraction=0.0), up_given=True)
+    rec = run_case(draw_case(4242, 125, cylindrical_fraction=0.0, design_fraction=0.0), up_given=True)
     assert rec["variant"].startswith("prismatic_horizontal")
     assert rec["verdict"] in ("correct", "partial", "rejected")
     assert rec["n_ok"] == 0 or rec["max_ok_error_mm"] < 2.0
