@@ -101,3 +101,21 @@ def test_a_slide_agrees_when_every_support_point_lands_within_the_bound_and_its_
     np.testing.assert_allclose(spread, 0.8)
     names, spread = _agreed_slides([("far", None)], [far], chosen, cfg)
     assert names == frozenset() and spread is None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("index,max_ok_mm", [
+    (13, 0.6),   # refused at a margin of 0.011 by the chosen pose slid 18.5 mm (its stack 18 mm longer)
+    (102, 1.2),  # refused at 0.017 by an end-for-end rival slid 24 mm that the deformed check did not fit
+])
+def test_a_stack_on_its_side_is_not_refused_for_its_own_slides(index, max_ok_mm):
+    # campaign 4848 (held out until the eighteenth session): prismatic stacks lying on their side,
+    # no fixture, the up direction found
+    from batloc.campaign import draw_case, run_case
+
+    spec = draw_case(4848, index)
+    assert (spec.kind, spec.orientation, spec.fixture) == ("prismatic", "horizontal", "none")
+    rec = run_case(spec, up_given=False)
+    assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
+    assert rec["quality"]["flip_margin"] >= 0.05
+    assert rec["n_ok"] >= 20 and rec["max_ok_error_mm"] < max_ok_mm
