@@ -119,3 +119,20 @@ def test_a_stack_on_its_side_is_not_refused_for_its_own_slides(index, max_ok_mm)
     assert rec["verdict"] in ("correct", "partial"), rec["reasons"]
     assert rec["quality"]["flip_margin"] >= 0.05
     assert rec["n_ok"] >= 20 and rec["max_ok_error_mm"] < max_ok_mm
+
+
+def test_the_ambiguity_message_names_the_closest_rival_that_counts():
+    # an agreed slide is not the rival the message speaks of: the next one is
+    from batloc.pipeline import _closest_rival_about_up
+
+    slid = Rival(_shift([0.0, 0.0, 18.0]), 1, "slid", 0.0)
+    over = Rival(rot_z(180.0), 0, "upside down", 0.01)
+    turned = Rival(rot_z(180.0), 1, "end for end", 0.02)
+    coarse = SimpleNamespace(rivals=(slid, over, turned), placement=1)
+    fitted = SimpleNamespace(decided="chosen", agreed=frozenset())
+    assert _closest_rival_about_up(coarse, fitted)            # the slide, on the chosen face
+    fitted = SimpleNamespace(decided="chosen", agreed=frozenset({"slid"}))
+    assert not _closest_rival_about_up(coarse, fitted)        # the pose upside down: --reference-up tells
+    coarse = SimpleNamespace(rivals=(slid, turned, over), placement=1)
+    assert _closest_rival_about_up(coarse, fitted)            # end for end on the same face
+    assert not _closest_rival_about_up(coarse, SimpleNamespace(decided="p0:x", agreed=frozenset()))
