@@ -474,12 +474,12 @@ def _deform(pose: PosedReference, coarse, model_ref, places, points: SupportPoin
             tasks.append(lambda: telling_pairs([pose] + [p for _, p in rivals], model_ref, places, cfg))
         chosen, *fitted = _run_all(tasks, workers)
         telling = fitted.pop() if rivals else None
-        slid = [fitted.pop()[0] for _ in slides][::-1]
+        fitted, slid = fitted[:len(rivals)], [f[0] for f in fitted[len(rivals):]]
         fit, contact = chosen[:2]
-        agreed, spread = _agreed_slides(slides, slid, fit, cfg.coarse)
         if prior is not None:
             flip_margin, decided, agreed, spread = prior.flip_margin, prior.decided, prior.agreed, prior.spread
         elif check:
+            agreed, spread = _agreed_slides(slides, slid, fit, cfg.coarse)
             flip_margin, pose, fit_won, decided = decide_on_deformed(
                 pose, fit, coarse, model_ref, places, points, point_normals, scene.cloud, scene.tree, cfg,
                 rivals=[(name, p, f[0]) for (name, p), f in zip(rivals, fitted)], telling=telling, agreed=agreed)
